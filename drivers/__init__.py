@@ -1,0 +1,1 @@
+"""Board protocol (DBC, pure codec) and the host side of the CAN bus."""

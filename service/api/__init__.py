@@ -1,0 +1,1 @@
+"""Payloads the daemon publishes and the commands it answers, defined once (pydantic)."""

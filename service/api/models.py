@@ -1,0 +1,143 @@
+"""Pydantic payload models shared by the daemon, the Zenoh layer and the CLI.
+
+Every payload travels as JSON. The JSON Schemas are exported to ``docs/schemas/``
+(``piezo-ilc schemas``) and checked against these models in the tests.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Payload(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AxisState(StrEnum):
+    """Lifecycle of one actuator axis."""
+
+    IDLE = "idle"
+    CONNECTING = "connecting"
+    UPLOADING = "uploading"
+    RUNNING = "running"  # a trial is under way
+    LEARNING = "learning"
+    PAUSED = "paused"
+    FAULT = "fault"
+    STOPPED = "stopped"
+
+
+class StatusPayload(_Payload):
+    """`piezo/<actuator>/status`, a few times a second."""
+
+    actuator: str
+    state: AxisState
+    campaign_id: int | None = None
+    trial_index: int | None = Field(None, description="trial within the campaign, from 0")
+    trial_count: int | None = None
+    trial_progress: float = Field(0.0, ge=0.0, le=1.0, description="fraction of the trial done")
+    iteration: int = Field(0, description="learned-state iteration j")
+    step_frequency_hz: float = 0.0
+    alpha_rad: float = 0.0
+    position_m: float = 0.0
+    faults: list[str] = Field(default_factory=list)
+    reason: str | None = Field(None, description="why the axis is paused, faulted or stopped")
+    time_unix_s: float
+
+
+class TrialMetricsPayload(_Payload):
+    rms_error_m: float
+    rms_trend_deviation_m: float
+    slope: float = Field(description="best straight line of the error in alpha [m/rad]")
+    max_abs_error_m: float
+    sample_count: int
+    alpha_coverage_rad: float
+
+
+class TrialPayload(_Payload):
+    """`piezo/<actuator>/trial`, one per finished trial."""
+
+    actuator: str
+    campaign_id: int
+    trial_index: int
+    iteration: int
+    profile: str = Field(description="human-readable f_alpha profile")
+    mean_step_frequency_hz: float
+    samples_received: int
+    samples_lost: int
+    metrics: TrialMetricsPayload | None
+    update_applied: bool
+    reason: str | None = Field(None, description="why the update was not applied")
+    time_unix_s: float
+
+
+class WaveformPayload(_Payload):
+    """`piezo/<actuator>/waveform`: the learned parameters behind the active tables."""
+
+    actuator: str
+    iteration: int
+    table_crc32: int
+    table_length: int
+    bank: int
+    theta: list[float]
+    basis: list[str] = Field(description="basis families, in theta order")
+    limited: bool = Field(False, description="a correction was limited to the voltage range")
+
+
+class TelemetryPayload(_Payload):
+    """`piezo/<actuator>/telemetry`: decimated live samples."""
+
+    actuator: str
+    time_s: list[float]
+    alpha_rad: list[float]
+    position_m: list[float]
+    error_m: list[float]
+
+
+class CommandReply(_Payload):
+    """Answer to every operator command: ok, or why not."""
+
+    ok: bool
+    command: str
+    actuator: str
+    reason: str | None = None
+    state: AxisState | None = None
+
+
+class SetParams(_Payload):
+    """Arguments of the `set` command; each field optional, each bounded."""
+
+    learning_gain: float | None = Field(None, gt=0.0, description="gamma [V/m], checked against 2/c_hat")
+    cycles_per_trial: int | None = Field(None, ge=1, le=10_000)
+    step_frequencies_hz: list[float] | None = Field(None, min_length=1)
+
+
+class HistoryEntry(_Payload):
+    campaign_id: int
+    trial_index: int
+    iteration: int
+    profile: str
+    mean_step_frequency_hz: float
+    samples_received: int
+    samples_lost: int
+    metrics: TrialMetricsPayload | None
+    update_applied: bool
+    reason: str | None
+    time_unix_s: float
+
+
+class HistoryReply(_Payload):
+    actuator: str
+    trials: list[HistoryEntry]
+
+
+ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
+    StatusPayload,
+    TrialPayload,
+    WaveformPayload,
+    TelemetryPayload,
+    CommandReply,
+    SetParams,
+    HistoryReply,
+)

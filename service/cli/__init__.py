@@ -1,0 +1,1 @@
+"""The `piezo-ilc` command line: one module per sub-command family."""
