@@ -1,0 +1,1 @@
+"""Zenoh: status publishing, operator command queryables, and the client the CLI uses."""
