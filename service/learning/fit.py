@@ -1,0 +1,255 @@
+r"""Streaming least-squares reconstruction of a trial's error on a list of basis families.
+
+The fit accumulates the normal equations :math:`G = \Phi^T\Phi`, :math:`r = \Phi^T e` chunk by
+chunk, so memory is bounded by the basis size, not the trial length.
+
+Fourier fast path. Every Gram entry of a Fourier family is a sum of cos/sin of a multiple
+of α, e.g. :math:`\sum_k \cos i\alpha_k \cos j\alpha_k = \tfrac12(C_{i-j} + C_{i+j})` with
+:math:`C_n + iS_n = \sum_k e^{in\alpha_k}`. Those exponential sums (for n ≤ 2M, with weights
+1, e, and each non-Fourier column) are computed as a Taylor-expanded non-uniform DFT: each
+angle is written :math:`\alpha_k = \beta_b + h t_k` with :math:`\beta_b = hb` the nearest of B
+grid points (h = 2π/B, |t| ≤ ½), then
+:math:`\sum_k w_k e^{in\alpha_k}
+= \sum_{p} \frac{(inh)^p}{p!} \sum_b e^{inhb} \sum_{k\in b} w_k t_k^p`.
+The inner sums are per-bin moments (bincount, O(N·P)), the middle sum an FFT over B bins.
+With B ≥ 16·n_max and P = 10, the truncation error is below 1e-16 relative.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from service.learning.basis import BasisFamily, FourierBasis, total_size
+from service.learning.design import TWO_PI
+from service.learning.errors import (
+    IllConditioned,
+    IncompleteCycleCoverage,
+    MalformedTrial,
+    NonFiniteData,
+    TooFewDistinctAngles,
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+TAYLOR_ORDER = 10  # (π/16)^11 / 11! < 1e-16: the expansion is exact to double precision
+BINS_PER_HARMONIC = 16  # B ≥ 16·n_max keeps n·h·|t| ≤ π/16 for every needed multiple n
+MAX_CONDITION = 1e10  # of the equilibrated Gram matrix; beyond, θ loses > 6 digits
+COVERAGE_TOLERANCE = 1e-3  # a trial may miss this fraction of a cycle (sampling granularity)
+DEFAULT_CHUNK = 1 << 16  # samples per accumulation step: bounded temporaries, few calls
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Solution of one reconstruction: θ (m,), condition number of the scaled Gram."""
+
+    theta: FloatArray
+    condition: float
+    sample_count: int
+    residual_rms: float
+
+
+class NormalEquations:
+    """Streaming accumulator of the normal equations of ``families``.
+
+    Non-periodic families are evaluated at α − ``origin`` (the trial's first angle, where
+    the error is zero by construction); periodic ones at α itself.
+    """
+
+    def __init__(self, families: Sequence[BasisFamily], origin: float = 0.0) -> None:
+        if not families:
+            raise IllConditioned("no basis families: nothing to fit")
+        self.families = tuple(families)
+        self.size = total_size(self.families)
+        self.origin = float(origin)
+        offsets = np.cumsum([0] + [f.size for f in self.families])
+        fourier_at = next(
+            (i for i, f in enumerate(self.families) if isinstance(f, FourierBasis)), None
+        )
+        self._fourier: FourierBasis | None = None
+        self._fourier_columns = np.zeros(0, dtype=np.int64)
+        dense_columns: list[int] = []
+        self._dense_families: list[tuple[BasisFamily, int]] = []
+        for i, family in enumerate(self.families):
+            cols = range(int(offsets[i]), int(offsets[i + 1]))
+            if i == fourier_at:
+                assert isinstance(family, FourierBasis)
+                self._fourier = family
+                self._fourier_columns = np.arange(offsets[i], offsets[i + 1])
+            else:
+                self._dense_families.append((family, len(dense_columns)))
+                dense_columns.extend(cols)
+        self._dense_columns = np.asarray(dense_columns, dtype=np.int64)
+        m_dense = len(dense_columns)
+        self._g_dense = np.zeros((m_dense, m_dense))
+        self._r_dense = np.zeros(m_dense)
+        if self._fourier is not None:
+            n_max = 2 * self._fourier.harmonics
+            self._bins = 1 << max(6, math.ceil(math.log2(BINS_PER_HARMONIC * n_max)))
+            # weight rows: 0 = ones, 1 = error, 2… = dense columns
+            self._moments = np.zeros((2 + m_dense, TAYLOR_ORDER + 1, self._bins))
+        self.sample_count = 0
+        self._sum_e2 = 0.0
+        self._alpha_min = math.inf
+        self._alpha_max = -math.inf
+        self._distinct = np.zeros(0)
+        self._enough_distinct = False
+
+    def _dense_phi(self, alpha: FloatArray) -> FloatArray:
+        blocks = [
+            f.evaluate(alpha if f.periodic else alpha - self.origin)
+            for f, _ in self._dense_families
+        ]
+        if not blocks:
+            return np.zeros((alpha.shape[0], 0))
+        return np.concatenate(blocks, axis=1)
+
+    def add(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> None:
+        """Accumulate samples (α_k [rad], e_k [m]); 1-D arrays of equal length."""
+        a = np.asarray(alpha, dtype=np.float64)
+        e = np.asarray(error, dtype=np.float64)
+        if a.ndim != 1 or e.shape != a.shape:
+            raise MalformedTrial(
+                f"alpha and error must be 1-D of equal length, got {a.shape}, {e.shape}"
+            )
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(e))):
+            raise NonFiniteData("alpha or error contains NaN or infinite values")
+        for start in range(0, a.shape[0], DEFAULT_CHUNK):
+            self._add_chunk(a[start : start + DEFAULT_CHUNK], e[start : start + DEFAULT_CHUNK])
+
+    def _add_chunk(self, a: FloatArray, e: FloatArray) -> None:
+        if a.shape[0] == 0:
+            return
+        self.sample_count += a.shape[0]
+        self._sum_e2 += float(e @ e)
+        self._alpha_min = min(self._alpha_min, float(a.min()))
+        self._alpha_max = max(self._alpha_max, float(a.max()))
+        wrapped = np.mod(a, TWO_PI)
+        if not self._enough_distinct:
+            self._distinct = np.union1d(self._distinct, wrapped)
+            self._enough_distinct = self._distinct.shape[0] >= self.size
+            if self._enough_distinct:
+                self._distinct = np.zeros(0)
+        phi_d = self._dense_phi(a)
+        self._g_dense += phi_d.T @ phi_d
+        self._r_dense += phi_d.T @ e
+        if self._fourier is None:
+            return
+        scaled = wrapped * (self._bins / TWO_PI)
+        nearest = np.rint(scaled)
+        t = scaled - nearest  # in [-1/2, 1/2]
+        index = nearest.astype(np.int64) % self._bins
+        weights = np.concatenate([np.ones((1, a.shape[0])), e[np.newaxis], phi_d.T])
+        rows = weights.shape[0]
+        flat_index = (index[np.newaxis, :] + self._bins * np.arange(rows)[:, np.newaxis]).ravel()
+        power = np.ones_like(t)
+        for p in range(TAYLOR_ORDER + 1):
+            sums = np.bincount(flat_index, (weights * power).ravel(), minlength=rows * self._bins)
+            self._moments[:, p, :] += sums.reshape(rows, self._bins)
+            power = power * t
+
+    def _exp_sums(self, n_max: int) -> npt.NDArray[np.complex128]:
+        """Σ_k w_k e^{inα_k} for n = 0…n_max, every weight row: shape (rows, n_max + 1)."""
+        h = TWO_PI / self._bins
+        grid_sums = np.fft.ifft(self._moments, axis=-1)[:, :, : n_max + 1] * self._bins
+        n = np.arange(n_max + 1)
+        p = np.arange(TAYLOR_ORDER + 1)
+        factorial = np.array([math.factorial(int(k)) for k in p], dtype=np.float64)
+        coef = (1j * h * n[np.newaxis, :]) ** p[:, np.newaxis] / factorial[:, np.newaxis]
+        sums: npt.NDArray[np.complex128] = np.einsum("wpn,pn->wn", grid_sums, coef)
+        return sums
+
+    def system(self) -> tuple[FloatArray, FloatArray]:
+        """The accumulated (G, r) in θ order."""
+        m = self.size
+        gram = np.zeros((m, m))
+        rhs = np.zeros(m)
+        dc = self._dense_columns
+        gram[np.ix_(dc, dc)] = self._g_dense
+        rhs[dc] = self._r_dense
+        if self._fourier is not None:
+            harmonics = self._fourier.harmonics
+            sums = self._exp_sums(2 * harmonics)
+            c, s = sums[0].real, sums[0].imag
+            i = np.arange(1, harmonics + 1)
+            diff = i[:, np.newaxis] - i[np.newaxis, :]
+            total = i[:, np.newaxis] + i[np.newaxis, :]
+            s_diff = np.sign(diff) * s[np.abs(diff)]
+            cc = 0.5 * (c[np.abs(diff)] + c[total])
+            ss = 0.5 * (c[np.abs(diff)] - c[total])
+            cs = 0.5 * (s[total] - s_diff)  # Σ cos(iα) sin(jα)
+            block = np.block([[cc, cs], [cs.T, ss]])
+            fc = self._fourier_columns
+            gram[np.ix_(fc, fc)] = block
+            rhs[fc] = np.concatenate([sums[1, 1:].real[:harmonics], sums[1, 1:].imag[:harmonics]])
+            cross = sums[2:, 1 : harmonics + 1]  # (dense columns, harmonics)
+            cross_block = np.concatenate([cross.real, cross.imag], axis=1)  # (dense, 2M)
+            gram[np.ix_(dc, fc)] = cross_block
+            gram[np.ix_(fc, dc)] = cross_block.T
+        return gram, rhs
+
+    def check(self) -> None:
+        """Raise the specific LearningError when the data cannot support the fit."""
+        if self.sample_count == 0:
+            raise MalformedTrial("no samples")
+        span = self._alpha_max - self._alpha_min
+        if any(f.periodic for f in self.families) and span < TWO_PI * (1.0 - COVERAGE_TOLERANCE):
+            raise IncompleteCycleCoverage(
+                f"the trial covers {span / TWO_PI:.4f} of a commutation cycle; periodic basis "
+                "functions need a whole cycle (0 → 2π) to be determined"
+            )
+        if not self._enough_distinct:
+            raise TooFewDistinctAngles(
+                f"{self._distinct.shape[0]} distinct sample angles (mod 2π) for {self.size} "
+                "basis functions: the least-squares fit is not unique"
+            )
+
+    def solve(self) -> FitResult:
+        """θ = G⁻¹r after the data checks, on the equilibrated Gram with a rank check."""
+        self.check()
+        gram, rhs = self.system()
+        diagonal = np.diag(gram).copy()
+        if np.any(diagonal <= 0.0):
+            names = [n for f in self.families for n in f.names]
+            dead = [names[k] for k in np.flatnonzero(diagonal <= 0.0)[:5]]
+            raise IllConditioned(f"basis functions {dead} are zero on every sample")
+        scale = 1.0 / np.sqrt(diagonal)
+        scaled = gram * scale[:, np.newaxis] * scale[np.newaxis, :]
+        eigenvalues, vectors = np.linalg.eigh(scaled)
+        largest, smallest = float(eigenvalues[-1]), float(eigenvalues[0])
+        if smallest <= largest / MAX_CONDITION:
+            condition = largest / smallest if smallest > 0.0 else math.inf
+            raise IllConditioned(
+                f"normal equations have condition number {condition:.3g} > {MAX_CONDITION:.0e} "
+                "after scaling: basis functions are nearly dependent on these samples "
+                "(e.g. RBF combined with Fourier/constant, or samples too clustered)"
+            )
+        theta = scale * (vectors @ ((vectors.T @ (scale * rhs)) / eigenvalues))
+        residual = max(self._sum_e2 - float(theta @ rhs), 0.0)  # ‖e‖² − θᵀr at the optimum
+        return FitResult(
+            theta=theta,
+            condition=largest / smallest,
+            sample_count=self.sample_count,
+            residual_rms=math.sqrt(residual / self.sample_count),
+        )
+
+
+def design_matrix(families: Sequence[BasisFamily], alpha: FloatArray, origin: float) -> FloatArray:
+    """Φ built explicitly (N, m), non-periodic families at α − origin (reference path)."""
+    a = np.asarray(alpha, dtype=np.float64)
+    return np.concatenate([f.evaluate(a if f.periodic else a - origin) for f in families], axis=1)
+
+
+def dense_least_squares(
+    families: Sequence[BasisFamily], alpha: FloatArray, error: FloatArray, origin: float
+) -> FloatArray:
+    """The naive formula: Φ explicit, ``numpy.linalg.lstsq`` (for tests and the benchmark)."""
+    phi = design_matrix(families, alpha, origin)
+    theta, _, rank, _ = np.linalg.lstsq(phi, np.asarray(error, dtype=np.float64), rcond=None)
+    if rank < phi.shape[1]:
+        raise IllConditioned(f"design matrix has rank {rank} < {phi.shape[1]}")
+    return np.asarray(theta, dtype=np.float64)

@@ -1,0 +1,152 @@
+"""The Learner facade: one trial in, updated parameters and next trial's tables out.
+
+Pure and thread-safe: a Learner holds only read-only precomputed arrays, so ``learn`` can
+run in a worker thread while the caller keeps using the previous state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from service.learning.basis import parameter_names, total_size
+from service.learning.config import LearningConfig
+from service.learning.errors import MalformedTrial, NonFiniteData
+from service.learning.fit import FitResult, NormalEquations
+from service.learning.metrics import TrialMetrics, trial_metrics
+from service.learning.state import LearningState
+from service.learning.tables import CHANNELS, WaveformTables, nominal_tables
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class VoltageLimit:
+    """A shear channel whose correction was scaled down to stay within the range."""
+
+    channel: str
+    requested_min_v: float
+    requested_max_v: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class LearningOutcome:
+    """Result of one ``Learner.learn``: new state, metrics of the trial learned from (before
+    the update), tables for the next trial, and any limiting (empty tuple when none)."""
+
+    state: LearningState
+    metrics: TrialMetrics
+    tables: WaveformTables
+    limited: tuple[VoltageLimit, ...]
+    theta_error: FloatArray
+    fit: FitResult
+
+
+class Learner:
+    """α-domain ILC: θ_u ← q·θ_u + γ·θ_e, θ_e the least-squares fit of the trial's error."""
+
+    def __init__(self, config: LearningConfig) -> None:
+        self.config = config
+        self.families = tuple(config.basis_families())
+        self.size = total_size(self.families)
+        self.names = parameter_names(self.families)
+        self.basis = tuple(f.description for f in self.families)
+        self.nominal = nominal_tables(config.design, config.table_length)
+        alpha = self.nominal.alpha
+        terms = np.concatenate(
+            [f.waveform_terms(alpha, config.design) for f in self.families], axis=2
+        )  # (2, L, m)
+        terms.flags.writeable = False
+        self._terms = terms
+        self._applied = np.concatenate(
+            [np.full(f.size, f.applied, dtype=bool) for f in self.families]
+        )
+
+    def initial_state(self) -> LearningState:
+        """Iteration 0, no correction: the nominal tables."""
+        return LearningState(iteration=0, theta_u=np.zeros(self.size), basis=self.basis)
+
+    def error_of(self, alpha: npt.ArrayLike, position: npt.ArrayLike) -> FloatArray:
+        """e = κ·(α − α₀) − (y − y₀) [m] for one trial (validated 1-D arrays)."""
+        a = np.asarray(alpha, dtype=np.float64)
+        y = np.asarray(position, dtype=np.float64)
+        if a.ndim != 1 or y.shape != a.shape or a.shape[0] < 2:
+            raise MalformedTrial(
+                f"alpha and position must be 1-D of equal length >= 2, got {a.shape}, {y.shape}"
+            )
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(y))):
+            raise NonFiniteData("alpha or position contains NaN or infinite values")
+        error: FloatArray = self.config.design.step_size * (a - a[0]) - (y - y[0])
+        return error
+
+    def fit(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> FitResult:
+        """Least-squares reconstruction of ``error`` on the basis (streaming, checked)."""
+        a = np.asarray(alpha, dtype=np.float64)
+        if a.ndim != 1 or a.shape[0] == 0:
+            raise MalformedTrial(f"alpha must be 1-D and non-empty, got shape {a.shape}")
+        equations = NormalEquations(self.families, origin=float(a[0]))
+        equations.add(a, error)
+        return equations.solve()
+
+    def reconstruct(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
+        """θ_e such that e(α) ≈ Φ(α)·θ_e (non-periodic terms measured from α₀)."""
+        return self.fit(alpha, error).theta
+
+    def _limited(
+        self, theta: FloatArray
+    ) -> tuple[FloatArray, WaveformTables, tuple[VoltageLimit, ...]]:
+        """Tables for θ, scaling the applied correction down if it would leave the range."""
+        applied = np.where(self._applied, theta, 0.0)
+        correction = self._terms @ applied  # (2, L): s1, s2 corrections [V]
+        nominal = self.nominal.volts[2:]
+        requested = nominal + correction
+        v_max = self.config.design.voltage_max
+        scale = 1.0
+        if np.max(np.abs(requested)) > v_max:
+            headroom = np.where(correction > 0.0, v_max - nominal, -v_max - nominal)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratios = np.where(correction != 0.0, headroom / correction, np.inf)
+            scale = float(max(0.0, min(1.0, float(np.min(ratios)))))
+        limits: list[VoltageLimit] = []
+        if scale < 1.0:
+            for k in range(2):
+                if np.max(np.abs(requested[k])) > v_max:
+                    limits.append(
+                        VoltageLimit(
+                            CHANNELS[2 + k],
+                            float(requested[k].min()),
+                            float(requested[k].max()),
+                            scale,
+                        )
+                    )
+            theta = np.where(self._applied, theta * scale, theta)
+        shears = np.clip(nominal + scale * correction, -v_max, v_max)  # clip: rounding only
+        volts = np.concatenate([self.nominal.volts[:2], shears])
+        tables = WaveformTables(volts, v_max, self.config.design.contact_threshold)
+        return theta, tables, tuple(limits)
+
+    def tables(self, state: LearningState) -> WaveformTables:
+        """Waveform tables of a state (limited to the voltage range)."""
+        state.check_matches(self.config)
+        return self._limited(np.asarray(state.theta_u, dtype=np.float64))[1]
+
+    def learn(
+        self, state: LearningState, alpha: npt.ArrayLike, position: npt.ArrayLike
+    ) -> LearningOutcome:
+        """One ILC iteration from a trial (α unwrapped [rad], position [m]).
+
+        Raises a specific LearningError, before any update, when the data cannot support
+        the fit; ``state`` itself is never modified.
+        """
+        state.check_matches(self.config)
+        a = np.asarray(alpha, dtype=np.float64)
+        error = self.error_of(a, position)
+        metrics = trial_metrics(a, error)
+        fit = self.fit(a, error)
+        theta = self.config.forgetting * state.theta_u + self.config.learning_gain * fit.theta
+        theta, tables, limits = self._limited(theta)
+        new_state = LearningState(iteration=state.iteration + 1, theta_u=theta, basis=self.basis)
+        return LearningOutcome(new_state, metrics, tables, limits, fit.theta, fit)

@@ -1,0 +1,138 @@
+"""Learning state: the iteration count and learned parameters θ_u, with a JSON form."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from service.learning.config import LearningConfig
+from service.learning.errors import StateMismatch
+
+FloatArray = npt.NDArray[np.float64]
+
+STATE_FORMAT = "piezo-ilc/learning-state"
+STATE_VERSION = 1
+_FOURIER = re.compile(r"^fourier\((\d+)\)$")
+_RBF = re.compile(r"^rbf\((\d+),([^)]+)\)$")
+
+
+def family_size(description: str) -> int:
+    """Parameter count of a family from its description (``fourier(100)`` → 200)."""
+    if description in ("slope", "constant"):
+        return 1
+    if match := _FOURIER.match(description):
+        return 2 * int(match.group(1))
+    if match := _RBF.match(description):
+        return int(match.group(1))
+    raise StateMismatch(f"unknown basis family description {description!r}")
+
+
+def _integer(value: object) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise StateMismatch(f"iteration must be an integer, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class LearningState:
+    """Learned correction after ``iteration`` updates: θ_u [V per basis unit] in the order
+    of ``basis`` (family descriptions). ``theta_u`` is read-only."""
+
+    iteration: int
+    theta_u: FloatArray
+    basis: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        theta = np.array(self.theta_u, dtype=np.float64)
+        if theta.ndim != 1:
+            raise StateMismatch(f"theta_u must be 1-D, got shape {theta.shape}")
+        if not np.all(np.isfinite(theta)):
+            raise StateMismatch("theta_u contains NaN or infinite values")
+        if (
+            not isinstance(self.iteration, int)
+            or isinstance(self.iteration, bool)
+            or self.iteration < 0
+        ):
+            raise StateMismatch(f"iteration must be an integer >= 0, got {self.iteration!r}")
+        basis = tuple(self.basis)
+        expected = sum(family_size(d) for d in basis)
+        if theta.shape[0] != expected:
+            raise StateMismatch(
+                f"theta_u has {theta.shape[0]} values but basis {list(basis)} has {expected}"
+            )
+        theta.flags.writeable = False
+        object.__setattr__(self, "theta_u", theta)
+        object.__setattr__(self, "basis", basis)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, LearningState):
+            return NotImplemented
+        return (
+            self.iteration == other.iteration
+            and self.basis == other.basis
+            and np.array_equal(self.theta_u, other.theta_u)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def check_matches(self, config: LearningConfig) -> None:
+        """Raise StateMismatch unless this state's basis is the configuration's."""
+        wanted = tuple(f.description for f in config.basis_families())
+        if self.basis != wanted:
+            raise StateMismatch(
+                f"state basis {list(self.basis)} does not match the configuration's "
+                f"{list(wanted)}: start a new state or use the configuration it was learned with"
+            )
+
+    def to_json(self) -> str:
+        """JSON text; floats are written with round-trip precision."""
+        return json.dumps(
+            {
+                "format": STATE_FORMAT,
+                "version": STATE_VERSION,
+                "iteration": self.iteration,
+                "basis": list(self.basis),
+                "theta_u": [float(x) for x in self.theta_u],
+            },
+            indent=1,
+        )
+
+    @classmethod
+    def from_json(cls, text: str, config: LearningConfig | None = None) -> LearningState:
+        """Parse and validate; with ``config``, also refuse a state of another basis."""
+        try:
+            data: Any = json.loads(text)
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise StateMismatch(f"learning state is not valid JSON: {exc}") from exc
+        if not isinstance(data, dict):
+            raise StateMismatch("learning state must be a JSON object")
+        if data.get("format") != STATE_FORMAT or data.get("version") != STATE_VERSION:
+            raise StateMismatch(
+                f"not a learning state of format {STATE_FORMAT!r} version {STATE_VERSION}"
+            )
+        extra = set(data) - {"format", "version", "iteration", "basis", "theta_u"}
+        if extra:
+            raise StateMismatch(f"unknown keys in learning state: {sorted(extra)}")
+        basis, theta = data.get("basis"), data.get("theta_u")
+        if not (isinstance(basis, list) and all(isinstance(d, str) for d in basis)):
+            raise StateMismatch("basis must be a list of family descriptions")
+        if not (
+            isinstance(theta, list)
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in theta)
+            and all(math.isfinite(x) for x in theta)
+        ):
+            raise StateMismatch("theta_u must be a list of finite numbers")
+        state = cls(
+            iteration=_integer(data.get("iteration")),
+            theta_u=np.asarray(theta, float),
+            basis=tuple(basis),
+        )
+        if config is not None:
+            state.check_matches(config)
+        return state
