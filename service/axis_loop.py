@@ -1,0 +1,413 @@
+"""The campaign of one axis: tables, trial, learning, ledger, divergence, recovery.
+
+``CampaignRunner.run`` is the procedure of the method, one iteration per trial:
+
+1. make sure the board holds the current tables (upload to the inactive bank, activate);
+2. run the trial: stream the f_alpha profile, cut the telemetry from a cycle boundary to
+   the last whole cycle (``service.trial.TrialRecorder``);
+3. learn in a worker thread (the event loop keeps ISO-TP and the set-point stream fed);
+4. commit the trial, its learned state and raw samples in one ledger transaction, and
+   only then adopt the new state in memory;
+5. feed the divergence guard; on divergence revert to the best state and pause.
+
+Board failures put the axis in FAULT, stop the motion, keep the learned state and retry
+the board until it answers again, then pause so the operator decides when to continue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.errors import BoardError, UploadRejected
+from service.api.models import AxisState, SetParams, TelemetryPayload
+from service.board_link import BoardSession
+from service.campaign import Campaign, TrialPlan
+from service.config import ActuatorConfig, CampaignSettings
+from service.divergence import DivergenceGuard
+from service.learning_link import LearningLink
+from service.ledger import CampaignRecord, Ledger
+from service.observer import DaemonObserver
+from service.trial import TrialData, TrialDataError, TrialRecorder
+from service.trial_record import TrialBookkeeper
+
+log = logging.getLogger("piezo_ilc.axis")
+
+CONNECT_TIMEOUT_S = 5.0  # opening a session includes the first heartbeat from the board
+RECONNECT_PERIOD_S = 0.5  # how often a faulted axis probes for its board
+PROBE_TIMEOUT_S = 1.0  # clear_fault must be acknowledged by a live board within this
+TRIAL_SLACK_S = 5.0  # extra time a trial may take beyond 2x its planned duration
+TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
+
+
+class TrialTimeout(TimeoutError):
+    """The trial's alpha range was not covered in time (board stalled or stream silent)."""
+
+
+BOARD_FAULTS: tuple[type[BaseException], ...] = (BoardError, TimeoutError, TrialDataError, OSError)
+
+
+@dataclass
+class LiveValues:
+    """The latest values the status payload shows (mutated by the runner)."""
+
+    trial_progress: float = 0.0
+    step_frequency_hz: float = 0.0
+    alpha_rad: float = 0.0
+    position_m: float = 0.0
+
+
+class CampaignRunner:
+    """Runs one axis's campaign; owned by ``service.axis.Axis``."""
+
+    def __init__(
+        self,
+        config: ActuatorConfig,
+        ledger: Ledger,
+        open_session: Callable[[ActuatorConfig], Awaitable[BoardSession]],
+        observer: DaemonObserver,
+        set_state: Callable[[AxisState, str | None], None],
+        live: LiveValues,
+        telemetry_decimation: int,
+    ) -> None:
+        self.config = config
+        self._ledger = ledger
+        self._open = open_session
+        self._observer = observer
+        self._set_state = set_state
+        self._live = live
+        self._decimation = telemetry_decimation
+        self.learning = LearningLink(config.learning)
+        self.campaign: CampaignRecord | None = None
+        self._settings: CampaignSettings = config.campaign
+        self._plan = Campaign(self._settings)
+        self.trial_index = 0
+        self._session: BoardSession | None = None
+        self._enabled = False
+        self._board_crc: int | None = None
+        self._bank: int | None = None
+        self._pause_reason: str | None = None
+        self._resume_event = asyncio.Event()
+        self._waiting_for_resume = False
+        self.guard = self._new_guard()
+        self._books = TrialBookkeeper(config, ledger, observer, self.learning)
+
+    @property
+    def iteration(self) -> int:
+        return self.learning.iteration
+
+    def _new_guard(self) -> DivergenceGuard:
+        d = self.config.divergence
+        return DivergenceGuard(
+            growth_tolerance=d.growth_tolerance,
+            window=d.window,
+            frequency_match=d.frequency_match,
+            absolute_tolerance=d.absolute_tolerance_m,
+        )
+
+    # -- loading and campaign bookkeeping ---------------------------------------------
+    async def load(self) -> None:
+        """Adopt the last committed learned state and the unfinished campaign, if any."""
+        name = self.config.name
+        stored = await asyncio.to_thread(self._ledger.latest_state, name)
+        if stored is None:
+            state_id = await asyncio.to_thread(
+                self._ledger.save_state, name, None, self.learning.initial_new_state()
+            )
+            self.learning.adopt_initial(state_id)
+        else:
+            self.learning.adopt_stored(stored)
+        campaign = await asyncio.to_thread(self._ledger.open_campaign, name)
+        if campaign is not None:
+            self._adopt_campaign(campaign)
+            rows = await asyncio.to_thread(self._ledger.trial_rows, name)
+            self._books.replay_guard(
+                self.guard, [r for r in rows if r["campaign_id"] == campaign.id]
+            )
+
+    def _adopt_campaign(self, campaign: CampaignRecord) -> None:
+        self.campaign = campaign
+        self._settings = CampaignSettings.model_validate_json(campaign.settings_json)
+        self._plan = Campaign(self._settings)
+        self.trial_index = campaign.next_trial_index
+
+    async def prepare_campaign(self, clear_fault: bool) -> None:
+        """Before ``run``: open a new campaign unless an unfinished one continues."""
+        if clear_fault and self._session is not None:
+            with contextlib.suppress(*BOARD_FAULTS):
+                await asyncio.wait_for(self._session.clear_fault(), PROBE_TIMEOUT_S)
+        if self.campaign is None:
+            record = await asyncio.to_thread(
+                self._ledger.start_campaign,
+                self.config.name,
+                self._settings.trials,
+                self._settings.model_dump_json(),
+            )
+            self._adopt_campaign(record)
+            self.guard.reset()
+        await self.mark_campaign("running", None)
+
+    async def mark_campaign(self, status: str, reason: str | None) -> None:
+        if self.campaign is not None:
+            await asyncio.to_thread(
+                self._ledger.set_campaign_status, self.campaign.id, status, reason
+            )
+
+    def forget_campaign(self) -> None:
+        self.campaign = None
+        self.trial_index = 0
+        self._settings = self.config.campaign
+        self._plan = Campaign(self._settings)
+
+    async def apply_params(self, params: SetParams) -> None:
+        """Validate and adopt new parameters (raises ValueError naming what is wrong)."""
+        if params.learning_gain is not None:
+            self.learning.set_learning_gain(params.learning_gain)
+        update = {}
+        if params.cycles_per_trial is not None:
+            update["cycles_per_trial"] = params.cycles_per_trial
+        if params.step_frequencies_hz is not None:
+            update["step_frequencies_hz"] = params.step_frequencies_hz
+        if update:
+            settings = CampaignSettings.model_validate(self._settings.model_dump() | update)
+            self._settings = settings
+            self._plan = Campaign(settings)
+            if self.campaign is not None:
+                await asyncio.to_thread(
+                    self._ledger.update_campaign_settings,
+                    self.campaign.id,
+                    settings.model_dump_json(),
+                )
+
+    # -- pausing ----------------------------------------------------------------------
+    def request_pause(self, reason: str) -> None:
+        self._pause_reason = reason
+
+    def resume(self) -> bool:
+        """Let a paused campaign continue; False when it is not waiting for a resume."""
+        if not self._waiting_for_resume:
+            return False
+        self._resume_event.set()
+        return True
+
+    async def _pause(self, reason: str) -> None:
+        self._pause_reason = None
+        self._resume_event.clear()
+        self._live.step_frequency_hz = 0.0
+        await self.mark_campaign("paused", reason)
+        self._set_state(AxisState.PAUSED, reason)
+        self._waiting_for_resume = True
+        try:
+            await self._resume_event.wait()
+        finally:
+            self._waiting_for_resume = False
+        await self.mark_campaign("running", None)
+
+    # -- board ------------------------------------------------------------------------
+    async def _ensure_session(self) -> BoardSession:
+        if self._session is None:
+            self._set_state(AxisState.CONNECTING, None)
+            self._session = await asyncio.wait_for(self._open(self.config), CONNECT_TIMEOUT_S)
+            self._enabled = False
+            self._board_crc = None
+        return self._session
+
+    async def halt_board(self, timeout_s: float) -> None:
+        """Best effort: f_alpha to 0, stop, disable. Errors are logged, not raised."""
+        session = self._session
+        self._live.step_frequency_hz = 0.0
+        if session is None:
+            return
+        try:
+            session.set_step_frequency(0.0)
+            await asyncio.wait_for(session.stop(), timeout_s)
+            await asyncio.wait_for(session.disable(), timeout_s)
+        except BOARD_FAULTS as exc:
+            log.warning("axis=%s halt incomplete: %s", self.config.name, exc)
+        self._enabled = False
+
+    async def estop_board(self, timeout_s: float) -> None:
+        session = self._session
+        self._live.step_frequency_hz = 0.0
+        if session is None:
+            return
+        try:
+            session.set_step_frequency(0.0)
+            await asyncio.wait_for(session.estop(), timeout_s)
+        except BOARD_FAULTS as exc:
+            log.warning("axis=%s e-stop not acknowledged: %s", self.config.name, exc)
+        self._enabled = False
+
+    async def close_session(self) -> None:
+        session, self._session = self._session, None
+        self._enabled = False
+        self._board_crc = None
+        if session is not None:
+            try:
+                await session.close()
+            except BOARD_FAULTS as exc:
+                log.warning("axis=%s close: %s", self.config.name, exc)
+
+    async def _ensure_tables(self, session: BoardSession) -> bool:
+        """Upload and activate the current tables unless the board already runs them."""
+        tables = self.learning.tables
+        crc = tables.crc32()
+        if crc == self._board_crc:
+            return True
+        self._set_state(AxisState.UPLOADING, None)
+        session.set_step_frequency(0.0)
+        try:
+            bank = await session.upload_tables(tables.to_dac_codes())
+            await session.activate_bank(bank)
+        except UploadRejected as exc:
+            await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
+            return False
+        self._board_crc, self._bank = crc, bank
+        await self._books.record_upload(crc, bank)
+        return True
+
+    # -- the campaign -----------------------------------------------------------------
+    async def run(self) -> bool:
+        """Run the remaining trials; True when the campaign finished."""
+        while True:
+            try:
+                await self._run_trials()
+            except BOARD_FAULTS as exc:
+                await self._fault_and_recover(exc)
+                continue
+            await self.halt_board(CONNECT_TIMEOUT_S)
+            self.forget_campaign()
+            return True
+
+    async def _run_trials(self) -> None:
+        assert self.campaign is not None
+        while self.trial_index < self.campaign.trial_count:
+            session = await self._ensure_session()
+            if self._pause_reason is not None:
+                await self._pause(self._pause_reason)
+                continue
+            if not await self._ensure_tables(session):
+                continue
+            plan = self._plan.plan(self.trial_index)
+            started = time.time()
+            data = await self._run_trial(session, plan)
+            self._set_state(AxisState.LEARNING, None)
+            result = await self._books.learn_and_record(
+                self.campaign, plan, data, self.guard, started
+            )
+            self.trial_index += 1
+            self._live.trial_progress = 0.0
+            if result.divergence_reason is not None:
+                self.guard.reset()
+                self.request_pause(result.divergence_reason)
+            if self._settings.settle_s > 0.0 and self.trial_index < self.campaign.trial_count:
+                await asyncio.sleep(self._settings.settle_s)
+
+    async def _run_trial(self, session: BoardSession, plan: TrialPlan) -> TrialData:
+        self._set_state(AxisState.RUNNING, None)
+        recorder = TrialRecorder(plan.cycles)
+        profile = plan.profile
+        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the first boundary
+        deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
+        loop = asyncio.get_running_loop()
+        session.set_step_frequency(profile.initial_hz)
+        self._live.step_frequency_hz = profile.initial_hz
+        if not self._enabled:
+            await session.enable()
+            self._enabled = True
+        profile_t0: float | None = None
+        publisher = _TelemetryPublisher(self, recorder)
+        try:
+            async with asyncio.timeout(deadline_s):
+                async for chunk in session.telemetry():
+                    done = recorder.feed(chunk.time_s, chunk.alpha, chunk.counts, chunk.lost)
+                    now = loop.time()
+                    if recorder.started:
+                        if profile_t0 is None:
+                            profile_t0 = now
+                        frequency = float(profile.frequency_at(now - profile_t0))
+                        session.set_step_frequency(frequency)
+                        self._live.step_frequency_hz = frequency
+                    publisher.feed(chunk, now)
+                    if done:
+                        break
+        except TimeoutError as exc:
+            raise TrialTimeout(
+                f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
+            ) from exc
+        finally:
+            with contextlib.suppress(*BOARD_FAULTS):
+                session.set_step_frequency(0.0)
+            self._live.step_frequency_hz = 0.0
+        return recorder.result()
+
+    async def _fault_and_recover(self, exc: BaseException) -> None:
+        reason = f"board fault: {type(exc).__name__}: {exc}"
+        log.warning("axis=%s %s", self.config.name, reason)
+        self._set_state(AxisState.FAULT, reason)
+        await self.halt_board(PROBE_TIMEOUT_S)
+        await self.close_session()
+        await self.mark_campaign("paused", reason)
+        while True:
+            await asyncio.sleep(RECONNECT_PERIOD_S)
+            session: BoardSession | None = None
+            try:
+                session = await asyncio.wait_for(self._open(self.config), CONNECT_TIMEOUT_S)
+                await asyncio.wait_for(session.clear_fault(), PROBE_TIMEOUT_S)
+            except BOARD_FAULTS as probe_error:
+                log.debug("axis=%s board still away: %s", self.config.name, probe_error)
+                if session is not None:
+                    with contextlib.suppress(*BOARD_FAULTS):
+                        await session.close()
+                continue
+            break
+        self._session, self._enabled, self._board_crc = session, False, None
+        await self._pause(f"board back after {reason}; resume to continue")
+
+
+class _TelemetryPublisher:
+    """Decimated live samples and status values, at most every TELEMETRY_PERIOD_S."""
+
+    def __init__(self, runner: CampaignRunner, recorder: TrialRecorder) -> None:
+        self._runner = runner
+        self._recorder = recorder
+        self._last = -float("inf")
+        self._origin: tuple[float, float] | None = None
+
+    def feed(self, chunk: object, now: float) -> None:
+        from service.board_link import TelemetryChunk
+
+        assert isinstance(chunk, TelemetryChunk)
+        runner = self._runner
+        if chunk.alpha.size == 0:
+            return
+        mpc = runner.config.metres_per_count
+        live = runner._live
+        live.alpha_rad = float(chunk.alpha[-1])
+        live.position_m = float(chunk.counts[-1]) * mpc
+        live.trial_progress = self._recorder.progress()
+        if now - self._last < TELEMETRY_PERIOD_S:
+            return
+        self._last = now
+        step = runner._decimation
+        alpha = chunk.alpha[::step]
+        position = chunk.counts[::step].astype(np.float64) * mpc
+        if self._origin is None and self._recorder.started:
+            self._origin = (float(chunk.alpha[0]), float(chunk.counts[0]) * mpc)
+        a0, y0 = self._origin if self._origin is not None else (float(alpha[0]), float(position[0]))
+        error = runner.learning.step_size * (alpha - a0) - (position - y0)
+        runner._observer.on_telemetry(
+            TelemetryPayload(
+                actuator=runner.config.name,
+                time_s=chunk.time_s[::step].tolist(),
+                alpha_rad=alpha.tolist(),
+                position_m=position.tolist(),
+                error_m=error.tolist(),
+            )
+        )

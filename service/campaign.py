@@ -1,0 +1,183 @@
+"""f_alpha profiles and campaigns: what each trial of an axis runs.
+
+A profile is a list of segments, each linear in time from a start to an end frequency
+(constant when they are equal, a ramp otherwise). A trial is a whole number of step
+cycles: the profile's durations are scaled so that ``∫ f_alpha dt`` is exactly that
+number, and the axis ends the trial when the measured alpha has advanced by it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from service.config import CampaignSettings, ProfileKind
+
+
+class ProfileError(ValueError):
+    """A profile that cannot be run (empty, non-positive or non-finite values)."""
+
+
+@dataclass(frozen=True)
+class ProfileSegment:
+    """f_alpha linear in time from ``start_hz`` to ``end_hz`` over ``duration_s``."""
+
+    duration_s: float
+    start_hz: float
+    end_hz: float
+
+    def __post_init__(self) -> None:
+        values = (self.duration_s, self.start_hz, self.end_hz)
+        if not all(math.isfinite(v) for v in values):
+            raise ProfileError(f"segment values must be finite, got {values}")
+        if self.duration_s <= 0.0 or self.start_hz <= 0.0 or self.end_hz <= 0.0:
+            raise ProfileError(f"segment duration and frequencies must be > 0, got {values}")
+
+    @property
+    def cycles(self) -> float:
+        """Step cycles covered: the integral of f_alpha over the segment."""
+        return 0.5 * (self.start_hz + self.end_hz) * self.duration_s
+
+
+@dataclass(frozen=True)
+class FAlphaProfile:
+    """A piecewise-linear step-frequency profile f_alpha(t), t from 0 at trial start."""
+
+    segments: tuple[ProfileSegment, ...]
+
+    def __post_init__(self) -> None:
+        if not self.segments:
+            raise ProfileError("a profile needs at least one segment")
+
+    @classmethod
+    def constant(cls, frequency_hz: float, duration_s: float) -> FAlphaProfile:
+        return cls((ProfileSegment(duration_s, frequency_hz, frequency_hz),))
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.segments)
+
+    @property
+    def cycles(self) -> float:
+        return sum(s.cycles for s in self.segments)
+
+    @property
+    def mean_hz(self) -> float:
+        """Time-averaged f_alpha (cycles per second of the whole profile)."""
+        return self.cycles / self.duration_s
+
+    @property
+    def initial_hz(self) -> float:
+        return self.segments[0].start_hz
+
+    @property
+    def final_hz(self) -> float:
+        return self.segments[-1].end_hz
+
+    def frequency_at(self, t: float | npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """f_alpha at times ``t`` [s]; before 0 the first value, after the end the last.
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time since trial start [s].
+
+        Returns
+        -------
+        numpy.ndarray
+            Step frequency [Hz], same shape as ``t``.
+        """
+        times = [0.0]
+        values = [self.segments[0].start_hz]
+        for seg in self.segments:
+            # A tiny gap keeps knots strictly increasing where one segment jumps to the next.
+            start = times[-1]
+            if values[-1] != seg.start_hz:
+                times.append(start + 1e-12)
+                values.append(seg.start_hz)
+            times.append(start + seg.duration_s)
+            values.append(seg.end_hz)
+        return np.interp(np.asarray(t, dtype=np.float64), times, values)
+
+    def scaled_to_cycles(self, cycles: int) -> FAlphaProfile:
+        """The same shape, durations scaled so it covers exactly ``cycles`` step cycles."""
+        if cycles < 1:
+            raise ProfileError(f"a trial needs at least one whole cycle, got {cycles}")
+        factor = cycles / self.cycles
+        return FAlphaProfile(
+            tuple(
+                ProfileSegment(s.duration_s * factor, s.start_hz, s.end_hz) for s in self.segments
+            )
+        )
+
+    def describe(self) -> str:
+        """Short human-readable form, e.g. ``10 Hz x 10.0 cyc`` or ``1->10 Hz ramp``."""
+        parts = []
+        for s in self.segments:
+            if s.start_hz == s.end_hz:
+                parts.append(f"{s.start_hz:g} Hz {s.duration_s:.3g} s")
+            else:
+                parts.append(f"{s.start_hz:g}->{s.end_hz:g} Hz ramp {s.duration_s:.3g} s")
+        return f"{' | '.join(parts)} ({self.cycles:.4g} cycles)"
+
+    def to_json(self) -> str:
+        return json.dumps(
+            [[s.duration_s, s.start_hz, s.end_hz] for s in self.segments], separators=(",", ":")
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> FAlphaProfile:
+        try:
+            rows = json.loads(text)
+            return cls(tuple(ProfileSegment(float(d), float(a), float(b)) for d, a, b in rows))
+        except (ValueError, TypeError) as exc:
+            raise ProfileError(f"not a stored profile: {text[:80]!r}") from exc
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """What trial ``index`` of a campaign runs."""
+
+    index: int
+    cycles: int
+    profile: FAlphaProfile
+
+
+class Campaign:
+    """Trial plans of a campaign built from ``CampaignSettings`` (pure, no I/O)."""
+
+    def __init__(self, settings: CampaignSettings) -> None:
+        self.settings = settings
+
+    @property
+    def trial_count(self) -> int:
+        return self.settings.trials
+
+    def _shape(self, index: int) -> FAlphaProfile:
+        freqs = self.settings.step_frequencies_hz
+        n = len(freqs)
+        duration = self.settings.min_duration_s
+        kind = self.settings.profile
+        if kind is ProfileKind.CONSTANT:
+            return FAlphaProfile.constant(freqs[index % n], duration)
+        if kind is ProfileKind.SEGMENTS:
+            rotated = [freqs[(index + k) % n] for k in range(n)]
+            return FAlphaProfile(tuple(ProfileSegment(duration / n, f, f) for f in rotated))
+        start, end = freqs[index % n], freqs[(index + 1) % n]
+        return FAlphaProfile((ProfileSegment(duration, start, end),))
+
+    def plan(self, index: int) -> TrialPlan:
+        """Plan of trial ``index`` (0-based; must be below ``trial_count``)."""
+        if not 0 <= index < self.trial_count:
+            raise IndexError(f"trial index {index} outside 0..{self.trial_count - 1}")
+        shape = self._shape(index)
+        if self.settings.cycles_per_trial is not None:
+            cycles = self.settings.cycles_per_trial
+        else:
+            # Whole cycles covering at least min_duration_s (1e-9: 10 Hz x 1 s is 10, not 11).
+            cycles = max(self.settings.min_cycles, math.ceil(shape.cycles - 1e-9))
+        return TrialPlan(index=index, cycles=cycles, profile=shape.scaled_to_cycles(cycles))

@@ -1,0 +1,175 @@
+"""The daemon: all axes, the shared ledger and buses, observers, signals, status ticks.
+
+Lifecycle: ``await start()`` opens the ledger and the buses (an unreachable bus fails
+here, so the CLI can exit non-zero), loads every axis's last committed state and starts
+the campaigns of axes with ``autostart``; ``await stop()`` (idempotent) stops every axis
+cleanly, closes the sessions, buses and ledger. ``run_until_stopped()`` installs SIGTERM
+and SIGINT handlers and returns once the daemon has stopped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from collections.abc import Mapping
+from enum import StrEnum
+from types import MappingProxyType
+
+from service.axis import Axis, CommandRejected
+from service.board_link import BoardSession, BusPool
+from service.config import ActuatorConfig, DaemonConfig
+from service.ledger import Ledger
+from service.observer import DaemonObserver, ObserverFanout
+
+__all__ = ["CommandRejected", "Daemon", "DaemonError", "DaemonObserver", "DaemonState"]
+
+log = logging.getLogger("piezo_ilc.daemon")
+
+
+class DaemonError(RuntimeError):
+    """The daemon cannot start (bus unreachable, ledger unusable) or was misused."""
+
+
+class DaemonState(StrEnum):
+    CREATED = "created"
+    STARTING = "starting"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+
+
+class Daemon:
+    """Drives every configured actuator concurrently, each with its own learning state."""
+
+    def __init__(self, config: DaemonConfig) -> None:
+        self.config = config
+        self.state = DaemonState.CREATED
+        self._fanout = ObserverFanout()
+        self._pool = BusPool()
+        self._ledger: Ledger | None = None
+        self._axes: dict[str, Axis] = {}
+        self._status_task: asyncio.Task[None] | None = None
+        self._stopped = asyncio.Event()
+        self._stop_task: asyncio.Task[None] | None = None
+
+    @property
+    def axes(self) -> Mapping[str, Axis]:
+        return MappingProxyType(self._axes)
+
+    @property
+    def ledger(self) -> Ledger:
+        if self._ledger is None:
+            raise DaemonError("the daemon is not started")
+        return self._ledger
+
+    def add_observer(self, observer: DaemonObserver) -> None:
+        """Receive status, trial, waveform and telemetry payloads (on the event loop)."""
+        self._fanout.add(observer)
+
+    def remove_observer(self, observer: DaemonObserver) -> None:
+        self._fanout.remove(observer)
+
+    async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
+        from service.board_link import open_session
+
+        return await open_session(self._pool, actuator)
+
+    async def start(self) -> None:
+        """Open ledger and buses, load every axis, start autostart campaigns."""
+        if self.state is not DaemonState.CREATED:
+            raise DaemonError(f"start() called on a daemon that is {self.state.value}")
+        self.state = DaemonState.STARTING
+        try:
+            settings = self.config.ledger
+            self._ledger = await asyncio.to_thread(
+                Ledger, settings.path, settings.raw_sample_retention_trials
+            )
+            for actuator in self.config.actuators:
+                await self._pool.acquire(actuator.bus)
+            for actuator in self.config.actuators:
+                axis = Axis(
+                    actuator,
+                    self._ledger,
+                    self._open_session,
+                    self._fanout,
+                    telemetry_decimation=self.config.telemetry_decimation,
+                )
+                await axis.load()
+                self._axes[actuator.name] = axis
+        except BaseException:
+            await self._close_resources()
+            self.state = DaemonState.STOPPED
+            self._stopped.set()
+            raise
+        self.state = DaemonState.RUNNING
+        self._status_task = asyncio.create_task(self._publish_status(), name="daemon-status")
+        for actuator in self.config.actuators:
+            if actuator.autostart:
+                try:
+                    await self._axes[actuator.name].start()
+                except CommandRejected as exc:
+                    log.warning("axis=%s autostart refused: %s", actuator.name, exc.reason)
+        log.info("daemon started axes=%s ledger=%s", list(self._axes), self.config.ledger.path)
+
+    async def _publish_status(self) -> None:
+        period = self.config.status_period_s
+        while True:
+            for axis in self._axes.values():
+                self._fanout.on_status(axis.status())
+            await asyncio.sleep(period)
+
+    async def stop(self) -> None:
+        """Stop every axis, close sessions, buses and the ledger (idempotent)."""
+        if self.state in (DaemonState.STOPPED, DaemonState.CREATED):
+            self.state = DaemonState.STOPPED
+            self._stopped.set()
+            return
+        if self.state is DaemonState.STOPPING:
+            await self._stopped.wait()
+            return
+        self.state = DaemonState.STOPPING
+        try:
+            await asyncio.gather(*(axis.shutdown() for axis in self._axes.values()))
+        finally:
+            await self._close_resources()
+            self.state = DaemonState.STOPPED
+            self._stopped.set()
+            log.info("daemon stopped")
+
+    async def _close_resources(self) -> None:
+        task, self._status_task = self._status_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        await self._pool.close_all()
+        if self._ledger is not None:
+            await asyncio.to_thread(self._ledger.close)
+
+    def request_stop(self) -> None:
+        """Ask for a clean stop from a signal handler (the stop runs as an owned task)."""
+        if self._stop_task is None and self.state is DaemonState.RUNNING:
+            self._stop_task = asyncio.get_running_loop().create_task(
+                self.stop(), name="daemon-stop"
+            )
+
+    async def run_until_stopped(self) -> None:
+        """Start if needed, then wait for SIGTERM/SIGINT or ``stop()``; clean up."""
+        if self.state is DaemonState.CREATED:
+            await self.start()
+        loop = asyncio.get_running_loop()
+        installed: list[signal.Signals] = []
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, self.request_stop)
+                installed.append(sig)
+        try:
+            await self._stopped.wait()
+            if self._stop_task is not None:
+                await self._stop_task
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            await self.stop()

@@ -1,0 +1,164 @@
+"""Cut one trial out of the telemetry stream: from a cycle boundary to the last whole cycle.
+
+Pure and synchronous (no board, no asyncio), so the windowing is tested on its own. The
+axis feeds every telemetry batch it receives after starting the motion; the recorder
+drops the run-in before the first multiple of 2π, keeps samples until alpha has advanced
+by the planned number of whole cycles, and counts the samples lost inside the window.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+TWO_PI = 2.0 * math.pi
+
+
+class TrialDataError(ValueError):
+    """Telemetry that cannot belong to one trial (non-finite, alpha running backwards)."""
+
+
+@dataclass(frozen=True)
+class TrialData:
+    """Samples of one finished trial window."""
+
+    time_s: npt.NDArray[np.float64]
+    alpha: npt.NDArray[np.float64]  # unwrapped, from the starting cycle boundary
+    counts: npt.NDArray[np.int64]
+    start_alpha: float  # the cycle boundary the trial started at [rad]
+    cycles: int
+    samples_lost: int
+
+    @property
+    def samples_received(self) -> int:
+        return int(self.alpha.size)
+
+    def position(self, metres_per_count: float) -> npt.NDArray[np.float64]:
+        """Encoder position [m] (absolute; the learner takes it relative to the start)."""
+        return self.counts.astype(np.float64) * metres_per_count
+
+
+class TrialRecorder:
+    """Accumulates telemetry until a trial window of ``cycles`` whole cycles is complete.
+
+    Parameters
+    ----------
+    cycles : int
+        Whole step cycles the trial covers.
+    """
+
+    def __init__(self, cycles: int) -> None:
+        if cycles < 1:
+            raise ValueError(f"cycles must be >= 1, got {cycles}")
+        self.cycles = cycles
+        self._start_alpha: float | None = None
+        self._end_alpha: float | None = None
+        self._chunks: list[tuple[npt.NDArray[np.float64], ...]] = []
+        self._counts: list[npt.NDArray[np.int64]] = []
+        self._lost = 0
+        self._last_alpha = -math.inf
+        self._last_seq: int | None = None
+        self.done = False
+
+    @property
+    def started(self) -> bool:
+        return self._start_alpha is not None
+
+    @property
+    def start_alpha(self) -> float | None:
+        return self._start_alpha
+
+    def progress(self) -> float:
+        """Fraction of the trial's alpha range covered so far, 0..1."""
+        if self._start_alpha is None or self._end_alpha is None or not self._chunks:
+            return 0.0
+        span = self._end_alpha - self._start_alpha
+        covered = float(self._chunks[-1][1][-1]) - self._start_alpha
+        return min(1.0, max(0.0, covered / span))
+
+    def feed(
+        self,
+        time_s: npt.ArrayLike,
+        alpha: npt.ArrayLike,
+        counts: npt.ArrayLike,
+        seq: npt.ArrayLike | None = None,
+        lost: int = 0,
+    ) -> bool:
+        """Add one batch; True once the window is complete.
+
+        With ``seq`` (unwrapped sample sequence numbers) the samples lost inside the window
+        are counted exactly from the gaps; without it, ``lost`` (samples missing before
+        this batch) is added for batches inside the window.
+        """
+        if self.done:
+            return True
+        t = np.asarray(time_s, dtype=np.float64)
+        a = np.asarray(alpha, dtype=np.float64)
+        c = np.asarray(counts, dtype=np.int64)
+        q = None if seq is None else np.asarray(seq, dtype=np.int64)
+        if q is not None and q.shape != a.shape:
+            raise TrialDataError(f"seq shape {q.shape} differs from alpha {a.shape}")
+        if not (t.shape == a.shape == c.shape) or a.ndim != 1:
+            raise TrialDataError(f"batch arrays differ in shape: {t.shape}, {a.shape}, {c.shape}")
+        if a.size == 0:
+            return False
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(t))):
+            raise TrialDataError("telemetry batch holds non-finite alpha or time")
+        if a[0] < self._last_alpha - 1e-9 or np.any(np.diff(a) < -1e-9):
+            raise TrialDataError("alpha ran backwards inside a trial (unwrapped alpha expected)")
+        self._last_alpha = float(a[-1])
+        if self._start_alpha is None:
+            boundary = TWO_PI * math.ceil(float(a[0]) / TWO_PI - 1e-9)
+            inside = np.nonzero(a >= boundary)[0]
+            if inside.size == 0:
+                return False  # still in the run-in towards the first cycle boundary
+            self._start_alpha = boundary
+            self._end_alpha = boundary + TWO_PI * self.cycles
+            first = int(inside[0])
+            t, a, c = t[first:], a[first:], c[first:]
+            q = None if q is None else q[first:]
+            lost = 0  # losses before the boundary are not the trial's
+        assert self._end_alpha is not None
+        end = int(np.searchsorted(a, self._end_alpha, side="right"))
+        if end < a.size:
+            self.done = True
+        t, a, c = t[:end], a[:end], c[:end]
+        if q is not None:
+            q = q[:end]
+            if q.size:
+                previous = q[0] - 1 if self._last_seq is None else self._last_seq
+                gaps = np.diff(np.concatenate(([previous], q))) - 1
+                if np.any(gaps < 0):
+                    raise TrialDataError("telemetry sequence numbers ran backwards")
+                self._lost += int(gaps.sum())
+                self._last_seq = int(q[-1])
+        else:
+            self._lost += int(max(lost, 0))
+        if a.size:
+            self._chunks.append((t, a))
+            self._counts.append(c)
+        return self.done
+
+    def result(self) -> TrialData:
+        """The finished window (call once ``feed`` returned True)."""
+        if not self.done or self._start_alpha is None:
+            raise TrialDataError("the trial window is not complete yet")
+        if self._chunks:
+            time_s = np.concatenate([ch[0] for ch in self._chunks])
+            alpha = np.concatenate([ch[1] for ch in self._chunks])
+            counts = np.concatenate(self._counts)
+        else:
+            time_s = np.empty(0)
+            alpha = np.empty(0)
+            counts = np.empty(0, dtype=np.int64)
+        return TrialData(
+            time_s=time_s,
+            alpha=alpha,
+            counts=counts,
+            start_alpha=self._start_alpha,
+            cycles=self.cycles,
+            samples_lost=self._lost,
+        )
