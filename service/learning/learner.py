@@ -52,7 +52,7 @@ class Learner:
         self.config = config
         self.families = tuple(config.basis_families())
         self.size = total_size(self.families)
-        self.names = parameter_names(self.families)
+        self.parameter_names = parameter_names(self.families)
         self.basis = tuple(f.description for f in self.families)
         self.nominal = nominal_tables(config.design, config.table_length)
         alpha = self.nominal.alpha

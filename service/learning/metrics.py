@@ -8,7 +8,6 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from service.learning.design import TWO_PI
 from service.learning.errors import MalformedTrial, NonFiniteData
 
 FloatArray = npt.NDArray[np.float64]
@@ -19,7 +18,7 @@ class TrialMetrics:
     """Summary of one trial's error e(α) [m].
 
     ``slope`` is the slope of e's best straight line in α [m/rad]; ``alpha_coverage`` the
-    α span of the trial in cycles (1.0 = one whole cycle).
+    α span of the trial [rad] (2π = one whole cycle).
     """
 
     rms_error: float
@@ -83,5 +82,5 @@ def trial_metrics(alpha: npt.ArrayLike, error: npt.ArrayLike) -> TrialMetrics:
         slope=slope,
         max_abs_error=float(np.max(np.abs(e))),
         sample_count=int(e.shape[0]),
-        alpha_coverage=float(a.max() - a.min()) / TWO_PI,
+        alpha_coverage=float(a.max() - a.min()),
     )

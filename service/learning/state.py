@@ -81,6 +81,11 @@ class LearningState:
 
     __hash__ = None  # type: ignore[assignment]
 
+    @property
+    def theta(self) -> FloatArray:
+        """Alias of ``theta_u``."""
+        return self.theta_u
+
     def check_matches(self, config: LearningConfig) -> None:
         """Raise StateMismatch unless this state's basis is the configuration's."""
         wanted = tuple(f.description for f in config.basis_families())
