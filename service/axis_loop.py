@@ -166,16 +166,20 @@ class CampaignRunner:
         self._plan = Campaign(self._settings)
 
     async def apply_params(self, params: SetParams) -> None:
-        """Validate and adopt new parameters (raises ValueError naming what is wrong)."""
-        if params.learning_gain is not None:
-            self.learning.set_learning_gain(params.learning_gain)
-        update = {}
+        """Validate and adopt new parameters (raises ValueError naming what is wrong).
+
+        Everything is validated before anything changes, so a refused ``set`` leaves the
+        axis as it was.
+        """
+        update: dict[str, object] = {}
         if params.cycles_per_trial is not None:
             update["cycles_per_trial"] = params.cycles_per_trial
         if params.step_frequencies_hz is not None:
             update["step_frequencies_hz"] = params.step_frequencies_hz
+        settings = CampaignSettings.model_validate(self._settings.model_dump() | update)
+        if params.learning_gain is not None:
+            self.learning.set_learning_gain(params.learning_gain)
         if update:
-            settings = CampaignSettings.model_validate(self._settings.model_dump() | update)
             self._settings = settings
             self._plan = Campaign(settings)
             if self.campaign is not None:

@@ -61,11 +61,12 @@ class LearningLink:
 
     @property
     def theta(self) -> list[float]:
-        return [float(v) for v in np.asarray(self.state.theta).ravel()]
+        return [float(v) for v in np.asarray(self.state.theta_u).ravel()]
 
     @property
     def basis_names(self) -> list[str]:
-        return list(self.learner.parameter_names)
+        """Basis family descriptions in theta order (e.g. ``fourier(100)``, ``slope``)."""
+        return list(self.learner.basis)
 
     # -- adopting states --------------------------------------------------------------
     def initial_new_state(self) -> NewState:

@@ -1,0 +1,144 @@
+"""Ledger: one transaction per trial, retention, resume data, corrupt rows."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.models import TrialMetricsPayload
+from service.ledger import (
+    Ledger,
+    LedgerCorruptError,
+    LedgerError,
+    NewState,
+    RawSamples,
+    TrialEntry,
+)
+
+
+def _entry(campaign_id: int, index: int, iteration: int, applied: bool = True) -> TrialEntry:
+    return TrialEntry(
+        campaign_id=campaign_id,
+        actuator="x",
+        trial_index=index,
+        iteration=iteration,
+        ran_state_id=None,
+        table_crc32=123,
+        profile="10 Hz",
+        profile_json="[[1.0,10.0,10.0]]",
+        mean_step_frequency_hz=10.0,
+        samples_received=1000,
+        samples_lost=3,
+        metrics=TrialMetricsPayload(
+            rms_error_m=1e-8, rms_trend_deviation_m=1e-9 / (index + 1), slope=0.0,
+            max_abs_error_m=2e-8, sample_count=1000, alpha_coverage_rad=12.6,
+        ),
+        update_applied=applied,
+        reason=None if applied else "refused: test",
+        started_unix_s=1.0,
+        finished_unix_s=2.0 + index,
+    )
+
+
+def _raw(n: int = 500) -> RawSamples:
+    t = np.arange(n) / 1e4
+    return RawSamples(t, 2 * np.pi * 10 * t, np.arange(n, dtype=np.int64) * 3)
+
+
+def test_trial_state_and_raw_commit_together(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path / "l.db", raw_sample_retention_trials=2)
+    campaign = ledger.start_campaign("x", 3, "{}")
+    ledger.save_state("x", None, NewState(0, '{"s":0}', "{}", "initial"))
+    for i in range(3):
+        trial_id, state_id = ledger.record_trial(
+            _entry(campaign.id, i, i), NewState(i + 1, f'{{"s":{i + 1}}}', "{}"), _raw(),
+            campaign_finished=i == 2,
+        )
+        assert state_id is not None
+    latest = ledger.latest_state("x")
+    assert latest is not None and latest.iteration == 3 and latest.state_json == '{"s":3}'
+    assert ledger.open_campaign("x") is None  # finished with the last trial
+    rows = ledger.trial_rows("x")
+    assert [r["trial_index"] for r in rows] == [0, 1, 2]
+    # retention: only the newest two trials keep raw samples
+    assert ledger.raw_samples(rows[0]["id"]) is None
+    kept = ledger.raw_samples(rows[2]["id"])
+    assert kept is not None
+    np.testing.assert_array_equal(kept.counts, _raw().counts)
+    np.testing.assert_allclose(kept.alpha, _raw().alpha, rtol=0, atol=0)
+    history = ledger.history("x", limit=2)
+    assert [h.trial_index for h in history] == [1, 2]
+    assert history[0].metrics is not None and history[0].samples_lost == 3
+    ledger.close()
+    ledger.close()  # idempotent
+
+
+def test_failed_trial_transaction_leaves_nothing(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path / "l.db")
+    campaign = ledger.start_campaign("x", 5, "{}")
+    ledger.record_trial(_entry(campaign.id, 0, 0), NewState(1, "{}", "{}"), _raw())
+    with pytest.raises(LedgerError):  # same (campaign, trial_index): UNIQUE violated
+        ledger.record_trial(_entry(campaign.id, 0, 1), NewState(2, "{}", "{}"), _raw())
+    latest = ledger.latest_state("x")
+    assert latest is not None and latest.iteration == 1  # the state of the failed trial rolled back
+    assert len(ledger.trial_rows("x")) == 1
+    reopened = ledger.open_campaign("x")
+    assert reopened is not None and reopened.next_trial_index == 1
+
+
+def test_resume_after_reopen(tmp_path: Path) -> None:
+    path = tmp_path / "l.db"
+    ledger = Ledger(path)
+    campaign = ledger.start_campaign("x", 5, '{"trials":5}')
+    ledger.record_trial(_entry(campaign.id, 0, 0), NewState(1, "s1", "{}"), _raw())
+    ledger.close()
+    again = Ledger(path)
+    reopened = again.open_campaign("x")
+    assert reopened is not None
+    assert (reopened.id, reopened.next_trial_index, reopened.settings_json) == (
+        campaign.id, 1, '{"trials":5}')
+    state = again.latest_state("x")
+    assert state is not None and state.state_json == "s1"
+    assert again.state_for_iteration("x", 1) == state
+    assert again.state_for_iteration("x", 7) is None
+    mode = sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0]
+    assert mode == "wal"
+
+
+def test_new_campaign_supersedes_unfinished(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path / "l.db")
+    first = ledger.start_campaign("x", 5, "{}")
+    second = ledger.start_campaign("x", 5, "{}")
+    open_now = ledger.open_campaign("x")
+    assert open_now is not None and open_now.id == second.id != first.id
+    ledger.set_campaign_status(second.id, "aborted", "test")
+    assert ledger.open_campaign("x") is None
+
+
+def test_corrupt_raw_samples_raise_named_error(tmp_path: Path) -> None:
+    path = tmp_path / "l.db"
+    ledger = Ledger(path)
+    campaign = ledger.start_campaign("x", 5, "{}")
+    trial_id, _ = ledger.record_trial(_entry(campaign.id, 0, 0), None, _raw())
+    ledger.close()
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE raw_samples SET data=? WHERE trial_id=?", (b"garbage", trial_id))
+    with pytest.raises(LedgerCorruptError, match=f"raw_samples row {trial_id}"):
+        Ledger(path).raw_samples(trial_id)
+
+
+def test_not_a_database_is_a_ledger_error(tmp_path: Path) -> None:
+    path = tmp_path / "l.db"
+    path.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(LedgerError, match="cannot open ledger"):
+        Ledger(path)
+
+
+def test_zero_retention_stores_no_raw(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path / "l.db", raw_sample_retention_trials=0)
+    campaign = ledger.start_campaign("x", 5, "{}")
+    trial_id, _ = ledger.record_trial(_entry(campaign.id, 0, 0), None, _raw())
+    assert ledger.raw_samples(trial_id) is None

@@ -1,0 +1,84 @@
+"""TrialRecorder: the trial starts at a cycle boundary and ends at the last whole cycle."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.trial import TWO_PI, TrialDataError, TrialRecorder
+
+
+def _stream(alpha0: float, f_hz: float, n: int, rate: float = 10_000.0):
+    t = np.arange(n) / rate
+    alpha = alpha0 + TWO_PI * f_hz * t
+    counts = np.round(alpha * 1000).astype(np.int64)
+    return t, alpha, counts, np.arange(n, dtype=np.int64)
+
+
+def test_window_from_boundary_to_last_whole_cycle() -> None:
+    t, a, c, q = _stream(1.0, 10.0, 5000)
+    recorder = TrialRecorder(cycles=3)
+    done = False
+    for start in range(0, a.size, 100):
+        done = recorder.feed(t[start:start + 100], a[start:start + 100], c[start:start + 100],
+                             q[start:start + 100])
+        if done:
+            break
+    assert done
+    data = recorder.result()
+    assert data.start_alpha == pytest.approx(TWO_PI)
+    assert data.alpha[0] >= TWO_PI
+    assert data.alpha[0] - TWO_PI < TWO_PI * 10.0 / 10_000 + 1e-12
+    assert data.alpha[-1] <= TWO_PI * 4
+    assert TWO_PI * 4 - data.alpha[-1] < TWO_PI * 10.0 / 10_000 + 1e-12
+    assert data.samples_lost == 0
+    assert data.samples_received == data.alpha.size == data.counts.size == data.time_s.size
+
+
+def test_lost_samples_counted_inside_window_only() -> None:
+    t, a, c, q = _stream(0.5, 20.0, 6000)
+    keep = np.ones(a.size, dtype=bool)
+    keep[10:60] = False  # before the first boundary: not the trial's
+    keep[2000:2100] = False  # inside the window
+    keep[3000::7] = False
+    recorder = TrialRecorder(cycles=4)
+    for start in range(0, a.size, 64):
+        s = slice(start, start + 64)
+        m = keep[s]
+        if recorder.feed(t[s][m], a[s][m], c[s][m], q[s][m]):
+            break
+    data = recorder.result()
+    inside = (a >= TWO_PI) & (a <= TWO_PI * 5)
+    expected_lost = int(np.sum(inside & ~keep))
+    assert data.samples_lost == expected_lost
+    assert data.samples_received == int(np.sum(inside & keep))
+
+
+def test_progress_and_incomplete_result() -> None:
+    t, a, c, q = _stream(0.0, 10.0, 1000)
+    recorder = TrialRecorder(cycles=2)
+    assert not recorder.feed(t, a, c, q)
+    assert 0.4 < recorder.progress() < 0.6
+    with pytest.raises(TrialDataError):
+        recorder.result()
+
+
+def test_alpha_running_backwards_is_refused() -> None:
+    recorder = TrialRecorder(cycles=2)
+    recorder.feed([0.0, 0.1], [7.0, 7.1], [0, 1])
+    with pytest.raises(TrialDataError, match="backwards"):
+        recorder.feed([0.2], [0.5], [2])
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_batch_refused(bad: float) -> None:
+    recorder = TrialRecorder(cycles=1)
+    with pytest.raises(TrialDataError, match="non-finite"):
+        recorder.feed([0.0, 0.1], [7.0, bad], [0, 1])
+
+
+def test_shape_mismatch_refused() -> None:
+    with pytest.raises(TrialDataError, match="shape"):
+        TrialRecorder(cycles=1).feed([0.0], [7.0, 7.1], [0, 1])
