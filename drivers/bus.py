@@ -1,0 +1,266 @@
+"""The CAN bus side of the driver: configuration, opening a python-can bus by name, and a
+transport that routes received frames by node id so several clients share one bus.
+
+python-can style: one abstract bus (``can.BusABC``), back-ends chosen by ``interface``
+name. The transport owns the bus, one ``can.Notifier`` (a reader thread), the optional
+traffic recorder and the ISO-TP stacks (can-isotp's ``NotifierBasedCanStack`` on the same
+notifier).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import isotp
+
+from drivers.errors import BusError, BusOff, ProtocolError
+from drivers.protocol.constants import (
+    COMMAND_ID,
+    ISOTP_BOARD_TO_HOST_ID,
+    ISOTP_HOST_TO_BOARD_ID,
+    ISOTP_MAX_FRAME_SIZE,
+    SETPOINT_ID,
+    frame_id,
+    split_id,
+)
+
+# SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
+# hands error frames over with this class in the arbitration id.
+CAN_ERR_BUSOFF = 0x00000040
+# How long the notifier's reader thread blocks in recv(): bounds how fast close() returns.
+NOTIFIER_POLL_S = 0.05
+# After a failing recv() the reader thread pauses this long before trying again, so a
+# dead interface does not spin a core.
+RECV_ERROR_BACKOFF_S = 0.1
+# Frames the host sends; received copies of them (another host, an echo) are not routed.
+_HOST_BASES = frozenset({COMMAND_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID})
+
+FrameSink = Callable[[can.Message], None]
+ErrorSink = Callable[[BusError], None]
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Which CAN bus to open: python-can interface name and channel, rates, FD, recording."""
+
+    interface: str
+    channel: str
+    bitrate: int = 1_000_000
+    fd: bool = False
+    data_bitrate: int = 5_000_000
+    receive_own_messages: bool = False
+    log_path: Path | None = None  # .blf or .asc (python-can writers), replay with can.player
+
+    def __post_init__(self) -> None:
+        if not self.interface or not self.channel:
+            raise ProtocolError("BusConfig needs an interface and a channel")
+        if self.bitrate <= 0 or self.data_bitrate <= 0:
+            raise ProtocolError("bit rates must be positive")
+        if self.log_path is not None and Path(self.log_path).suffix.lower() not in (
+            ".blf", ".asc",
+        ):
+            raise ProtocolError(f"log_path must end in .blf or .asc, got {self.log_path}")
+
+
+def open_bus(config: BusConfig) -> can.BusABC:
+    """Open the python-can bus named by ``config``; failures become :class:`BusError`."""
+    kwargs: dict[str, Any] = {
+        "interface": config.interface,
+        "channel": config.channel,
+        "receive_own_messages": config.receive_own_messages,
+    }
+    if config.interface != "socketcan":
+        # SocketCAN takes its rates from `ip link`; every other back-end takes them here
+        kwargs["bitrate"] = config.bitrate
+    if config.fd:
+        kwargs["fd"] = True
+        if config.interface != "socketcan":
+            kwargs["data_bitrate"] = config.data_bitrate
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusError(f"cannot open {config.interface}:{config.channel}: {exc}") from exc
+
+
+class IsoTpLink:
+    """One ISO-TP channel on the transport's bus (counts the frames it sends)."""
+
+    def __init__(self, transport: CanTransport, txid: int, rxid: int, *, fd: bool,
+                 error_handler: Callable[[Exception], None] | None = None) -> None:
+        params = {
+            "tx_data_length": 64 if fd else 8,
+            "can_fd": fd,
+            "max_frame_size": ISOTP_MAX_FRAME_SIZE,
+            "blocksize": 32,  # receiver asks for a flow control every 32 frames
+            "stmin": 0,
+            "blocking_send": False,
+        }
+        self.stack = isotp.NotifierBasedCanStack(
+            transport.bus, transport.notifier,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
+            error_handler=error_handler, params=params,
+        )
+        self.frames_sent = 0
+        self.frame_lengths: list[int] = []
+        self._transport = transport
+
+        def counting_send(msg: isotp.CanMessage) -> None:
+            self.frames_sent += 1
+            self.frame_lengths.append(len(msg.data))
+            transport.send(can.Message(
+                arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False,
+                is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+            ))
+
+        self.stack.txfn = counting_send
+        self.stack.start()
+
+    def send(self, payload: bytes) -> None:
+        self.stack.send(payload)
+
+    def transmitting(self) -> bool:
+        return bool(self.stack.transmitting())
+
+    def close(self) -> None:
+        self.stack.stop()
+
+
+class _Router(can.Listener):
+    """Runs in the notifier thread: records, routes by node id, reports bus errors."""
+
+    def __init__(self, transport: CanTransport) -> None:
+        self._transport = transport
+
+    def on_message_received(self, msg: can.Message) -> None:
+        transport = self._transport
+        transport.frames_received += 1
+        if transport.writer is not None:
+            transport.writer.on_message_received(msg)
+        if msg.is_error_frame:
+            transport._on_error_frame(msg)
+            return
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
+        base, node_id = split_id(msg.arbitration_id)
+        if base in _HOST_BASES or base == ISOTP_BOARD_TO_HOST_ID:
+            return  # the ISO-TP stacks have their own listeners
+        sink = transport._sinks.get(node_id)
+        if sink is not None:
+            sink[0](msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self._transport._report(BusError(f"CAN receive failed: {exc}"))
+        time.sleep(RECV_ERROR_BACKOFF_S)
+
+
+class CanTransport:
+    """One bus + one notifier shared by the clients of the boards on it."""
+
+    def __init__(self, bus: can.BusABC, *, log_path: Path | None = None,
+                 owns_bus: bool = False) -> None:
+        self.bus = bus
+        self._owns_bus = owns_bus
+        self._lock = threading.Lock()
+        self._sinks: dict[int, tuple[FrameSink, ErrorSink]] = {}
+        self._links: list[IsoTpLink] = []
+        self.writer: can.Listener | None = None
+        if log_path is not None:
+            try:
+                self.writer = can.Logger(str(log_path))
+            except (OSError, ValueError) as exc:
+                raise BusError(f"cannot record to {log_path}: {exc}") from exc
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.error_frames = 0
+        self.last_error: BusError | None = None
+        self._closed = False
+        self.notifier = can.Notifier(bus, [_Router(self)], timeout=NOTIFIER_POLL_S)
+
+    @classmethod
+    def open(cls, config: BusConfig) -> CanTransport:
+        """Open the configured bus and own it (closed with the transport)."""
+        bus = open_bus(config)
+        try:
+            return cls(bus, log_path=config.log_path, owns_bus=True)
+        except BaseException:
+            bus.shutdown()
+            raise
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def attach(self, node_id: int, on_frame: FrameSink, on_error: ErrorSink) -> None:
+        """Route frames of ``node_id`` to ``on_frame`` (called in the notifier thread)."""
+        frame_id(0, node_id)  # validates the node id
+        with self._lock:
+            if node_id in self._sinks:
+                raise ProtocolError(f"node {node_id} already has a client on this bus")
+            self._sinks = {**self._sinks, node_id: (on_frame, on_error)}
+
+    def detach(self, node_id: int) -> None:
+        with self._lock:
+            self._sinks = {k: v for k, v in self._sinks.items() if k != node_id}
+
+    def send(self, msg: can.Message) -> None:
+        """Send one frame (and record it); failures become :class:`BusError`."""
+        if self._closed:
+            raise BusError("transport is closed")
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise BusError(f"CAN send failed: {exc}") from exc
+        self.frames_sent += 1
+        if self.writer is not None:
+            self.writer.on_message_received(msg)
+
+    def isotp_link(self, node_id: int, *, fd: bool,
+                   error_handler: Callable[[Exception], None] | None = None) -> IsoTpLink:
+        """A host-side ISO-TP channel to board ``node_id``."""
+        link = IsoTpLink(
+            self, frame_id(ISOTP_HOST_TO_BOARD_ID, node_id),
+            frame_id(ISOTP_BOARD_TO_HOST_ID, node_id), fd=fd, error_handler=error_handler,
+        )
+        self._links.append(link)
+        return link
+
+    def release_link(self, link: IsoTpLink) -> None:
+        link.close()
+        if link in self._links:
+            self._links.remove(link)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        self.error_frames += 1
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self._report(BusOff("CAN controller is bus-off"))
+
+    def _report(self, error: BusError) -> None:
+        self.last_error = error
+        for _, on_error in list(self._sinks.values()):
+            on_error(error)
+
+    def close(self) -> None:
+        """Stop the notifier and the ISO-TP stacks, close the recorder and an owned bus."""
+        if self._closed:
+            return
+        self._closed = True
+        for link in list(self._links):
+            link.close()
+        self._links.clear()
+        self.notifier.stop(timeout=2.0)
+        if self.writer is not None:
+            self.writer.stop()
+        if self._owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> CanTransport:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

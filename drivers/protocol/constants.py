@@ -1,0 +1,126 @@
+"""Identifiers, enumerations and fixed rates of the board protocol (see PROTOCOL.md).
+
+An 11-bit identifier is ``function << 4 | node_id``: the high seven bits say what the
+frame is, the low four bits which board (node id 0..15) it comes from or goes to. Lower
+identifiers win arbitration, so commands (e-stop) beat telemetry.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum, IntFlag
+
+NODE_COUNT = 16
+NODE_MASK = 0x00F
+
+# Base identifiers (node 0); node n uses base + n. Must match piezo_board.dbc.
+COMMAND_ID = 0x100
+COMMAND_ACK_ID = 0x110
+SETPOINT_ID = 0x200
+STATUS_ID = 0x300
+STATUS_MOTION_ID = 0x310
+STATUS_POSITION_ID = 0x320
+TELEMETRY_ID = 0x400
+TELEMETRY_FD_ID = 0x410
+UPLOAD_RESULT_ID = 0x500
+ISOTP_HOST_TO_BOARD_ID = 0x600
+ISOTP_BOARD_TO_HOST_ID = 0x610
+
+# Board sample clock: the plant, the encoder and the telemetry sequence run at this rate.
+SAMPLE_RATE_HZ = 10_000
+# Classic CAN cannot carry 10 kHz one sample per frame (about 7 kHz of 8-byte frames fill
+# 1 Mbit/s), so classic telemetry sends every 10th sample: 1 kHz, about 12 % bus load.
+TELEMETRY_CLASSIC_DECIMATION = 10
+# Samples in one 64-byte CAN FD telemetry frame (8-byte header + 7 x 8 bytes).
+TELEMETRY_FD_SAMPLES = 7
+# Heartbeat (STATUS_POSITION, STATUS_MOTION, STATUS) rate of the board.
+HEARTBEAT_RATE_HZ = 20.0
+
+# Angle scaling shared by status and telemetry: 2^16 units per cycle.
+ALPHA_UNITS_PER_CYCLE = 65536
+ALPHA_SCALE_RAD = 2.0 * math.pi / ALPHA_UNITS_PER_CYCLE
+SETPOINT_SCALE_HZ = 1e-6
+STATUS_FREQUENCY_SCALE_HZ = 1e-3
+
+# Wrap moduli of the compact telemetry fields (raw units).
+CLASSIC_SEQUENCE_MODULUS = 1 << 16
+CLASSIC_ALPHA_MODULUS = 1 << 24  # 256 cycles
+CLASSIC_COUNTS_MODULUS = 1 << 24
+FD_SEQUENCE_MODULUS = 1 << 32
+FD_ALPHA_MODULUS = 1 << 32  # 65536 cycles
+FD_COUNTS_MODULUS = 1 << 32
+
+# Largest |f_alpha| the protocol carries: classic telemetry at 1 kHz must see alpha advance
+# by less than half its 256-cycle wrap between frames; 200 Hz is far above the 21 Hz used.
+MAX_STEP_FREQUENCY_HZ = 200.0
+
+# Table transfers (ISO-TP payload = 16-byte header + 4 x L int16 little-endian).
+TABLE_CHANNELS = 4
+TABLE_MIN_LENGTH = 256
+TABLE_MAX_LENGTH = 4096
+TABLE_BANKS = 2
+# 4 x 4096 x 2 bytes + header: above ISO-TP's classic 4095-byte limit, so both sides
+# enable the 32-bit length escape (max_frame_size).
+ISOTP_MAX_FRAME_SIZE = 16 + TABLE_CHANNELS * TABLE_MAX_LENGTH * 2
+
+
+class BoardState(IntEnum):
+    """Board state machine (PROTOCOL.md, "State machine")."""
+
+    IDLE = 0  # disabled: outputs at 0 V
+    READY = 1  # enabled, f_alpha = 0: outputs held at the tables' values at alpha
+    WALKING = 2  # enabled, f_alpha != 0
+    FAULT = 3  # e-stop: outputs at 0 V until CLEAR_FAULT
+
+
+class FaultFlag(IntFlag):
+    """Latched fault bits of STATUS.fault_flags (cleared by CLEAR_FAULT)."""
+
+    NONE = 0
+    ESTOP = 1
+    WATCHDOG = 2  # the set-point stream was silent longer than the watchdog
+    VOLTAGE_CLAMPED = 4  # a table value was outside the voltage range and was clamped
+    MALFORMED_FRAME = 8
+    SETPOINT_SEQUENCE = 16  # a gap in the set-point sequence counter
+    POWER_ON = 32  # set at power-up: tells the host the board (re)started
+
+
+class Command(IntEnum):
+    ENABLE = 1
+    DISABLE = 2
+    STOP = 3
+    ESTOP = 4
+    ZERO_POSITION = 5
+    ACTIVATE_BANK = 6
+    CLEAR_FAULT = 7
+
+
+class CommandResult(IntEnum):
+    OK = 0
+    UNKNOWN_COMMAND = 1
+    NO_TABLE = 2  # enable or activation without a verified table
+    FAULT_ACTIVE = 3
+    BAD_BANK = 4
+    BUSY = 5
+
+
+class UploadStatus(IntEnum):
+    ACCEPTED = 0
+    CRC_MISMATCH = 1
+    BAD_LENGTH = 2
+    BAD_HEADER = 3
+    BANK_ACTIVE = 4  # uploads go to the inactive bank only
+    BUSY = 5  # the bank is waiting to be switched in at the next cycle boundary
+    INCOMPLETE = 6  # the transfer was cut short
+
+
+def frame_id(base: int, node_id: int) -> int:
+    """The identifier of message ``base`` for board ``node_id``."""
+    if not 0 <= node_id < NODE_COUNT:
+        raise ValueError(f"node id {node_id} outside 0..{NODE_COUNT - 1}")
+    return base | node_id
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """(base, node_id) of an 11-bit identifier."""
+    return arbitration_id & ~NODE_MASK & 0x7FF, arbitration_id & NODE_MASK
