@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.errors import BoardError, UploadRejected
+from drivers.stream import TelemetryBatch
 from service.api.models import AxisState, SetParams, TelemetryPayload
 from service.board_link import BoardSession
 from service.campaign import Campaign, TrialPlan
@@ -315,7 +316,7 @@ class CampaignRunner:
 
     async def _run_trial(self, session: BoardSession, plan: TrialPlan) -> TrialData:
         self._set_state(AxisState.RUNNING, None)
-        recorder = TrialRecorder(plan.cycles)
+        recorder = TrialRecorder(plan.cycles, seq_step=session.seq_step)
         profile = plan.profile
         run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the first boundary
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
@@ -327,10 +328,13 @@ class CampaignRunner:
             self._enabled = True
         profile_t0: float | None = None
         publisher = _TelemetryPublisher(self, recorder)
+        stream = session.telemetry()
         try:
             async with asyncio.timeout(deadline_s):
-                async for chunk in session.telemetry():
-                    done = recorder.feed(chunk.time_s, chunk.alpha, chunk.counts, chunk.lost)
+                async for chunk in stream:
+                    done = recorder.feed(
+                        chunk.time_s, chunk.alpha, chunk.counts, seq=chunk.seq, lost=chunk.lost
+                    )
                     now = loop.time()
                     if recorder.started:
                         if profile_t0 is None:
@@ -346,6 +350,7 @@ class CampaignRunner:
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
             ) from exc
         finally:
+            stream.close()
             with contextlib.suppress(*BOARD_FAULTS):
                 session.set_step_frequency(0.0)
             self._live.step_frequency_hz = 0.0
@@ -384,10 +389,7 @@ class _TelemetryPublisher:
         self._last = -float("inf")
         self._origin: tuple[float, float] | None = None
 
-    def feed(self, chunk: object, now: float) -> None:
-        from service.board_link import TelemetryChunk
-
-        assert isinstance(chunk, TelemetryChunk)
+    def feed(self, chunk: TelemetryBatch, now: float) -> None:
         runner = self._runner
         if chunk.alpha.size == 0:
             return

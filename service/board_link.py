@@ -1,25 +1,44 @@
 """The daemon's view of one board: a session over a python-can bus shared per channel.
 
-Several axes on one physical bus share one python-can bus object (``BusPool``); each axis
-holds one ``BoardSession`` (a ``drivers.client.BoardClient`` behind a narrow protocol, so
-the axis's loop reads as the procedure and tests can see exactly what is used).
+Several axes on one physical bus share one ``drivers.bus.CanTransport`` (``BusPool``);
+each axis holds one ``BoardSession`` (a ``drivers.client.BoardClient`` behind a narrow
+protocol, so the axis's loop reads as the procedure and the tests see what is used).
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
+import can
 import numpy as np
 import numpy.typing as npt
 
+from drivers.bus import BusConfig, CanTransport
+from drivers.client import BoardClient
+from drivers.errors import BusError
+from drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION
+from drivers.stream import TelemetryBatch
 from service.config import ActuatorConfig, BusSettings
+
+
+class TelemetryStream(Protocol):
+    """Telemetry batches from the moment of subscription; ``close`` ends it."""
+
+    def __aiter__(self) -> Self: ...
+
+    async def __anext__(self) -> TelemetryBatch: ...
+
+    def close(self) -> None: ...
 
 
 class BoardSession(Protocol):
     """What an axis needs from its board."""
+
+    @property
+    def seq_step(self) -> int:
+        """Sequence increment between telemetry samples (1 FD, 10 classic)."""
+        ...
 
     async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
         """Write the tables to the inactive bank (verified by CRC); return that bank."""
@@ -39,36 +58,112 @@ class BoardSession(Protocol):
 
     def set_step_frequency(self, frequency_hz: float) -> None: ...
 
-    def telemetry(self) -> AsyncIterator[TelemetryChunk]: ...
+    def telemetry(self) -> TelemetryStream: ...
 
     async def close(self) -> None: ...
 
 
-@dataclass(frozen=True)
-class TelemetryChunk:
-    """One telemetry batch as the axis consumes it."""
+def bus_config(settings: BusSettings) -> BusConfig:
+    """The driver's bus configuration for these settings."""
+    kwargs: dict[str, Any] = {
+        "interface": settings.interface,
+        "channel": settings.channel,
+        "bitrate": settings.bitrate,
+        "fd": settings.fd,
+    }
+    if settings.data_bitrate is not None:
+        kwargs["data_bitrate"] = settings.data_bitrate
+    return BusConfig(**kwargs)
 
-    time_s: npt.NDArray[np.float64]
-    alpha: npt.NDArray[np.float64]  # unwrapped [rad]
-    counts: npt.NDArray[np.int64]
-    lost: int  # samples missing just before this batch
+
+def _open_transport(settings: BusSettings) -> CanTransport:
+    config = bus_config(settings)
+    if not settings.options:
+        return CanTransport.open(config)
+    # Extra back-end arguments (e.g. python-can-remote's): open the bus here, the
+    # transport owns and closes it.
+    try:
+        kwargs: dict[str, Any] = {"interface": settings.interface, "channel": settings.channel}
+        if settings.interface != "socketcan":
+            kwargs["bitrate"] = settings.bitrate
+        if settings.fd:
+            kwargs["fd"] = True
+        kwargs.update(settings.options)
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusError(f"cannot open {settings.interface}:{settings.channel}: {exc}") from exc
+    return CanTransport(bus, owns_bus=True)
 
 
 class BusPool:
-    """One python-can bus per (interface, channel), shared by the axes that use it."""
+    """One transport per (interface, channel), shared by the axes that use it."""
 
     def __init__(self) -> None:
-        self._buses: dict[tuple[str, str], Any] = {}
-        self._users: dict[tuple[str, str], int] = {}
+        self._transports: dict[tuple[str, str], CanTransport] = {}
         self._lock = asyncio.Lock()
 
-    async def acquire(self, settings: BusSettings) -> Any:
-        raise NotImplementedError  # filled in when drivers.bus lands
+    async def acquire(self, settings: BusSettings) -> CanTransport:
+        """The transport of this bus, opened on first use (BusError when unreachable)."""
+        async with self._lock:
+            transport = self._transports.get(settings.key())
+            if transport is None or transport.closed:
+                transport = await asyncio.to_thread(_open_transport, settings)
+                self._transports[settings.key()] = transport
+            return transport
 
-    async def release(self, settings: BusSettings) -> None:
-        raise NotImplementedError
+    async def close_all(self) -> None:
+        """Close every transport (idempotent)."""
+        async with self._lock:
+            transports, self._transports = list(self._transports.values()), {}
+        for transport in transports:
+            await asyncio.to_thread(transport.close)
+
+
+class ClientSession:
+    """A connected ``BoardClient`` as a ``BoardSession``."""
+
+    def __init__(self, client: BoardClient) -> None:
+        self.client = client
+
+    @property
+    def seq_step(self) -> int:
+        return 1 if self.client.fd else TELEMETRY_CLASSIC_DECIMATION
+
+    async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
+        result = await self.client.upload_tables(codes)
+        return int(result.bank)
+
+    async def activate_bank(self, bank: int) -> None:
+        await self.client.activate_bank(bank)
+
+    async def enable(self) -> None:
+        await self.client.enable()
+
+    async def disable(self) -> None:
+        await self.client.disable()
+
+    async def stop(self) -> None:
+        await self.client.stop()
+
+    async def estop(self) -> None:
+        await self.client.estop()
+
+    async def clear_fault(self) -> None:
+        await self.client.clear_fault()
+
+    def set_step_frequency(self, frequency_hz: float) -> None:
+        self.client.set_step_frequency(frequency_hz)
+
+    def telemetry(self) -> TelemetryStream:
+        return self.client.telemetry()
+
+    async def close(self) -> None:
+        await self.client.close()
 
 
 async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
-    """Open the board of ``config`` on its (shared) bus."""
-    raise NotImplementedError
+    """Connect to the board of ``config`` on its shared bus (BoardTimeout if silent)."""
+    transport = await pool.acquire(config.bus)
+    client = BoardClient(transport, config.node_id, fd=config.fd)
+    await client.connect()
+    return ClientSession(client)

@@ -48,12 +48,18 @@ class TrialRecorder:
     ----------
     cycles : int
         Whole step cycles the trial covers.
+    seq_step : int
+        Sequence-number increment between consecutive telemetry samples (1 for CAN FD,
+        the decimation for classic CAN, whose telemetry carries every 10th board sample).
     """
 
-    def __init__(self, cycles: int) -> None:
+    def __init__(self, cycles: int, seq_step: int = 1) -> None:
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
+        if seq_step < 1:
+            raise ValueError(f"seq_step must be >= 1, got {seq_step}")
         self.cycles = cycles
+        self.seq_step = seq_step
         self._start_alpha: float | None = None
         self._end_alpha: float | None = None
         self._chunks: list[tuple[npt.NDArray[np.float64], ...]] = []
@@ -129,8 +135,9 @@ class TrialRecorder:
         if q is not None:
             q = q[:end]
             if q.size:
-                previous = q[0] - 1 if self._last_seq is None else self._last_seq
-                gaps = np.diff(np.concatenate(([previous], q))) - 1
+                step = self.seq_step
+                previous = q[0] - step if self._last_seq is None else self._last_seq
+                gaps = np.rint(np.diff(np.concatenate(([previous], q))) / step) - 1
                 if np.any(gaps < 0):
                     raise TrialDataError("telemetry sequence numbers ran backwards")
                 self._lost += int(gaps.sum())

@@ -82,3 +82,13 @@ def test_non_finite_batch_refused(bad: float) -> None:
 def test_shape_mismatch_refused() -> None:
     with pytest.raises(TrialDataError, match="shape"):
         TrialRecorder(cycles=1).feed([0.0], [7.0, 7.1], [0, 1])
+
+
+def test_classic_decimated_sequence_counts_missing_samples() -> None:
+    t, a, c, q = _stream(0.0, 10.0, 3000, rate=1000.0)
+    q = q * 10  # classic CAN: every 10th board sample, board sequence numbers
+    keep = np.ones(a.size, dtype=bool)
+    keep[50:70] = False
+    recorder = TrialRecorder(cycles=2, seq_step=10)
+    assert recorder.feed(t[keep], a[keep], c[keep], q[keep])
+    assert recorder.result().samples_lost == 20
