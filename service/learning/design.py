@@ -84,6 +84,8 @@ class WaveformDesign:
                 "clamp swings do not fit in the lifted phase: 2·(1−x*)·transition "
                 f"= {2.0 * (1.0 - cross) * self.clamp_transition:.4f} rad > {lifted:.4f} rad"
             )
+        if 2.0 * cross * self.clamp_transition > math.pi + self.takeover:
+            raise DesignError("clamp swings do not fit in the contact phase: transition too wide")
         if self.retraction_length <= 0.0:
             raise DesignError("takeover and shear guard leave no room for the shear retraction")
         peak = self.step_size / self.shear_gain * self.shear_peak_unit

@@ -40,6 +40,7 @@ TAYLOR_ORDER = 10  # (π/16)^11 / 11! < 1e-16: the expansion is exact to double 
 BINS_PER_HARMONIC = 16  # B ≥ 16·n_max keeps n·h·|t| ≤ π/16 for every needed multiple n
 MAX_CONDITION = 1e10  # of the equilibrated Gram matrix; beyond, θ loses > 6 digits
 COVERAGE_TOLERANCE = 1e-3  # a trial may miss this fraction of a cycle (sampling granularity)
+ANGLE_RESOLUTION = 1e-9  # [rad] angles closer than this (mod 2π) count as one distinct angle
 DEFAULT_CHUNK = 1 << 16  # samples per accumulation step: bounded temporaries, few calls
 
 
@@ -96,7 +97,7 @@ class NormalEquations:
         self._sum_e2 = 0.0
         self._alpha_min = math.inf
         self._alpha_max = -math.inf
-        self._distinct = np.zeros(0)
+        self._distinct = np.zeros(0, dtype=np.int64)
         self._enough_distinct = False
 
     def _dense_phi(self, alpha: FloatArray) -> FloatArray:
@@ -130,10 +131,13 @@ class NormalEquations:
         self._alpha_max = max(self._alpha_max, float(a.max()))
         wrapped = np.mod(a, TWO_PI)
         if not self._enough_distinct:
-            self._distinct = np.union1d(self._distinct, wrapped)
+            # α and α + 2π wrap to floats a few ulps apart: compare on a fixed grid
+            steps = round(TWO_PI / ANGLE_RESOLUTION)
+            keys = np.mod(np.rint(wrapped / ANGLE_RESOLUTION).astype(np.int64), steps)
+            self._distinct = np.union1d(self._distinct, keys)
             self._enough_distinct = self._distinct.shape[0] >= self.size
             if self._enough_distinct:
-                self._distinct = np.zeros(0)
+                self._distinct = np.zeros(0, dtype=np.int64)
         phi_d = self._dense_phi(a)
         self._g_dense += phi_d.T @ phi_d
         self._r_dense += phi_d.T @ e
