@@ -1,0 +1,1 @@
+"""Shipped actuator descriptions (TOML data files)."""
