@@ -1,0 +1,107 @@
+"""`piezo-ilc daemon --config FILE`: run the daemon in the foreground until SIGTERM/SIGINT.
+
+Exit codes: 0 after a clean stop, 2 for a bad configuration, 3 when the daemon cannot
+start (bus unreachable, ledger unusable). Logs go to stderr as ``key=value`` lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from typing import Any
+
+EXIT_OK = 0
+EXIT_BAD_CONFIG = 2
+EXIT_CANNOT_START = 3
+
+
+class StructuredFormatter(logging.Formatter):
+    """One line per record: ``ts=... level=... logger=... msg="..."``."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+        message = record.getMessage().replace('"', "'")
+        line = (
+            f'ts={stamp}.{int(record.msecs):03d}Z level={record.levelname} '
+            f'logger={record.name} msg="{message}"'
+        )
+        if record.exc_info:
+            line += " exc=" + repr(self.formatException(record.exc_info))
+        return line
+
+
+def configure_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(StructuredFormatter())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "daemon",
+        help="run the controller daemon in the foreground",
+        description="Run every configured actuator's campaign; stop with SIGTERM or Ctrl-C.",
+    )
+    parser.add_argument("--config", required=True, help="daemon configuration (TOML)")
+    parser.add_argument(
+        "--no-zenoh", action="store_true", help="do not start the Zenoh operator surface"
+    )
+    parser.set_defaults(handler=run)
+
+
+async def _serve(config: Any, with_zenoh: bool) -> None:
+    import contextlib
+
+    from service.daemon import Daemon
+
+    daemon = Daemon(config)
+    await daemon.start()
+    surface: Any = None
+    try:
+        if with_zenoh and config.zenoh_enabled:
+            surface = await _attach_operator_surface(daemon, config)
+        await daemon.run_until_stopped()
+    finally:
+        if surface is not None:
+            with contextlib.suppress(Exception):
+                await surface.close()
+        await daemon.stop()
+
+
+async def _attach_operator_surface(daemon: Any, config: Any) -> Any:
+    """The Zenoh publisher and queryables (service.zenoh_api), when installed."""
+    import importlib
+
+    log = logging.getLogger("piezo_ilc.daemon")
+    try:
+        module = importlib.import_module("service.zenoh_api.server")
+    except ImportError:
+        log.warning("zenoh operator surface not available (service.zenoh_api.server)")
+        return None
+    return await module.attach(daemon, config.zenoh)
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from drivers.errors import BoardError
+    from service.config import ConfigError, load_config
+    from service.daemon import DaemonError
+    from service.ledger import LedgerError
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"piezo-ilc daemon: {exc}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    configure_logging(config.log_level)
+    try:
+        asyncio.run(_serve(config, with_zenoh=not args.no_zenoh))
+    except (BoardError, DaemonError, LedgerError, OSError) as exc:
+        print(f"piezo-ilc daemon: cannot start: {exc}", file=sys.stderr)
+        return EXIT_CANNOT_START
+    return EXIT_OK
