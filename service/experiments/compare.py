@@ -1,0 +1,171 @@
+"""`compare`: the five methods side by side, both actuators, constant and varying f_α.
+
+Same plant, same trials, same noise: every method of one (actuator, schedule) cell runs
+the same trial seeds, so trial j sees the same noise realisation whatever the method.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.experiments.common import (
+    CONVERGED_MULTIPLE,
+    FIG10_FREQUENCIES_HZ,
+    REPORT_AFTER,
+    TRIAL_COUNT,
+    TRIAL_DURATION_S,
+    constant_schedule,
+    cycling_schedule,
+    format_ratio,
+    new_figure,
+    output_dir,
+    save_figure,
+)
+from service.experiments.methods import (
+    AlphaDomainILC,
+    BinnedCorrection,
+    CompensationMethod,
+    NoLearning,
+    TimeDomainILC,
+)
+from service.experiments.registry import ACTUATORS, ExperimentOptions, ExperimentResult
+from service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
+from service.experiments.simulator import PlantSimulator
+from service.experiments.trial import FAlpha
+
+METHOD_ORDER = ("nominal", "time-ILC", "binned", "alpha-RBF", "alpha-Fourier+slope")
+BIN_COUNT = 1024
+RBF_COUNT = 200  # about as many parameters as M = 100 harmonics (200 + slope)
+HARMONICS = 100
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (actuator, schedule) block of the comparison."""
+
+    actuator: str
+    schedule_name: str
+    campaigns: list[Campaign]
+
+
+def schedules(trial_count: int = TRIAL_COUNT) -> dict[str, list[FAlpha]]:
+    """The two f_α schedules: constant 10 Hz, and 1, 10, 21, 17 Hz in blocks of five."""
+    return {
+        "constant 10 Hz": constant_schedule(trial_count=trial_count),
+        "varying 1-21 Hz": cycling_schedule(FIG10_FREQUENCIES_HZ, trial_count),
+    }
+
+
+def make_methods(simulator: PlantSimulator, gain_ratio: float = 1.0) -> list[CompensationMethod]:
+    """The five methods, all with the same learning gain γ = gain_ratio / ĉ."""
+    from service.learning import LearningConfig
+
+    design = simulator.design
+    nominal = simulator.nominal_volts
+    gain = gain_ratio / design.shear_gain
+    return [
+        NoLearning(nominal),
+        TimeDomainILC(nominal, gain, design.step_size, offset_limit_volts=design.voltage_max),
+        BinnedCorrection(nominal, gain, design.step_size, bin_count=BIN_COUNT),
+        AlphaDomainILC(
+            "alpha-RBF",
+            LearningConfig(design=design, learning_gain=gain, harmonics=0,
+                           rbf_count=RBF_COUNT, slope=False),
+            learn_trend_deviation=True,
+        ),
+        AlphaDomainILC(
+            "alpha-Fourier+slope",
+            LearningConfig(design=design, learning_gain=gain, harmonics=HARMONICS, slope=True),
+        ),
+    ]
+
+
+def run_cells(
+    actuators: Sequence[str],
+    seed: int,
+    trial_count: int = TRIAL_COUNT,
+    duration_s: float = TRIAL_DURATION_S,
+) -> list[Cell]:
+    """Every method on every (actuator, schedule) cell."""
+    cells: list[Cell] = []
+    for actuator in actuators:
+        simulator = PlantSimulator(actuator)
+        for schedule_name, schedule in schedules(trial_count).items():
+            campaigns = run_side_by_side(
+                make_methods(simulator), simulator, schedule, duration_s, seed
+            )
+            cells.append(Cell(actuator, schedule_name, campaigns))
+    return cells
+
+
+def ranking(cell: Cell, after: int) -> list[str]:
+    """Methods ordered best first by RMS(e_td) over the trials ``after``… (mean floor ratio)."""
+    scores = {c.method: float(np.mean(c.floor_ratios()[after:])) for c in cell.campaigns}
+    return sorted(scores, key=scores.__getitem__)
+
+
+def summary_table(cells: Sequence[Cell]) -> str:
+    """Markdown table: RMS(e_td)/floor after 1, 3, 10, 20 trials, RMS(e), trials to 1.5×."""
+    after_columns = " | ".join(f"e_td/floor after {k}" for k in REPORT_AFTER)
+    lines = [
+        f"| actuator | f_α | method | {after_columns} | RMS(e) after 20 [nm] | "
+        f"trials to {CONVERGED_MULTIPLE}× floor |",
+        "|" + "---|" * (5 + len(REPORT_AFTER)),
+    ]
+    for cell in cells:
+        for campaign in cell.campaigns:
+            ratios = campaign.floor_ratios()
+            rms_error = campaign.series("rms_error")
+            last = min(REPORT_AFTER[-1], len(ratios) - 1)
+            values = " | ".join(
+                format_ratio(float(ratios[k]) if k < len(ratios) else None) for k in REPORT_AFTER
+            )
+            reached = campaign.trials_to_reach(CONVERGED_MULTIPLE)
+            lines.append(
+                f"| {cell.actuator} | {cell.schedule_name} | {campaign.method} | {values} | "
+                f"{rms_error[last] * 1e9:.1f} | {'never' if reached is None else reached} |"
+            )
+    return "\n".join(lines)
+
+
+def plot(cells: Sequence[Cell], path_png: str | None = None) -> object:
+    """Floor ratio of RMS(e_td) and RMS(e) per trial, one column per cell."""
+    figure, axes = new_figure(2, len(cells), 4.2 * len(cells), 7.0)
+    for column, cell in enumerate(cells):
+        top, bottom = axes[0][column], axes[1][column]
+        for campaign in cell.campaigns:
+            trials = campaign.series("trial")
+            top.semilogy(trials, campaign.floor_ratios(), marker=".", label=campaign.method)
+            bottom.semilogy(trials, campaign.series("rms_error") * 1e9, marker=".")
+        top.axhline(CONVERGED_MULTIPLE, color="grey", linestyle=":", linewidth=1)
+        top.set_title(f"{cell.actuator}, {cell.schedule_name}", fontsize=9)
+        top.set_ylabel("RMS(e_td) / noise floor")
+        bottom.set_ylabel("RMS(e) [nm]")
+        bottom.set_xlabel("trial")
+    axes[0][0].legend(fontsize=7)
+    return figure
+
+
+def run(options: ExperimentOptions) -> ExperimentResult:
+    """Run the comparison; write ``compare.csv`` and ``compare.png``."""
+    actuators = options.actuators or ACTUATORS
+    cells = run_cells(actuators, options.seed)
+    out = output_dir(options.out_dir)
+    rows = []
+    for cell in cells:
+        rows.extend(
+            figures_rows(cell.campaigns, {"actuator": cell.actuator,
+                                          "schedule": cell.schedule_name})
+        )
+    csv_path = write_csv(out / "compare.csv", rows)
+    png_path = save_figure(plot(cells), out / "compare.png")  # type: ignore[arg-type]
+    lines = [summary_table(cells), ""]
+    for cell in cells:
+        lines.append(
+            f"ranking {cell.actuator}, {cell.schedule_name} (mean e_td/floor, trials 10-20): "
+            + " < ".join(ranking(cell, 10))
+        )
+    return ExperimentResult("compare", options.seed, [csv_path], [png_path], "\n".join(lines))
