@@ -21,6 +21,8 @@ from service.learning.tables import CHANNELS, WaveformTables, nominal_tables
 
 FloatArray = npt.NDArray[np.float64]
 
+LIMIT_TOLERANCE_V = 1e-9  # excess below this is float rounding: clipped, not reported
+
 
 @dataclass(frozen=True)
 class VoltageLimit:
@@ -105,7 +107,7 @@ class Learner:
         requested = nominal + correction
         v_max = self.config.design.voltage_max
         scale = 1.0
-        if np.max(np.abs(requested)) > v_max:
+        if np.max(np.abs(requested)) > v_max + LIMIT_TOLERANCE_V:
             headroom = np.where(correction > 0.0, v_max - nominal, -v_max - nominal)
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratios = np.where(correction != 0.0, headroom / correction, np.inf)
@@ -123,7 +125,9 @@ class Learner:
                         )
                     )
             theta = np.where(self._applied, theta * scale, theta)
-        shears = np.clip(nominal + scale * correction, -v_max, v_max)  # clip: rounding only
+            # rebuild from the stored θ so that tables(state) reproduces these exactly
+            correction = self._terms @ np.where(self._applied, theta, 0.0)
+        shears = np.clip(nominal + correction, -v_max, v_max)  # clip: rounding only
         volts = np.concatenate([self.nominal.volts[:2], shears])
         tables = WaveformTables(volts, v_max, self.config.design.contact_threshold)
         return theta, tables, tuple(limits)
