@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -33,8 +34,8 @@ def test_chunks_of_any_size_give_the_same_result(name: str) -> None:
     plant = StepperPlant(params, seed=5)
     sizes = np.random.default_rng(2).integers(1, 1001, size=200)
     edges = np.concatenate(([0], np.cumsum(sizes)))
-    edges = edges[edges < volts.shape[1]].tolist() + [volts.shape[1]]
-    parts = [plant.step(volts[:, a:b]) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    edges = [*edges[edges < volts.shape[1]].tolist(), volts.shape[1]]
+    parts = [plant.step(volts[:, a:b]) for a, b in itertools.pairwise(edges)]
     assert_allclose(
         np.concatenate([p.position_true for p in parts]), whole.position_true, rtol=0, atol=1e-15
     )

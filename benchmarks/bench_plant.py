@@ -1,0 +1,80 @@
+"""Benchmark of the plant: simulated time / wall time, one core.
+
+Run: ``.venv/bin/python benchmarks/bench_plant.py``. Prints, for both shipped actuators,
+the cost of a 1 s trial at 10 kHz (whole-trial runner, no warm-up) at several step
+frequencies, and of feeding the same samples in 100-sample chunks as the simulated board
+does. Reports the median of several repeats; nothing is asserted (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from sim_bus.plant import (
+    ActuatorParams,
+    StepperPlant,
+    load_actuator,
+    reference_tables,
+    run_trial,
+)
+
+REQUIRED_RATIO = 50.0  # the issue's target: 1 s of simulation in at most 20 ms
+
+
+def median_seconds(action: object, repeats: int) -> float:
+    """Median wall time of ``action()`` over ``repeats`` runs (one warm-up run first)."""
+    assert callable(action)
+    action()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        action()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--duration", type=float, default=1.0, help="simulated seconds")
+    args = parser.parse_args()
+    duration = args.duration
+    print(f"plant benchmark: {duration:g} s trials at 10 kHz, median of {args.repeats}")
+    print(f"{'actuator':<18}{'f_alpha':>8}{'mode':>10}{'ms/trial':>10}{'sim/wall':>10}")
+    worst = float("inf")
+    for name in ("default", "stiff-hysteretic"):
+        params = load_actuator(name)
+        tables = reference_tables(params)
+        for f_alpha in (1.0, 10.0, 21.0):
+
+            def whole(
+                f: float = f_alpha, p: ActuatorParams = params, t: np.ndarray = tables
+            ) -> None:
+                run_trial(p, t, f, duration, warmup_s=0.0)
+
+            record = run_trial(params, tables, f_alpha, duration, warmup_s=0.0)
+            volts = record.volts
+
+            def chunked(v: np.ndarray = volts, p: ActuatorParams = params) -> None:
+                plant = StepperPlant(p)
+                for start in range(0, v.shape[1], 100):
+                    plant.step(v[:, start : start + 100])
+
+            for mode, action in (("trial", whole), ("chunk100", chunked)):
+                seconds = median_seconds(action, args.repeats)
+                ratio = duration / seconds
+                if mode == "trial":
+                    worst = min(worst, ratio)
+                print(f"{name:<18}{f_alpha:>8.1f}{mode:>10}{seconds * 1e3:>10.2f}{ratio:>10.0f}")
+    verdict = "meets" if worst >= REQUIRED_RATIO else "MISSES"
+    print(f"slowest whole trial: {worst:.0f}x real time "
+          f"({verdict} the {REQUIRED_RATIO:.0f}x target)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
