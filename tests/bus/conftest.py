@@ -1,0 +1,153 @@
+"""Bus rigs for the integration suite: python-can virtual (in-process board), two
+processes over python-can-remote (server on 127.0.0.1, board in a `piezo-ilc sim`
+subprocess), and real SocketCAN vcan0 (marked ``vcan``)."""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from drivers.bus import BusConfig, CanTransport
+from sim_bus.board import SimulatedBoard
+from sim_bus.board_plant import TableFollowingPlant
+from tests.conftest import free_tcp_port
+
+REPO = Path(__file__).resolve().parents[2]
+# The sim subprocess imports numpy, scipy and python-can before it says it is ready.
+SIM_READY_TIMEOUT_S = 60.0
+_channels = itertools.count()
+
+
+@dataclass
+class Rig:
+    name: str
+    transport: CanTransport
+    node_id: int
+    fd: bool
+    board: SimulatedBoard | None  # None when the board runs in another process
+
+
+def reference_codes(length: int = 1024) -> npt.NDArray[np.int16]:
+    """Walking tables as DAC codes: the plant issue's reference tables when available,
+    else a hand-made walk (clamp square waves, shear ramps)."""
+    try:
+        from sim_bus.plant import load_actuator, reference_tables
+
+        volts = reference_tables(load_actuator("default"), length)
+    except ImportError:
+        alpha = 2 * np.pi * np.arange(length) / length
+        c1 = np.where(alpha < np.pi, 200.0, -200.0)
+        ramp = 3e-7 / 3e-9 * (np.mod(alpha, np.pi) - np.pi / 2)
+        s1 = np.where(alpha < np.pi, ramp, -ramp)
+        volts = np.vstack([c1, -c1, s1, -s1])
+    return np.rint(np.clip(volts, -250, 250) / 250.0 * 32767).astype(np.int16)
+
+
+def virtual_rig(fd: bool, *, plant: object = None, node_id: int = 1,
+                keep_truth: bool = False) -> Iterator[Rig]:
+    channel = f"bus-test-{next(_channels)}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    board = SimulatedBoard(board_bus, node_id, plant, fd=fd, keep_truth=keep_truth)
+    board.start()
+    transport = CanTransport.open(BusConfig(interface="virtual", channel=channel, fd=fd))
+    try:
+        yield Rig(f"virtual-{'fd' if fd else 'classic'}", transport, node_id, fd, board)
+    finally:
+        transport.close()
+        board.stop()
+        board_bus.shutdown()
+
+
+def _read_lines(stream: object, lines: queue.Queue[str]) -> None:
+    for line in stream:  # type: ignore[attr-defined]
+        lines.put(line)
+
+
+def remote_rig(fd: bool) -> Iterator[Rig]:
+    from can_remote.server import RemoteServer
+
+    port = free_tcp_port()
+    server = RemoteServer("127.0.0.1", port, interface="virtual", channel=f"remote-{port}")
+    server_thread = threading.Thread(target=server.serve_forever, daemon=True)
+    server_thread.start()
+    url = f"ws://127.0.0.1:{port}/"
+    command = [sys.executable, "-m", "service.cli.main", "sim", "--interface", "remote",
+               "--channel", url, "--node-id", "3", "--actuator", "default"]
+    if fd:
+        command.append("--fd")
+    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
+    transport = None
+    try:
+        seen = []
+        while True:
+            try:
+                line = lines.get(timeout=SIM_READY_TIMEOUT_S)
+            except queue.Empty:
+                pytest.fail(f"sim subprocess not ready: {seen}")
+            seen.append(line)
+            if line.startswith("sim board ready"):
+                break
+            if process.poll() is not None:
+                pytest.fail(f"sim subprocess exited: {seen}")
+        transport = CanTransport.open(BusConfig(interface="remote", channel=url, fd=fd))
+        yield Rig(f"remote-{'fd' if fd else 'classic'}", transport, 3, fd, None)
+    finally:
+        if transport is not None:
+            transport.close()
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+        server.shutdown()
+        server.server_close()
+
+
+def vcan_rig(fd: bool) -> Iterator[Rig]:
+    board_bus = can.Bus(interface="socketcan", channel="vcan0", fd=fd)
+    # the ideal plant keeps the board's tick cheap in the slow (unaccelerated) VM
+    board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd)
+    board.start()
+    transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd))
+    try:
+        yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board)
+    finally:
+        transport.close()
+        board.stop()
+        board_bus.shutdown()
+
+
+@pytest.fixture(
+    params=[
+        "virtual-classic",
+        "virtual-fd",
+        pytest.param("remote-classic", marks=pytest.mark.timeout(120)),
+        pytest.param("vcan-fd", marks=[pytest.mark.vcan, pytest.mark.timeout(600)]),
+        pytest.param("vcan-classic", marks=[pytest.mark.vcan, pytest.mark.timeout(600)]),
+    ]
+)
+def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    kind, framing = request.param.split("-")
+    fd = framing == "fd"
+    factory = {"virtual": virtual_rig, "remote": remote_rig, "vcan": vcan_rig}[kind]
+    yield from factory(fd)
+
+
+@pytest.fixture(params=["classic", "fd"])
+def virtual(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    yield from virtual_rig(request.param == "fd", keep_truth=True)

@@ -1,0 +1,99 @@
+"""Upload -> activate -> enable -> stream f_alpha -> telemetry, on every bus of the rig."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.client import BoardClient
+from drivers.protocol.constants import BoardState
+from drivers.protocol.tables import table_crc32
+from drivers.stream import TelemetryBatch
+from tests.bus.conftest import Rig, reference_codes
+
+KAPPA_M_PER_RAD = 3e-7
+METRES_PER_COUNT = 0.5e-6 / 4096
+STEP_FREQUENCY_HZ = 10.0
+
+
+async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBatch]:
+    batches: list[TelemetryBatch] = []
+    start: float | None = None
+    sub = board.telemetry()
+    try:
+        async for batch in sub:
+            batches.append(batch)
+            start = batch.time_s[0] if start is None else start
+            if batch.time_s[-1] - start >= board_seconds:
+                break
+    finally:
+        sub.close()
+    return batches
+
+
+async def test_walk_on_bus(rig: Rig) -> None:
+    codes = reference_codes()
+    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd) as board:
+        assert board.status is not None and board.status.banks_valid == (False, False)
+        result = await board.upload_tables(codes)
+        assert (result.bank, result.crc32) == (1, table_crc32(codes))
+        assert result.frames_sent > 8192 // 64
+        await board.activate_bank(result.bank)
+        assert board.status.active_bank == 1 and board.status.table_crc == result.crc32
+        await board.zero_position()
+        await board.enable()
+        board.set_step_frequency(STEP_FREQUENCY_HZ)
+        updates = board.status_updates()
+        async for status in updates:
+            if status.state is BoardState.WALKING:
+                break
+        updates.close()
+        batches = await _collect(board, 0.5 if rig.name.startswith("vcan") else 1.0)
+        await board.stop()
+        await board.disable()
+        stats = board.stats
+    seq = np.concatenate([b.seq for b in batches])
+    time_s = np.concatenate([b.time_s for b in batches])
+    alpha = np.concatenate([b.alpha_rad for b in batches])
+    position = np.concatenate([b.counts for b in batches]) * METRES_PER_COUNT
+    assert np.all(np.diff(seq) > 0) and np.all(np.diff(alpha) > 0)
+    # alpha advances at the commanded rate (board clock: exact up to the 2^-16 quantum)
+    rate = np.polyfit(time_s, alpha, 1)[0]
+    np.testing.assert_allclose(rate, 2 * np.pi * STEP_FREQUENCY_HZ, rtol=1e-3)
+    # the position follows the tables: one step size κ per radian, within the plant's
+    # disturbances (a few percent)
+    slope = np.polyfit(alpha, position, 1)[0]
+    np.testing.assert_allclose(slope, KAPPA_M_PER_RAD, rtol=0.1)
+    assert stats.malformed_frames == 0
+    if rig.name.startswith("virtual"):
+        assert stats.samples_lost == 0
+        assert len(seq) >= (10_000 if rig.fd else 1_000)
+
+
+@pytest.mark.parametrize("node_ids", [(2, 9)])
+async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None:
+    import can
+
+    from drivers.bus import BusConfig, CanTransport
+    from sim_bus.board import SimulatedBoard
+    from sim_bus.board_plant import TableFollowingPlant
+
+    buses = [can.Bus(interface="virtual", channel="shared-two") for _ in node_ids]
+    boards = [SimulatedBoard(bus, node, lambda _s: TableFollowingPlant())
+              for bus, node in zip(buses, node_ids, strict=True)]
+    for sim in boards:
+        sim.start()
+    transport = CanTransport.open(BusConfig(interface="virtual", channel="shared-two"))
+    try:
+        async with BoardClient(transport, node_ids[0]) as first, \
+                BoardClient(transport, node_ids[1]) as second:
+            await first.upload_tables(reference_codes(256))
+            await first.activate_bank(1)
+            assert first.status is not None and first.status.banks_valid == (False, True)
+            assert second.status is not None and second.status.banks_valid == (False, False)
+            assert boards[1].uploads_accepted == 0 and boards[0].uploads_accepted == 1
+    finally:
+        transport.close()
+        for sim, bus in zip(boards, buses, strict=True):
+            sim.stop()
+            bus.shutdown()

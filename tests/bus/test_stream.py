@@ -1,0 +1,75 @@
+"""Host-side unwrapping of the wrapped telemetry fields and loss accounting."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.protocol import telemetry
+from drivers.protocol.constants import ALPHA_SCALE_RAD
+from drivers.stream import TelemetryUnwrapper
+
+
+def _truth(n: int, start: int = 0, rate: int = 400, count_rate: int = -30_000):
+    seq = start + np.arange(n, dtype=np.int64)
+    return seq, seq * rate, seq * count_rate
+
+
+def test_fd_unwraps_alpha_and_counts_across_wraps() -> None:
+    seq, alpha, counts = _truth(30_000, start=2**32 - 1000, rate=200_000)
+    unwrapper = TelemetryUnwrapper(fd=True)
+    unwrapper.note_status(seq[0] / 10_000, alpha[0] * ALPHA_SCALE_RAD, int(counts[0]))
+    frames = telemetry.encode_fd(int(seq[0]), alpha, counts)
+    batches = [unwrapper.feed(telemetry.decode_fd(frames[i : i + 100]))
+               for i in range(0, len(frames), 100)]
+    got_seq = np.concatenate([b.seq for b in batches if b is not None])
+    got_alpha = np.concatenate([b.alpha_rad for b in batches if b is not None])
+    got_counts = np.concatenate([b.counts for b in batches if b is not None])
+    assert np.array_equal(got_seq, seq)  # sequence passed 2^32 and kept counting
+    np.testing.assert_allclose(got_alpha, alpha * ALPHA_SCALE_RAD, rtol=0, atol=1e-9)
+    assert np.array_equal(got_counts, counts)
+    assert sum(b.lost for b in batches if b is not None) == 0
+
+
+def test_classic_counts_lost_frames_and_keeps_samples_in_place() -> None:
+    seq, alpha, counts = _truth(20_000, rate=300)
+    keep = seq % 10 == 0
+    seq, alpha, counts = seq[keep], alpha[keep], counts[keep]
+    rng = np.random.default_rng(3)
+    delivered = rng.random(seq.size) > 0.1
+    delivered[0] = True
+    frames = telemetry.encode_classic(seq, alpha, counts)
+    sent = [f for f, d in zip(frames, delivered, strict=True) if d]
+    unwrapper = TelemetryUnwrapper(fd=False)
+    unwrapper.note_status(0.0, 0.0, 0)
+    batch = unwrapper.feed(telemetry.decode_classic(sent))
+    assert batch is not None
+    assert batch.lost == int(np.count_nonzero(~delivered))
+    # every delivered sample sits at its own sequence number with its own values
+    assert np.array_equal(batch.seq, seq[delivered])
+    assert np.array_equal(batch.counts, counts[delivered])
+    np.testing.assert_allclose(batch.alpha_rad, alpha[delivered] * ALPHA_SCALE_RAD, atol=1e-9)
+    np.testing.assert_allclose(batch.time_s, seq[delivered] / 10_000)
+
+
+def test_heartbeat_anchors_the_first_classic_sample() -> None:
+    # board has run 100 s: the 16-bit sequence and 24-bit fields have wrapped many times
+    seq, alpha, counts = _truth(50, start=1_000_000, rate=3000, count_rate=20_000)
+    unwrapper = TelemetryUnwrapper(fd=False)
+    unwrapper.note_status((seq[0] - 200) / 10_000, (alpha[0] - 600_000) * ALPHA_SCALE_RAD,
+                          int(counts[0] - 4_000_000))
+    batch = unwrapper.feed(telemetry.decode_classic(
+        telemetry.encode_classic(seq, alpha, counts)))
+    assert batch is not None
+    assert np.array_equal(batch.seq, seq)
+    assert np.array_equal(batch.counts, counts)
+    np.testing.assert_allclose(batch.alpha_rad, alpha * ALPHA_SCALE_RAD, atol=1e-9)
+
+
+def test_sequence_going_backwards_resynchronises() -> None:
+    unwrapper = TelemetryUnwrapper(fd=True)
+    first = telemetry.encode_fd(5000, np.arange(14, dtype=np.int64), np.arange(14, dtype=np.int64))
+    unwrapper.feed(telemetry.decode_fd(first))
+    restarted = telemetry.encode_fd(0, np.arange(7, dtype=np.int64), np.zeros(7, np.int64))
+    batch = unwrapper.feed(telemetry.decode_fd(restarted))
+    assert batch is not None and unwrapper.resyncs == 1
+    assert batch.seq.tolist() == list(range(7)) and batch.lost == 0
