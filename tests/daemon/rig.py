@@ -1,0 +1,115 @@
+"""Test rig: simulated boards on an in-process virtual bus and a daemon configured for them."""
+
+from __future__ import annotations
+
+import asyncio
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import can
+
+from service.api.models import (
+    AxisState,
+    StatusPayload,
+    TelemetryPayload,
+    TrialPayload,
+    WaveformPayload,
+)
+from service.axis import Axis
+from service.config import DaemonConfig, config_from_mapping
+from sim_bus.board import SimulatedBoard
+
+# Deadlines are generous: the machine is shared and has two cores.
+STATE_TIMEOUT_S = 60.0
+
+
+class Recorder:
+    """A DaemonObserver that keeps every payload."""
+
+    def __init__(self) -> None:
+        self.statuses: list[StatusPayload] = []
+        self.trials: list[TrialPayload] = []
+        self.waveforms: list[WaveformPayload] = []
+        self.telemetry: list[TelemetryPayload] = []
+
+    def on_status(self, payload: StatusPayload) -> None:
+        self.statuses.append(payload)
+
+    def on_trial(self, payload: TrialPayload) -> None:
+        self.trials.append(payload)
+
+    def on_waveform(self, payload: WaveformPayload) -> None:
+        self.waveforms.append(payload)
+
+    def on_telemetry(self, payload: TelemetryPayload) -> None:
+        self.telemetry.append(payload)
+
+    def trials_of(self, actuator: str) -> list[TrialPayload]:
+        return [t for t in self.trials if t.actuator == actuator]
+
+
+def actuator(name: str, channel: str, node_id: int = 1, **overrides: Any) -> dict[str, Any]:
+    """One [[actuators]] entry on the virtual ``channel`` (FD), short trials by default."""
+    entry: dict[str, Any] = {
+        "name": name,
+        "node_id": node_id,
+        "fd": True,
+        "bus": {"interface": "virtual", "channel": channel, "fd": True},
+        "campaign": {"trials": 4, "step_frequencies_hz": [10.0], "cycles_per_trial": 3,
+                     "settle_s": 0.05},
+    }
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(entry.get(key), dict):
+            entry[key] = {**entry[key], **value}
+        else:
+            entry[key] = value
+    return entry
+
+
+def daemon_config(tmp_path: Path, actuators: list[dict[str, Any]], **top: Any) -> DaemonConfig:
+    data: dict[str, Any] = {
+        "ledger": {"path": str(tmp_path / "ledger.sqlite3")},
+        "zenoh_enabled": False,
+        "status_period_s": 0.5,
+        "actuators": actuators,
+    }
+    data.update(top)
+    return config_from_mapping(data, source="test")
+
+
+@contextmanager
+def boards(*node_ids: int, seed: int = 0, **kwargs: Any) -> Iterator[tuple[str, list[SimulatedBoard]]]:
+    """Started simulated boards (FD) on a fresh virtual channel; stopped on exit."""
+    channel = f"daemon-test-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    started: list[SimulatedBoard] = []
+    try:
+        for index, node in enumerate(node_ids):
+            board = SimulatedBoard(bus, node_id=node, fd=True, seed=seed + index, **kwargs)
+            board.start()
+            started.append(board)
+        yield channel, started
+    finally:
+        for board in started:
+            board.stop()
+        bus.shutdown()
+
+
+async def wait_for(predicate: Callable[[], bool], what: str,
+                   timeout_s: float = STATE_TIMEOUT_S) -> None:
+    """Poll ``predicate`` until true; fail with ``what`` after ``timeout_s``."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        if loop.time() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+async def wait_state(axis: Axis, *states: AxisState, timeout_s: float = STATE_TIMEOUT_S) -> None:
+    await wait_for(lambda: axis.state in states,
+                   f"{axis.name} in {[s.value for s in states]} (is {axis.state.value}, "
+                   f"reason {axis.reason!r})", timeout_s)
