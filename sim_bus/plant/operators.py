@@ -112,3 +112,80 @@ def play_operators(
     falling_output = np.minimum(held, u[None, :] + radius)
     result: FloatArray = np.where(rising[None, :], rising_output, falling_output)
     return result
+
+
+def play_mean(
+    u: FloatArray, u_previous: float, widths: FloatArray, state: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Mean output of a bank of play operators, without forming the (m, n) array.
+
+    Same recursion as :func:`play_operators`. On a rising run started from operator
+    outputs y0_i, operator i is held at y0_i until the input passes θ_i = y0_i + r_i and
+    follows u − r_i afterwards, so with the thresholds sorted the sum over operators is
+
+        Σ_i y_i(u) = k·u − Σ_{engaged} r_i + Σ_{held} y0_i,    k = #{θ_i < u},
+
+    a lookup of k per sample. A falling run is the rising case of −u. All runs are looked
+    up in one ``searchsorted`` by offsetting each run's thresholds into its own band.
+
+    Returns
+    -------
+    mean : ndarray, shape (n,)
+        Mean of the operator outputs after each sample.
+    state : ndarray, shape (m,)
+        Operator outputs after the last sample.
+    """
+    n = u.shape[0]
+    m = widths.size
+    step = np.diff(u, prepend=u_previous)
+    rising = step >= 0.0
+    boundaries = np.flatnonzero(rising[1:] != rising[:-1]) + 1
+    if boundaries.size + 1 > max(8.0, n * RUNS_PER_SAMPLE_LIMIT):
+        outputs = play_operators(u, u_previous, widths, state)
+        mean: FloatArray = outputs.mean(axis=0)
+        return mean, outputs[:, -1].copy()
+    starts = np.concatenate(([0], boundaries))
+    ends = np.concatenate((boundaries, [n])) - 1
+    run_count = starts.size
+    start_state = np.empty((run_count, m))
+    current = np.array(state, dtype=np.float64)
+    for index, (start, end) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        start_state[index] = current
+        if rising[start]:
+            current = np.maximum(current, u[end] - widths)
+        else:
+            current = np.minimum(current, u[end] + widths)
+    run_rising = rising[starts]
+    sign = np.where(run_rising, 1.0, -1.0)
+    # Mirror falling runs so that every run is a rising one.
+    held = start_state * sign[:, None]
+    threshold = held + widths[None, :]
+    order = np.argsort(threshold, axis=1)
+    threshold = np.take_along_axis(threshold, order, axis=1)
+    sorted_width = widths[order]
+    sorted_held = np.take_along_axis(held, order, axis=1)
+    zero = np.zeros((run_count, 1))
+    engaged_width = np.hstack((zero, np.cumsum(sorted_width, axis=1)))
+    held_before = np.hstack((zero, np.cumsum(sorted_held, axis=1)))
+    held_total = held_before[:, -1]
+    # Separate the runs' threshold sets by a band wider than any voltage they hold.
+    band = 4.0 * (float(np.max(np.abs(threshold))) + float(np.max(np.abs(u))) + 1.0)
+    offset = band * np.arange(run_count)
+    if run_count > 1:
+        run_marks = np.zeros(n, dtype=np.intp)
+        run_marks[boundaries] = 1
+        run_of_sample = np.cumsum(run_marks)
+    else:
+        run_of_sample = np.zeros(n, dtype=np.intp)
+    mirrored = u * sign[run_of_sample]
+    keys = (threshold + offset[:, None]).ravel()
+    engaged = np.searchsorted(keys, mirrored + offset[run_of_sample], side="left")
+    engaged -= run_of_sample * m
+    total = (
+        engaged * mirrored
+        - engaged_width[run_of_sample, engaged]
+        + held_total[run_of_sample]
+        - held_before[run_of_sample, engaged]
+    )
+    mean = sign[run_of_sample] * total / m
+    return mean, current

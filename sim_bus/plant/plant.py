@@ -21,7 +21,7 @@ from scipy.signal import lfilter
 
 from sim_bus.plant.errors import PlantInputError
 from sim_bus.plant.mechanics import ContactState, contact_mechanics
-from sim_bus.plant.operators import play_operators
+from sim_bus.plant.operators import play_mean
 from sim_bus.plant.params import ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -166,10 +166,11 @@ class StepperPlant:
             self._play_state[group] = np.clip(
                 0.0, shear[0] - self._play_widths, shear[0] + self._play_widths
             )
-        plays = play_operators(shear, previous, self._play_widths, self._play_state[group])
-        self._play_state[group] = plays[:, -1]
+        plays, self._play_state[group] = play_mean(
+            shear, previous, self._play_widths, self._play_state[group]
+        )
         fraction = params.hysteresis_fraction
-        result: FloatArray = (1.0 - fraction) * shear + fraction * plays.mean(axis=0)
+        result: FloatArray = (1.0 - fraction) * shear + fraction * plays
         return result
 
     def _rate_gain(self, group: int, shear: FloatArray, previous: float) -> FloatArray:

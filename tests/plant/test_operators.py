@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from numpy.testing import assert_array_equal
+from numpy.testing import assert_allclose, assert_array_equal
 
-from sim_bus.plant.operators import clamp_scan, play_operators
+from sim_bus.plant.operators import clamp_scan, play_mean, play_operators
 
 
 def sequential_clamp(lo: np.ndarray, hi: np.ndarray, initial: float) -> np.ndarray:
@@ -56,3 +56,21 @@ def test_play_operators_on_smooth_input_use_runs_and_stay_exact() -> None:
     got = play_operators(u, 0.0, widths, state)
     for row, r in enumerate(widths):
         assert_array_equal(got[row], sequential_clamp(u - r, u + r, 0.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(st.floats(-30, 30), min_size=1, max_size=300),
+    previous=st.floats(-100, 100),
+    start=st.lists(st.floats(-40, 40), min_size=5, max_size=5),
+)
+def test_play_mean_matches_the_operator_bank(
+    steps: list[float], previous: float, start: list[float]
+) -> None:
+    u = previous + np.cumsum(steps)
+    widths = np.array([0.0, 2.0, 9.0, 21.0, 40.0])
+    state = np.clip(np.array(start) + previous, previous - widths, previous + widths)
+    bank = play_operators(u, previous, widths, state)
+    mean, final = play_mean(u, previous, widths, state)
+    assert_allclose(mean, bank.mean(axis=0), rtol=0, atol=1e-10)
+    assert_array_equal(final, bank[:, -1])
