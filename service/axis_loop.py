@@ -199,6 +199,9 @@ class CampaignRunner:
         if not self._waiting_for_resume:
             return False
         self._resume_event.set()
+        # Leave PAUSED at once (the task wakes a moment later): CONNECTING is the state
+        # in which the axis makes sure of its board before the next upload or trial.
+        self._set_state(AxisState.CONNECTING, None)
         return True
 
     async def _pause(self, reason: str) -> None:

@@ -1,0 +1,148 @@
+"""Faults during a campaign: board lost, upload rejected, telemetry loss."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from drivers.protocol.constants import UploadStatus
+from service.api.models import AxisState
+from service.daemon import Daemon
+from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_for, wait_state
+
+
+def _ledger_trials(path: Path, name: str) -> list[tuple[int, int, int]]:
+    with sqlite3.connect(path) as conn:
+        rows = conn.execute(
+            "SELECT trial_index, iteration, update_applied FROM trials WHERE actuator=? "
+            "ORDER BY id", (name,)).fetchall()
+    return [(int(a), int(b), int(c)) for a, b, c in rows]
+
+
+@pytest.mark.timeout(180)
+async def test_board_lost_mid_trial_faults_keeps_state_and_recovers(tmp_path: Path) -> None:
+    with boards(1) as (channel, (board,)):
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True,
+            campaign={"trials": 4, "cycles_per_trial": 10})])  # 1 s trials at 10 Hz
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            axis = daemon.axes["x"]
+            await wait_for(lambda: len(recorder.trials) >= 1 and axis.state is AxisState.RUNNING
+                           and axis.live.trial_progress > 0.2, "second trial under way")
+            committed = axis.status().iteration
+            board.silent = True  # the board vanishes mid-trial
+            await wait_state(axis, AxisState.FAULT)
+            assert axis.reason is not None and "Board" in axis.reason
+            assert axis.status().faults == [axis.reason]
+            await wait_for(lambda: board.step_frequency_hz == 0.0, "board halted by watchdog")
+            assert axis.status().iteration == committed  # learned state kept
+            stored = daemon.ledger.latest_state("x")
+            assert stored is not None and stored.iteration == committed
+            with pytest.raises(ValueError, match="not allowed"):
+                await axis.resume()
+
+            board.silent = False  # the board returns
+            await wait_state(axis, AxisState.PAUSED)
+            assert axis.reason is not None and axis.reason.startswith("board back")
+            await axis.resume()
+            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+            assert axis.state is AxisState.IDLE, axis.reason
+        finally:
+            await daemon.stop()
+    rows = _ledger_trials(config.ledger.path, "x")
+    assert [r[0] for r in rows] == [0, 1, 2, 3]  # the interrupted trial was re-run, once
+    assert [r[1] for r in rows] == [0, 1, 2, 3]
+    assert all(r[2] for r in rows)
+
+
+@pytest.mark.timeout(120)
+async def test_rejected_upload_keeps_old_tables_and_pauses(tmp_path: Path) -> None:
+    with boards(1) as (channel, (board,)):
+        config = daemon_config(tmp_path, [actuator("x", channel, autostart=True)])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            axis = daemon.axes["x"]
+            await wait_for(lambda: axis.state is AxisState.RUNNING, "first trial running")
+            first_crc = recorder.waveforms[0].table_crc32
+            board.reject_uploads = UploadStatus.CRC_MISMATCH
+            await wait_state(axis, AxisState.PAUSED, AxisState.FAULT)
+            assert axis.state is AxisState.PAUSED
+            assert axis.reason is not None and "upload rejected" in axis.reason
+            assert "CRC_MISMATCH" in axis.reason
+            assert board.table_crcs[board.active_bank] == first_crc  # old tables stay
+            assert len(recorder.trials) == 1 and recorder.trials[0].update_applied
+            with sqlite3.connect(config.ledger.path) as conn:
+                status, reason = conn.execute(
+                    "SELECT status, reason FROM campaigns").fetchone()
+            assert status == "paused" and "upload rejected" in reason
+
+            board.reject_uploads = None
+            await axis.resume()
+            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+            assert axis.state is AxisState.IDLE, axis.reason
+            assert board.table_crcs[board.active_bank] == recorder.waveforms[-1].table_crc32
+            assert len(recorder.waveforms) == 4  # one accepted upload per trial
+        finally:
+            await daemon.stop()
+
+
+@pytest.mark.timeout(120)
+async def test_ten_percent_telemetry_loss_is_learned_from(tmp_path: Path) -> None:
+    with boards(1) as (channel, (board,)):
+        board.telemetry_drop_fraction = 0.10
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True, campaign={"trials": 3, "cycles_per_trial": 5})])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
+                             AxisState.PAUSED)
+        finally:
+            await daemon.stop()
+    trials = recorder.trials
+    assert len(trials) == 3
+    for t in trials:
+        fraction = t.samples_lost / (t.samples_lost + t.samples_received)
+        assert 0.05 < fraction < 0.15, fraction
+        assert t.update_applied, t.reason
+    rms = [t.metrics.rms_trend_deviation_m for t in trials if t.metrics is not None]
+    assert rms[-1] < rms[0]
+    rows = _ledger_trials(config.ledger.path, "x")
+    assert [r[1] for r in rows] == [0, 1, 2]
+
+
+@pytest.mark.timeout(120)
+async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
+    with boards(1) as (channel, (board,)):
+        board.telemetry_drop_fraction = 0.10
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True, max_loss_fraction=0.05,
+            campaign={"trials": 2, "cycles_per_trial": 3})])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            axis = daemon.axes["x"]
+            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+            assert axis.state is AxisState.IDLE
+        finally:
+            await daemon.stop()
+    assert len(recorder.trials) == 2
+    for t in recorder.trials:
+        assert not t.update_applied
+        assert t.reason is not None and "samples lost" in t.reason
+        assert t.metrics is not None  # still measured, just not learned from
+        assert t.iteration == 0
+    assert _ledger_trials(config.ledger.path, "x") == [(0, 0, 0), (1, 0, 0)]
