@@ -21,7 +21,7 @@ from scipy.signal import lfilter
 
 from sim_bus.plant.errors import PlantInputError
 from sim_bus.plant.mechanics import ContactState, contact_mechanics
-from sim_bus.plant.operators import play_mean
+from sim_bus.plant.operators import play_mean, play_operators
 from sim_bus.plant.params import ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -30,6 +30,8 @@ IntArray = npt.NDArray[np.int64]
 # The rate gain saturates a decade below the reference rate, so a standing actuator
 # creeps to a finite extension instead of log(0).
 CREEP_RATE_FLOOR = 0.1
+# Below this many operator·samples the plain operator bank beats the threshold lookup.
+SMALL_CHUNK_ELEMENTS = 12_000
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,7 @@ class StepperPlant:
         self._amp_state: FloatArray | None = None  # lfilter states, set by the first sample
         self._last_volts: FloatArray | None = None  # lagged volts of the previous sample
         self._play_state = np.zeros((2, self._play_widths.size))
-        self._rate_state = np.zeros(2)  # lfilter state of the smoothed |dV/dt| per shear
+        self._rate_state = np.zeros((2, 1))  # lfilter state of the smoothed |dV/dt|
         self._last_tip: FloatArray | None = None
         self._contact = ContactState(
             in_contact=(False, False), anchor_offset=np.zeros(2), mover_position=0.0
@@ -124,37 +126,34 @@ class StepperPlant:
         """First-order amplifier/charge lag per channel (held DAC sample, exact pole)."""
         if not self.params.amplifier_lag:
             return u
-        pole = self._amp_pole
         if self._amp_state is None:
-            self._amp_state = pole * u[:, 0]  # as if the first sample had always been applied
+            # As if the first sample had always been applied: DF-II-T state = pole·u.
+            self._amp_state = self._amp_pole[:, None] * u[:, 0:1]
         out = np.empty_like(u)
-        for channel in range(4):
-            y, zf = lfilter(
-                [1.0 - pole[channel]],
-                [1.0, -pole[channel]],
-                u[channel],
-                zi=self._amp_state[channel : channel + 1],
+        for rows in (slice(0, 2), slice(2, 4)):  # clamps share a pole, so do shears
+            pole = float(self._amp_pole[rows.start])
+            out[rows], self._amp_state[rows] = lfilter(
+                [1.0 - pole], [1.0, -pole], u[rows], axis=-1, zi=self._amp_state[rows]
             )
-            out[channel] = y
-            self._amp_state[channel] = zf[0]
         return out
 
     def _shear_tips(self, lagged: FloatArray) -> FloatArray:
         """Tangential tip position of each group [m]: shear strain plus clamp tilt leak."""
         params = self.params
         previous = self._last_volts if self._last_volts is not None else lagged[:, 0]
-        tips = np.empty((2, lagged.shape[1]))
-        gains = params.shear_gains_m_per_v
-        tilts = (params.clamp_tilt_group1_rad, params.clamp_tilt_group2_rad)
+        shear = lagged[2:4]
+        shear_previous = previous[2:4]
+        strain_volts = np.empty_like(shear)
         for group in range(2):
-            shear = lagged[2 + group]
-            shear_previous = float(previous[2 + group])
-            strain_volts = self._hysteresis(group, shear, shear_previous)
-            gain = gains[group] * self._rate_gain(group, shear, shear_previous)
-            clamp_extension = params.clamp_gain_m_per_v * (
-                lagged[group] - params.contact_threshold_v
+            strain_volts[group] = self._hysteresis(
+                group, shear[group], float(shear_previous[group])
             )
-            tips[group] = gain * strain_volts + tilts[group] * clamp_extension
+        gains = np.array(params.shear_gains_m_per_v)[:, None] * self._rate_gain(
+            shear, shear_previous
+        )
+        tilts = np.array([params.clamp_tilt_group1_rad, params.clamp_tilt_group2_rad])[:, None]
+        clamp_extension = params.clamp_gain_m_per_v * (lagged[0:2] - params.contact_threshold_v)
+        tips: FloatArray = gains * strain_volts + tilts * clamp_extension
         return tips
 
     def _hysteresis(self, group: int, shear: FloatArray, previous: float) -> FloatArray:
@@ -162,28 +161,31 @@ class StepperPlant:
         params = self.params
         if params.hysteresis_model == "none" or params.hysteresis_fraction == 0.0:
             return shear
+        widths = self._play_widths
         if self._last_volts is None:
-            self._play_state[group] = np.clip(
-                0.0, shear[0] - self._play_widths, shear[0] + self._play_widths
+            self._play_state[group] = np.clip(0.0, shear[0] - widths, shear[0] + widths)
+        if shear.size * widths.size <= SMALL_CHUNK_ELEMENTS:
+            bank = play_operators(shear, previous, widths, self._play_state[group])
+            plays = bank.mean(axis=0)
+            self._play_state[group] = bank[:, -1]
+        else:
+            plays, self._play_state[group] = play_mean(
+                shear, previous, widths, self._play_state[group]
             )
-        plays, self._play_state[group] = play_mean(
-            shear, previous, self._play_widths, self._play_state[group]
-        )
         fraction = params.hysteresis_fraction
         result: FloatArray = (1.0 - fraction) * shear + fraction * plays
         return result
 
-    def _rate_gain(self, group: int, shear: FloatArray, previous: float) -> FloatArray:
+    def _rate_gain(self, shear: FloatArray, previous: FloatArray) -> FloatArray:
         """Gain factor 1 − γ·log10((ρ̄ + 0.1ρ_ref)/(1.1ρ_ref)), ρ̄ the smoothed |dV/dt|."""
         params = self.params
         if not params.creep or params.creep_per_decade == 0.0:
             return np.ones_like(shear)
-        rate = np.abs(np.diff(shear, prepend=previous)) * params.sample_rate_hz
+        rate = np.abs(np.diff(shear, axis=1, prepend=previous[:, None])) * params.sample_rate_hz
         pole = self._creep_pole
-        smoothed, zf = lfilter(
-            [1.0 - pole], [1.0, -pole], rate, zi=self._rate_state[group : group + 1]
+        smoothed, self._rate_state = lfilter(
+            [1.0 - pole], [1.0, -pole], rate, axis=-1, zi=self._rate_state
         )
-        self._rate_state[group] = zf[0]
         reference = params.creep_reference_rate_v_per_s
         floor = CREEP_RATE_FLOOR * reference
         gain: FloatArray = 1.0 - params.creep_per_decade * np.log10(
