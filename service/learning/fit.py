@@ -12,7 +12,7 @@ grid points (h = 2π/B, |t| ≤ ½), then
 :math:`\sum_k w_k e^{in\alpha_k}
 = \sum_{p} \frac{(inh)^p}{p!} \sum_b e^{inhb} \sum_{k\in b} w_k t_k^p`.
 The inner sums are per-bin moments (bincount, O(N·P)), the middle sum an FFT over B bins.
-With B ≥ 16·n_max and P = 10, the truncation error is below 1e-16 relative.
+With B ≥ 64·n_max and P = 8, the truncation error is below 5e-18 relative.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ from service.learning.errors import (
 
 FloatArray = npt.NDArray[np.float64]
 
-TAYLOR_ORDER = 10  # (π/16)^11 / 11! < 1e-16: the expansion is exact to double precision
-BINS_PER_HARMONIC = 16  # B ≥ 16·n_max keeps n·h·|t| ≤ π/16 for every needed multiple n
+TAYLOR_ORDER = 8  # (π/64)^9 / 9! < 5e-18: the expansion is exact to double precision
+BINS_PER_HARMONIC = 64  # B ≥ 64·n_max keeps n·h·|t| ≤ π/64 for every needed multiple n
 MAX_CONDITION = 1e10  # of the equilibrated Gram matrix; beyond, θ loses > 6 digits
 COVERAGE_TOLERANCE = 1e-3  # a trial may miss this fraction of a cycle (sampling granularity)
 ANGLE_RESOLUTION = 1e-9  # [rad] angles closer than this (mod 2π) count as one distinct angle
