@@ -7,8 +7,12 @@ Every payload travels as JSON. The JSON Schemas are exported to ``docs/schemas/`
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+MAX_STEP_FREQUENCY_HZ = 100.0
+"""Upper bound of a commanded f_alpha [Hz]; the paper's experiments stay within 1…21 Hz."""
 
 
 class _Payload(BaseModel):
@@ -47,6 +51,8 @@ class StatusPayload(_Payload):
 
 
 class TrialMetricsPayload(_Payload):
+    """Metrics of one trial, computed on the error before the update."""
+
     rms_error_m: float
     rms_trend_deviation_m: float
     slope: float = Field(description="best straight line of the error in alpha [m/rad]")
@@ -95,6 +101,22 @@ class TelemetryPayload(_Payload):
     error_m: list[float]
 
 
+class CommandName(StrEnum):
+    """Operator commands, one queryable each under `piezo/<actuator>/cmd/<name>`."""
+
+    START = "start"
+    STOP = "stop"
+    PAUSE = "pause"
+    RESUME = "resume"
+    ABORT = "abort"
+    ESTOP = "estop"
+    SET = "set"
+
+
+MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - {CommandName.SET}
+"""Commands without arguments (their query payload is empty or ``{}``)."""
+
+
 class CommandReply(_Payload):
     """Answer to every operator command: ok, or why not."""
 
@@ -105,15 +127,48 @@ class CommandReply(_Payload):
     state: AxisState | None = None
 
 
-class SetParams(_Payload):
-    """Arguments of the `set` command; each field optional, each bounded."""
+StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
 
-    learning_gain: float | None = Field(None, gt=0.0, description="gamma [V/m], checked against 2/c_hat")
+
+class ErrorReply(_Payload):
+    """Error reply (Zenoh ``reply_err``) of a read query that cannot be answered."""
+
+    query: str
+    reason: str
+
+
+class SetParams(_Payload):
+    """Arguments of the `set` command; each field optional, each bounded, at least one given.
+
+    NaN and infinity are refused outright: an operator typo must not reach the learner.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    learning_gain: float | None = Field(
+        None, gt=0.0, description="gamma [V/m], checked against 2/c_hat by the axis"
+    )
     cycles_per_trial: int | None = Field(None, ge=1, le=10_000)
-    step_frequencies_hz: list[float] | None = Field(None, min_length=1)
+    step_frequencies_hz: list[StepFrequency] | None = Field(
+        None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
+    )
+
+    @model_validator(mode="after")
+    def _something_to_set(self) -> SetParams:
+        if (
+            self.learning_gain is None
+            and self.cycles_per_trial is None
+            and (self.step_frequencies_hz is None)
+        ):
+            raise ValueError(
+                "set needs at least one of learning_gain, cycles_per_trial, step_frequencies_hz"
+            )
+        return self
 
 
 class HistoryEntry(_Payload):
+    """One finished trial as the ledger recorded it."""
+
     campaign_id: int
     trial_index: int
     iteration: int
@@ -128,6 +183,8 @@ class HistoryEntry(_Payload):
 
 
 class HistoryReply(_Payload):
+    """`piezo/<actuator>/history?limit=N`: the latest trials from the ledger, oldest first."""
+
     actuator: str
     trials: list[HistoryEntry]
 
@@ -140,4 +197,5 @@ ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
     CommandReply,
     SetParams,
     HistoryReply,
+    ErrorReply,
 )

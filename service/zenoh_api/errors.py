@@ -1,0 +1,45 @@
+"""Exceptions of the Zenoh layer (one hierarchy, builtins as second bases where apt)."""
+
+from __future__ import annotations
+
+
+class ZenohApiError(Exception):
+    """Base of every error raised by :mod:`service.zenoh_api`."""
+
+
+class ZenohConfigError(ZenohApiError, ValueError):
+    """The Zenoh settings or the base Zenoh configuration file cannot be used."""
+
+
+class SessionOpenFailed(ZenohApiError, ConnectionError):
+    """Zenoh refused to open the session (endpoint in use, bad TLS files, ...)."""
+
+
+class DaemonUnreachable(SessionOpenFailed):
+    """The operator session could not connect to any of the given endpoints in time."""
+
+
+class NoReply(ZenohApiError, TimeoutError):
+    """A query got no answer in time (no daemon serves that key, or it is busy)."""
+
+
+class UnknownActuator(ZenohApiError, LookupError):
+    """No running daemon announces the actuator (liveliness token absent)."""
+
+    def __init__(self, actuator: str, known: list[str]) -> None:
+        self.actuator = actuator
+        self.known = known
+        listing = ", ".join(known) if known else "none"
+        super().__init__(f"no daemon announces actuator {actuator!r} (actuators alive: {listing})")
+
+
+class MalformedReply(ZenohApiError, ValueError):
+    """A reply or a sample did not parse as the payload model it should carry."""
+
+
+class QueryRefused(ZenohApiError, ValueError):
+    """The daemon answered a read query with an error reply (bad parameter, no data)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
