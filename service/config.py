@@ -21,6 +21,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from service.api.models import MAX_STEP_FREQUENCY_HZ
 from service.learning_config import LearningSettings
 from service.zenoh_api.settings import ZenohSettings
 
@@ -102,8 +103,8 @@ class CampaignSettings(_Strict):
     @classmethod
     def _frequencies_in_range(cls, values: list[float]) -> list[float]:
         for f in values:
-            if not (math.isfinite(f) and 0.0 < f <= 1000.0):
-                raise ValueError(f"step frequency {f} Hz is not in (0, 1000]")
+            if not (math.isfinite(f) and 0.0 < f <= MAX_STEP_FREQUENCY_HZ):
+                raise ValueError(f"step frequency {f} Hz is not in (0, {MAX_STEP_FREQUENCY_HZ}]")
         return values
 
 
