@@ -18,7 +18,7 @@ from typing import Any
 
 from sim_bus.plant.errors import ActuatorConfigError
 
-HYSTERESIS_MODELS = ("none", "prandtl-ishlinskii")
+HYSTERESIS_MODELS = ("none", "prandtl-ishlinskii", "bouc-wen")
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
 
+from sim_bus.plant.bouc_wen import BoucWenShape, bouc_wen
 from sim_bus.plant.errors import PlantInputError
 from sim_bus.plant.mechanics import ContactState, contact_mechanics
 from sim_bus.plant.operators import play_mean, play_operators
@@ -61,6 +62,9 @@ class StepperPlant:
                 )
             ]
         )
+        self._bouc_wen_shape = BoucWenShape.from_fraction(
+            params.hysteresis_fraction, params.hysteresis_max_width_v
+        )
         self._creep_pole = math.exp(-1.0 / (params.sample_rate_hz * params.creep_time_constant_s))
         self.reset()
 
@@ -71,6 +75,7 @@ class StepperPlant:
         self._amp_state: FloatArray | None = None  # lfilter states, set by the first sample
         self._last_volts: FloatArray | None = None  # lagged volts of the previous sample
         self._play_state = np.zeros((2, self._play_widths.size))
+        self._bouc_wen_state = np.zeros(2)  # hysteretic voltage z of each shear [V]
         self._rate_state = np.zeros((2, 1))  # lfilter state of the smoothed |dV/dt|
         self._last_tip: FloatArray | None = None
         self._contact = ContactState(
@@ -157,10 +162,19 @@ class StepperPlant:
         return tips
 
     def _hysteresis(self, group: int, shear: FloatArray, previous: float) -> FloatArray:
-        """Prandtl–Ishlinskii: (1 − f)·u + f·mean of play operators (static gain 1)."""
+        """Strain voltage of a shear (static gain 1).
+
+        Prandtl–Ishlinskii: (1 − f)·u + f·mean of play operators; Bouc–Wen: u − z.
+        """
         params = self.params
         if params.hysteresis_model == "none" or params.hysteresis_fraction == 0.0:
             return shear
+        if params.hysteresis_model == "bouc-wen":
+            z, self._bouc_wen_state[group] = bouc_wen(
+                shear, previous, float(self._bouc_wen_state[group]), self._bouc_wen_shape
+            )
+            strain: FloatArray = shear - z
+            return strain
         widths = self._play_widths
         if self._last_volts is None:
             self._play_state[group] = np.clip(0.0, shear[0] - widths, shear[0] + widths)

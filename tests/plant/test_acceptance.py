@@ -14,6 +14,7 @@ import pytest
 from service.learning import WaveformDesign, nominal_tables
 from sim_bus.plant import (
     FIG7_FREQUENCIES_HZ,
+    ActuatorParams,
     alpha_reproducibility,
     harmonic_energy_fraction,
     load_actuator,
@@ -23,6 +24,13 @@ from sim_bus.plant import (
 )
 
 ACTUATORS = ["default", "stiff-hysteretic"]
+
+
+def actuator(name: str) -> ActuatorParams:
+    """A shipped actuator; "<name>+bouc-wen" swaps in the Bouc–Wen hysteresis model."""
+    base, _, model = name.partition("+")
+    params = load_actuator(base)
+    return params.replace(hysteresis_model=model) if model else params
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +43,9 @@ def error_slope(record_alpha: np.ndarray, error: np.ndarray) -> float:
     return float(np.polyfit(record_alpha, error, 1)[0])
 
 
-@pytest.mark.parametrize("name", ACTUATORS)
+@pytest.mark.parametrize("name", [*ACTUATORS, "default+bouc-wen", "stiff-hysteretic+bouc-wen"])
 def test_e_td_lines_up_in_alpha_and_not_in_time(name: str, nominal: np.ndarray) -> None:
-    result = alpha_reproducibility(load_actuator(name), nominal)
+    result = alpha_reproducibility(actuator(name), nominal)
     assert result.frequencies_hz == FIG7_FREQUENCIES_HZ
     assert result.min_correlation_alpha > 0.9
     assert result.max_abs_correlation_time < 0.5
