@@ -45,7 +45,7 @@ def require(module: str) -> Any:
     try:
         return importlib.import_module(module)
     except ImportError as error:
-        raise MissingPiece(f"experiments need {module}, which cannot be imported: {error}") from error
+        raise MissingPiece(f"experiments need {module}, which does not import: {error}") from error
 
 
 def output_dir(out_dir: Path) -> Path:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +36,9 @@ from service.experiments.registry import ACTUATORS, ExperimentOptions, Experimen
 from service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
 from service.experiments.simulator import PlantSimulator
 from service.experiments.trial import FAlpha
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 METHOD_ORDER = ("nominal", "time-ILC", "binned", "alpha-RBF", "alpha-Fourier+slope")
 BIN_COUNT = 1024
@@ -101,8 +105,75 @@ def run_cells(
     return cells
 
 
-def ranking(cell: Cell, after: int) -> list[str]:
-    """Methods ordered best first by RMS(e_td) over the trials ``after``… (mean floor ratio)."""
+ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-Fourier+slope")
+
+
+@dataclass(frozen=True)
+class Conclusion:
+    """A statement about the comparison and whether the numbers of this run support it."""
+
+    cell: str
+    statement: str
+    holds: bool
+
+
+def _by_name(cell: Cell) -> dict[str, Campaign]:
+    return {campaign.method: campaign for campaign in cell.campaigns}
+
+
+def changed_trials(campaign: Campaign) -> list[int]:
+    """Trials (after the first) that run at another f_α than the trial before them."""
+    frequencies = campaign.series("f_alpha_hz")
+    return [j for j in range(1, frequencies.size) if frequencies[j] != frequencies[j - 1]]
+
+
+def settled_trials(campaign: Campaign) -> list[int]:
+    """Trials j >= 1 that run at the same f_α as trial j − 1."""
+    changed = set(changed_trials(campaign))
+    return [j for j in range(1, len(campaign.figures)) if j not in changed]
+
+
+def conclusions(cells: Sequence[Cell]) -> list[Conclusion]:
+    """The claims the docs make, each checked against this run's figures."""
+    found: list[Conclusion] = []
+    for cell in cells:
+        name = f"{cell.actuator}, {cell.schedule_name}"
+        methods = _by_name(cell)
+        nominal = methods["nominal"].floor_ratios()
+        for method in ("time-ILC", *ALPHA_METHODS):
+            ratios = methods[method].floor_ratios()
+            found.append(Conclusion(
+                name, f"{method} lowers RMS(e_td) to under half the nominal one by trial 3",
+                bool(ratios[3] < 0.5 * nominal[3])))
+        for method in ALPHA_METHODS:
+            reached = methods[method].trials_to_reach(CONVERGED_MULTIPLE)
+            found.append(Conclusion(
+                name, f"{method} reaches {CONVERGED_MULTIPLE}× the floor within 3 trials",
+                reached is not None and reached <= 3))
+        changed = changed_trials(methods["nominal"])
+        time_ilc = methods["time-ILC"].floor_ratios()
+        if changed:
+            worst_alpha = max(float(np.mean(methods[m].floor_ratios()[changed]))
+                              for m in ALPHA_METHODS)
+            found.append(Conclusion(
+                name, "time-ILC is at least 3× worse than every α-domain method right after "
+                "each change of f_α", bool(np.mean(time_ilc[changed]) >= 3.0 * worst_alpha)))
+        else:
+            found.append(Conclusion(
+                name, "time-ILC converges to within 2× the floor at constant f_α",
+                bool(np.all(time_ilc[3:] < 2.0))))
+        settled = settled_trials(methods["nominal"])
+        fourier = float(np.mean(methods["alpha-Fourier+slope"].series("rms_error")[settled]))
+        others = min(float(np.mean(c.series("rms_error")[settled]))
+                     for c in cell.campaigns if c.method != "alpha-Fourier+slope")
+        found.append(Conclusion(
+            name, "only Fourier+slope removes the slope: its mean RMS(e) over settled trials "
+            "is under 0.2× every other method's", bool(fourier < 0.2 * others)))
+    return found
+
+
+def ranking(cell: Cell, after: int = 1) -> list[str]:
+    """Methods ordered best first by mean RMS(e_td)/floor over trials ``after``…"""
     scores = {c.method: float(np.mean(c.floor_ratios()[after:])) for c in cell.campaigns}
     return sorted(scores, key=scores.__getitem__)
 
@@ -111,9 +182,10 @@ def summary_table(cells: Sequence[Cell]) -> str:
     """Markdown table: RMS(e_td)/floor after 1, 3, 10, 20 trials, RMS(e), trials to 1.5×."""
     after_columns = " | ".join(f"e_td/floor after {k}" for k in REPORT_AFTER)
     lines = [
-        f"| actuator | f_α | method | {after_columns} | RMS(e) after 20 [nm] | "
+        f"| actuator | f_α | method | {after_columns} | mean e_td/floor 1…20 | "
+        f"RMS(e) after 20 [nm] | mean RMS(e) settled [nm] | "
         f"trials to {CONVERGED_MULTIPLE}× floor |",
-        "|" + "---|" * (5 + len(REPORT_AFTER)),
+        "|" + "---|" * (7 + len(REPORT_AFTER)),
     ]
     for cell in cells:
         for campaign in cell.campaigns:
@@ -124,14 +196,17 @@ def summary_table(cells: Sequence[Cell]) -> str:
                 format_ratio(float(ratios[k]) if k < len(ratios) else None) for k in REPORT_AFTER
             )
             reached = campaign.trials_to_reach(CONVERGED_MULTIPLE)
+            mean_ratio = format_ratio(float(np.mean(ratios[1:])))
+            settled = float(np.mean(rms_error[settled_trials(campaign)])) * 1e9
             lines.append(
                 f"| {cell.actuator} | {cell.schedule_name} | {campaign.method} | {values} | "
-                f"{rms_error[last] * 1e9:.1f} | {'never' if reached is None else reached} |"
+                f"{mean_ratio} | {rms_error[last] * 1e9:.1f} | {settled:.1f} | "
+                f"{'never' if reached is None else reached} |"
             )
     return "\n".join(lines)
 
 
-def plot(cells: Sequence[Cell], path_png: str | None = None) -> object:
+def plot(cells: Sequence[Cell]) -> Figure:
     """Floor ratio of RMS(e_td) and RMS(e) per trial, one column per cell."""
     figure, axes = new_figure(2, len(cells), 4.2 * len(cells), 7.0)
     for column, cell in enumerate(cells):
@@ -161,11 +236,15 @@ def run(options: ExperimentOptions) -> ExperimentResult:
                                           "schedule": cell.schedule_name})
         )
     csv_path = write_csv(out / "compare.csv", rows)
-    png_path = save_figure(plot(cells), out / "compare.png")  # type: ignore[arg-type]
+    png_path = save_figure(plot(cells), out / "compare.png")
     lines = [summary_table(cells), ""]
     for cell in cells:
         lines.append(
-            f"ranking {cell.actuator}, {cell.schedule_name} (mean e_td/floor, trials 10-20): "
-            + " < ".join(ranking(cell, 10))
+            f"ranking by mean e_td/floor over trials 1-20, {cell.actuator}, "
+            f"{cell.schedule_name}: " + " < ".join(ranking(cell))
         )
+    lines.append("")
+    for conclusion in conclusions(cells):
+        mark = "holds" if conclusion.holds else "DOES NOT HOLD"
+        lines.append(f"[{mark}] {conclusion.cell}: {conclusion.statement}")
     return ExperimentResult("compare", options.seed, [csv_path], [png_path], "\n".join(lines))

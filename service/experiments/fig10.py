@@ -7,6 +7,8 @@ versus α at trials 0, 5, 9, 10, 15 (Fig. 11).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from service.experiments.common import (
@@ -21,6 +23,9 @@ from service.experiments.common import (
 from service.experiments.methods import AlphaDomainILC
 from service.experiments.registry import ExperimentOptions, ExperimentResult
 from service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 from service.experiments.simulator import PlantSimulator
 
 FIG11_TRIALS = (0, 5, 9, 10, 15)
@@ -47,7 +52,7 @@ def learn_campaign(
     return simulator, campaign
 
 
-def plot(campaign: Campaign, title: str) -> object:
+def plot(campaign: Campaign, title: str) -> Figure:
     """Top: RMS(e), RMS(e_td) and the floor per trial; bottom: e and e_td versus α."""
     kept = sorted(campaign.snapshots)
     figure, axes = new_figure(2, max(len(kept), 1), 3.0 * max(len(kept), 1), 6.4)
@@ -94,7 +99,7 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     )
     title = (f"{simulator.name}: α-domain ILC, M = {HARMONICS} + slope, γ = 1/ĉ, "
              f"seed {options.seed}")
-    png_path = save_figure(plot(campaign, title), out / "fig10.png")  # type: ignore[arg-type]
+    png_path = save_figure(plot(campaign, title), out / "fig10.png")
     lines = ["| trial | f_α [Hz] | RMS(e) [nm] | RMS(e_td) [nm] | e_td / floor |",
              "|---|---|---|---|---|"]
     for figures in campaign.figures:

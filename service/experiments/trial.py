@@ -91,7 +91,8 @@ def tracking_error(alpha: FloatArray, position: FloatArray, step_size: float) ->
     position : (N,) measured position [m].
     step_size : κ [m/rad].
     """
-    return step_size * (alpha - alpha[0]) - (position - position[0])
+    error: FloatArray = step_size * (alpha - alpha[0]) - (position - position[0])
+    return error
 
 
 def sample_tables(tables_volts: FloatArray, alpha: FloatArray) -> FloatArray:
@@ -123,8 +124,10 @@ def alpha_of_time(f_alpha: FAlpha, t: FloatArray) -> FloatArray:
             frequency = np.broadcast_to(frequency, t.shape).astype(np.float64)
         steps = 0.5 * (frequency[1:] + frequency[:-1]) * np.diff(t)
         cycles = np.concatenate(([0.0], np.cumsum(steps)))
-        return 2.0 * np.pi * cycles
-    return 2.0 * np.pi * float(f_alpha) * (t - t[0])
+        alpha: FloatArray = 2.0 * np.pi * cycles
+        return alpha
+    constant: FloatArray = 2.0 * np.pi * float(f_alpha) * (t - t[0])
+    return constant
 
 
 def mean_frequency(f_alpha: FAlpha, duration_s: float) -> float:
