@@ -97,7 +97,7 @@ def test_without_disturbances_the_mover_follows_kappa_alpha(
     def profile(t: np.ndarray) -> np.ndarray:
         return 1.0 + 20.0 * t  # a ramp through the whole 1–21 Hz range
 
-    for f_alpha in (1.0, 2.0 * math.sqrt(6.0), 21.0, profile):
+    for f_alpha in (1.0, 2.0 * math.sqrt(6.0), 21.0, -5.0, profile):  # -5: walking back
         record = run_trial(params, nominal, f_alpha, 1.0)
         desired = kappa * (record.alpha - record.alpha[0])
         true = record.position_true - record.position_true[0]
