@@ -21,6 +21,8 @@ from service.learning.errors import ConfigurationError
 
 FloatArray = npt.NDArray[np.float64]
 
+RBF_NEGLIGIBLE = 1e-18  # RBF values below this (relative to the peak 1) are left out of Φ
+
 
 class BasisFamily(ABC):
     """One family of basis functions φ_i(α), i = 1…size."""
@@ -171,6 +173,29 @@ class PeriodicRBFBasis(BasisFamily):
     def evaluate(self, alpha: FloatArray) -> FloatArray:
         a = np.asarray(alpha, dtype=np.float64)
         return np.exp((np.cos(np.subtract.outer(a, self.centres)) - 1.0) / self.width**2)
+
+    @property
+    def band_half_width(self) -> int:
+        """K: beyond K centre spacings from α every φ_j is below ``RBF_NEGLIGIBLE``."""
+        threshold = 1.0 + self.width**2 * math.log(RBF_NEGLIGIBLE)  # cos(x) at the cut-off
+        if threshold <= -1.0:
+            return self.count  # wide bumps: never negligible
+        spacing = TWO_PI / self.count
+        return min(self.count, math.ceil(math.acos(threshold) / spacing) + 1)
+
+    @property
+    def banded(self) -> bool:
+        """True when the band 2K+1 is narrower than the family (no centre counted twice)."""
+        return 2 * self.band_half_width + 1 <= self.count
+
+    def band(self, alpha: FloatArray) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """Non-negligible entries of Φ: centre indices (N, 2K+1) and values (N, 2K+1)."""
+        a = np.asarray(alpha, dtype=np.float64)
+        k = self.band_half_width
+        nearest = np.rint(np.mod(a, TWO_PI) * (self.count / TWO_PI)).astype(np.int64)
+        columns = np.mod(nearest[:, np.newaxis] + np.arange(-k, k + 1), self.count)
+        values = np.exp((np.cos(a[:, np.newaxis] - self.centres[columns]) - 1.0) / self.width**2)
+        return columns, values
 
 
 def total_size(families: Sequence[BasisFamily]) -> int:

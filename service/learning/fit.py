@@ -20,11 +20,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import scipy.sparse
 
-from service.learning.basis import BasisFamily, FourierBasis, total_size
+from service.learning.basis import BasisFamily, FourierBasis, PeriodicRBFBasis, total_size
 from service.learning.design import TWO_PI
 from service.learning.errors import (
     IllConditioned,
@@ -85,6 +87,11 @@ class NormalEquations:
                 self._dense_families.append((family, len(dense_columns)))
                 dense_columns.extend(cols)
         self._dense_columns = np.asarray(dense_columns, dtype=np.int64)
+        # narrow RBFs without a Fourier family: accumulate ΦᵀΦ from a sparse Φ
+        self._banded = any(
+            isinstance(f, PeriodicRBFBasis) and f.banded
+            for f, _ in self._dense_families
+        )
         m_dense = len(dense_columns)
         self._g_dense = np.zeros((m_dense, m_dense))
         self._r_dense = np.zeros(m_dense)
@@ -99,6 +106,27 @@ class NormalEquations:
         self._alpha_max = -math.inf
         self._distinct = np.zeros(0, dtype=np.int64)
         self._enough_distinct = False
+
+    def _sparse_phi(self, alpha: FloatArray) -> Any:
+        """Φ of the dense families as a CSR matrix: narrow RBFs contribute only their band,
+        so ΦᵀΦ costs O(N·K²) instead of O(N·m²)."""
+        n = alpha.shape[0]
+        rows, cols, values = [], [], []
+        for family, first in self._dense_families:
+            if isinstance(family, PeriodicRBFBasis) and family.banded:
+                columns, block = family.band(alpha)
+                rows.append(np.repeat(np.arange(n), columns.shape[1]))
+                cols.append(first + columns.ravel())
+                values.append(block.ravel())
+            else:
+                block = family.evaluate(alpha if family.periodic else alpha - self.origin)
+                rows.append(np.repeat(np.arange(n), family.size))
+                cols.append(first + np.tile(np.arange(family.size), n))
+                values.append(block.ravel())
+        shape = (n, self._g_dense.shape[0])
+        return scipy.sparse.csr_matrix(
+            (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+        )
 
     def _dense_phi(self, alpha: FloatArray) -> FloatArray:
         blocks = [
@@ -138,6 +166,11 @@ class NormalEquations:
             self._enough_distinct = self._distinct.shape[0] >= self.size
             if self._enough_distinct:
                 self._distinct = np.zeros(0, dtype=np.int64)
+        if self._fourier is None and self._banded:
+            sparse_phi = self._sparse_phi(a)
+            self._g_dense += (sparse_phi.T @ sparse_phi).toarray()
+            self._r_dense += sparse_phi.T @ e
+            return
         phi_d = self._dense_phi(a)
         self._g_dense += phi_d.T @ phi_d
         self._r_dense += phi_d.T @ e

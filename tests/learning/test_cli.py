@@ -85,7 +85,7 @@ def test_learn_reduces_trend_deviation_trial_after_trial(
         assert main(["learn", str(recording), "--state", str(state), "--config", str(config)]) == 0
         history.append(_rms_etd(capsys))
         assert LearningState.from_json(state.read_text()).iteration == trial + 1
-    print('rms e_td per trial [m]:', history)
+    print("rms e_td per trial [m]:", history)
     assert history[0] > 5e-9
     for before, after in itertools.pairwise(history):
         assert after < before, history

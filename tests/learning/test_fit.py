@@ -136,3 +136,30 @@ def test_chunking_does_not_change_the_fit() -> None:
     for chunk in np.array_split(np.arange(alpha.shape[0]), 7):
         pieces.add(alpha[chunk], error[chunk])
     np.testing.assert_allclose(pieces.solve().theta, whole, rtol=1e-10, atol=1e-22)
+
+
+@pytest.mark.parametrize(
+    ("count", "width"),
+    [(200, TWO_PI / 400), (15, TWO_PI / 30), (8, 0.3)],
+    ids=["narrow-200", "band-just-fits", "too-wide-for-a-band"],
+)
+def test_banded_rbf_fit_matches_dense_lstsq(count: int, width: float) -> None:
+    family = PeriodicRBFBasis(count, width)
+    rng = np.random.default_rng(count)
+    alpha = np.cumsum(rng.uniform(0.0, 0.01, 20_000)) - 3.0
+    error = (
+        1e-8 * np.sin(alpha) + 2e-9 * np.cos(5 * alpha) + 1e-10 * rng.standard_normal(alpha.size)
+    )
+    families: list[BasisFamily] = [family, SlopeBasis()]
+    dense = dense_least_squares(families, alpha, error, float(alpha[0]))
+    fast = _fit(families, alpha, error)
+    assert np.linalg.norm(fast - dense) <= 1e-8 * np.linalg.norm(dense)
+    columns, values = family.band(alpha[:100])
+    if family.banded:
+        assert columns.shape[1] == 2 * family.band_half_width + 1 <= count
+        # every entry left out of the band is negligible
+        full = family.evaluate(alpha[:100])
+        mask = np.zeros_like(full, dtype=bool)
+        np.put_along_axis(mask, columns, True, axis=1)
+        assert np.max(full[~mask], initial=0.0) < 1e-17
+        np.testing.assert_allclose(np.take_along_axis(full, columns, axis=1), values, rtol=1e-14)
