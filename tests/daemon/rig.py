@@ -81,13 +81,18 @@ def daemon_config(tmp_path: Path, actuators: list[dict[str, Any]], **top: Any) -
 
 
 @contextmanager
-def boards(*node_ids: int, seed: int = 0, **kwargs: Any) -> Iterator[tuple[str, list[SimulatedBoard]]]:
+def boards(
+    *node_ids: int, seed: int = 0, **kwargs: Any
+) -> Iterator[tuple[str, list[SimulatedBoard]]]:
     """Started simulated boards (FD) on a fresh virtual channel; stopped on exit."""
     channel = f"daemon-test-{uuid.uuid4().hex[:8]}"
-    bus = can.Bus(interface="virtual", channel=channel)
+    buses: list[can.BusABC] = []
     started: list[SimulatedBoard] = []
     try:
         for index, node in enumerate(node_ids):
+            # one bus object per board: python-can allows one notifier per bus
+            bus = can.Bus(interface="virtual", channel=channel)
+            buses.append(bus)
             board = SimulatedBoard(bus, node_id=node, fd=True, seed=seed + index, **kwargs)
             board.start()
             started.append(board)
@@ -95,7 +100,8 @@ def boards(*node_ids: int, seed: int = 0, **kwargs: Any) -> Iterator[tuple[str, 
     finally:
         for board in started:
             board.stop()
-        bus.shutdown()
+        for bus in buses:
+            bus.shutdown()
 
 
 async def wait_for(predicate: Callable[[], bool], what: str,

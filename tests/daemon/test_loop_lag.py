@@ -1,0 +1,91 @@
+"""The event loop keeps running while a trial is learned from (M = 100, 10^5 samples)."""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.campaign import FAlphaProfile, TrialPlan
+from service.config import ActuatorConfig
+from service.divergence import DivergenceGuard
+from service.learning_link import LearningLink
+from service.ledger import Ledger
+from service.trial import TWO_PI, TrialData
+from service.trial_record import TrialBookkeeper
+from sim_bus.board import SimulatedBoard
+from tests.daemon.rig import Recorder
+
+# the board halts when its set-point stream is silent this long
+WATCHDOG_PERIOD_S: float = inspect.signature(SimulatedBoard).parameters["watchdog_s"].default
+TICK_S = 0.002
+
+
+def _trial(samples: int, seed: int = 0) -> TrialData:
+    """A 10^5-sample trial at a varying f_alpha with a periodic disturbance (encoder counts)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(samples) / 10_000.0
+    f = 12.0 + 8.0 * np.sin(TWO_PI * 0.1 * t)  # 4..20 Hz inside the trial
+    alpha = TWO_PI * np.cumsum(f) / 10_000.0
+    kappa = 3e-7
+    disturbance = 20e-9 * np.sin(alpha + 0.3) + 5e-9 * np.cos(3 * alpha)
+    position = kappa * alpha + disturbance + rng.normal(0.0, 1e-9, samples)
+    metres_per_count = 0.5e-6 / 4096
+    counts = np.rint(position / metres_per_count).astype(np.int64)
+    cycles = int(math.floor((alpha[-1] - alpha[0]) / TWO_PI))
+    return TrialData(t, alpha, counts, start_alpha=0.0, cycles=cycles, samples_lost=0)
+
+
+async def _max_lag(stop: asyncio.Event) -> float:
+    loop = asyncio.get_running_loop()
+    worst = 0.0
+    while not stop.is_set():
+        before = loop.time()
+        await asyncio.sleep(TICK_S)
+        worst = max(worst, loop.time() - before - TICK_S)
+    return worst
+
+
+@pytest.mark.timeout(120)
+async def test_learning_never_stalls_the_loop(
+    tmp_path: Path, record_property: Callable[[str, object], None]
+) -> None:
+    config = ActuatorConfig(name="x")
+    assert config.learning.harmonics == 100
+    ledger = Ledger(tmp_path / "l.db")
+    learning = LearningLink(config.learning)
+    recorder = Recorder()
+    books = TrialBookkeeper(config, ledger, recorder, learning)
+    campaign = ledger.start_campaign("x", 1, "{}")
+    data = _trial(100_000)
+    plan = TrialPlan(0, data.cycles, FAlphaProfile.constant(12.0, 10.0))
+
+    position = data.position(config.metres_per_count)
+    started = time.perf_counter()
+    learning.learn(data.alpha, position)  # the same work, measured on its own
+    compute_s = time.perf_counter() - started
+
+    stop = asyncio.Event()
+    monitor = asyncio.create_task(_max_lag(stop))
+    await asyncio.sleep(0.05)  # the monitor is running before the work starts
+    started = time.perf_counter()
+    result = await books.learn_and_record(campaign, plan, data, DivergenceGuard(), 0.0)
+    elapsed_s = time.perf_counter() - started
+    stop.set()
+    worst_lag_s = await monitor
+    ledger.close()
+
+    print(f"\nlearn+record of {data.samples_received} samples, M = 100: {elapsed_s * 1e3:.1f} ms "
+          f"(learn alone {compute_s * 1e3:.1f} ms); largest loop lag {worst_lag_s * 1e3:.2f} ms; "
+          f"watchdog {WATCHDOG_PERIOD_S * 1e3:.0f} ms")
+    record_property("loop_lag_ms", round(worst_lag_s * 1e3, 3))
+    record_property("learn_and_record_ms", round(elapsed_s * 1e3, 1))
+    assert result.update_applied, result.reason
+    assert learning.iteration == 1
+    assert worst_lag_s < WATCHDOG_PERIOD_S

@@ -1,0 +1,62 @@
+"""Two simulated boards on one bus run their campaigns concurrently without interfering."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.models import AxisState
+from service.daemon import Daemon
+from service.learning import LearningState
+from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
+
+
+@pytest.mark.timeout(180)
+async def test_two_boards_one_bus(tmp_path: Path) -> None:
+    with boards(1, 2, seed=5) as (channel, (board_a, board_b)):
+        config = daemon_config(tmp_path, [
+            actuator("a", channel, node_id=1, autostart=True,
+                     campaign={"trials": 4, "step_frequencies_hz": [10.0, 17.0]}),
+            actuator("b", channel, node_id=2, autostart=True,
+                     campaign={"trials": 3, "step_frequencies_hz": [21.0],
+                               "cycles_per_trial": 6}),
+        ])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            axes = daemon.axes
+            assert set(axes) == {"a", "b"}
+            for axis in axes.values():
+                await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+                assert axis.state is AxisState.IDLE, axis.reason
+            states = {n: daemon.ledger.latest_state(n) for n in ("a", "b")}
+        finally:
+            await daemon.stop()
+    trials_a, trials_b = recorder.trials_of("a"), recorder.trials_of("b")
+    assert [t.trial_index for t in trials_a] == [0, 1, 2, 3]
+    assert [t.trial_index for t in trials_b] == [0, 1, 2]
+    assert [t.mean_step_frequency_hz for t in trials_a] == pytest.approx([10, 17, 10, 17])
+    assert all(t.mean_step_frequency_hz == pytest.approx(21.0) for t in trials_b)
+    for t in trials_a + trials_b:
+        assert t.update_applied, t.reason
+        assert t.samples_lost == 0  # neither board's telemetry was taken for the other's
+    # each board ran the tables uploaded for it (CRC of its own last waveform)
+    last_a = [w for w in recorder.waveforms if w.actuator == "a"][-1]
+    last_b = [w for w in recorder.waveforms if w.actuator == "b"][-1]
+    assert board_a.table_crcs[board_a.active_bank] == last_a.table_crc32
+    assert board_b.table_crcs[board_b.active_bank] == last_b.table_crc32
+    assert last_a.table_crc32 != last_b.table_crc32
+    # separate learning states, each advanced by its own trials
+    stored_a, stored_b = states["a"], states["b"]
+    assert stored_a is not None and stored_b is not None
+    theta_a = LearningState.from_json(stored_a.state_json)
+    theta_b = LearningState.from_json(stored_b.state_json)
+    assert (theta_a.iteration, theta_b.iteration) == (4, 3)
+    assert not np.allclose(theta_a.theta_u, theta_b.theta_u)
+    for trials in (trials_a, trials_b):
+        rms = [t.metrics.rms_trend_deviation_m for t in trials if t.metrics is not None]
+        assert rms[-1] < rms[0]
