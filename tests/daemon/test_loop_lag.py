@@ -38,7 +38,7 @@ def _trial(samples: int, seed: int = 0) -> TrialData:
     position = kappa * alpha + disturbance + rng.normal(0.0, 1e-9, samples)
     metres_per_count = 0.5e-6 / 4096
     counts = np.rint(position / metres_per_count).astype(np.int64)
-    cycles = int(math.floor((alpha[-1] - alpha[0]) / TWO_PI))
+    cycles = math.floor((alpha[-1] - alpha[0]) / TWO_PI)
     return TrialData(t, alpha, counts, start_alpha=0.0, cycles=cycles, samples_lost=0)
 
 
