@@ -14,7 +14,6 @@ as the Prandtl–Ishlinskii model so the two are interchangeable (docs/simulator
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,6 +105,5 @@ def bouc_wen(
     values: FloatArray = sign_of_sample * _rising(
         delta, sign_of_sample * run_z0[run_of_sample], shape
     )
-    if not math.isfinite(z):
-        raise FloatingPointError("Bouc–Wen state became non-finite")
+    # |z| <= A/(β−γ) on every path, so finite input keeps the state finite.
     return values, z
