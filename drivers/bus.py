@@ -17,18 +17,17 @@ from pathlib import Path
 from typing import Any
 
 import can
-import isotp
 
 from drivers.errors import BusError, BusOff, ProtocolError
 from drivers.protocol.constants import (
     COMMAND_ID,
     ISOTP_BOARD_TO_HOST_ID,
     ISOTP_HOST_TO_BOARD_ID,
-    ISOTP_MAX_FRAME_SIZE,
     SETPOINT_ID,
     frame_id,
     split_id,
 )
+from drivers.protocol.isotp_stack import FilteredNotifierStack
 
 # SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
 # hands error frames over with this class in the arbitration id.
@@ -89,37 +88,23 @@ def open_bus(config: BusConfig) -> can.BusABC:
 
 
 class IsoTpLink:
-    """One ISO-TP channel on the transport's bus (counts the frames it sends)."""
+    """One host-side ISO-TP channel on the transport's bus (counts the frames it sends)."""
 
     def __init__(self, transport: CanTransport, txid: int, rxid: int, *, fd: bool,
                  error_handler: Callable[[Exception], None] | None = None) -> None:
-        params = {
-            "tx_data_length": 64 if fd else 8,
-            "can_fd": fd,
-            "max_frame_size": ISOTP_MAX_FRAME_SIZE,
-            "blocksize": 32,  # receiver asks for a flow control every 32 frames
-            "stmin": 0,
-            "blocking_send": False,
-        }
-        self.stack = isotp.NotifierBasedCanStack(
-            transport.bus, transport.notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
-            error_handler=error_handler, params=params,
+        self.stack = FilteredNotifierStack(
+            transport.bus, transport.notifier, txid=txid, rxid=rxid, fd=fd,
+            send=transport.send, error_handler=error_handler,
         )
-        self.frames_sent = 0
-        self.frame_lengths: list[int] = []
-        self._transport = transport
-
-        def counting_send(msg: isotp.CanMessage) -> None:
-            self.frames_sent += 1
-            self.frame_lengths.append(len(msg.data))
-            transport.send(can.Message(
-                arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False,
-                is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-            ))
-
-        self.stack.txfn = counting_send
         self.stack.start()
+
+    @property
+    def frames_sent(self) -> int:
+        return int(self.stack.frames_sent)
+
+    @property
+    def frame_lengths(self) -> list[int]:
+        return list(self.stack.frame_lengths)
 
     def send(self, payload: bytes) -> None:
         self.stack.send(payload)

@@ -68,6 +68,9 @@ COMMAND_ACK_TIMEOUT_S = 1.0
 # Python ISO-TP stack moves a few thousand frames per second; 5 ms each is generous).
 UPLOAD_BASE_TIMEOUT_S = 3.0
 UPLOAD_PER_FRAME_TIMEOUT_S = 0.005
+# A transfer cut short ends when the ISO-TP flow-control timeout (1 s) fires; the stack
+# checks its timers between reads, late on a loaded machine: allow 5 s.
+ISOTP_IDLE_TIMEOUT_S = 5.0
 # A bank switch waits for the next cycle boundary: 10 s covers a whole cycle at 0.1 Hz.
 ACTIVATION_TIMEOUT_S = 10.0
 # Set-point period: five frames per 100 ms board watchdog, so one late frame never trips it.
@@ -301,6 +304,11 @@ class BoardClient:
         return ClientStats(**self._counters.values)
 
     @property
+    def isotp_frames_sent(self) -> int:
+        """Frames the table-transfer channel has sent since connect()."""
+        return 0 if self._link is None else self._link.frames_sent
+
+    @property
     def step_frequency_hz(self) -> float:
         return self._frequency_hz
 
@@ -401,6 +409,7 @@ class BoardClient:
             link = self._link
             assert link is not None
             loop = self._running_loop()
+            await self._wait_link_idle(link)
             future: asyncio.Future[codec.UploadResultFrame] = loop.create_future()
             self._upload_future = future
             frames_before = link.frames_sent
@@ -436,6 +445,17 @@ class BoardClient:
             )
 
     # ---------------------------------------------------------------- internals
+    async def _wait_link_idle(self, link: IsoTpLink) -> None:
+        """Let a cut-short transfer (board reset, timeout) end before the next one starts,
+        so its late errors and frames are not taken for the new transfer's."""
+        try:
+            async with asyncio.timeout(ISOTP_IDLE_TIMEOUT_S):
+                while link.transmitting():  # the stack's state lives in its own thread
+                    await asyncio.sleep(SUPERVISOR_PERIOD_S / 5)
+        except TimeoutError as exc:
+            raise BoardTimeout("the previous table transfer does not end") from exc
+        await asyncio.sleep(0)  # run the error callbacks the old transfer left behind
+
     def _running_loop(self) -> asyncio.AbstractEventLoop:
         if self._loop is None:
             raise NotConnected("client not connected")
@@ -645,7 +665,12 @@ class BoardClient:
         self._counters.add("status_frames")
         self._last_heartbeat = self._running_loop().time()
         self._bus_fault = None
-        if previous is not None and status.time < previous.time - RESET_DETECTION_S:
+        restarted = previous is not None and (
+            status.time < previous.time - RESET_DETECTION_S
+            or (FaultFlag.POWER_ON in status.fault_flags
+                and FaultFlag.POWER_ON not in previous.fault_flags)
+        )
+        if restarted:
             self._counters.add("board_resets")
             self._unwrapper.reset()
             reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")

@@ -22,7 +22,6 @@ from collections.abc import Callable
 from typing import Any
 
 import can
-import isotp
 import numpy as np
 import numpy.typing as npt
 
@@ -35,7 +34,6 @@ from drivers.protocol.constants import (
     HEARTBEAT_RATE_HZ,
     ISOTP_BOARD_TO_HOST_ID,
     ISOTP_HOST_TO_BOARD_ID,
-    ISOTP_MAX_FRAME_SIZE,
     SAMPLE_RATE_HZ,
     SETPOINT_ID,
     STATUS_ID,
@@ -53,6 +51,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
+from drivers.protocol.isotp_stack import FilteredNotifierStack
 from drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
 from sim_bus.board_plant import TableFollowingPlant
 
@@ -134,10 +133,15 @@ class SimulatedBoard:
         self.telemetry_drop_fraction = 0.0
         self.silent = False
         self.reject_uploads: UploadStatus | None = None
+        self.error: Exception | None = None  # what stopped the board thread, if anything
         # counters
         self.malformed_frames = 0
         self.frames_sent = 0
         self.telemetry_frames_dropped = 0
+        self.telemetry_samples_dropped = 0
+        self.watchdog_trips = 0
+        self.last_watchdog_delay_s: float | None = None  # set-point age when it tripped
+        self.bank_switches: list[tuple[int, float]] = []  # (bank, alpha where it took over)
         self.send_errors = 0
         self.overruns = 0
         self.setpoint_gaps = 0
@@ -150,7 +154,7 @@ class SimulatedBoard:
         self._thread: threading.Thread | None = None
         self._reset_requested = threading.Event()
         self._listener_added = False
-        self._isotp: isotp.NotifierBasedCanStack | None = None
+        self._isotp: FilteredNotifierStack | None = None
         self.truth: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64],
                                npt.NDArray[np.int64]]] = []
         self._power_on()
@@ -246,28 +250,15 @@ class SimulatedBoard:
             self.send_errors += 1  # a full queue or a bus error: the frame is lost
 
     def _start_isotp(self) -> None:
-        params = {
-            "tx_data_length": 64 if self.fd else 8,
-            "can_fd": self.fd,
-            "max_frame_size": ISOTP_MAX_FRAME_SIZE,
-            "blocksize": 32,
-            "stmin": 0,
-        }
-        stack = isotp.NotifierBasedCanStack(
-            self.bus, self._notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits,
-                                  txid=frame_id(ISOTP_BOARD_TO_HOST_ID, self.node_id),
-                                  rxid=frame_id(ISOTP_HOST_TO_BOARD_ID, self.node_id)),
-            params=params, error_handler=lambda _error: None,
-        )
-
-        def send(msg: isotp.CanMessage) -> None:
+        def send(msg: can.Message) -> None:
             if not self.silent:
-                self._send_raw(can.Message(
-                    arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False,
-                    is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch))
+                self._send_raw(msg)
 
-        stack.txfn = send
+        stack = FilteredNotifierStack(
+            self.bus, self._notifier, txid=frame_id(ISOTP_BOARD_TO_HOST_ID, self.node_id),
+            rxid=frame_id(ISOTP_HOST_TO_BOARD_ID, self.node_id), fd=self.fd, send=send,
+            error_handler=lambda _error: None,  # a broken transfer simply never completes
+        )
         stack.start()
         self._isotp = stack
 
@@ -296,10 +287,16 @@ class SimulatedBoard:
                 while not self._inbox.empty():
                     self._inbox.get_nowait()
                 self._start_isotp()
-            self._handle_inbox(now)
-            self._handle_uploads()
-            self._watchdog(now)
-            self._advance()
+            try:
+                self._handle_inbox(now)
+                self._handle_uploads()
+                self._watchdog(now)
+                self._advance()
+            except Exception as exc:
+                # a real board that crashes stops talking; the host sees BoardLost
+                self.error = exc
+                self.silent = True
+                return
             ticks += 1
             if ticks % heartbeat_every == 0:
                 self._heartbeat()
@@ -333,6 +330,8 @@ class SimulatedBoard:
         # the set-point stream feeds the watchdog; silence halts a walking board
         last = self._last_setpoint_at
         if self.step_frequency_hz != 0.0 and (last is None or now - last > self.watchdog_s):
+            self.watchdog_trips += 1
+            self.last_watchdog_delay_s = None if last is None else now - last
             self.step_frequency_hz = 0.0
             self.fault_flags |= FaultFlag.WATCHDOG
             if self.enabled:
@@ -385,6 +384,7 @@ class SimulatedBoard:
             self.pending_bank = bank  # switched in at the next cycle boundary
         else:
             self.active_bank, self.pending_bank = bank, None
+            self.bank_switches.append((bank, self.alpha_rad))
         return CommandResult.OK
 
     def _handle_uploads(self) -> None:
@@ -438,6 +438,7 @@ class SimulatedBoard:
                     assert new is not None
                     volts[:, first:] = sample_tables(new, alpha[first:])
                     self.active_bank, self.pending_bank = pending, None
+                    self.bank_switches.append((pending, float(alpha[first])))
                     switched = True
             low, high = self.voltage_range
             if volts.min() < low or volts.max() > high:
@@ -471,6 +472,7 @@ class SimulatedBoard:
         for data, dropped in zip(frames, drop, strict=True):
             if dropped:
                 self.telemetry_frames_dropped += 1
+                self.telemetry_samples_dropped += data[4] if self.fd else 1
             else:
                 self._send(base, data, fd=self.fd)
 

@@ -4,6 +4,7 @@ subprocess), and real SocketCAN vcan0 (marked ``vcan``)."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import queue
 import subprocess
@@ -67,6 +68,9 @@ def virtual_rig(fd: bool, *, plant: object = None, node_id: int = 1,
         transport.close()
         board.stop()
         board_bus.shutdown()
+
+
+open_virtual_rig = contextlib.contextmanager(virtual_rig)
 
 
 def _read_lines(stream: object, lines: queue.Queue[str]) -> None:
@@ -150,4 +154,7 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
 
 @pytest.fixture(params=["classic", "fd"])
 def virtual(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    yield from virtual_rig(request.param == "fd", keep_truth=True)
+    """Virtual bus, board with the ideal plant (fault tests stay independent of the
+    physics plant) keeping the ground truth of its telemetry."""
+    yield from virtual_rig(request.param == "fd", keep_truth=True,
+                           plant=lambda _seed: TableFollowingPlant())

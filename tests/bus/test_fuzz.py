@@ -3,6 +3,8 @@ nothing but ProtocolError may come out, and the batch decoder counts what it dro
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -24,10 +26,8 @@ frames = st.binary(min_size=0, max_size=64)
 def _feed(batch: list[bytes]) -> None:
     for data in batch:
         for decode in _DECODERS:
-            try:
+            with contextlib.suppress(ProtocolError):  # the only exception allowed out
                 decode(data)
-            except ProtocolError:
-                pass
     for decode_batch, fd in ((telemetry.decode_classic, False), (telemetry.decode_fd, True)):
         raw = decode_batch(batch)
         expected_len = 8 if not fd else 64

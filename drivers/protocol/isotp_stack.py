@@ -1,0 +1,68 @@
+"""ISO-TP settings of the table transfer, shared by host and board, and a notifier-based
+stack that only sees its own identifier.
+
+can-isotp's ``NotifierBasedCanStack`` copies every bus frame into its reader, and its
+receive loop keeps reading while frames keep coming: on a bus carrying telemetry at
+1-10 kHz it would never get to its flow-control timeout. Filtering on the receive id in
+the notifier thread keeps the stack's loop idle except for its own frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import can
+import isotp
+
+from drivers.protocol.constants import ISOTP_MAX_FRAME_SIZE
+
+# The receiver asks for a flow control every 32 frames: a sender never floods a SocketCAN
+# queue, and a lost receiver is noticed within one block.
+ISOTP_BLOCKSIZE = 32
+# Flow-control / consecutive-frame timeouts of the stack [ms] (can-isotp's defaults).
+ISOTP_TIMEOUT_MS = 1000
+
+
+def isotp_params(*, fd: bool) -> dict[str, Any]:
+    """Stack parameters: 8- or 64-byte frames, payloads above 4095 bytes enabled."""
+    return {
+        "tx_data_length": 64 if fd else 8,
+        "can_fd": fd,
+        "bitrate_switch": fd,
+        "max_frame_size": ISOTP_MAX_FRAME_SIZE,
+        "blocksize": ISOTP_BLOCKSIZE,
+        "stmin": 0,
+        "rx_flowcontrol_timeout": ISOTP_TIMEOUT_MS,
+        "rx_consecutive_frame_timeout": ISOTP_TIMEOUT_MS,
+        "blocking_send": False,
+    }
+
+
+class FilteredNotifierStack(isotp.NotifierBasedCanStack):
+    """NotifierBasedCanStack that ignores every frame but its receive id."""
+
+    def __init__(self, bus: can.BusABC, notifier: can.Notifier, *, txid: int, rxid: int,
+                 fd: bool, send: Callable[[can.Message], None],
+                 error_handler: Callable[[Exception], None] | None = None) -> None:
+        super().__init__(
+            bus, notifier,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
+            error_handler=error_handler, params=isotp_params(fd=fd),
+        )
+        self._rxid = rxid
+        self.frames_sent = 0
+        self.frame_lengths: list[int] = []
+
+        def counting_send(msg: isotp.CanMessage) -> None:
+            self.frames_sent += 1
+            self.frame_lengths.append(len(msg.data))
+            send(can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
+                             is_extended_id=False, is_fd=msg.is_fd,
+                             bitrate_switch=msg.bitrate_switch))
+
+        self.txfn = counting_send
+
+    def _on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self._rxid and not msg.is_extended_id:
+            super()._on_message_received(msg)

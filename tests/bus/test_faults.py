@@ -1,0 +1,277 @@
+"""Fault behaviour on the in-process virtual bus, one fault per test."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import can
+import numpy as np
+import pytest
+
+from drivers.client import BoardClient, ClientState
+from drivers.errors import (
+    BoardLost,
+    BoardReset,
+    BoardTimeout,
+    BusError,
+    BusOff,
+    CommandNacked,
+    UploadRejected,
+)
+from drivers.protocol.constants import (
+    ALPHA_SCALE_RAD,
+    COMMAND_ID,
+    STATUS_ID,
+    BoardState,
+    CommandResult,
+    FaultFlag,
+    UploadStatus,
+)
+from drivers.protocol.tables import encode_transfer
+from drivers.stream import TelemetryBatch
+from sim_bus.board_plant import TableFollowingPlant
+from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+
+
+def IDEAL(_seed: int) -> TableFollowingPlant:
+    return TableFollowingPlant()
+
+# Generous bounds for a loaded 2-core machine: behaviour is asserted, not speed.
+SETTLE_TIMEOUT_S = 5.0
+
+
+async def _until(predicate: object, limit_s: float = SETTLE_TIMEOUT_S) -> None:
+    """Poll a condition on board or client state (set from other threads)."""
+    async with asyncio.timeout(limit_s):
+        while not predicate():  # type: ignore[operator]
+            await asyncio.sleep(0.01)
+
+
+async def _walking(board: BoardClient, hz: float = 10.0) -> int:
+    result = await board.upload_tables(reference_codes(256))
+    await board.activate_bank(result.bank)
+    await board.enable()
+    board.set_step_frequency(hz)
+    await _until(lambda: board.status is not None and board.status.state is BoardState.WALKING)
+    return result.bank
+
+
+async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBatch]:
+    batches: list[TelemetryBatch] = []
+    sub = board.telemetry()
+    try:
+        async for batch in sub:
+            batches.append(batch)
+            if batch.time_s[-1] - batches[0].time_s[0] >= board_seconds:
+                break
+    finally:
+        sub.close()
+    return batches
+
+
+@pytest.mark.parametrize("drop_fraction", [0.01, 0.10])
+async def test_dropped_telemetry_is_counted_and_nothing_is_misassigned(
+    virtual: Rig, drop_fraction: float
+) -> None:
+    sim = virtual.board
+    assert sim is not None
+    async with BoardClient(virtual.transport, virtual.node_id, fd=virtual.fd) as board:
+        await _walking(board)
+        await _collect(board, 0.05)  # the host has seen telemetry before losses start
+        sim.telemetry_drop_fraction = drop_fraction
+        batches = await _collect(board, 1.0)
+        sim.telemetry_drop_fraction = 0.0
+        batches += await _collect(board, 0.1)  # a delivered sample after the last loss
+        lost_reported = board.stats.samples_lost
+    assert sim.telemetry_samples_dropped > 0
+    assert lost_reported == sim.telemetry_samples_dropped
+    assert sum(b.lost for b in batches) <= lost_reported
+    seq = np.concatenate([b.seq for b in batches])
+    truth_seq, truth_alpha, truth_counts = sim.truth_arrays()
+    index = np.searchsorted(truth_seq, seq)
+    assert np.array_equal(truth_seq[index], seq)  # every received sample really existed
+    np.testing.assert_allclose(np.concatenate([b.alpha_rad for b in batches]),
+                               truth_alpha[index] * ALPHA_SCALE_RAD, rtol=0, atol=1e-9)
+    assert np.array_equal(np.concatenate([b.counts for b in batches]), truth_counts[index])
+
+
+async def test_corrupted_transfer_is_rejected_and_old_bank_stays_active() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            bank = await _walking(board)
+            assert board.status is not None
+            crc_before = board.status.table_crc
+            payload = bytearray(encode_transfer(reference_codes(256) // 2, 1 - bank))
+            payload[100] ^= 0x40  # a bit error in the data, after the CRC was computed
+            with pytest.raises(UploadRejected) as info:
+                await board.upload_transfer(bytes(payload))
+            assert info.value.status is UploadStatus.CRC_MISMATCH
+            await asyncio.sleep(0.1)
+            status = board.status
+            assert status.active_bank == bank and status.table_crc == crc_before
+            assert status.banks_valid[1 - bank] is False
+            assert status.state is BoardState.WALKING
+
+
+async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            await board.clear_fault()  # clears POWER_ON, so the restart is visible
+            codes = reference_codes(4096)  # 4685 classic frames
+            start = board.isotp_frames_sent
+            upload = asyncio.create_task(board.upload_tables(codes))
+            await _until(lambda: board.isotp_frames_sent - start > 200)
+            sim.reset()
+            with pytest.raises((BoardReset, BoardTimeout)):
+                await upload
+            await _until(lambda: board.status is not None
+                         and FaultFlag.POWER_ON in board.status.fault_flags)
+            assert board.status.banks_valid == (False, False)
+            assert board.status.state is BoardState.IDLE
+            result = await board.upload_tables(codes)
+            assert result.bank == 1 and sim.uploads_accepted == 1
+
+
+async def test_silent_setpoint_stream_halts_the_board_within_the_watchdog() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        # a set-point period far beyond the 100 ms watchdog: the stream falls silent
+        async with BoardClient(rig.transport, rig.node_id, setpoint_period_s=30.0) as board:
+            await board.upload_tables(reference_codes(256))
+            await board.activate_bank(1)
+            await board.enable()
+            board.set_step_frequency(10.0)
+            await _until(lambda: sim.watchdog_trips > 0)
+            assert sim.step_frequency_hz == 0.0 and sim.state is BoardState.READY
+            assert sim.last_watchdog_delay_s is not None
+            # halted at the first 10 ms tick after the 100 ms watchdog (loaded-machine slack)
+            assert sim.watchdog_s < sim.last_watchdog_delay_s < sim.watchdog_s + 0.15
+            await _until(lambda: board.status is not None
+                         and FaultFlag.WATCHDOG in board.status.fault_flags
+                         and board.status.step_frequency_hz == 0.0)
+            alpha = sim.alpha_rad
+            await asyncio.sleep(0.1)
+            assert sim.alpha_rad == alpha  # stands still, clamps held at the current alpha
+
+
+async def test_bus_off_is_reported_as_bus_off() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            injector = can.Bus(interface="virtual", channel=_channel_of(rig))
+            sub = board.telemetry()
+            try:
+                await sub.__anext__()
+                injector.send(can.Message(is_error_frame=True, arbitration_id=0x40,
+                                          is_extended_id=False, data=bytes(8)))
+                with pytest.raises(BusOff):
+                    async with asyncio.timeout(SETTLE_TIMEOUT_S):
+                        async for _ in sub:
+                            pass
+            finally:
+                sub.close()
+                injector.shutdown()
+            assert board.stats.bus_errors == 1
+            assert rig.transport.error_frames == 1
+
+
+def _channel_of(rig: Rig) -> str:
+    channel: str = rig.transport.bus.channel_id  # virtual bus: the channel name
+    return channel
+
+
+async def test_send_failure_is_reported_as_bus_error() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            rig.transport.bus.shutdown()  # the interface goes away under the client
+            with pytest.raises(BusError):
+                await board.enable()
+
+
+async def test_silent_board_raises_board_lost_and_recovers() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            updates = board.status_updates()
+            sim.silent = True
+            with pytest.raises(BoardLost):
+                async with asyncio.timeout(SETTLE_TIMEOUT_S):
+                    async for _ in updates:
+                        pass
+            assert board.state is ClientState.LOST
+            with pytest.raises(BoardLost):
+                await board.enable()
+            sim.silent = False
+            await _until(lambda: board.state is ClientState.CONNECTED)
+            await board.zero_position()
+
+
+async def test_board_refusals_surface_as_specific_errors() -> None:
+    with open_virtual_rig(True, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id, fd=True) as board:
+            with pytest.raises(CommandNacked) as nack:
+                await board.enable()  # never enables without a verified table
+            assert nack.value.reason is CommandResult.NO_TABLE
+            with pytest.raises(CommandNacked):
+                await board.activate_bank(1)
+            sim.reject_uploads = UploadStatus.BUSY
+            with pytest.raises(UploadRejected) as rejected:
+                await board.upload_tables(reference_codes(256))
+            assert rejected.value.status is UploadStatus.BUSY
+            sim.reject_uploads = None
+            await board.upload_tables(reference_codes(256))
+            await board.activate_bank(1)
+            await board.enable()
+            with pytest.raises(UploadRejected) as active:
+                await board.upload_tables(reference_codes(256), bank=1)
+            assert active.value.status is UploadStatus.BANK_ACTIVE
+            await board.estop()
+            assert board.status is not None
+            with pytest.raises(CommandNacked) as fault:
+                await board.enable()
+            assert fault.value.reason is CommandResult.FAULT_ACTIVE
+            await board.clear_fault()
+            await board.enable()
+
+
+async def test_malformed_frames_are_counted_and_ignored_on_both_sides() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            injector = can.Bus(interface="virtual", channel=_channel_of(rig))
+            try:
+                injector.send(can.Message(arbitration_id=COMMAND_ID | rig.node_id,
+                                          data=b"\x01", is_extended_id=False))
+                injector.send(can.Message(arbitration_id=STATUS_ID | rig.node_id,
+                                          data=b"\xff\xff\xff", is_extended_id=False))
+                await _until(lambda: sim.malformed_frames == 1
+                             and board.stats.malformed_frames >= 1)
+                await _until(lambda: board.status is not None
+                             and board.status.malformed_frames == 1
+                             and FaultFlag.MALFORMED_FRAME in board.status.fault_flags)
+                await board.zero_position()  # still talking
+            finally:
+                injector.shutdown()
+
+
+async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
+    with open_virtual_rig(True, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id, fd=True) as board:
+            bank = await _walking(board, hz=5.0)
+            await board.upload_tables(reference_codes(256))  # into the inactive bank
+            await board.activate_bank(1 - bank)
+            assert board.status is not None and board.status.active_bank == 1 - bank
+            switched_bank, alpha = sim.bank_switches[-1]
+            assert switched_bank == 1 - bank
+            # the new tables took over at the first sample past a multiple of 2π
+            step = 2 * math.pi * 5.0 / 10_000
+            assert math.fmod(alpha, 2 * math.pi) <= step + 1e-9
