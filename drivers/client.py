@@ -450,7 +450,7 @@ class BoardClient:
         so its late errors and frames are not taken for the new transfer's."""
         try:
             async with asyncio.timeout(ISOTP_IDLE_TIMEOUT_S):
-                while link.transmitting():  # the stack's state lives in its own thread
+                while link.transmitting():  # noqa: ASYNC110 (state lives in the stack thread)
                     await asyncio.sleep(SUPERVISOR_PERIOD_S / 5)
         except TimeoutError as exc:
             raise BoardTimeout("the previous table transfer does not end") from exc

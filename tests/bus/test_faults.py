@@ -44,7 +44,7 @@ SETTLE_TIMEOUT_S = 5.0
 async def _until(predicate: object, limit_s: float = SETTLE_TIMEOUT_S) -> None:
     """Poll a condition on board or client state (set from other threads)."""
     async with asyncio.timeout(limit_s):
-        while not predicate():  # type: ignore[operator]
+        while not predicate():  # type: ignore[operator]  # noqa: ASYNC110
             await asyncio.sleep(0.01)
 
 
