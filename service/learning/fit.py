@@ -12,7 +12,7 @@ grid points (h = 2π/B, |t| ≤ ½), then
 :math:`\sum_k w_k e^{in\alpha_k}
 = \sum_{p} \frac{(inh)^p}{p!} \sum_b e^{inhb} \sum_{k\in b} w_k t_k^p`.
 The inner sums are per-bin moments (bincount, O(N·P)), the middle sum an FFT over B bins.
-With B ≥ 64·n_max and P = 8, the truncation error is below 5e-18 relative.
+With B ≥ 32·n_max and P = 9, the truncation error is below 3e-17 relative.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from service.learning.errors import (
 
 FloatArray = npt.NDArray[np.float64]
 
-TAYLOR_ORDER = 8  # (π/64)^9 / 9! < 5e-18: the expansion is exact to double precision
-BINS_PER_HARMONIC = 64  # B ≥ 64·n_max keeps n·h·|t| ≤ π/64 for every needed multiple n
+TAYLOR_ORDER = 9  # (π/32)^10 / 10! < 3e-17: the expansion is exact to double precision
+BINS_PER_HARMONIC = 32  # B ≥ 32·n_max keeps n·h·|t| ≤ π/32 for every needed multiple n
 MAX_CONDITION = 1e10  # of the equilibrated Gram matrix; beyond, θ loses > 6 digits
 COVERAGE_TOLERANCE = 1e-3  # a trial may miss this fraction of a cycle (sampling granularity)
 ANGLE_RESOLUTION = 1e-9  # [rad] angles closer than this (mod 2π) count as one distinct angle
@@ -192,7 +192,8 @@ class NormalEquations:
     def _exp_sums(self, n_max: int) -> npt.NDArray[np.complex128]:
         """Σ_k w_k e^{inα_k} for n = 0…n_max, every weight row: shape (rows, n_max + 1)."""
         h = TWO_PI / self._bins
-        grid_sums = np.fft.ifft(self._moments, axis=-1)[:, :, : n_max + 1] * self._bins
+        # Σ_b x_b e^{+inhb} of real x is conj(rfft(x)[n]); only n ≤ n_max < B/2 is needed
+        grid_sums = np.conj(np.fft.rfft(self._moments, axis=-1)[:, :, : n_max + 1])
         n = np.arange(n_max + 1)
         p = np.arange(TAYLOR_ORDER + 1)
         factorial = np.array([math.factorial(int(k)) for k in p], dtype=np.float64)
