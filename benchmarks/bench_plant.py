@@ -25,16 +25,21 @@ from sim_bus.plant import (
 REQUIRED_RATIO = 50.0  # the issue's target: 1 s of simulation in at most 20 ms
 
 
-def median_seconds(action: object, repeats: int) -> float:
-    """Median wall time of ``action()`` over ``repeats`` runs (one warm-up run first)."""
+def median_seconds(action: object, repeats: int) -> tuple[float, float]:
+    """Median wall time and median CPU time of ``action()`` over ``repeats`` runs.
+
+    CPU time (this process only) is printed next to wall time because the machine is
+    shared: other processes stretch the wall time, not the CPU time.
+    """
     assert callable(action)
     action()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         action()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main() -> int:
@@ -44,7 +49,8 @@ def main() -> int:
     args = parser.parse_args()
     duration = args.duration
     print(f"plant benchmark: {duration:g} s trials at 10 kHz, median of {args.repeats}")
-    print(f"{'actuator':<18}{'f_alpha':>8}{'mode':>10}{'ms/trial':>10}{'sim/wall':>10}")
+    print(f"{'actuator':<18}{'f_alpha':>8}{'mode':>10}{'wall ms':>10}{'sim/wall':>10}"
+          f"{'cpu ms':>10}{'sim/cpu':>10}")
     worst = float("inf")
     for name in ("default", "stiff-hysteretic"):
         params = load_actuator(name)
@@ -65,13 +71,14 @@ def main() -> int:
                     plant.step(v[:, start : start + 100])
 
             for mode, action in (("trial", whole), ("chunk100", chunked)):
-                seconds = median_seconds(action, args.repeats)
+                seconds, cpu = median_seconds(action, args.repeats)
                 ratio = duration / seconds
                 if mode == "trial":
                     worst = min(worst, ratio)
-                print(f"{name:<18}{f_alpha:>8.1f}{mode:>10}{seconds * 1e3:>10.2f}{ratio:>10.0f}")
+                print(f"{name:<18}{f_alpha:>8.1f}{mode:>10}{seconds * 1e3:>10.2f}{ratio:>10.0f}"
+                      f"{cpu * 1e3:>10.2f}{duration / max(cpu, 1e-9):>10.0f}")
     verdict = "meets" if worst >= REQUIRED_RATIO else "MISSES"
-    print(f"slowest whole trial: {worst:.0f}x real time "
+    print(f"slowest whole trial (wall): {worst:.0f}x real time "
           f"({verdict} the {REQUIRED_RATIO:.0f}x target)")
     return 0
 

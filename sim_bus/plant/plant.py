@@ -22,7 +22,7 @@ from scipy.signal import lfilter
 from sim_bus.plant.bouc_wen import BoucWenShape, bouc_wen
 from sim_bus.plant.errors import PlantInputError
 from sim_bus.plant.mechanics import ContactState, contact_mechanics
-from sim_bus.plant.operators import play_mean, play_operators
+from sim_bus.plant.operators import clamp_scan, play_mean
 from sim_bus.plant.params import ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -32,7 +32,7 @@ IntArray = npt.NDArray[np.int64]
 # creeps to a finite extension instead of log(0).
 CREEP_RATE_FLOOR = 0.1
 # Below this many operator·samples the plain operator bank beats the threshold lookup.
-SMALL_CHUNK_ELEMENTS = 12_000
+SMALL_CHUNK_ELEMENTS = 3_000
 
 
 @dataclass(frozen=True)
@@ -148,11 +148,7 @@ class StepperPlant:
         previous = self._last_volts if self._last_volts is not None else lagged[:, 0]
         shear = lagged[2:4]
         shear_previous = previous[2:4]
-        strain_volts = np.empty_like(shear)
-        for group in range(2):
-            strain_volts[group] = self._hysteresis(
-                group, shear[group], float(shear_previous[group])
-            )
+        strain_volts = self._strain(shear, shear_previous)
         gains = np.array(params.shear_gains_m_per_v)[:, None] * self._rate_gain(
             shear, shear_previous
         )
@@ -161,34 +157,43 @@ class StepperPlant:
         tips: FloatArray = gains * strain_volts + tilts * clamp_extension
         return tips
 
-    def _hysteresis(self, group: int, shear: FloatArray, previous: float) -> FloatArray:
-        """Strain voltage of a shear (static gain 1).
+    def _strain(self, shear: FloatArray, previous: FloatArray) -> FloatArray:
+        """Strain voltage of both shears (static gain 1).
 
         Prandtl–Ishlinskii: (1 − f)·u + f·mean of play operators; Bouc–Wen: u − z.
         """
         params = self.params
         if params.hysteresis_model == "none" or params.hysteresis_fraction == 0.0:
             return shear
+        strain = np.empty_like(shear)
         if params.hysteresis_model == "bouc-wen":
-            z, self._bouc_wen_state[group] = bouc_wen(
-                shear, previous, float(self._bouc_wen_state[group]), self._bouc_wen_shape
-            )
-            strain: FloatArray = shear - z
+            for group in range(2):
+                z, self._bouc_wen_state[group] = bouc_wen(
+                    shear[group], float(previous[group]), float(self._bouc_wen_state[group]),
+                    self._bouc_wen_shape,
+                )
+                strain[group] = shear[group] - z
             return strain
         widths = self._play_widths
         if self._last_volts is None:
-            self._play_state[group] = np.clip(0.0, shear[0] - widths, shear[0] + widths)
-        if shear.size * widths.size <= SMALL_CHUNK_ELEMENTS:
-            bank = play_operators(shear, previous, widths, self._play_state[group])
-            plays = bank.mean(axis=0)
-            self._play_state[group] = bank[:, -1]
-        else:
-            plays, self._play_state[group] = play_mean(
-                shear, previous, widths, self._play_state[group]
+            self._play_state = np.clip(
+                0.0, shear[:, 0:1] - widths[None, :], shear[:, 0:1] + widths[None, :]
             )
+        plays = np.empty_like(shear)
+        if shear.shape[1] * widths.size <= SMALL_CHUNK_ELEMENTS:
+            # Small chunks: one doubling scan over both banks beats the run bookkeeping.
+            band = widths[None, :, None]
+            bank = clamp_scan(shear[:, None, :] - band, shear[:, None, :] + band, self._play_state)
+            plays[:] = bank.mean(axis=1)
+            self._play_state = bank[:, :, -1].copy()
+        else:
+            for group in range(2):
+                plays[group], self._play_state[group] = play_mean(
+                    shear[group], float(previous[group]), widths, self._play_state[group]
+                )
         fraction = params.hysteresis_fraction
-        result: FloatArray = (1.0 - fraction) * shear + fraction * plays
-        return result
+        strain[:] = (1.0 - fraction) * shear + fraction * plays
+        return strain
 
     def _rate_gain(self, shear: FloatArray, previous: FloatArray) -> FloatArray:
         """Gain factor 1 − γ·log10((ρ̄ + 0.1ρ_ref)/(1.1ρ_ref)), ρ̄ the smoothed |dV/dt|."""
