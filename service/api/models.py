@@ -199,3 +199,14 @@ ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
     HistoryReply,
     ErrorReply,
 )
+
+
+def schema_documents() -> dict[str, str]:
+    """File name → JSON Schema text of every payload, exactly as `piezo-ilc schemas` writes."""
+    import json
+
+    return {
+        f"{model.__name__}.json": json.dumps(model.model_json_schema(), indent=2, sort_keys=True)
+        + "\n"
+        for model in ALL_PAYLOADS
+    }

@@ -1,0 +1,295 @@
+"""PNG report of one actuator's learning from the ledger (analogues of the paper's figures).
+
+Panels: (a) RMS(e) and RMS(e_td) per trial with each trial's f_alpha marked; (b) e_td
+versus alpha and (c) versus time for chosen trials (it lines up in alpha, not in time);
+(d) alpha versus time of those trials; (e, f) the learned shear waveforms s1, s2 against
+the nominal ones, with each group's contact region shaded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from service.ledger import Ledger, LedgerError, RawSamples
+
+DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)
+TRIALS_SHOWN = 3  # trials drawn in the alpha/time panels when none are chosen
+FIGURE_DPI = 110
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class ReportError(ValueError):
+    """The ledger cannot produce a report (missing file, no trials, unknown actuator)."""
+
+
+@dataclass(frozen=True)
+class TrialSeries:
+    """One trial's raw samples turned into error and e_td."""
+
+    index: int
+    frequency_hz: float
+    time_s: FloatArray
+    alpha: FloatArray
+    error: FloatArray
+    trend_deviation: FloatArray
+
+
+@dataclass(frozen=True)
+class ReportData:
+    actuator: str
+    trial_numbers: list[int]
+    rms_error: FloatArray
+    rms_trend_deviation: FloatArray
+    frequency_hz: FloatArray
+    update_applied: list[bool]
+    series: list[TrialSeries]
+    alpha_grid: FloatArray | None
+    nominal_volts: FloatArray | None
+    learned_volts: FloatArray | None
+    contact: npt.NDArray[np.bool_] | None
+    learned_iteration: int | None
+
+
+def ledger_actuators(path: Path) -> list[str]:
+    """Actuators that have trials in the ledger at ``path`` (read-only)."""
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            rows = conn.execute("SELECT DISTINCT actuator FROM trials ORDER BY actuator")
+            return [str(r[0]) for r in rows]
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise ReportError(f"{path} is not a readable ledger: {exc}") from exc
+
+
+def _series(
+    index: int, frequency: float, raw: RawSamples, step_size: float, mpc: float
+) -> TrialSeries | None:
+    from service.learning import trend_deviation
+
+    if raw.alpha.size < 3:
+        return None
+    position = raw.counts.astype(np.float64) * mpc
+    error = step_size * (raw.alpha - raw.alpha[0]) - (position - position[0])
+    try:
+        deviation = trend_deviation(raw.alpha, error)
+    except ValueError:
+        return None
+    return TrialSeries(index, frequency, raw.time_s - raw.time_s[0], raw.alpha, error, deviation)
+
+
+def _pick(indices: list[int], count: int) -> list[int]:
+    """First, last and evenly spaced ones between."""
+    if len(indices) <= count:
+        return indices
+    positions = np.linspace(0, len(indices) - 1, count).round().astype(int)
+    return [indices[int(p)] for p in sorted(set(positions.tolist()))]
+
+
+def load_report_data(
+    ledger_path: str | Path,
+    actuator: str | None = None,
+    trials: list[int] | None = None,
+    metres_per_count: float = DEFAULT_METRES_PER_COUNT,
+) -> ReportData:
+    """Read everything the report draws; ``trials`` are trial numbers (row order, from 0).
+
+    The ledger stores encoder counts; ``metres_per_count`` turns them into position.
+    """
+    from service.learning import Learner, LearningState
+    from service.learning_config import LearningSettings
+
+    path = Path(ledger_path)
+    if not path.is_file():
+        raise ReportError(f"no ledger at {path}")
+    names = ledger_actuators(path)
+    if not names:
+        raise ReportError(f"{path} holds no trials yet")
+    if actuator is None:
+        actuator = names[0]
+    elif actuator not in names:
+        raise ReportError(f"{path} has no trials of {actuator!r} (has: {', '.join(names)})")
+    try:
+        ledger = Ledger(path)
+    except LedgerError as exc:
+        raise ReportError(f"cannot open ledger {path}: {exc}") from exc
+    try:
+        rows = ledger.trial_rows(actuator)
+        stored = ledger.latest_state(actuator)
+        settings = (
+            LearningSettings.model_validate_json(stored.config_json)
+            if stored is not None
+            else LearningSettings()
+        )
+        learner = Learner(settings.to_config())
+        step_size = float(learner.config.design.step_size)
+        rms, rms_td, freq, applied = [], [], [], []
+        for row in rows:
+            metrics: dict[str, Any] = json.loads(row["metrics_json"]) if row["metrics_json"] else {}
+            rms.append(metrics.get("rms_error_m", math.nan))
+            rms_td.append(metrics.get("rms_trend_deviation_m", math.nan))
+            freq.append(float(row["mean_step_frequency_hz"]))
+            applied.append(bool(row["update_applied"]))
+        with_raw = [i for i, row in enumerate(rows) if ledger.raw_samples(row["id"]) is not None]
+        chosen = _pick(with_raw, TRIALS_SHOWN) if trials is None else trials
+        series = []
+        for number in chosen:
+            if not 0 <= number < len(rows):
+                raise ReportError(f"trial {number} does not exist (0…{len(rows) - 1})")
+            raw = ledger.raw_samples(rows[number]["id"])
+            if raw is None:
+                raise ReportError(f"trial {number} has no raw samples (pruned by retention)")
+            made = _series(number, freq[number], raw, step_size, metres_per_count)
+            if made is not None:
+                series.append(made)
+        nominal = learner.tables(learner.initial_state())
+        learned = learner.tables(LearningState.from_json(stored.state_json)) if stored else None
+    finally:
+        ledger.close()
+    length = nominal.volts.shape[1]
+    return ReportData(
+        actuator=actuator,
+        trial_numbers=list(range(len(rows))),
+        rms_error=np.asarray(rms, dtype=np.float64),
+        rms_trend_deviation=np.asarray(rms_td, dtype=np.float64),
+        frequency_hz=np.asarray(freq, dtype=np.float64),
+        update_applied=applied,
+        series=series,
+        alpha_grid=2 * np.pi * np.arange(length) / length,
+        nominal_volts=np.asarray(nominal.volts, dtype=np.float64),
+        learned_volts=None if learned is None else np.asarray(learned.volts, dtype=np.float64),
+        contact=np.asarray(nominal.contact, dtype=np.bool_),
+        learned_iteration=None if stored is None else stored.iteration,
+    )
+
+
+def _shade_contact(
+    ax: Any, alpha: FloatArray, contact: npt.NDArray[np.bool_], color: str, label: str
+) -> None:
+    """Shade the alpha intervals where ``contact`` is true."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], contact.astype(int), [0]))))
+    step = alpha[1] - alpha[0]
+    for number, (start, stop) in enumerate(zip(edges[0::2], edges[1::2], strict=True)):
+        ax.axvspan(
+            alpha[start],
+            alpha[stop - 1] + step,
+            color=color,
+            alpha=0.12,
+            label=label if number == 0 else None,
+            linewidth=0,
+        )
+
+
+def render_report(data: ReportData, out_png: str | Path) -> Path:
+    """Draw the six panels to ``out_png`` (Agg backend: no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(3, 2, figsize=(13, 12), constrained_layout=True)
+    fig.suptitle(f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}")
+    nm = 1e9
+    trials = np.asarray(data.trial_numbers)
+
+    ax = axes[0, 0]
+    ax.semilogy(trials, data.rms_error * nm, "o-", label="RMS(e)")
+    ax.semilogy(trials, data.rms_trend_deviation * nm, "s-", label="RMS(e_td)")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("RMS [nm]")
+    ax.set_title("(a) error per trial, f_alpha marked")
+    ax.grid(True, which="both", alpha=0.3)
+    twin = ax.twinx()
+    twin.step(trials, data.frequency_hz, where="mid", color="grey", alpha=0.6, label="f_alpha")
+    twin.set_ylabel("f_alpha [Hz]")
+    for t, ok in zip(trials, data.update_applied, strict=True):
+        if not ok:  # a refused update (lost samples, divergence): marked, not hidden
+            ax.axvline(t, color="red", alpha=0.3, linestyle=":")
+    lines = ax.get_legend_handles_labels()
+    twin_lines = twin.get_legend_handles_labels()
+    ax.legend(lines[0] + twin_lines[0], lines[1] + twin_lines[1], loc="upper right")
+
+    cmap = plt.get_cmap("viridis")
+    for position, s in enumerate(data.series):
+        color = cmap(position / max(1, len(data.series) - 1))
+        label = f"trial {s.index} ({s.frequency_hz:.3g} Hz)"
+        # Wrapped alpha: a disturbance reproducible in alpha lines up cycle over cycle.
+        axes[0, 1].plot(
+            np.mod(s.alpha, 2 * np.pi),
+            s.trend_deviation * nm,
+            ".",
+            color=color,
+            markersize=0.8,
+            label=label,
+        )
+        axes[1, 0].plot(s.time_s, s.trend_deviation * nm, color=color, lw=0.8, label=label)
+        axes[1, 1].plot(
+            s.time_s, (s.alpha - s.alpha[0]) / (2 * np.pi), color=color, lw=1.0, label=label
+        )
+    axes[0, 1].set(
+        xlabel="alpha mod 2π [rad]",
+        ylabel="e_td [nm]",
+        xlim=(0, 2 * np.pi),
+        title="(b) trend deviation versus alpha",
+    )
+    axes[1, 0].set(
+        xlabel="time in trial [s]", ylabel="e_td [nm]", title="(c) trend deviation versus time"
+    )
+    axes[1, 1].set(
+        xlabel="time in trial [s]", ylabel="alpha − alpha₀ [cycles]", title="(d) alpha versus time"
+    )
+    for ax in (axes[0, 1], axes[1, 0], axes[1, 1]):
+        ax.grid(True, alpha=0.3)
+        if data.series:
+            ax.legend(fontsize="small")
+
+    for column, (channel, name) in enumerate(((2, "s1"), (3, "s2"))):
+        ax = axes[2, column]
+        if data.alpha_grid is None or data.nominal_volts is None or data.contact is None:
+            ax.set_axis_off()
+            continue
+        grid = data.alpha_grid
+        _shade_contact(ax, grid, data.contact[0], "tab:blue", "group 1 in contact")
+        _shade_contact(ax, grid, data.contact[1], "tab:orange", "group 2 in contact")
+        ax.plot(grid, data.nominal_volts[channel], "k--", lw=1.0, label=f"nominal {name}")
+        if data.learned_volts is not None:
+            ax.plot(
+                grid,
+                data.learned_volts[channel],
+                "tab:red",
+                lw=1.2,
+                label=f"learned {name} (iteration {data.learned_iteration})",
+            )
+        ax.set(
+            xlabel="alpha [rad]",
+            ylabel="voltage [V]",
+            xlim=(0, 2 * np.pi),
+            title=f"({'ef'[column]}) shear waveform {name}",
+        )
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small", loc="lower right")
+    fig.savefig(out, dpi=FIGURE_DPI)
+    plt.close(fig)
+    return out
+
+
+def build_report(
+    ledger_path: str | Path,
+    out_png: str | Path,
+    actuator: str | None = None,
+    trials: list[int] | None = None,
+) -> Path:
+    """Load from the ledger and render; returns the PNG path."""
+    return render_report(load_report_data(ledger_path, actuator, trials), out_png)
