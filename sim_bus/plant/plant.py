@@ -7,7 +7,8 @@ Signal path per output sample (see docs/simulator.md for the physics and every v
     tips + contacts ─ quasi-static contact mechanics (stick/slip) ─ mover x ─ encoder counts
 
 State is carried between calls, so feeding the samples chunk by chunk gives the same
-result as one call (bit-identical; the random stream is drawn sample by sample).
+result as one call (to rounding, ~1e-22 m; the random stream is drawn sample by sample,
+so the noise is identical).
 """
 
 from __future__ import annotations
