@@ -89,8 +89,7 @@ class NormalEquations:
         self._dense_columns = np.asarray(dense_columns, dtype=np.int64)
         # narrow RBFs without a Fourier family: accumulate ΦᵀΦ from a sparse Φ
         self._banded = any(
-            isinstance(f, PeriodicRBFBasis) and f.banded
-            for f, _ in self._dense_families
+            isinstance(f, PeriodicRBFBasis) and f.banded for f, _ in self._dense_families
         )
         m_dense = len(dense_columns)
         self._g_dense = np.zeros((m_dense, m_dense))

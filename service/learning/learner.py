@@ -150,7 +150,11 @@ class Learner:
         error = self.error_of(a, position)
         metrics = trial_metrics(a, error)
         fit = self.fit(a, error)
-        theta = self.config.forgetting * state.theta_u + self.config.learning_gain * fit.theta
+        step = self.config.learning_gain * fit.theta
+        theta = self.config.forgetting * state.theta_u + step
+        # estimated-only terms (the constant) are not integrated: they hold the latest
+        # estimate, so a long campaign cannot wind them up
+        theta = np.where(self._applied, theta, step)
         theta, tables, limits = self._limited(theta)
         new_state = LearningState(iteration=state.iteration + 1, theta_u=theta, basis=self.basis)
         return LearningOutcome(new_state, metrics, tables, limits, fit.theta, fit)

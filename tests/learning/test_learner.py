@@ -239,3 +239,22 @@ def test_learn_from_worker_threads_is_deterministic() -> None:
         outcomes = list(pool.map(lambda _: learner.learn(state, alpha, y), range(4)))
     for outcome in outcomes[1:]:
         np.testing.assert_array_equal(outcome.state.theta_u, outcomes[0].state.theta_u)
+
+
+def test_constant_is_estimated_but_never_applied_nor_integrated() -> None:
+    learner = Learner(LearningConfig(harmonics=3))
+    alpha = _alpha(8)
+    state = learner.initial_state()
+    index = learner.parameter_names.index("constant")
+    estimates = []
+    for _ in range(3):
+        y = 3e-7 * alpha + 1e-8 * np.sin(alpha)  # offset in e: −1e-8·(sin α − sin α₀)
+        outcome = learner.learn(state, alpha, y)
+        estimates.append(outcome.state.theta_u[index])
+        state = outcome.state
+    assert estimates[0] != 0.0
+    np.testing.assert_allclose(estimates, estimates[0], rtol=1e-9)  # not summed up
+    only_constant = np.zeros(learner.size)
+    only_constant[index] = 1e3
+    probe = LearningState(1, only_constant, learner.basis)
+    np.testing.assert_array_equal(learner.tables(probe).volts, learner.nominal.volts)
