@@ -77,6 +77,28 @@ def main() -> int:
                     worst = min(worst, ratio)
                 print(f"{name:<18}{f_alpha:>8.1f}{mode:>10}{seconds * 1e3:>10.2f}{ratio:>10.0f}"
                       f"{cpu * 1e3:>10.2f}{duration / max(cpu, 1e-9):>10.0f}")
+    print()
+    print("what it costs: 1 s at f_alpha = 10 Hz, default actuator, effects added one by one")
+    base = load_actuator("default")
+    tables = reference_tables(base)
+    steps: list[tuple[str, ActuatorParams]] = [("ideal (no disturbance)", base.ideal())]
+    for label, changes in (
+        ("+ amplifier lag", {"amplifier_lag": True}),
+        ("+ creep (rate gain)", {"creep": True}),
+        ("+ Prandtl-Ishlinskii", {"hysteresis_model": "prandtl-ishlinskii"}),
+        ("+ encoder noise", {"encoder_noise_m": base.encoder_noise_m}),
+        ("(Bouc-Wen instead of PI)", {"hysteresis_model": "bouc-wen"}),
+        ("(4 contact sub-steps)", {"contact_substeps": 4}),
+    ):
+        previous = steps[-1][1] if not label.startswith("(") else steps[4][1]
+        steps.append((label, previous.replace(**changes)))
+    for label, variant in steps:
+
+        def trial(p: ActuatorParams = variant) -> None:
+            run_trial(p, tables, 10.0, duration, warmup_s=0.0)
+
+        seconds, cpu = median_seconds(trial, args.repeats)
+        print(f"  {label:<28}{seconds * 1e3:>8.2f} ms wall{cpu * 1e3:>8.2f} ms cpu")
     verdict = "meets" if worst >= REQUIRED_RATIO else "MISSES"
     print(f"slowest whole trial (wall): {worst:.0f}x real time "
           f"({verdict} the {REQUIRED_RATIO:.0f}x target)")
