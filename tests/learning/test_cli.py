@@ -125,3 +125,33 @@ def test_bad_configuration_is_reported(tmp_path: Path, capsys: pytest.CaptureFix
     assert main(["tables", "-o", str(tmp_path / "x.csv"), "--config", str(config)]) == 2
     assert "0 < γ·ĉ < 2" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_corrupt_inputs_exit_2_with_the_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    state = tmp_path / "state.json"
+    state.write_text('{"format": "piezo-ilc/learning-state", "version": 1, "iteration": 1')
+    lut = tmp_path / "lut.csv"
+    assert main(["tables", "-o", str(lut), "--harmonics", "5"]) == 0
+    good = tmp_path / "good.csv"
+    _record_trial(lut, good, 0.0)
+    capsys.readouterr()
+    assert main(["learn", str(good), "--state", str(state), "--harmonics", "5"]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    assert state.read_text().endswith('"iteration": 1')  # untouched
+    npz = tmp_path / "partial.npz"
+    np.savez(npz, t=np.zeros(3), alpha=np.zeros(3))
+    fresh = tmp_path / "fresh.json"
+    assert main(["learn", str(npz), "--state", str(fresh), "--harmonics", "5"]) == 2
+    assert "missing arrays ['position']" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.csv"
+    garbage.write_text("t_s,alpha_rad,position_m\n0,abc,1\n")
+    assert main(["learn", str(garbage), "--state", str(fresh), "--harmonics", "5"]) == 2
+    assert "cannot read trial" in capsys.readouterr().err
+    nan = tmp_path / "nan.csv"
+    nan.write_text("t_s,alpha_rad,position_m\n0,0,0\n1,nan,0\n2,7,0\n")
+    assert main(["learn", str(nan), "--state", str(fresh), "--harmonics", "5"]) == 1
+    assert "NonFiniteData" in capsys.readouterr().err
+    assert not fresh.exists()
+    assert main(["tables", "-o", str(lut), "--state", str(state), "--harmonics", "5"]) == 2
