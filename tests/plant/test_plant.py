@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
 from sim_bus.plant import (
@@ -158,4 +160,35 @@ def test_encoder_reads_the_true_position_within_noise_and_quantisation() -> None
     exact = StepperPlant(params.replace(encoder_noise_m=0.0)).step(volts)
     assert_array_equal(
         exact.encoder_counts, np.floor(exact.position_true / params.metres_per_count)
+    )
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    name=st.sampled_from(["default", "stiff-hysteretic"]),
+    model=st.sampled_from(["prandtl-ishlinskii", "bouc-wen", "none"]),
+    split=st.integers(1, 400),
+)
+def test_arbitrary_voltages_stay_finite_and_chunk_invariant(
+    seed: int, name: str, model: str, split: int
+) -> None:
+    # Random smooth-ish voltages that cross the contact threshold often: many touch-downs,
+    # lift-offs, takeovers and slips, well outside what walking tables produce.
+    params = load_actuator(name).replace(hysteresis_model=model)
+    rng = np.random.default_rng(seed)
+    n = 800
+    volts = np.cumsum(rng.normal(0.0, 15.0, size=(4, n)), axis=1)
+    volts = np.clip(volts, params.voltage_min, params.voltage_max)
+    whole = StepperPlant(params, seed=1).step(volts)
+    assert np.all(np.isfinite(whole.position_true))
+    plant = StepperPlant(params, seed=1)
+    first = plant.step(volts[:, :split])
+    second = plant.step(volts[:, split:])
+    assert_allclose(
+        np.concatenate((first.position_true, second.position_true)),
+        whole.position_true, rtol=0, atol=1e-15,
+    )
+    assert_array_equal(
+        np.concatenate((first.encoder_counts, second.encoder_counts)), whole.encoder_counts
     )
