@@ -1,0 +1,158 @@
+"""Bus benchmark (measures and prints; asserts nothing about time).
+
+1. Telemetry decode throughput: numpy batch decoder vs per-frame cantools, samples/s.
+2. A full table upload (4 x 4096 int16) at 1 Mbit/s classic and 1/5 Mbit/s FD: frames
+   on the bus (both directions, as sniffed) and the bus time they take.
+3. Sustained telemetry in real time on the virtual bus: FD at 10 kHz, classic at 1 kHz.
+
+Run: .venv/bin/python benchmarks/bench_bus.py [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from drivers.bus import CanTransport  # noqa: E402
+from drivers.client import BoardClient  # noqa: E402
+from drivers.protocol import codec, telemetry  # noqa: E402
+from drivers.protocol.busload import frame_time_s  # noqa: E402
+from drivers.protocol.constants import SAMPLE_RATE_HZ  # noqa: E402
+from sim_bus.board import SimulatedBoard  # noqa: E402
+from sim_bus.board_plant import TableFollowingPlant  # noqa: E402
+
+
+def bench_decode(samples: int = 200_000) -> None:
+    print("== telemetry decode throughput ==")
+    rng = np.random.default_rng(0)
+    seq = np.arange(samples, dtype=np.int64)
+    alpha = rng.integers(0, 2**24, samples)
+    counts = rng.integers(-(2**23), 2**23, samples)
+    for name, frames, per_frame, message in (
+        ("classic", telemetry.encode_classic(seq, alpha, counts), 1, "TELEMETRY"),
+        ("fd", telemetry.encode_fd(0, alpha, counts), 7, "TELEMETRY_FD"),
+    ):
+        decode = telemetry.decode_classic if name == "classic" else telemetry.decode_fd
+        start = time.perf_counter()
+        raw = decode(frames)
+        batch_s = time.perf_counter() - start
+        subset = frames[:5000]
+        db_message = codec.database().get_message_by_name(message)
+        start = time.perf_counter()
+        for frame in subset:
+            db_message.decode(frame, scaling=False)
+        cantools_s = (time.perf_counter() - start) * len(frames) / len(subset)
+        batch_rate, cantools_rate = len(raw) / batch_s, len(raw) / cantools_s
+        print(f"{name:8s} {len(frames):7d} frames {len(raw):7d} samples: numpy batch "
+              f"{batch_rate / 1e6:7.2f} M samples/s, cantools per frame "
+              f"{cantools_rate / 1e3:7.1f} k samples/s, ratio {batch_rate / cantools_rate:6.0f}x")
+
+
+class _Sniffer(can.Listener):
+    def __init__(self) -> None:
+        self.frames: list[can.Message] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.append(msg)
+
+
+async def _upload(fd: bool) -> None:
+    channel = f"bench-upload-{fd}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    board = SimulatedBoard(board_bus, 1, lambda _s: TableFollowingPlant(), fd=fd)
+    board.start()
+    sniffer_bus = can.Bus(interface="virtual", channel=channel)
+    sniffer = _Sniffer()
+    notifier = can.Notifier(sniffer_bus, [sniffer])
+    transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
+    codes = np.random.default_rng(1).integers(-30000, 30000, (4, 4096)).astype(np.int16)
+    try:
+        async with BoardClient(transport, 1, fd=fd) as client:
+            sniffer.frames.clear()
+            result = await client.upload_tables(codes)
+            await asyncio.sleep(0.05)
+        isotp = [m for m in sniffer.frames if (m.arbitration_id & 0x7E0) == 0x600]
+        host = [m for m in isotp if m.arbitration_id & 0x7F0 == 0x600]
+        board_fc = [m for m in isotp if m.arbitration_id & 0x7F0 == 0x610]
+        nominal = sum(frame_time_s(len(m.data), fd=m.is_fd) for m in isotp)
+        worst = sum(frame_time_s(len(m.data), fd=m.is_fd, worst_case=True) for m in isotp)
+        label = "FD 1/5 Mbit/s" if fd else "classic 1 Mbit/s"
+        print(f"{label:17s}: {len(host)} frames host->board (client counted "
+              f"{result.frames_sent}), {len(board_fc)} flow-control frames back, payload "
+              f"{8 * 4096 + 16} B; bus time {nominal * 1e3:.1f} ms nominal, "
+              f"{worst * 1e3:.1f} ms worst-case stuffing; wall {result.duration_s * 1e3:.0f} ms")
+    finally:
+        transport.close()
+        notifier.stop()
+        sniffer_bus.shutdown()
+        board.stop()
+        board_bus.shutdown()
+
+
+async def _sustained(fd: bool, seconds: float) -> None:
+    channel = f"bench-sustained-{fd}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    board = SimulatedBoard(board_bus, 1, None, fd=fd)  # the physics plant when available
+    board.start()
+    transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
+    from tests.bus.conftest import reference_codes
+
+    try:
+        async with BoardClient(transport, 1, fd=fd) as client:
+            result = await client.upload_tables(reference_codes())
+            await client.activate_bank(result.bank)
+            await client.enable()
+            client.set_step_frequency(10.0)
+            received = 0
+            first: float | None = None
+            last = 0.0
+            wall_start = time.perf_counter()
+            sub = client.telemetry()
+            async for batch in sub:
+                received += len(batch)
+                first = batch.time_s[0] if first is None else first
+                last = batch.time_s[-1]
+                if time.perf_counter() - wall_start >= seconds:
+                    break
+            sub.close()
+            wall = time.perf_counter() - wall_start
+            stats = client.stats
+            await client.stop()
+        board_span = last - (first or 0.0)
+        expected = SAMPLE_RATE_HZ if fd else SAMPLE_RATE_HZ // 10
+        print(f"{'FD' if fd else 'classic':8s}: {received} samples in {wall:.2f} s wall "
+              f"({received / wall:,.0f}/s, nominal {expected:,}/s), board clock span "
+              f"{board_span:.2f} s (real-time factor {board_span / wall:.3f}), lost "
+              f"{stats.samples_lost}, malformed {stats.malformed_frames}, board overruns "
+              f"{board.overruns}, board send errors {board.send_errors}")
+    finally:
+        transport.close()
+        board.stop()
+        board_bus.shutdown()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0,
+                        help="duration of each sustained-telemetry run")
+    args = parser.parse_args()
+    bench_decode()
+    print("== full table upload (4 x 4096 int16) ==")
+    asyncio.run(_upload(False))
+    asyncio.run(_upload(True))
+    print("== sustained telemetry, real time, virtual bus ==")
+    asyncio.run(_sustained(True, args.seconds))
+    asyncio.run(_sustained(False, args.seconds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
