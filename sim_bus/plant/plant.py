@@ -32,7 +32,8 @@ IntArray = npt.NDArray[np.int64]
 # The rate gain saturates a decade below the reference rate, so a standing actuator
 # creeps to a finite extension instead of log(0).
 CREEP_RATE_FLOOR = 0.1
-# Below this many operator·samples the plain operator bank beats the threshold lookup.
+# Below this many operator·samples one doubling scan over both banks beats the run
+# bookkeeping of the threshold lookup (measured: crossover near 500 samples for 6 operators).
 SMALL_CHUNK_ELEMENTS = 3_000
 
 
