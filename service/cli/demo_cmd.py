@@ -9,7 +9,6 @@ and follows it live. At the end: a summary table and the path of the report PNG.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import math
 import socket
@@ -87,6 +86,8 @@ def demo_config(run_dir: Path, channel: str, port: int, args: argparse.Namespace
 
 async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bool:
     """Show progress until the campaign ends; True when it finished normally."""
+    import asyncio
+
     from rich.live import Live
 
     from service.api.models import AxisState
@@ -130,6 +131,8 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
 
 
 async def _run_demo(args: argparse.Namespace, run_dir: Path, console: Console) -> dict[str, Any]:
+    import asyncio
+
     import can
 
     from service.cli.watch_cmd import LiveView
@@ -216,6 +219,8 @@ def _summary(console: Console, result: dict[str, Any]) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio
+
     from rich.console import Console
 
     from service.report import ReportError, build_report
