@@ -14,14 +14,14 @@ import collections
 import contextlib
 import enum
 import threading
-from dataclasses import dataclass, field
-from typing import Any, Generic, Self, TypeVar
+from typing import Any, Self
 
 import can
 import isotp
 import numpy as np
 import numpy.typing as npt
 
+from drivers.board_status import BoardStatus, ClientStats, Counters, UploadResult
 from drivers.bus import CanTransport, IsoTpLink
 from drivers.errors import (
     BoardError,
@@ -47,7 +47,6 @@ from drivers.protocol.constants import (
     TELEMETRY_FD_ID,
     TELEMETRY_ID,
     UPLOAD_RESULT_ID,
-    BoardState,
     Command,
     CommandResult,
     FaultFlag,
@@ -57,6 +56,16 @@ from drivers.protocol.constants import (
 )
 from drivers.protocol.tables import encode_transfer, table_crc32, validate_codes
 from drivers.stream import TelemetryBatch, TelemetryUnwrapper
+from drivers.subscription import END, Subscription
+
+__all__ = [
+    "BoardClient",
+    "BoardStatus",
+    "ClientState",
+    "ClientStats",
+    "Subscription",
+    "UploadResult",
+]
 
 # The board heartbeats at 20 Hz; 2 s is 40 periods, enough for a board still booting.
 CONNECT_TIMEOUT_S = 2.0
@@ -77,8 +86,6 @@ ACTIVATION_TIMEOUT_S = 10.0
 SETPOINT_PERIOD_S = 0.02
 # How often the supervisor looks for a silent board.
 SUPERVISOR_PERIOD_S = 0.05
-# Batches (or statuses) kept for a slow consumer before the oldest are dropped.
-SUBSCRIPTION_QUEUE_LENGTH = 1000
 # A STATUS whose board time is this much earlier than the previous one means a restart.
 RESET_DETECTION_S = 0.5
 
@@ -89,98 +96,6 @@ class ClientState(enum.Enum):
     CONNECTED = "connected"
     LOST = "lost"  # heartbeat silent; back to CONNECTED when it resumes
     CLOSED = "closed"
-
-
-@dataclass(frozen=True)
-class BoardStatus:
-    """The board's latest heartbeat (STATUS with its motion and position parts)."""
-
-    state: BoardState
-    fault_flags: FaultFlag
-    active_bank: int
-    activation_pending: bool
-    banks_valid: tuple[bool, bool]
-    table_crc: int
-    alpha_rad: float
-    step_frequency_hz: float
-    position_counts: int
-    time: float  # board clock [s]
-    malformed_frames: int  # as counted by the board, modulo 256
-
-
-@dataclass(frozen=True)
-class UploadResult:
-    bank: int
-    crc32: int
-    frames_sent: int
-    duration_s: float
-    table_length: int
-
-
-@dataclass(frozen=True)
-class ClientStats:
-    samples_received: int = 0
-    samples_lost: int = 0
-    telemetry_frames: int = 0
-    malformed_frames: int = 0
-    status_frames: int = 0
-    resyncs: int = 0
-    board_resets: int = 0
-    batches_dropped: int = 0
-    setpoints_sent: int = 0
-    bus_errors: int = 0
-    isotp_errors: int = 0
-
-
-@dataclass
-class _Counters:
-    values: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ClientStats.__dataclass_fields__, 0))
-
-    def add(self, name: str, amount: int = 1) -> None:
-        self.values[name] += amount
-
-
-_T = TypeVar("_T")
-_END = object()
-
-
-class Subscription(Generic[_T]):
-    """Async iterator over one stream (telemetry batches or statuses) of a client.
-
-    Ends when the client closes; raises the client's error (BoardLost, BusError) when the
-    board is lost or the bus fails.
-    """
-
-    def __init__(self, owner: set[Subscription[_T]], counters: _Counters) -> None:
-        self._queue: asyncio.Queue[Any] = asyncio.Queue()
-        self._owner = owner
-        self._counters = counters
-        owner.add(self)
-
-    def put(self, item: Any) -> None:
-        if self._queue.qsize() >= SUBSCRIPTION_QUEUE_LENGTH:
-            self._queue.get_nowait()
-            self._counters.add("batches_dropped")
-        self._queue.put_nowait(item)
-
-    def close(self) -> None:
-        """Stop receiving (idempotent)."""
-        self._owner.discard(self)
-
-    def __aiter__(self) -> Self:
-        return self
-
-    async def __anext__(self) -> _T:
-        item = await self._queue.get()
-        if item is _END:
-            self.close()
-            raise StopAsyncIteration
-        if isinstance(item, BaseException):
-            self.close()
-            raise item
-        result: _T = item
-        return result
 
 
 class BoardClient:
@@ -203,7 +118,7 @@ class BoardClient:
         self._drain_scheduled = False
         self._wake_lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._counters = _Counters()
+        self._counters = Counters()
         self._unwrapper = TelemetryUnwrapper(fd=fd)
         self._telemetry_subs: set[Subscription[TelemetryBatch]] = set()
         self._status_subs: set[Subscription[BoardStatus]] = set()
@@ -289,7 +204,7 @@ class BoardClient:
                 self._link = None
         self._fail_pending(NotConnected("client closed"))
         for sub in list(self._telemetry_subs) + list(self._status_subs):
-            sub.put(_END)
+            sub.put(END)
             sub.close()
 
     # ---------------------------------------------------------------- public API
@@ -610,6 +525,14 @@ class BoardClient:
                     classic.append(msg.data)
                 elif base == TELEMETRY_FD_ID:
                     fd.append(msg.data)
+                elif base in (STATUS_POSITION_ID, STATUS_MOTION_ID, STATUS_ID) and (
+                    classic or fd
+                ):
+                    # keep bus order: telemetry received before a heartbeat is unwrapped
+                    # before that heartbeat may re-anchor the stream
+                    self._inbox.appendleft(msg)
+                    self._flush_telemetry(classic, fd)
+                    classic, fd = [], []
                 elif base == STATUS_POSITION_ID:
                     self._position = codec.decode_status_position(msg.data)
                 elif base == STATUS_MOTION_ID:
@@ -630,6 +553,9 @@ class BoardClient:
                     raise ProtocolError(f"unknown frame id {msg.arbitration_id:#x}")
             except ProtocolError:
                 self._counters.add("malformed_frames")
+        self._flush_telemetry(classic, fd)
+
+    def _flush_telemetry(self, classic: list[bytearray], fd: list[bytearray]) -> None:
         if classic:
             self._on_telemetry(telemetry_codec.decode_classic(classic), len(classic))
         if fd:

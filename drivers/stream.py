@@ -80,6 +80,9 @@ class TelemetryUnwrapper:
         self.step = 1 if fd else TELEMETRY_CLASSIC_DECIMATION
         self._last: _Anchor | None = None
         self._status: _Anchor | None = None
+        # sequence of the last sample before a re-anchor on the heartbeat: the gap up to
+        # the next sample still counts as lost (None after a restart: nothing to compare)
+        self._seq_before_gap: int | None = None
         self.resyncs = 0
 
     def note_status(self, board_time_s: float, alpha_rad: float, counts: int) -> None:
@@ -90,12 +93,15 @@ class TelemetryUnwrapper:
         if self._last is not None and (
             self._status.seq - self._last.seq > REANCHOR_GAP_S * SAMPLE_RATE_HZ
         ):
-            self._last = None  # long silence: the previous sample is no longer a safe anchor
+            # long silence: the previous sample is no longer a safe anchor
+            self._seq_before_gap = self._last.seq
+            self._last = None
 
     def reset(self) -> None:
         """Forget all history (the board restarted)."""
         self._last = None
         self._status = None
+        self._seq_before_gap = None
 
     def _reference(self, raw: RawTelemetry, index: int) -> _Anchor:
         if self._status is not None:
@@ -128,6 +134,7 @@ class TelemetryUnwrapper:
             backwards = np.flatnonzero(d_seq[1:] <= 0) + 1 if d_seq.size > 1 else np.zeros(0)
             if not fresh and d_seq[0] <= 0:
                 self._last = None
+                self._seq_before_gap = None
                 self.resyncs += 1
                 continue
             end = n if backwards.size == 0 else start + int(backwards[0])
@@ -137,9 +144,14 @@ class TelemetryUnwrapper:
             counts[start:end] = reference.counts + np.cumsum(d_counts[:length])
             gaps = d_seq[:length] if not fresh else d_seq[1:length]
             lost += int(np.sum(np.maximum(np.rint(gaps / self.step).astype(np.int64) - 1, 0)))
+            if fresh and self._seq_before_gap is not None:
+                gap = int(seq[start]) - self._seq_before_gap
+                lost += max(round(gap / self.step) - 1, 0)
+            self._seq_before_gap = None
             self._last = _Anchor(int(seq[end - 1]), int(alpha[end - 1]), int(counts[end - 1]))
             if end < n:
                 self._last = None
+                self._seq_before_gap = None
                 self._status = None  # the heartbeat anchor predates the restart
                 self.resyncs += 1
             start = end

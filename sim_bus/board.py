@@ -13,7 +13,6 @@ Uses only ``drivers.protocol`` from the driver package (never the host client).
 from __future__ import annotations
 
 import contextlib
-import importlib
 import math
 import queue
 import threading
@@ -53,7 +52,7 @@ from drivers.protocol.constants import (
 )
 from drivers.protocol.isotp_stack import FilteredNotifierStack
 from drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
-from sim_bus.board_plant import TableFollowingPlant
+from sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_VOLTAGE_RANGE = (-250.0, 250.0)
@@ -63,33 +62,6 @@ MAX_LAG_S = 0.5
 # How long stop() waits for the board thread before giving up on it.
 STOP_JOIN_TIMEOUT_S = 5.0
 
-PlantFactory = Callable[[int], Any]
-
-
-def _real_plant_factory(params: Any | None) -> PlantFactory | None:
-    """StepperPlant from sim_bus.plant when that package imports, else None."""
-    try:
-        plant_module = importlib.import_module("sim_bus.plant")
-    except ImportError:
-        return None
-    actuator = params if params is not None else plant_module.load_actuator("default")
-    stepper = plant_module.StepperPlant
-    return lambda seed: stepper(actuator, seed)
-
-
-def sample_tables(tables: npt.NDArray[np.float64], alpha: npt.NDArray[np.float64]
-                  ) -> npt.NDArray[np.float64]:
-    """Tables (4, L) linearly interpolated at alpha (periodic, entry i at 2π·i/L)."""
-    length = tables.shape[1]
-    position = alpha * (length / TWO_PI)
-    lower = np.floor(position)
-    fraction = position - lower
-    index = lower.astype(np.int64) % length
-    upper = (index + 1) % length
-    result: npt.NDArray[np.float64] = tables[:, index] * (1.0 - fraction) + (
-        tables[:, upper] * fraction
-    )
-    return result
 
 
 class SimulatedBoard:
@@ -120,10 +92,10 @@ class SimulatedBoard:
         self.samples_per_tick = round(tick_s * SAMPLE_RATE_HZ)
         # plant: a factory seed -> plant, actuator params, or None (default actuator)
         if callable(plant) and not hasattr(plant, "voltage_max"):
-            self._plant_factory: PlantFactory = plant
+            self._plant_factory: Callable[[int], Any] = plant
             self.voltage_range = DEFAULT_VOLTAGE_RANGE
         else:
-            factory = _real_plant_factory(plant)
+            factory = real_plant_factory(plant)
             self._plant_factory = factory or (lambda _seed: TableFollowingPlant())
             self.voltage_range = (
                 (float(plant.voltage_min), float(plant.voltage_max))

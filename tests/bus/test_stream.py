@@ -73,3 +73,19 @@ def test_sequence_going_backwards_resynchronises() -> None:
     batch = unwrapper.feed(telemetry.decode_fd(restarted))
     assert batch is not None and unwrapper.resyncs == 1
     assert batch.seq.tolist() == list(range(7)) and batch.lost == 0
+
+
+def test_gap_longer_than_the_reanchor_limit_is_still_counted() -> None:
+    seq = np.arange(0, 40_000, 10, dtype=np.int64)  # classic, 4 s of board time
+    alpha, counts = seq * 50, seq * 3
+    frames = telemetry.encode_classic(seq, alpha, counts)
+    unwrapper = TelemetryUnwrapper(fd=False)
+    unwrapper.note_status(0.0, 0.0, 0)
+    unwrapper.feed(telemetry.decode_classic(frames[:100]))  # up to seq 990
+    # 1.5 s without telemetry, the heartbeat keeps coming
+    unwrapper.note_status(2.5, float(alpha[2500] * ALPHA_SCALE_RAD), int(counts[2500]))
+    batch = unwrapper.feed(telemetry.decode_classic(frames[2500:2600]))
+    assert batch is not None
+    assert batch.lost == 2400
+    assert np.array_equal(batch.seq, seq[2500:2600])
+    assert np.array_equal(batch.counts, counts[2500:2600])
