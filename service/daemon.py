@@ -20,7 +20,8 @@ from types import MappingProxyType
 from service.axis import Axis, CommandRejected
 from service.board_link import BoardSession, BusPool
 from service.config import ActuatorConfig, DaemonConfig
-from service.ledger import Ledger
+from service.learning import LearningError
+from service.ledger import Ledger, LedgerError
 from service.observer import DaemonObserver, ObserverFanout
 
 __all__ = ["CommandRejected", "Daemon", "DaemonError", "DaemonObserver", "DaemonState"]
@@ -96,7 +97,10 @@ class Daemon:
                     self._fanout,
                     telemetry_decimation=self.config.telemetry_decimation,
                 )
-                await axis.load()
+                try:
+                    await axis.load()
+                except (LearningError, LedgerError) as exc:
+                    raise DaemonError(f"axis {actuator.name}: {exc}") from exc
                 self._axes[actuator.name] = axis
         except BaseException:
             await self._close_resources()

@@ -15,6 +15,7 @@ from tests.daemon.rig import Recorder, boards, daemon_config, wait_state
 FLOOR_FACTOR = 1.5
 
 
+@pytest.mark.slow  # > 20 s: CI runs it in the slow step (pytest -m slow)
 @pytest.mark.timeout(400)
 async def test_default_campaign_converges_to_noise_floor(
     tmp_path: Path, record_property: Callable[[str, object], None]

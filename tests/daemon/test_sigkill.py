@@ -167,6 +167,7 @@ def _assert_consistent(ledger: Ledger) -> int:
     return len(trials)
 
 
+@pytest.mark.slow  # > 20 s: CI runs it in the slow step (pytest -m slow)
 @pytest.mark.timeout(300)
 # the remote server's per-client thread reports the broken pipe of the killed daemon
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
