@@ -19,7 +19,7 @@ from service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
 from service.axis_loop import CampaignRunner, LiveValues
 from service.board_link import BoardSession
 from service.config import ActuatorConfig
-from service.ledger import Ledger
+from service.ledger import Ledger, LedgerError
 from service.observer import DaemonObserver
 
 log = logging.getLogger("piezo_ilc.axis")
@@ -153,6 +153,11 @@ class Axis:
             finished = await self._runner.run()
         except asyncio.CancelledError:
             raise
+        except LedgerError as exc:  # disk full, file removed: nothing more can be recorded
+            log.error("axis=%s ledger failed: %s", self.name, exc)
+            await self._runner.halt_board(HALT_TIMEOUT_S)
+            self._set_state(AxisState.FAULT, f"ledger error: {exc}")
+            return
         except Exception as exc:  # an internal bug: stop motion, report, keep the ledger
             log.exception("axis=%s campaign task failed", self.name)
             await self._runner.halt_board(HALT_TIMEOUT_S)

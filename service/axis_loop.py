@@ -372,11 +372,14 @@ class CampaignRunner:
             try:
                 session = await asyncio.wait_for(self._open(self.config), CONNECT_TIMEOUT_S)
                 await asyncio.wait_for(session.clear_fault(), PROBE_TIMEOUT_S)
-            except BOARD_FAULTS as probe_error:
-                log.debug("axis=%s board still away: %s", self.config.name, probe_error)
+            except BaseException as probe_error:
+                # Close a half-opened session on every exit, cancellation included.
                 if session is not None:
                     with contextlib.suppress(*BOARD_FAULTS):
                         await session.close()
+                if not isinstance(probe_error, BOARD_FAULTS):
+                    raise
+                log.debug("axis=%s board still away: %s", self.config.name, probe_error)
                 continue
             break
         self._session, self._enabled, self._board_crc = session, False, None
@@ -390,7 +393,6 @@ class _TelemetryPublisher:
         self._runner = runner
         self._recorder = recorder
         self._last = -float("inf")
-        self._origin: tuple[float, float] | None = None
 
     def feed(self, chunk: TelemetryBatch, now: float) -> None:
         runner = self._runner
@@ -407,9 +409,12 @@ class _TelemetryPublisher:
         step = runner._decimation
         alpha = chunk.alpha[::step]
         position = chunk.counts[::step].astype(np.float64) * mpc
-        if self._origin is None and self._recorder.started:
-            self._origin = (float(chunk.alpha[0]), float(chunk.counts[0]) * mpc)
-        a0, y0 = self._origin if self._origin is not None else (float(alpha[0]), float(position[0]))
+        origin = self._recorder.origin  # the trial's first sample, once it has started
+        a0, y0 = (
+            (origin[0], origin[1] * mpc)
+            if origin is not None
+            else (float(alpha[0]), float(position[0]))
+        )
         error = runner.learning.step_size * (alpha - a0) - (position - y0)
         runner._observer.on_telemetry(
             TelemetryPayload(

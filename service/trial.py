@@ -77,6 +77,13 @@ class TrialRecorder:
     def start_alpha(self) -> float | None:
         return self._start_alpha
 
+    @property
+    def origin(self) -> tuple[float, int] | None:
+        """(alpha [rad], encoder counts) of the window's first sample, once started."""
+        if not self._chunks:
+            return None
+        return float(self._chunks[0][1][0]), int(self._counts[0][0])
+
     def progress(self) -> float:
         """Fraction of the trial's alpha range covered so far, 0..1."""
         if self._start_alpha is None or self._end_alpha is None or not self._chunks:

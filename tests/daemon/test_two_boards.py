@@ -57,6 +57,12 @@ async def test_two_boards_one_bus(tmp_path: Path) -> None:
     theta_b = LearningState.from_json(stored_b.state_json)
     assert (theta_a.iteration, theta_b.iteration) == (4, 3)
     assert not np.allclose(theta_a.theta_u, theta_b.theta_u)
+    # live telemetry of both axes, error relative to each trial's first sample
+    for name in ("a", "b"):
+        live = [p for p in recorder.telemetry if p.actuator == name]
+        assert live
+        errors = [e for p in live for e in p.error_m]
+        assert max(abs(e) for e in errors) < 2e-6
     for trials in (trials_a, trials_b):
         rms = [t.metrics.rms_trend_deviation_m for t in trials if t.metrics is not None]
         assert rms[-1] < rms[0]
