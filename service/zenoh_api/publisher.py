@@ -12,6 +12,7 @@ import contextlib
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -48,8 +49,14 @@ _STOP = object()
 class ZenohPublisher:
     """Implements the daemon's ``DaemonObserver`` protocol on one Zenoh session."""
 
-    def __init__(self, session: zenoh.Session, keys: KeySpace) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: KeySpace,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._session = session
+        self._clock = clock
         self._keys = keys
         self._queue: queue.Queue[tuple[str, bytes] | object] = queue.Queue(QUEUE_CAPACITY)
         self._latest = _LatestByActuator()
@@ -83,7 +90,7 @@ class ZenohPublisher:
     # -- DaemonObserver -----------------------------------------------------------------
 
     def on_status(self, payload: StatusPayload) -> None:
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             previous = self._latest.status.get(payload.actuator)
             self._latest.status[payload.actuator] = payload

@@ -1,0 +1,78 @@
+"""Payload models: committed schemas match, set arguments are bounded, JSON round-trips."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+from pydantic import ValidationError
+
+from service.api.models import (
+    ALL_PAYLOADS,
+    AxisState,
+    SetParams,
+    StatusPayload,
+    schema_documents,
+)
+from tests.operator.rig import REPO
+from tests.operator.schema_check import SCHEMA_DIR, errors, load_schema
+
+
+def test_committed_schemas_equal_the_models() -> None:
+    documents = schema_documents()
+    assert set(documents) == {f"{m.__name__}.json" for m in ALL_PAYLOADS}
+    committed = {p.name: p.read_text() for p in SCHEMA_DIR.glob("*.json")}
+    assert committed == documents, "run `piezo-ilc schemas` and commit docs/schemas/"
+
+
+def test_schemas_check_command_detects_drift(tmp_path: object) -> None:
+    from pathlib import Path
+
+    out = Path(str(tmp_path))
+    run = [sys.executable, "-m", "service.cli.main", "schemas", "--out", str(out)]
+    assert subprocess.run(run, cwd=REPO, capture_output=True).returncode == 0
+    assert subprocess.run([*run, "--check"], cwd=REPO, capture_output=True).returncode == 0
+    (out / "StatusPayload.json").write_text("{}\n")
+    stale = subprocess.run([*run, "--check"], cwd=REPO, capture_output=True, text=True)
+    assert stale.returncode == 5 and "StatusPayload.json" in stale.stderr
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({}, "at least one of"),
+        ({"learning_gain": 0.0}, "greater than 0"),
+        ({"learning_gain": math.nan}, "finite number"),
+        ({"learning_gain": math.inf}, "finite number"),
+        ({"cycles_per_trial": 0}, "greater than or equal to 1"),
+        ({"step_frequencies_hz": []}, "at least 1 item"),
+        ({"step_frequencies_hz": [10.0, -1.0]}, "greater than 0"),
+        ({"step_frequencies_hz": [math.nan]}, "finite number"),
+        ({"gamma": 1.0}, "Extra inputs"),
+    ],
+)
+def test_set_params_refuses_out_of_bounds(fields: dict[str, object], message: str) -> None:
+    with pytest.raises(ValidationError, match=message):
+        SetParams.model_validate(fields)
+
+
+def test_payloads_validate_against_their_exported_schema() -> None:
+    status = StatusPayload(
+        actuator="x",
+        state=AxisState.RUNNING,
+        trial_index=2,
+        trial_count=20,
+        trial_progress=0.5,
+        faults=["encoder"],
+        time_unix_s=1.0,
+    )
+    document = json.loads(status.model_dump_json())
+    assert errors(document, load_schema("StatusPayload")) == []
+    assert StatusPayload.model_validate_json(status.model_dump_json()) == status
+    document["state"] = "dancing"
+    document["trial_progress"] = 1.5
+    found = errors(document, load_schema("StatusPayload"))
+    assert any("dancing" in e for e in found) and any("maximum" in e for e in found)
