@@ -55,14 +55,19 @@ def trial(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return alpha, error
 
 
-def best_time(function: Callable[[], np.ndarray], repeats: int) -> tuple[float, np.ndarray]:
-    """Shortest wall time of ``repeats`` calls, and the last result."""
-    best, result = float("inf"), np.zeros(0)
+def best_time(function: Callable[[], np.ndarray], repeats: int) -> tuple[float, float, np.ndarray]:
+    """Shortest wall time and shortest process CPU time of ``repeats`` calls, last result.
+
+    CPU time (all threads of this process) is printed too because the wall time of a
+    shared machine depends on what else runs; CPU time measures the work done.
+    """
+    wall, cpu, result = float("inf"), float("inf"), np.zeros(0)
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = function()
-        best = min(best, time.perf_counter() - start)
-    return best, result
+        wall = min(wall, time.perf_counter() - start)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return wall, cpu, result
 
 
 def streaming(families: list[BasisFamily], alpha: np.ndarray, error: np.ndarray) -> np.ndarray:
@@ -80,24 +85,29 @@ def main() -> int:
     m = sum(f.size for f in families)
     print(f"basis: Fourier M=100 + slope + constant (m = {m}); f_alpha 1/10/21/17 Hz at 10 kHz")
     print(
-        f"{'N':>9} {'naive lstsq [s]':>16} {'streaming [s]':>14} {'ratio':>8} {'rel. diff θ':>12}"
+        f"{'N':>9} {'naive wall [s]':>15} {'stream wall [s]':>16} {'ratio':>8}"
+        f" {'naive cpu [s]':>14} {'stream cpu [s]':>15} {'cpu ratio':>10} {'rel. diff θ':>12}"
     )
     failed = False
     for n in sizes:
         alpha, error = trial(n)
         naive_repeats = 1 if n >= 1_000_000 else 3
         naive = functools.partial(dense_least_squares, families, alpha, error, float(alpha[0]))
-        t_naive, theta_naive = best_time(naive, naive_repeats)
-        t_fast, theta_fast = best_time(functools.partial(streaming, families, alpha, error), 5)
+        t_naive, c_naive, theta_naive = best_time(naive, naive_repeats)
+        fast = functools.partial(streaming, families, alpha, error)
+        t_fast, c_fast, theta_fast = best_time(fast, 5)
         diff = float(np.linalg.norm(theta_fast - theta_naive) / np.linalg.norm(theta_naive))
         failed |= not diff <= TOLERANCE
-        print(f"{n:>9} {t_naive:>16.4f} {t_fast:>14.4f} {t_naive / t_fast:>7.1f}x {diff:>12.2e}")
+        print(
+            f"{n:>9} {t_naive:>15.4f} {t_fast:>16.4f} {t_naive / t_fast:>7.1f}x"
+            f" {c_naive:>14.4f} {c_fast:>15.4f} {c_naive / c_fast:>9.1f}x {diff:>12.2e}"
+        )
     # the daemon's call: a whole Learner.learn (metrics, fit, update, tables) at N = 1e5
     learner = Learner(LearningConfig())
     alpha, error = trial(100_000, seed=1)
     position = 3e-7 * alpha - error
     state = learner.initial_state()
-    t_learn, _ = best_time(lambda: learner.learn(state, alpha, position).state.theta_u, 5)
+    t_learn, _, _ = best_time(lambda: learner.learn(state, alpha, position).state.theta_u, 5)
     print(f"Learner.learn, N = 100000, M = 100, L = 1024: {t_learn:.4f} s")
     if failed:
         print(f"FAILED: θ differs by more than {TOLERANCE:g} relative", file=sys.stderr)
