@@ -13,7 +13,9 @@ import asyncio
 import collections
 import contextlib
 import enum
+import math
 import threading
+from dataclasses import dataclass
 from typing import Any, Self
 
 import can
@@ -63,6 +65,7 @@ __all__ = [
     "BoardStatus",
     "ClientState",
     "ClientStats",
+    "ClientTimeouts",
     "Subscription",
     "UploadResult",
 ]
@@ -90,6 +93,26 @@ SUPERVISOR_PERIOD_S = 0.05
 RESET_DETECTION_S = 0.5
 
 
+@dataclass(frozen=True)
+class ClientTimeouts:
+    """The client's timeouts [s]; defaults are the module constants (see their why).
+
+    Raise them for a slow host (an unaccelerated VM), never to hide a board fault.
+    """
+
+    connect_s: float = CONNECT_TIMEOUT_S
+    board_silent_s: float = BOARD_SILENT_TIMEOUT_S
+    command_ack_s: float = COMMAND_ACK_TIMEOUT_S
+    upload_base_s: float = UPLOAD_BASE_TIMEOUT_S
+    upload_per_frame_s: float = UPLOAD_PER_FRAME_TIMEOUT_S
+    activation_s: float = ACTIVATION_TIMEOUT_S
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ProtocolError(f"timeout {name} must be a positive number, got {value!r}")
+
+
 class ClientState(enum.Enum):
     CREATED = "created"
     CONNECTING = "connecting"
@@ -102,7 +125,8 @@ class BoardClient:
     """Host side of one board on a :class:`~drivers.bus.CanTransport`."""
 
     def __init__(self, transport: CanTransport, node_id: int, *, fd: bool = False,
-                 setpoint_period_s: float = SETPOINT_PERIOD_S) -> None:
+                 setpoint_period_s: float = SETPOINT_PERIOD_S,
+                 timeouts: ClientTimeouts | None = None) -> None:
         frame_id(0, node_id)
         if not setpoint_period_s > 0:
             raise ProtocolError("setpoint_period_s must be positive")
@@ -110,6 +134,7 @@ class BoardClient:
         self.node_id = node_id
         self.fd = fd
         self.setpoint_period_s = setpoint_period_s
+        self.timeouts = timeouts or ClientTimeouts()
         self.state = ClientState.CREATED
         self._status: BoardStatus | None = None
         self._motion: codec.StatusMotionFrame | None = None
@@ -163,12 +188,12 @@ class BoardClient:
             asyncio.create_task(self._supervise(), name=f"board{self.node_id}-supervisor"),
         ]
         try:
-            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+            async with asyncio.timeout(self.timeouts.connect_s):
                 await self._connected
         except TimeoutError as exc:
             await self.close()
             raise BoardTimeout(
-                f"no heartbeat from board {self.node_id} within {CONNECT_TIMEOUT_S} s"
+                f"no heartbeat from board {self.node_id} within {self.timeouts.connect_s} s"
             ) from exc
         except BaseException:
             await self.close()
@@ -288,12 +313,12 @@ class BoardClient:
             ):
                 return
             try:
-                async with asyncio.timeout(ACTIVATION_TIMEOUT_S):
+                async with asyncio.timeout(self.timeouts.activation_s):
                     await waiter
             except TimeoutError as exc:
                 if waiter.done() and waiter.exception() is not None:
                     raise
-                raise BoardTimeout(f"bank {bank} not active after {ACTIVATION_TIMEOUT_S} s") \
+                raise BoardTimeout(f"bank {bank} not active after {self.timeouts.activation_s} s") \
                     from exc
         finally:
             if entry in self._activation_waiters:
@@ -330,7 +355,7 @@ class BoardClient:
             frames_before = link.frames_sent
             started = loop.time()
             payload_per_frame = 63 if self.fd else 7
-            timeout = UPLOAD_BASE_TIMEOUT_S + UPLOAD_PER_FRAME_TIMEOUT_S * (
+            timeout = self.timeouts.upload_base_s + self.timeouts.upload_per_frame_s * (
                 len(payload) / payload_per_frame
             )
             try:
@@ -411,13 +436,13 @@ class BoardClient:
             self._send(COMMAND_ID, codec.encode_command(
                 codec.make_command(command, token, argument)))
             try:
-                async with asyncio.timeout(COMMAND_ACK_TIMEOUT_S):
+                async with asyncio.timeout(self.timeouts.command_ack_s):
                     ack = await future
             except TimeoutError as exc:
                 if future.done() and not future.cancelled() and future.exception() is not None:
                     raise
                 raise BoardTimeout(
-                    f"{command.name}: no acknowledgement within {COMMAND_ACK_TIMEOUT_S} s"
+                    f"{command.name}: no acknowledgement within {self.timeouts.command_ack_s} s"
                 ) from exc
         finally:
             self._acks.pop(token, None)
@@ -445,10 +470,10 @@ class BoardClient:
         while True:
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
             silent_s = loop.time() - self._last_heartbeat
-            if self.state is ClientState.CONNECTED and silent_s > BOARD_SILENT_TIMEOUT_S:
+            if self.state is ClientState.CONNECTED and silent_s > self.timeouts.board_silent_s:
                 self.state = ClientState.LOST
                 lost = BoardLost(
-                    f"board {self.node_id}: no heartbeat for {BOARD_SILENT_TIMEOUT_S} s"
+                    f"board {self.node_id}: no heartbeat for {self.timeouts.board_silent_s} s"
                 )
                 self._fail_pending(lost)
                 self._terminate_subscriptions(lost)

@@ -242,8 +242,9 @@ class SimulatedBoard:
     # ------------------------------------------------------------------ thread
     def _run(self) -> None:
         next_tick = time.monotonic()
-        ticks = 0
-        heartbeat_every = max(1, round(1.0 / (HEARTBEAT_RATE_HZ * self.tick_s)))
+        next_heartbeat = next_tick
+        # heartbeat by the wall clock: a board that cannot keep real time still says so
+        heartbeat_period = 1.0 / HEARTBEAT_RATE_HZ
         while not self._stop.is_set():
             now = time.monotonic()
             if now < next_tick:
@@ -269,9 +270,9 @@ class SimulatedBoard:
                 self.error = exc
                 self.silent = True
                 return
-            ticks += 1
-            if ticks % heartbeat_every == 0:
+            if now >= next_heartbeat:
                 self._heartbeat()
+                next_heartbeat = max(next_heartbeat + heartbeat_period, now)
             next_tick += self.tick_s
 
     def _handle_inbox(self, now: float) -> None:

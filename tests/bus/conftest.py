@@ -20,6 +20,7 @@ import numpy.typing as npt
 import pytest
 
 from drivers.bus import BusConfig, CanTransport
+from drivers.client import ClientTimeouts
 from sim_bus.board import SimulatedBoard
 from sim_bus.board_plant import TableFollowingPlant
 from tests.conftest import free_tcp_port
@@ -28,6 +29,9 @@ REPO = Path(__file__).resolve().parents[2]
 # The sim subprocess imports numpy, scipy and python-can before it says it is ready.
 SIM_READY_TIMEOUT_S = 60.0
 _channels = itertools.count()
+# The VM of ../shared/vcan-vm.md has no acceleration: everything is 10-30x slower.
+VM_TIMEOUTS = ClientTimeouts(connect_s=30.0, board_silent_s=20.0, command_ack_s=20.0,
+                             upload_base_s=60.0, upload_per_frame_s=0.2, activation_s=60.0)
 
 
 @dataclass
@@ -37,6 +41,7 @@ class Rig:
     node_id: int
     fd: bool
     board: SimulatedBoard | None  # None when the board runs in another process
+    timeouts: ClientTimeouts | None = None  # generous ones for the slow vcan VM
 
 
 def reference_codes(length: int = 1024) -> npt.NDArray[np.int16]:
@@ -125,11 +130,13 @@ def remote_rig(fd: bool) -> Iterator[Rig]:
 def vcan_rig(fd: bool) -> Iterator[Rig]:
     board_bus = can.Bus(interface="socketcan", channel="vcan0", fd=fd)
     # the ideal plant keeps the board's tick cheap in the slow (unaccelerated) VM
-    board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd)
+    # long ticks and watchdog: the VM runs Python 10-30x slower than real time
+    board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd,
+                           tick_s=0.05, watchdog_s=2.0)
     board.start()
     transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd))
     try:
-        yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board)
+        yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board, VM_TIMEOUTS)
     finally:
         transport.close()
         board.stop()

@@ -275,3 +275,32 @@ async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
             # the new tables took over at the first sample past a multiple of 2π
             step = 2 * math.pi * 5.0 / 10_000
             assert math.fmod(alpha, 2 * math.pi) <= step + 1e-9
+
+
+async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        async with BoardClient(rig.transport, rig.node_id) as board:
+            sent = board.stats.setpoints_sent
+            for bad in (float("nan"), float("inf"), 1e6):
+                with pytest.raises(ValueError):
+                    board.set_step_frequency(bad)
+            assert board.step_frequency_hz == 0.0
+            with pytest.raises(ValueError):
+                await board.upload_tables(np.zeros((4, 1000), dtype=np.int16))
+            with pytest.raises(ValueError):
+                await board.activate_bank(2)
+            assert board.isotp_frames_sent == 0
+            assert board.stats.setpoints_sent >= sent  # the stream itself carries on
+
+
+async def test_connect_to_an_absent_board_times_out() -> None:
+    from drivers.errors import NotConnected
+
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        board = BoardClient(rig.transport, 7)  # nobody answers as node 7
+        with pytest.raises(BoardTimeout):
+            await board.connect()
+        assert board.state is ClientState.CLOSED
+        with pytest.raises(NotConnected):
+            await board.enable()
+        await board.close()  # idempotent

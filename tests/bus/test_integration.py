@@ -33,7 +33,8 @@ async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBa
 
 async def test_walk_on_bus(rig: Rig) -> None:
     codes = reference_codes()
-    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd) as board:
+    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
+                           timeouts=rig.timeouts) as board:
         assert board.status is not None and board.status.banks_valid == (False, False)
         result = await board.upload_tables(codes)
         assert (result.bank, result.crc32) == (1, table_crc32(codes))
@@ -97,3 +98,25 @@ async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None
         for sim, bus in zip(boards, buses, strict=True):
             sim.stop()
             bus.shutdown()
+
+
+async def test_board_on_a_transport_shares_its_notifier() -> None:
+    import can
+
+    from drivers.bus import BusConfig, CanTransport
+    from sim_bus.board import SimulatedBoard
+    from sim_bus.board_plant import TableFollowingPlant
+
+    board_side = CanTransport(can.Bus(interface="virtual", channel="on-transport"),
+                              owns_bus=True)
+    sim = SimulatedBoard(board_side, 0, lambda _s: TableFollowingPlant(), fd=True)
+    sim.start()
+    host = CanTransport.open(BusConfig(interface="virtual", channel="on-transport", fd=True))
+    try:
+        async with BoardClient(host, 0, fd=True) as board:
+            result = await board.upload_tables(reference_codes(512))
+            assert result.table_length == 512 and sim.uploads_accepted == 1
+    finally:
+        host.close()
+        sim.stop()
+        board_side.close()
