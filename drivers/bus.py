@@ -125,8 +125,7 @@ class _Router(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         transport = self._transport
         transport.frames_received += 1
-        if transport.writer is not None:
-            transport.writer.on_message_received(msg)
+        transport._record(msg)
         if msg.is_error_frame:
             transport._on_error_frame(msg)
             return
@@ -152,6 +151,8 @@ class CanTransport:
         self.bus = bus
         self._owns_bus = owns_bus
         self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._record_lock = threading.Lock()
         self._sinks: dict[int, tuple[FrameSink, ErrorSink]] = {}
         self._links: list[IsoTpLink] = []
         self.writer: can.Listener | None = None
@@ -198,12 +199,19 @@ class CanTransport:
         if self._closed:
             raise BusError("transport is closed")
         try:
-            self.bus.send(msg)
+            # the event loop and the ISO-TP threads send; not every back-end is
+            # thread-safe (python-can-remote writes one websocket)
+            with self._send_lock:
+                self.bus.send(msg)
         except (can.CanError, OSError, ValueError) as exc:
             raise BusError(f"CAN send failed: {exc}") from exc
         self.frames_sent += 1
+        self._record(msg)
+
+    def _record(self, msg: can.Message) -> None:
         if self.writer is not None:
-            self.writer.on_message_received(msg)
+            with self._record_lock:  # the writers are not thread-safe
+                self.writer.on_message_received(msg)
 
     def isotp_link(self, node_id: int, *, fd: bool,
                    error_handler: Callable[[Exception], None] | None = None) -> IsoTpLink:
@@ -240,7 +248,9 @@ class CanTransport:
         self._links.clear()
         self.notifier.stop(timeout=2.0)
         if self.writer is not None:
-            self.writer.stop()
+            with self._record_lock:
+                self.writer.stop()
+                self.writer = None
         if self._owns_bus:
             self.bus.shutdown()
 
