@@ -146,7 +146,7 @@ async def _run_demo(args: argparse.Namespace, run_dir: Path, console: Console) -
     channel = f"piezo-demo-{uuid.uuid4().hex[:8]}"
     config = demo_config(run_dir, channel, port, args)
     endpoint = f"tcp/127.0.0.1:{port}"
-    console.print(f"[bold]piezo-ilc demo[/bold]  run directory {run_dir}")
+    console.print(f"[bold]piezo-ilc demo[/bold]  run directory {run_dir}", soft_wrap=True)
     console.print(f"  simulated board on virtual CAN channel {channel}, Zenoh on {endpoint}")
     board_bus = can.Bus(interface="virtual", channel=channel)
     board = SimulatedBoard(board_bus, node_id=1, fd=True, seed=args.seed)
@@ -248,9 +248,9 @@ def run(args: argparse.Namespace) -> int:
         f"trial messages received over Zenoh: {result['zenoh_trials']}"
         f" (malformed: {result['malformed']})"
     )
-    console.print(f"ledger: {result['ledger']}")
+    console.print(f"ledger: {result['ledger']}", soft_wrap=True)
     if report_path is not None:
-        console.print(f"[bold]report: {report_path}[/bold]")
+        console.print(f"[bold]report: {report_path}[/bold]", soft_wrap=True)
     console.print(f"demo took {elapsed:.1f} s")
     ok = result["finished"] and math.isfinite(last) and last < first and report_path is not None
     if not result["finished"]:

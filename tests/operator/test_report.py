@@ -1,0 +1,146 @@
+"""The PNG report, from a ledger written through the ledger's own API."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.models import TrialMetricsPayload
+from service.learning import Learner, trial_metrics
+from service.learning_config import LearningSettings
+from service.ledger import Ledger, NewState, RawSamples, TrialEntry
+from service.report import (
+    DEFAULT_METRES_PER_COUNT,
+    ReportError,
+    build_report,
+    load_report_data,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+TRIALS = 4
+
+
+def disturbed_trial(frequency_hz: float, seed: int, correction: float) -> RawSamples:
+    """A mover with an alpha-periodic disturbance, partly corrected, sampled at 10 kHz."""
+    rng = np.random.default_rng(seed)
+    time_s = np.arange(0, 0.5, 1e-4)
+    alpha = 2 * np.pi * frequency_hz * time_s + 0.3
+    disturbance = (1 - correction) * 20e-9 * np.sin(alpha) + 1e-9 * rng.standard_normal(alpha.size)
+    position = 3e-7 * alpha + disturbance
+    counts = np.round(position / DEFAULT_METRES_PER_COUNT).astype(np.int64)
+    return RawSamples(time_s, alpha, counts)
+
+
+def write_ledger(path: Path, retention: int = 50) -> list[float]:
+    """A campaign of TRIALS trials; returns the RMS(e_td) stored for each."""
+    settings = LearningSettings(harmonics=5)
+    learner = Learner(settings.to_config())
+    state = learner.initial_state()
+    ledger = Ledger(path, raw_sample_retention_trials=retention)
+    stored = []
+    try:
+        campaign = ledger.start_campaign("x", TRIALS, "{}")
+        ledger.save_state(
+            "x", campaign.id, NewState(0, state.to_json(), settings.model_dump_json(), "initial")
+        )
+        for index in range(TRIALS):
+            raw = disturbed_trial([2.0, 10.0][index % 2], index, correction=index / TRIALS)
+            position = raw.counts * DEFAULT_METRES_PER_COUNT
+            outcome = learner.learn(state, raw.alpha, position)
+            error = 3e-7 * (raw.alpha - raw.alpha[0]) - (position - position[0])
+            metrics = trial_metrics(raw.alpha, error)
+            stored.append(metrics.rms_trend_deviation)
+            state = outcome.state
+            entry = TrialEntry(
+                campaign_id=campaign.id,
+                actuator="x",
+                trial_index=index,
+                iteration=index,
+                ran_state_id=None,
+                table_crc32=None,
+                profile="constant",
+                profile_json="{}",
+                mean_step_frequency_hz=[2.0, 10.0][index % 2],
+                samples_received=raw.alpha.size,
+                samples_lost=0,
+                metrics=TrialMetricsPayload(
+                    rms_error_m=metrics.rms_error,
+                    rms_trend_deviation_m=metrics.rms_trend_deviation,
+                    slope=metrics.slope,
+                    max_abs_error_m=metrics.max_abs_error,
+                    sample_count=metrics.sample_count,
+                    alpha_coverage_rad=metrics.alpha_coverage,
+                ),
+                update_applied=True,
+                reason=None,
+                started_unix_s=0.0,
+                finished_unix_s=1.0,
+            )
+            ledger.record_trial(
+                entry,
+                NewState(state.iteration, state.to_json(), settings.model_dump_json()),
+                raw,
+                campaign_finished=index == TRIALS - 1,
+            )
+    finally:
+        ledger.close()
+    return stored
+
+
+def test_report_draws_the_ledger(tmp_path: Path) -> None:
+    ledger = tmp_path / "ledger.sqlite3"
+    stored = write_ledger(ledger)
+    data = load_report_data(ledger)
+    assert data.actuator == "x" and data.trial_numbers == list(range(TRIALS))
+    np.testing.assert_allclose(data.rms_trend_deviation, stored, rtol=1e-12)
+    np.testing.assert_allclose(data.frequency_hz, [2.0, 10.0, 2.0, 10.0], rtol=0)
+    assert [s.index for s in data.series] == [0, 2, 3]  # first, middle, last
+    for series in data.series:
+        # The report recomputes e_td from the raw counts: same RMS as the stored metric.
+        rms = math.sqrt(float(np.mean(series.trend_deviation**2)))
+        assert rms == pytest.approx(stored[series.index], rel=1e-9)
+    assert data.learned_iteration == TRIALS
+    assert data.learned_volts is not None and data.nominal_volts is not None
+    assert not np.allclose(data.learned_volts[2:], data.nominal_volts[2:], atol=1e-6)
+    np.testing.assert_allclose(data.learned_volts[:2], data.nominal_volts[:2], atol=1e-9)
+    assert data.contact is not None and data.contact.shape == (2, data.nominal_volts.shape[1])
+
+    png = build_report(ledger, tmp_path / "out" / "report.png", trials=[1])
+    assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 20_000
+
+
+def test_report_errors_are_specific(tmp_path: Path) -> None:
+    with pytest.raises(ReportError, match="no ledger"):
+        load_report_data(tmp_path / "missing.sqlite3")
+    empty = tmp_path / "empty.sqlite3"
+    Ledger(empty).close()
+    with pytest.raises(ReportError, match="no trials yet"):
+        load_report_data(empty)
+    not_sqlite = tmp_path / "junk.sqlite3"
+    not_sqlite.write_bytes(b"this is not a database" * 100)
+    with pytest.raises(ReportError, match="not a readable ledger"):
+        load_report_data(not_sqlite)
+    ledger = tmp_path / "ledger.sqlite3"
+    write_ledger(ledger, retention=2)
+    with pytest.raises(ReportError, match="has no trials of 'y'"):
+        load_report_data(ledger, actuator="y")
+    with pytest.raises(ReportError, match="trial 9 does not exist"):
+        load_report_data(ledger, trials=[9])
+    with pytest.raises(ReportError, match="pruned"):
+        load_report_data(ledger, trials=[0])
+    assert [s.index for s in load_report_data(ledger).series] == [2, 3]
+
+
+def test_report_cli(tmp_path: Path) -> None:
+    from service.cli.main import main
+
+    ledger = tmp_path / "ledger.sqlite3"
+    write_ledger(ledger)
+    out = tmp_path / "r.png"
+    assert main(["report", str(ledger), "--out", str(out), "--trials", "0,3"]) == 0
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    assert main(["report", str(tmp_path / "nope.sqlite3")]) == 1
+    assert main(["report", str(ledger), "--trials", "a,b"]) == 2
