@@ -21,13 +21,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.bus import CanTransport  # noqa: E402
-from drivers.client import BoardClient  # noqa: E402
-from drivers.protocol import codec, telemetry  # noqa: E402
-from drivers.protocol.busload import frame_time_s  # noqa: E402
-from drivers.protocol.constants import SAMPLE_RATE_HZ  # noqa: E402
-from sim_bus.board import SimulatedBoard  # noqa: E402
-from sim_bus.board_plant import TableFollowingPlant  # noqa: E402
+from drivers.bus import CanTransport
+from drivers.client import BoardClient
+from drivers.protocol import codec, telemetry
+from drivers.protocol.busload import frame_time_s
+from drivers.protocol.constants import SAMPLE_RATE_HZ
+from sim_bus.board import SimulatedBoard
+from sim_bus.board_plant import TableFollowingPlant
 
 
 def bench_decode(samples: int = 200_000) -> None:
@@ -36,9 +36,9 @@ def bench_decode(samples: int = 200_000) -> None:
     seq = np.arange(samples, dtype=np.int64)
     alpha = rng.integers(0, 2**24, samples)
     counts = rng.integers(-(2**23), 2**23, samples)
-    for name, frames, per_frame, message in (
-        ("classic", telemetry.encode_classic(seq, alpha, counts), 1, "TELEMETRY"),
-        ("fd", telemetry.encode_fd(0, alpha, counts), 7, "TELEMETRY_FD"),
+    for name, frames, message in (
+        ("classic", telemetry.encode_classic(seq, alpha, counts), "TELEMETRY"),
+        ("fd", telemetry.encode_fd(0, alpha, counts), "TELEMETRY_FD"),
     ):
         decode = telemetry.decode_classic if name == "classic" else telemetry.decode_fd
         start = time.perf_counter()

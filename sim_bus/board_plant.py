@@ -2,8 +2,9 @@
 else a minimal plant that follows the tables; and table interpolation at alpha.
 
 The minimal plant (TableFollowingPlant): the mover moves with the shear of the group in
-contact (clamp at or above the contact threshold): Δx = ĉ·Δs, averaged over the groups in contact during a takeover. No
-hysteresis, creep or noise; enough to show that positions follow the uploaded tables.
+contact (clamp at or above the contact threshold): Δx = ĉ·Δs, averaged over the groups
+in contact during a takeover. No hysteresis, creep or noise; enough to show that
+positions follow the uploaded tables.
 """
 
 from __future__ import annotations
