@@ -131,6 +131,8 @@ class CampaignRunner:
             self._books.replay_guard(
                 self.guard, [r for r in rows if r["campaign_id"] == campaign.id]
             )
+        elif self.campaign is not None:
+            self.forget_campaign()  # it was finished (or closed) by a commit we did not see
 
     def _adopt_campaign(self, campaign: CampaignRecord) -> None:
         self.campaign = campaign
@@ -139,7 +141,13 @@ class CampaignRunner:
         self.trial_index = campaign.next_trial_index
 
     async def prepare_campaign(self, clear_fault: bool) -> None:
-        """Before ``run``: open a new campaign unless an unfinished one continues."""
+        """Before ``run``: open a new campaign unless an unfinished one continues.
+
+        Memory is first re-read from the ledger: a task cancelled while its trial was being
+        committed (the worker thread finishes the transaction regardless) must not make the
+        next run repeat a trial the ledger already holds.
+        """
+        await self.load()
         if clear_fault and self._session is not None:
             with contextlib.suppress(*BOARD_FAULTS):
                 await asyncio.wait_for(self._session.clear_fault(), PROBE_TIMEOUT_S)

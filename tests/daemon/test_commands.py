@@ -143,3 +143,26 @@ async def test_absent_board_faults_and_retries(tmp_path: Path) -> None:
             assert axis.state is AxisState.STOPPED
         finally:
             await daemon.stop()
+
+
+@pytest.mark.timeout(120)
+async def test_stop_while_learning_then_start_repeats_nothing(tmp_path: Path) -> None:
+    with boards(1) as (channel, _):
+        config = daemon_config(tmp_path, [actuator("x", channel, campaign={"trials": 3})])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            axis = daemon.axes["x"]
+            await axis.start()
+            await wait_state(axis, AxisState.LEARNING)
+            await axis.stop()  # the worker thread may still commit the trial
+            await axis.start()
+            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+            assert axis.state is AxisState.IDLE, axis.reason
+            rows = daemon.ledger.trial_rows("x")
+        finally:
+            await daemon.stop()
+    assert [r["trial_index"] for r in rows] == [0, 1, 2]
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
