@@ -73,6 +73,8 @@ def bus_config(settings: BusSettings) -> BusConfig:
     }
     if settings.data_bitrate is not None:
         kwargs["data_bitrate"] = settings.data_bitrate
+    if settings.log_path is not None:
+        kwargs["log_path"] = settings.log_path
     return BusConfig(**kwargs)
 
 
@@ -92,7 +94,11 @@ def _open_transport(settings: BusSettings) -> CanTransport:
         bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusError(f"cannot open {settings.interface}:{settings.channel}: {exc}") from exc
-    return CanTransport(bus, owns_bus=True)
+    try:
+        return CanTransport(bus, log_path=settings.log_path, owns_bus=True)
+    except BaseException:
+        bus.shutdown()
+        raise
 
 
 class BusPool:

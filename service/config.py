@@ -59,6 +59,16 @@ class BusSettings(_Strict):
     options: dict[str, str | int | float | bool] = Field(
         default_factory=dict, description="extra keyword arguments for can.Bus (e.g. host)"
     )
+    log_path: Path | None = Field(
+        None, description="record all traffic (.blf or .asc), replayable with can.player"
+    )
+
+    @field_validator("log_path")
+    @classmethod
+    def _log_format(cls, value: Path | None) -> Path | None:
+        if value is not None and value.suffix.lower() not in (".blf", ".asc"):
+            raise ValueError(f"log_path must end in .blf or .asc, got {value}")
+        return value
 
     @field_validator("interface")
     @classmethod

@@ -62,7 +62,7 @@ def test_bad_frequency_is_named(tmp_path: Path) -> None:
 
 
 def test_duplicate_names_and_node_ids(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="unique.*'x'"):
+    with pytest.raises(ConfigError, match=r"unique.*'x'"):
         load_config(_write(tmp_path, MINIMAL + MINIMAL))
     text = MINIMAL + '[[actuators]]\nname = "y"\n'
     with pytest.raises(ConfigError, match="share node_id 1"):
@@ -107,3 +107,9 @@ def test_bad_environment_value_named(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PIEZO_ILC_STATUS_PERIOD_S", "-1")
     with pytest.raises(ConfigError, match="status_period_s"):
         config_from_mapping({"actuators": [{"name": "x"}]})
+
+
+def test_bus_log_path_format(tmp_path: Path) -> None:
+    text = MINIMAL + "[actuators.bus]\nlog_path = 'traffic.txt'\n"
+    with pytest.raises(ConfigError, match=r"actuators\[0\]\.bus\.log_path.*\.blf or \.asc"):
+        load_config(_write(tmp_path, text))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+import can
 import pytest
 
 from drivers.protocol.constants import UploadStatus
@@ -126,8 +127,10 @@ async def test_ten_percent_telemetry_loss_is_learned_from(tmp_path: Path) -> Non
 async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
     with boards(1) as (channel, (board,)):
         board.telemetry_drop_fraction = 0.10
+        recording = tmp_path / "traffic.blf"
         config = daemon_config(tmp_path, [actuator(
             "x", channel, autostart=True, max_loss_fraction=0.05,
+            bus={"log_path": str(recording)},
             campaign={"trials": 2, "cycles_per_trial": 3})])
         recorder = Recorder()
         daemon = Daemon(config)
@@ -146,3 +149,6 @@ async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
         assert t.metrics is not None  # still measured, just not learned from
         assert t.iteration == 0
     assert _ledger_trials(config.ledger.path, "x") == [(0, 0, 0), (1, 0, 0)]
+    # the bus traffic was recorded (bus.log_path) and reads back with python-can
+    frames = list(can.LogReader(str(recording)))
+    assert len(frames) > 100
