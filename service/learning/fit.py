@@ -26,7 +26,13 @@ import numpy as np
 import numpy.typing as npt
 import scipy.sparse
 
-from service.learning.basis import BasisFamily, FourierBasis, PeriodicRBFBasis, total_size
+from service.learning.basis import (
+    BasisFamily,
+    ConstantBasis,
+    FourierBasis,
+    PeriodicRBFBasis,
+    total_size,
+)
 from service.learning.design import TWO_PI
 from service.learning.errors import (
     IllConditioned,
@@ -97,8 +103,17 @@ class NormalEquations:
         if self._fourier is not None:
             n_max = 2 * self._fourier.harmonics
             self._bins = 1 << max(6, math.ceil(math.log2(BINS_PER_HARMONIC * n_max)))
-            # weight rows: 0 = ones, 1 = error, 2… = dense columns
-            self._moments = np.zeros((2 + m_dense, TAYLOR_ORDER + 1, self._bins))
+            # weight rows: 0 = ones, 1 = error, 2… = dense columns other than the constant
+            # (whose weights are the ones of row 0: one pass over the data fewer)
+            constant = np.zeros(m_dense, dtype=bool)
+            for family, first in self._dense_families:
+                if isinstance(family, ConstantBasis):
+                    constant[first : first + family.size] = True
+            self._own_row = ~constant
+            rows = np.zeros(m_dense, dtype=np.int64)
+            rows[self._own_row] = 2 + np.arange(int(self._own_row.sum()))
+            self._weight_row = rows  # row of each dense column (0 for the constant)
+            self._moments = np.zeros((2 + int(self._own_row.sum()), TAYLOR_ORDER + 1, self._bins))
         self.sample_count = 0
         self._sum_e2 = 0.0
         self._alpha_min = math.inf
@@ -179,7 +194,7 @@ class NormalEquations:
         nearest = np.rint(scaled)
         t = scaled - nearest  # in [-1/2, 1/2]
         index = nearest.astype(np.int64) % self._bins
-        weights = np.concatenate([np.ones((1, a.shape[0])), e[np.newaxis], phi_d.T])
+        weights = np.concatenate([np.ones((1, a.shape[0])), e[np.newaxis], phi_d.T[self._own_row]])
         rows = weights.shape[0]
         flat_index = (index[np.newaxis, :] + self._bins * np.arange(rows)[:, np.newaxis]).ravel()
         power = np.ones_like(t)
@@ -223,7 +238,7 @@ class NormalEquations:
             fc = self._fourier_columns
             gram[np.ix_(fc, fc)] = block
             rhs[fc] = np.concatenate([sums[1, 1:].real[:harmonics], sums[1, 1:].imag[:harmonics]])
-            cross = sums[2:, 1 : harmonics + 1]  # (dense columns, harmonics)
+            cross = sums[self._weight_row, 1 : harmonics + 1]  # (dense columns, harmonics)
             cross_block = np.concatenate([cross.real, cross.imag], axis=1)  # (dense, 2M)
             gram[np.ix_(dc, fc)] = cross_block
             gram[np.ix_(fc, dc)] = cross_block.T
