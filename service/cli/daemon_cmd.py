@@ -82,7 +82,12 @@ async def _attach_operator_surface(daemon: Any, config: Any) -> Any:
     except ImportError:
         log.warning("zenoh operator surface not available (service.zenoh_api.server)")
         return None
-    return await module.attach(daemon, config.zenoh)
+    from service.daemon import DaemonError
+
+    try:
+        return await module.attach(daemon, config.zenoh)
+    except (OSError, ValueError) as exc:  # endpoint in use, bad Zenoh configuration
+        raise DaemonError(f"cannot start the Zenoh operator surface: {exc}") from exc
 
 
 def run(args: argparse.Namespace) -> int:

@@ -65,3 +65,43 @@ async def test_restart_resumes_campaign_and_refuses_foreign_state(tmp_path: Path
     with pytest.raises(DaemonError, match=r"axis x: .*basis"):
         await foreign.start()
     await foreign.stop()
+
+
+@pytest.mark.timeout(120)
+def test_daemon_process_with_zenoh_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import free_tcp_port
+
+    port = free_tcp_port()
+    path = tmp_path / "d.toml"
+    path.write_text(
+        f'[ledger]\npath = "{tmp_path / "l.db"}"\n'
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+        '[[actuators]]\nname = "x"\n', encoding="utf-8")  # virtual bus, no board, no autostart
+    log = tmp_path / "daemon.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli.main", "daemon", "--config", str(path)],
+            cwd=Path(__file__).resolve().parents[2], stdout=out, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 90.0
+            while "daemon started" not in log.read_text():
+                assert process.poll() is None, log.read_text()
+                assert time.monotonic() < deadline, log.read_text()
+                time.sleep(0.05)
+            time.sleep(0.5)  # the operator surface is attached right after the start line
+            process.send_signal(signal.SIGTERM)
+            code = process.wait(timeout=60)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    text = log.read_text()
+    assert code == 0, text
+    assert "level=INFO logger=piezo_ilc.daemon msg=\"daemon stopped\"" in text
+    assert "Traceback" not in text
+    assert "zenoh operator surface not available" not in text
