@@ -29,6 +29,7 @@ REFRESH_S = 0.25
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # the campaign did not finish, or RMS(e_td) did not fall
+EXIT_USAGE = 2  # an option the embedded configuration refuses
 
 
 def register(subparsers: Any) -> None:
@@ -100,7 +101,9 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
         state = axis.state
         if state is AxisState.FAULT:
             return False
-        if state not in (AxisState.IDLE, AxisState.STOPPED):
+        if state is AxisState.STOPPED:  # someone stopped it (e.g. `piezo-ilc stop x`)
+            return False
+        if state is not AxisState.IDLE:
             seen_active = True
             return None
         return True if seen_active else None
@@ -130,7 +133,9 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
     return done
 
 
-async def _run_demo(args: argparse.Namespace, run_dir: Path, console: Console) -> dict[str, Any]:
+async def _run_demo(
+    args: argparse.Namespace, config: DaemonConfig, run_dir: Path, console: Console
+) -> dict[str, Any]:
     import asyncio
 
     import can
@@ -142,10 +147,8 @@ async def _run_demo(args: argparse.Namespace, run_dir: Path, console: Console) -
     from service.zenoh_api.settings import ZenohSettings
     from sim_bus.board import SimulatedBoard
 
-    port = free_loopback_port()
-    channel = f"piezo-demo-{uuid.uuid4().hex[:8]}"
-    config = demo_config(run_dir, channel, port, args)
-    endpoint = f"tcp/127.0.0.1:{port}"
+    channel = config.actuators[0].bus.channel
+    endpoint = config.zenoh.listen[0]
     console.print(f"[bold]piezo-ilc demo[/bold]  run directory {run_dir}", soft_wrap=True)
     console.print(f"  simulated board on virtual CAN channel {channel}, Zenoh on {endpoint}")
     board_bus = can.Bus(interface="virtual", channel=channel)
@@ -229,7 +232,16 @@ def run(args: argparse.Namespace) -> int:
     run_dir: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     began = time.monotonic()
-    result = asyncio.run(_run_demo(args, run_dir, console))
+    from service.config import ConfigError
+
+    try:
+        config = demo_config(
+            run_dir, f"piezo-demo-{uuid.uuid4().hex[:8]}", free_loopback_port(), args
+        )
+    except (ConfigError, ValueError) as exc:
+        console.print(f"piezo-ilc demo: bad option: {exc}", markup=False)
+        return EXIT_USAGE
+    result = asyncio.run(_run_demo(args, config, run_dir, console))
     first, last = _summary(console, result)
     report_path = run_dir / "report.png"
     try:

@@ -115,9 +115,9 @@ class LiveView:
                 continue
             campaign = ""
             if status.trial_index is not None and status.trial_count:
-                campaign = (
+                campaign = (  # the bar shows trials done, the label the current trial
                     f"{bar(status.trial_index / status.trial_count)} "
-                    f"{status.trial_index}/{status.trial_count}"
+                    f"{status.trial_index + 1}/{status.trial_count}"
                 )
             trial = bar(status.trial_progress) if status.trial_index is not None else ""
             notes = ", ".join(status.faults) or (status.reason or "")

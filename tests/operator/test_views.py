@@ -68,7 +68,7 @@ def test_live_view_shows_state_progress_trend_and_faults() -> None:
     console = Console(record=True, width=200)
     console.print(view.render())
     text = console.export_text()
-    assert "fault" in text and "4/8" in text and "21" in text and "board lost" in text
+    assert "fault" in text and "5/8" in text and "21" in text and "board lost" in text
     assert "2.00" in text  # last RMS(e_td) in nm
     assert "█▅▁" in text  # falling trend
     assert "1 malformed payloads dropped" in text
