@@ -39,6 +39,7 @@ log = logging.getLogger("piezo_ilc.zenoh")
 
 DEFAULT_HISTORY_LIMIT = 50  # trials a `history` query returns without ?limit=
 MAX_HISTORY_LIMIT = 10_000  # a bound so one query cannot ask for the whole ledger at once
+IN_FLIGHT_GRACE_S = 2.0  # at close, a command already running gets this long to finish
 
 
 class OperatedAxis(Protocol):
@@ -165,9 +166,11 @@ class OperatorSurface:
             with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()  # type: ignore[no-untyped-call]
         tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
         if tasks:
+            # Cancelling an axis command half-way is a last resort: give it a moment first.
+            _, pending = await asyncio.wait(tasks, timeout=IN_FLIGHT_GRACE_S)
+            for task in pending:
+                task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
         if self._publisher is not None:
             await asyncio.to_thread(self._publisher.close)

@@ -247,3 +247,16 @@ async def test_close_answers_a_command_in_flight(stack: Stack) -> None:
     await stack.surface.close()
     reply = await asyncio.wait_for(pending, 20)
     assert not reply.ok and reply.reason == "the daemon is shutting down"
+
+
+async def test_close_lets_a_command_in_flight_finish_within_the_grace(stack: Stack) -> None:
+    axis = stack.axes["a"]
+    axis.gate = asyncio.Event()
+    pending = asyncio.ensure_future(call(stack.client.command, "a", "start"))
+    await wait_for(lambda: "start" in axis.calls, "start reached the axis", 20)
+    closing = asyncio.ensure_future(stack.surface.close())
+    await asyncio.sleep(0.2)
+    axis.gate.set()  # the command completes while the surface is closing
+    await closing
+    reply = await asyncio.wait_for(pending, 20)
+    assert reply.ok and reply.state is AxisState.RUNNING
