@@ -89,6 +89,11 @@ def _validation_summary(error: ValidationError) -> str:
     return "; ".join(parts)
 
 
+def _is_concrete(chunk: str) -> bool:
+    """A key chunk without Zenoh wildcards (``*``, ``**``, ``$*``)."""
+    return "*" not in chunk and "$" not in chunk
+
+
 class OperatorSurface:
     """Everything the daemon shows on Zenoh; ``start()`` then ``close()`` (idempotent)."""
 
@@ -208,7 +213,7 @@ class OperatorSurface:
                     actuator=actuator,
                     reason=reason,
                 )
-                query.reply(query.key_expr, reply.model_dump_json())
+                query.reply(self._reply_key(query, actuator, kind), reply.model_dump_json())
             else:
                 error = ErrorReply(query=str(query.selector), reason=reason)
                 query.reply_err(error.model_dump_json())
@@ -226,19 +231,39 @@ class OperatorSurface:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
+    def _reply_key(self, query: zenoh.Query, actuator: str, kind: str) -> str:
+        """A concrete key inside the query's: replies name the actuator they come from."""
+        if kind != "command":
+            return f"{self._keys.prefix}/{actuator}/{kind}"
+        name = str(query.key_expr).rsplit("/", 1)[-1]
+        return self._keys.command(actuator, name if _is_concrete(name) else "invalid")
+
     async def _answer(self, query: zenoh.Query, actuator: str, kind: str) -> None:
         key = str(query.key_expr)
+        reply_key = self._reply_key(query, actuator, kind)
         try:
             if kind == "command":
                 data = query.payload.to_bytes() if query.payload is not None else b""
-                reply = await self._command(actuator, key.rsplit("/", 1)[-1], data)
-                query.reply(query.key_expr, reply.model_dump_json())
+                name = key.rsplit("/", 1)[-1]
+                if key != self._keys.command(actuator, name):
+                    # `piezo/*/cmd/start` would start every actuator at once: refuse.
+                    reply = CommandReply(
+                        ok=False,
+                        command=name,
+                        actuator=actuator,
+                        state=self._axes[actuator].state,
+                        reason="commands need an explicit key "
+                        f"{self._keys.command(actuator, '<name>')} without wildcards, got {key}",
+                    )
+                else:
+                    reply = await self._command(actuator, name, data)
+                query.reply(reply_key, reply.model_dump_json())
             else:
                 answer = await self._read(actuator, kind, query.parameters)
                 if isinstance(answer, ErrorReply):
                     query.reply_err(answer.model_dump_json())
                 else:
-                    query.reply(query.key_expr, answer.model_dump_json())
+                    query.reply(reply_key, answer.model_dump_json())
         except asyncio.CancelledError:
             self._reply_now(query, actuator, kind, "the daemon is shutting down")
             raise

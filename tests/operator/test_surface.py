@@ -260,3 +260,22 @@ async def test_close_lets_a_command_in_flight_finish_within_the_grace(stack: Sta
     await closing
     reply = await asyncio.wait_for(pending, 20)
     assert reply.ok and reply.state is AxisState.RUNNING
+
+
+async def test_wildcard_commands_are_refused_by_every_actuator(stack: Stack) -> None:
+    def query(selector: str) -> list[tuple[str, CommandReply]]:
+        return [
+            (str(r.ok.key_expr), CommandReply.model_validate_json(r.ok.payload.to_bytes()))
+            for r in stack.client.session.get(
+                selector, timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE
+            )
+            if r.ok is not None
+        ]
+
+    replies = sorted(await call(query, "piezo/*/cmd/start"))
+    assert [key for key, _ in replies] == ["piezo/a/cmd/start", "piezo/b/cmd/start"]
+    for _, reply in replies:
+        assert not reply.ok and "without wildcards" in (reply.reason or "")
+    [(key, reply)] = await call(query, "piezo/a/cmd/**")
+    assert key == "piezo/a/cmd/invalid" and not reply.ok
+    assert stack.axes["a"].calls == [] and stack.axes["b"].calls == []
