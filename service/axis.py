@@ -19,6 +19,7 @@ from service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
 from service.axis_loop import CampaignRunner, LiveValues
 from service.board_link import BoardSession
 from service.config import ActuatorConfig
+from service.learning_worker import LearningWorker, WorkerKind
 from service.ledger import Ledger, LedgerError
 from service.observer import DaemonObserver
 
@@ -53,6 +54,7 @@ class Axis:
         open_session: SessionOpener,
         observer: DaemonObserver,
         telemetry_decimation: int = 100,
+        worker: LearningWorker | None = None,
     ) -> None:
         self.config = config
         self.name = config.name
@@ -70,6 +72,8 @@ class Axis:
             set_state=self._set_state,
             live=self.live,
             telemetry_decimation=telemetry_decimation,
+            # without a daemon-owned worker, learn in the loop's thread pool
+            worker=worker if worker is not None else LearningWorker(WorkerKind.THREAD),
         )
         self._task: asyncio.Task[None] | None = None
         self._command_lock = asyncio.Lock()

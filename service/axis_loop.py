@@ -33,6 +33,7 @@ from service.campaign import Campaign, TrialPlan
 from service.config import ActuatorConfig, CampaignSettings
 from service.divergence import DivergenceGuard
 from service.learning_link import LearningLink
+from service.learning_worker import LearningWorker
 from service.ledger import CampaignRecord, Ledger
 from service.observer import DaemonObserver
 from service.trial import TrialData, TrialDataError, TrialRecorder
@@ -76,6 +77,7 @@ class CampaignRunner:
         set_state: Callable[[AxisState, str | None], None],
         live: LiveValues,
         telemetry_decimation: int,
+        worker: LearningWorker,
     ) -> None:
         self.config = config
         self._ledger = ledger
@@ -97,7 +99,7 @@ class CampaignRunner:
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
         self.guard = self._new_guard()
-        self._books = TrialBookkeeper(config, ledger, observer, self.learning)
+        self._books = TrialBookkeeper(config, ledger, observer, self.learning, worker)
 
     @property
     def iteration(self) -> int:

@@ -23,6 +23,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from service.api.models import MAX_STEP_FREQUENCY_HZ
 from service.learning_config import LearningSettings
+from service.learning_worker import WorkerKind
 from service.zenoh_api.settings import ZenohSettings
 
 ENV_PREFIX = "PIEZO_ILC_"
@@ -164,6 +165,10 @@ class DaemonConfig(BaseSettings):
     status_period_s: float = Field(0.25, gt=0.0, le=60.0)
     telemetry_decimation: int = Field(100, ge=1, description="publish every Nth sample")
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
+    learning_worker: WorkerKind = Field(
+        WorkerKind.PROCESS, description="learn in worker processes (own GIL) or threads"
+    )
+    learning_processes: int = Field(2, ge=1, le=64, description="at most this many children")
     actuators: list[ActuatorConfig] = Field(min_length=1)
 
     @classmethod

@@ -21,6 +21,7 @@ from service.axis import Axis, CommandRejected
 from service.board_link import BoardSession, BusPool
 from service.config import ActuatorConfig, DaemonConfig
 from service.learning import LearningError
+from service.learning_worker import LearningWorker
 from service.ledger import Ledger, LedgerError
 from service.observer import DaemonObserver, ObserverFanout
 
@@ -50,6 +51,10 @@ class Daemon:
         self._fanout = ObserverFanout()
         self._pool = BusPool()
         self._ledger: Ledger | None = None
+        self._worker = LearningWorker(
+            config.learning_worker,
+            max_workers=min(len(config.actuators), config.learning_processes),
+        )
         self._axes: dict[str, Axis] = {}
         self._status_task: asyncio.Task[None] | None = None
         self._stopped = asyncio.Event()
@@ -89,6 +94,7 @@ class Daemon:
             )
             for actuator in self.config.actuators:
                 await self._pool.acquire(actuator.bus)
+            await self._worker.start()  # children import the learning core meanwhile
             for actuator in self.config.actuators:
                 axis = Axis(
                     actuator,
@@ -96,6 +102,7 @@ class Daemon:
                     self._open_session,
                     self._fanout,
                     telemetry_decimation=self.config.telemetry_decimation,
+                    worker=self._worker,
                 )
                 try:
                     await axis.load()
@@ -149,6 +156,7 @@ class Daemon:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         await self._pool.close_all()
+        await self._worker.close()
         if self._ledger is not None:
             await asyncio.to_thread(self._ledger.close)
 

@@ -20,8 +20,9 @@ from service.api.models import TrialMetricsPayload, TrialPayload, WaveformPayloa
 from service.campaign import TrialPlan
 from service.config import ActuatorConfig
 from service.divergence import DivergenceGuard
-from service.learning import LearningError, LearningOutcome
+from service.learning import LearningError, LearningState
 from service.learning_link import LearningLink, metrics_payload
+from service.learning_worker import LearningWorker, WorkerOutcome
 from service.ledger import CampaignRecord, Ledger, NewState, RawSamples, TrialEntry
 from service.observer import DaemonObserver
 from service.trial import TWO_PI, TrialData
@@ -49,8 +50,10 @@ class TrialBookkeeper:
         ledger: Ledger,
         observer: DaemonObserver,
         learning: LearningLink,
+        worker: LearningWorker,
     ) -> None:
         self.config = config
+        self._worker = worker
         self._ledger = ledger
         self._observer = observer
         self._learning = learning
@@ -87,11 +90,15 @@ class TrialBookkeeper:
         alpha = data.alpha
         position = data.position(self.config.metres_per_count)
         reason = self._refusal(data)
-        outcome: LearningOutcome | None = None
+        outcome: WorkerOutcome | None = None
+        learned: LearningState | None = None
         metrics: TrialMetricsPayload | None = None
         if reason is None:
             try:
-                outcome = await asyncio.to_thread(learning.learn, alpha, position)
+                outcome = await self._worker.learn(
+                    learning.settings, learning.state, alpha, position
+                )
+                learned = LearningState.from_json(outcome.state_json)
                 metrics = metrics_payload(outcome.metrics)
             except LearningError as exc:
                 reason = f"refused by the learning core: {type(exc).__name__}: {exc}"
@@ -106,10 +113,8 @@ class TrialBookkeeper:
         ran_iteration = learning.iteration
         new_state: NewState | None = None
         divergence_reason: str | None = None
-        if outcome is not None:
-            new_state = NewState(
-                int(outcome.state.iteration), outcome.state.to_json(), learning.config_json
-            )
+        if outcome is not None and learned is not None:
+            new_state = NewState(learned.iteration, outcome.state_json, learning.config_json)
         if metrics is not None and self.config.divergence.enabled:
             tripped = guard.observe(
                 ran_iteration, plan.profile.mean_hz, metrics.rms_trend_deviation_m
@@ -152,9 +157,9 @@ class TrialBookkeeper:
             self._ledger.record_trial, entry, new_state, raw, finished
         )
         # Committed: only now does memory follow the ledger.
-        if outcome is not None:
-            learning.adopt(outcome.state, state_id)
-            learning.limited = bool(outcome.limited)
+        if outcome is not None and learned is not None:
+            learning.adopt(learned, state_id)
+            learning.limited = outcome.limited
         elif new_state is not None and new_state.source == "revert":
             reverted = await asyncio.to_thread(
                 self._ledger.state_for_iteration, self.config.name, new_state.iteration

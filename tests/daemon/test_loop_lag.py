@@ -16,6 +16,7 @@ from service.campaign import FAlphaProfile, TrialPlan
 from service.config import ActuatorConfig
 from service.divergence import DivergenceGuard
 from service.learning_link import LearningLink
+from service.learning_worker import LearningWorker, WorkerKind
 from service.ledger import Ledger
 from service.trial import TWO_PI, TrialData
 from service.trial_record import TrialBookkeeper
@@ -61,31 +62,61 @@ async def test_learning_never_stalls_the_loop(
     ledger = Ledger(tmp_path / "l.db")
     learning = LearningLink(config.learning)
     recorder = Recorder()
-    books = TrialBookkeeper(config, ledger, recorder, learning)
-    campaign = ledger.start_campaign("x", 1, "{}")
+    worker = LearningWorker(WorkerKind.PROCESS, max_workers=1)  # the daemon's default
+    books = TrialBookkeeper(config, ledger, recorder, learning, worker)
+    campaign = ledger.start_campaign("x", 2, "{}")
     data = _trial(100_000)
-    plan = TrialPlan(0, data.cycles, FAlphaProfile.constant(12.0, 10.0))
 
     position = data.position(config.metres_per_count)
     started = time.perf_counter()
-    learning.learn(data.alpha, position)  # the same work, measured on its own
+    learning.learn(data.alpha, position)  # the same update, measured on its own
     compute_s = time.perf_counter() - started
 
+    lines = []
+    try:
+        await worker.start()
+        for index in range(2):  # the first one also waits for the child to start
+            plan = TrialPlan(index, data.cycles, FAlphaProfile.constant(12.0, 10.0))
+            stop = asyncio.Event()
+            monitor = asyncio.create_task(_max_lag(stop))
+            await asyncio.sleep(0.05)  # the monitor is running before the work starts
+            started = time.perf_counter()
+            result = await books.learn_and_record(campaign, plan, data, DivergenceGuard(), 0.0)
+            elapsed_s = time.perf_counter() - started
+            stop.set()
+            worst_lag_s = await monitor
+            assert result.update_applied, result.reason
+            lines.append((index, elapsed_s, worst_lag_s))
+    finally:
+        await worker.close()
+        ledger.close()
+
+    # For comparison only (printed, not asserted): the same work in a worker thread, whose
+    # GIL the loop shares; on a busy host its lag can exceed the watchdog.
+    thread_worker = LearningWorker(WorkerKind.THREAD)
+    thread_ledger = Ledger(tmp_path / "t.db")
+    thread_books = TrialBookkeeper(config, thread_ledger, recorder,
+                                   LearningLink(config.learning), thread_worker)
+    thread_campaign = thread_ledger.start_campaign("x", 1, "{}")
     stop = asyncio.Event()
     monitor = asyncio.create_task(_max_lag(stop))
-    await asyncio.sleep(0.05)  # the monitor is running before the work starts
-    started = time.perf_counter()
-    result = await books.learn_and_record(campaign, plan, data, DivergenceGuard(), 0.0)
-    elapsed_s = time.perf_counter() - started
+    await asyncio.sleep(0.05)
+    await thread_books.learn_and_record(
+        thread_campaign, TrialPlan(0, data.cycles, FAlphaProfile.constant(12.0, 10.0)),
+        data, DivergenceGuard(), 0.0)
     stop.set()
-    worst_lag_s = await monitor
-    ledger.close()
+    thread_lag_s = await monitor
+    thread_ledger.close()
+    print(f"\n(comparison) same trial with a worker thread: largest loop lag "
+          f"{thread_lag_s * 1e3:.2f} ms")
+    record_property("loop_lag_thread_worker_ms", round(thread_lag_s * 1e3, 3))
 
-    print(f"\nlearn+record of {data.samples_received} samples, M = 100: {elapsed_s * 1e3:.1f} ms "
-          f"(learn alone {compute_s * 1e3:.1f} ms); largest loop lag {worst_lag_s * 1e3:.2f} ms; "
-          f"watchdog {WATCHDOG_PERIOD_S * 1e3:.0f} ms")
-    record_property("loop_lag_ms", round(worst_lag_s * 1e3, 3))
-    record_property("learn_and_record_ms", round(elapsed_s * 1e3, 1))
-    assert result.update_applied, result.reason
-    assert learning.iteration == 1
-    assert worst_lag_s < WATCHDOG_PERIOD_S
+    for index, elapsed_s, worst_lag_s in lines:
+        print(f"\ntrial {index}: learn+record of {data.samples_received} samples, M = 100, in a "
+              f"worker process: {elapsed_s * 1e3:.1f} ms (update alone, in this process: "
+              f"{compute_s * 1e3:.1f} ms); largest loop lag {worst_lag_s * 1e3:.2f} ms; "
+              f"watchdog {WATCHDOG_PERIOD_S * 1e3:.0f} ms")
+        record_property(f"loop_lag_ms_{index}", round(worst_lag_s * 1e3, 3))
+    assert learning.iteration == 2
+    for _, _, worst_lag_s in lines:
+        assert worst_lag_s < WATCHDOG_PERIOD_S

@@ -1,0 +1,130 @@
+"""Where a learning update runs: a worker process (default) or a worker thread.
+
+A worker *thread* keeps the event loop responsive only as long as it gets the GIL back
+quickly; numpy calls that hold the GIL while the thread is preempted by a busy host stall
+the loop for as long as the OS keeps the thread off the CPU, long enough to trip a
+board's 100 ms set-point watchdog. A worker *process* has its own GIL, so the loop only
+ever waits for the OS. Each child keeps the learners it built (keyed by the settings'
+JSON), so a trial costs one pickled copy of its samples each way, not a Learner rebuild.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import multiprocessing
+from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from service.learning import Learner, LearningError, LearningState, TrialMetrics
+from service.learning_config import LearningSettings
+
+SHUTDOWN_TIMEOUT_S = 10.0  # a child still learning when the daemon stops is waited this long
+
+
+class WorkerKind(StrEnum):
+    PROCESS = "process"
+    THREAD = "thread"
+
+
+class LearningWorkerError(LearningError):
+    """The worker itself failed (a child process died); the trial is not learned from."""
+
+
+@dataclass(frozen=True)
+class WorkerOutcome:
+    """What comes back from one update: the new state (JSON), metrics, whether limited."""
+
+    state_json: str
+    metrics: TrialMetrics
+    limited: bool
+
+
+@functools.lru_cache(maxsize=8)
+def _learner(settings_json: str) -> Learner:
+    return Learner(LearningSettings.model_validate_json(settings_json).to_config())
+
+
+def learn_once(
+    settings_json: str,
+    state_json: str,
+    alpha: npt.NDArray[np.float64],
+    position: npt.NDArray[np.float64],
+) -> WorkerOutcome:
+    """One update, from picklable arguments (runs in the child process or thread)."""
+    learner = _learner(settings_json)
+    state = LearningState.from_json(state_json, learner.config)
+    outcome = learner.learn(state, alpha, position)
+    return WorkerOutcome(outcome.state.to_json(), outcome.metrics, bool(outcome.limited))
+
+
+def _warm_up() -> None:
+    """Child initializer: import the learning core before the first trial needs it."""
+    _learner(LearningSettings().model_dump_json())
+
+
+class LearningWorker:
+    """Runs ``learn_once`` off the event loop; ``close()`` is idempotent."""
+
+    def __init__(self, kind: WorkerKind = WorkerKind.PROCESS, max_workers: int = 2) -> None:
+        self.kind = kind
+        self.max_workers = max(1, max_workers)
+        self._pool: Executor | None = None
+        self._closed = False
+
+    def _executor(self) -> Executor | None:
+        if self.kind is WorkerKind.THREAD:
+            return None  # the loop's default thread pool
+        if self._pool is None:
+            # spawn, not fork: the daemon has CAN reader threads a forked child would copy
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.max_workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_warm_up,
+            )
+        return self._pool
+
+    async def start(self) -> None:
+        """Start the children now (they import while the first trial runs).
+
+        Submitting to a fresh pool starts its processes in the submitting thread, so the
+        first submission is made from a worker thread, never from the event loop.
+        """
+        if self._closed:
+            raise LearningWorkerError("the learning worker is closed")
+        pool = self._executor()
+        if pool is not None:
+            await asyncio.to_thread(pool.submit, _warm_up)
+
+    async def learn(
+        self,
+        settings: LearningSettings,
+        state: LearningState,
+        alpha: npt.NDArray[np.float64],
+        position: npt.NDArray[np.float64],
+    ) -> WorkerOutcome:
+        """One update; raises the learning core's ``LearningError`` subclasses."""
+        if self._closed:
+            raise LearningWorkerError("the learning worker is closed")
+        loop = asyncio.get_running_loop()
+        args = (settings.model_dump_json(), state.to_json(), alpha, position)
+        try:
+            return await loop.run_in_executor(self._executor(), learn_once, *args)
+        except BrokenProcessPool as exc:
+            self._pool = None  # a fresh pool for the next trial
+            raise LearningWorkerError(f"the learning process died: {exc}") from exc
+
+    async def close(self) -> None:
+        """Shut the pool down (waits briefly for a child still learning)."""
+        self._closed = True
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            await asyncio.wait_for(
+                asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True),
+                SHUTDOWN_TIMEOUT_S,
+            )
