@@ -13,6 +13,9 @@ from __future__ import annotations
 import asyncio
 import functools
 import multiprocessing
+import os
+import threading
+import time
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -25,6 +28,7 @@ from service.learning import Learner, LearningError, LearningState, TrialMetrics
 from service.learning_config import LearningSettings
 
 SHUTDOWN_TIMEOUT_S = 10.0  # a child still learning when the daemon stops is waited this long
+PARENT_POLL_S = 0.5  # how soon an orphaned child (daemon killed with -9) exits
 
 
 class WorkerKind(StrEnum):
@@ -63,9 +67,22 @@ def learn_once(
     return WorkerOutcome(outcome.state.to_json(), outcome.metrics, bool(outcome.limited))
 
 
-def _warm_up() -> None:
-    """Child initializer: import the learning core before the first trial needs it."""
+def _exit_with_parent(parent_pid: int) -> None:
+    # A child blocked on the pool's queue never sees EOF when the daemon is killed (its
+    # siblings hold the queue's write end too), so it watches for being orphaned.
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)
+
+
+def _child_init(parent_pid: int) -> None:
+    """Child initializer: follow the parent's death; import the learning core now."""
+    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
     _learner(LearningSettings().model_dump_json())
+
+
+def _ready() -> None:
+    """No-op task: its submission starts the pool's processes."""
 
 
 class LearningWorker:
@@ -85,7 +102,8 @@ class LearningWorker:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.max_workers,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=_warm_up,
+                initializer=_child_init,
+                initargs=(os.getpid(),),
             )
         return self._pool
 
@@ -99,7 +117,7 @@ class LearningWorker:
             raise LearningWorkerError("the learning worker is closed")
         pool = self._executor()
         if pool is not None:
-            await asyncio.to_thread(pool.submit, _warm_up)
+            await asyncio.to_thread(pool.submit, _ready)
 
     async def learn(
         self,

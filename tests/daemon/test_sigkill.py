@@ -141,6 +141,30 @@ class Ledger:
         assert self.query("PRAGMA integrity_check") == [("ok",)]
 
 
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = entry.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(entry.parent.name))
+    return found
+
+
+def _assert_exit(pids: list[int], timeout_s: float = 15.0) -> None:
+    """The learning children of a killed daemon notice and exit (no orphans left)."""
+    deadline = time.monotonic() + timeout_s
+    alive = pids
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.1)
+        alive = [p for p in alive if Path(f"/proc/{p}").exists()
+                 and "Z" not in Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1][:3]]
+    assert not alive, f"orphaned learning processes still running: {alive}"
+
+
 def _wait(predicate: Callable[[], bool], what: str, process: DaemonProcess) -> None:
     deadline = time.monotonic() + PROCESS_DEADLINE_S
     while not predicate():
@@ -182,11 +206,14 @@ def test_sigkill_mid_trial_and_mid_upload(tmp_path: Path) -> None:
         try:
             _wait(lambda: len(ledger.trials()) >= 2 and board.state is BoardState.WALKING,
                   "a trial under way after two committed", first)
+            orphans = _children(first.process.pid)
             first.kill()
         finally:
             first.ensure_dead()
         committed = _assert_consistent(ledger)
         assert 2 <= committed < TRIALS
+        assert orphans  # the daemon learned in worker processes
+        _assert_exit(orphans)
         deadline = time.monotonic() + 10.0
         while board.step_frequency_hz != 0.0 and time.monotonic() < deadline:
             time.sleep(0.01)
