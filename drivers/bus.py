@@ -27,7 +27,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
-from drivers.protocol.isotp_stack import FilteredNotifierStack
+from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
 
 # SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
 # hands error frames over with this class in the arbitration id.
@@ -91,10 +91,11 @@ class IsoTpLink:
     """One host-side ISO-TP channel on the transport's bus (counts the frames it sends)."""
 
     def __init__(self, transport: CanTransport, txid: int, rxid: int, *, fd: bool,
-                 error_handler: Callable[[Exception], None] | None = None) -> None:
+                 error_handler: Callable[[Exception], None] | None = None,
+                 timeout_s: float = ISOTP_TIMEOUT_S) -> None:
         self.stack = FilteredNotifierStack(
             transport.bus, transport.notifier, txid=txid, rxid=rxid, fd=fd,
-            send=transport.send, error_handler=error_handler,
+            send=transport.send, error_handler=error_handler, timeout_s=timeout_s,
         )
         self.stack.start()
 
@@ -214,11 +215,13 @@ class CanTransport:
                 self.writer.on_message_received(msg)
 
     def isotp_link(self, node_id: int, *, fd: bool,
-                   error_handler: Callable[[Exception], None] | None = None) -> IsoTpLink:
+                   error_handler: Callable[[Exception], None] | None = None,
+                   timeout_s: float = ISOTP_TIMEOUT_S) -> IsoTpLink:
         """A host-side ISO-TP channel to board ``node_id``."""
         link = IsoTpLink(
             self, frame_id(ISOTP_HOST_TO_BOARD_ID, node_id),
             frame_id(ISOTP_BOARD_TO_HOST_ID, node_id), fd=fd, error_handler=error_handler,
+            timeout_s=timeout_s,
         )
         self._links.append(link)
         return link

@@ -56,6 +56,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
+from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S
 from drivers.protocol.tables import encode_transfer, table_crc32, validate_codes
 from drivers.stream import TelemetryBatch, TelemetryUnwrapper
 from drivers.subscription import END, Subscription
@@ -106,6 +107,7 @@ class ClientTimeouts:
     upload_base_s: float = UPLOAD_BASE_TIMEOUT_S
     upload_per_frame_s: float = UPLOAD_PER_FRAME_TIMEOUT_S
     activation_s: float = ACTIVATION_TIMEOUT_S
+    isotp_s: float = ISOTP_TIMEOUT_S  # flow-control / consecutive-frame timeout
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -181,7 +183,8 @@ class BoardClient:
         self._connected = loop.create_future()
         self.transport.attach(self.node_id, self._on_frame, self._on_bus_error_threadside)
         self._link = self.transport.isotp_link(
-            self.node_id, fd=self.fd, error_handler=self._on_isotp_error_threadside
+            self.node_id, fd=self.fd, error_handler=self._on_isotp_error_threadside,
+            timeout_s=self.timeouts.isotp_s,
         )
         self._tasks = [
             asyncio.create_task(self._stream_setpoints(), name=f"board{self.node_id}-setpoint"),
@@ -389,7 +392,7 @@ class BoardClient:
         """Let a cut-short transfer (board reset, timeout) end before the next one starts,
         so its late errors and frames are not taken for the new transfer's."""
         try:
-            async with asyncio.timeout(ISOTP_IDLE_TIMEOUT_S):
+            async with asyncio.timeout(max(ISOTP_IDLE_TIMEOUT_S, 3 * self.timeouts.isotp_s)):
                 while link.transmitting():  # noqa: ASYNC110 (state lives in the stack thread)
                     await asyncio.sleep(SUPERVISOR_PERIOD_S / 5)
         except TimeoutError as exc:

@@ -50,7 +50,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
-from drivers.protocol.isotp_stack import FilteredNotifierStack
+from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
 from drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
 from sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables
 
@@ -69,7 +69,8 @@ class SimulatedBoard:
 
     def __init__(self, bus_or_transport: Any, node_id: int, plant: Any = None, *,
                  seed: int = 0, fd: bool = False, watchdog_s: float = 0.1,
-                 tick_s: float = 0.01, keep_truth: bool = False) -> None:
+                 tick_s: float = 0.01, keep_truth: bool = False,
+                 isotp_timeout_s: float = ISOTP_TIMEOUT_S) -> None:
         frame_id(0, node_id)
         if not (watchdog_s > 0 and 0.001 <= tick_s <= 0.05):
             raise ValueError("watchdog_s must be > 0 and tick_s within 1..50 ms")
@@ -89,6 +90,7 @@ class SimulatedBoard:
         self.watchdog_s = watchdog_s
         self.tick_s = tick_s
         self.keep_truth = keep_truth
+        self.isotp_timeout_s = isotp_timeout_s
         self.samples_per_tick = round(tick_s * SAMPLE_RATE_HZ)
         # plant: a factory seed -> plant, actuator params, or None (default actuator)
         if callable(plant) and not hasattr(plant, "voltage_max"):
@@ -230,6 +232,7 @@ class SimulatedBoard:
             self.bus, self._notifier, txid=frame_id(ISOTP_BOARD_TO_HOST_ID, self.node_id),
             rxid=frame_id(ISOTP_HOST_TO_BOARD_ID, self.node_id), fd=self.fd, send=send,
             error_handler=lambda _error: None,  # a broken transfer simply never completes
+            timeout_s=self.isotp_timeout_s,
         )
         stack.start()
         self._isotp = stack

@@ -20,11 +20,12 @@ from drivers.protocol.constants import ISOTP_MAX_FRAME_SIZE
 # The receiver asks for a flow control every 32 frames: a sender never floods a SocketCAN
 # queue, and a lost receiver is noticed within one block.
 ISOTP_BLOCKSIZE = 32
-# Flow-control / consecutive-frame timeouts of the stack [ms] (can-isotp's defaults).
-ISOTP_TIMEOUT_MS = 1000
+# Flow-control / consecutive-frame timeout of the stack (can-isotp's default): the peer
+# answers a block within milliseconds; a second means it is gone.
+ISOTP_TIMEOUT_S = 1.0
 
 
-def isotp_params(*, fd: bool) -> dict[str, Any]:
+def isotp_params(*, fd: bool, timeout_s: float = ISOTP_TIMEOUT_S) -> dict[str, Any]:
     """Stack parameters: 8- or 64-byte frames, payloads above 4095 bytes enabled."""
     return {
         "tx_data_length": 64 if fd else 8,
@@ -33,8 +34,8 @@ def isotp_params(*, fd: bool) -> dict[str, Any]:
         "max_frame_size": ISOTP_MAX_FRAME_SIZE,
         "blocksize": ISOTP_BLOCKSIZE,
         "stmin": 0,
-        "rx_flowcontrol_timeout": ISOTP_TIMEOUT_MS,
-        "rx_consecutive_frame_timeout": ISOTP_TIMEOUT_MS,
+        "rx_flowcontrol_timeout": round(timeout_s * 1000),
+        "rx_consecutive_frame_timeout": round(timeout_s * 1000),
         "blocking_send": False,
     }
 
@@ -44,11 +45,12 @@ class FilteredNotifierStack(isotp.NotifierBasedCanStack):
 
     def __init__(self, bus: can.BusABC, notifier: can.Notifier, *, txid: int, rxid: int,
                  fd: bool, send: Callable[[can.Message], None],
-                 error_handler: Callable[[Exception], None] | None = None) -> None:
+                 error_handler: Callable[[Exception], None] | None = None,
+                 timeout_s: float = ISOTP_TIMEOUT_S) -> None:
         super().__init__(
             bus, notifier,
             address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
-            error_handler=error_handler, params=isotp_params(fd=fd),
+            error_handler=error_handler, params=isotp_params(fd=fd, timeout_s=timeout_s),
         )
         self._rxid = rxid
         self.frames_sent = 0

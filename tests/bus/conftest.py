@@ -31,7 +31,8 @@ SIM_READY_TIMEOUT_S = 60.0
 _channels = itertools.count()
 # The VM of ../shared/vcan-vm.md has no acceleration: everything is 10-30x slower.
 VM_TIMEOUTS = ClientTimeouts(connect_s=30.0, board_silent_s=20.0, command_ack_s=20.0,
-                             upload_base_s=60.0, upload_per_frame_s=0.2, activation_s=60.0)
+                             upload_base_s=60.0, upload_per_frame_s=0.2, activation_s=60.0,
+                             isotp_s=10.0)
 
 
 @dataclass
@@ -132,7 +133,7 @@ def vcan_rig(fd: bool) -> Iterator[Rig]:
     # the ideal plant keeps the board's tick cheap in the slow (unaccelerated) VM
     # long ticks and watchdog: the VM runs Python 10-30x slower than real time
     board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd,
-                           tick_s=0.05, watchdog_s=2.0)
+                           tick_s=0.05, watchdog_s=2.0, isotp_timeout_s=10.0)
     board.start()
     transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd))
     try:

@@ -32,13 +32,14 @@ async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBa
 
 
 async def test_walk_on_bus(rig: Rig) -> None:
-    codes = reference_codes()
+    slow_vm = rig.name.startswith("vcan")  # the vcan VM runs Python 10-30x slower
+    codes = reference_codes(256 if slow_vm else 1024)
     async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
                            timeouts=rig.timeouts) as board:
         assert board.status is not None and board.status.banks_valid == (False, False)
         result = await board.upload_tables(codes)
         assert (result.bank, result.crc32) == (1, table_crc32(codes))
-        assert result.frames_sent > 8192 // 64
+        assert result.frames_sent > codes.nbytes // 64
         await board.activate_bank(result.bank)
         assert board.status.active_bank == 1 and board.status.table_crc == result.crc32
         await board.zero_position()
@@ -49,7 +50,7 @@ async def test_walk_on_bus(rig: Rig) -> None:
             if status.state is BoardState.WALKING:
                 break
         updates.close()
-        batches = await _collect(board, 0.5 if rig.name.startswith("vcan") else 1.0)
+        batches = await _collect(board, 0.2 if slow_vm else 1.0)
         await board.stop()
         await board.disable()
         stats = board.stats
