@@ -40,6 +40,7 @@ def _handle(args: argparse.Namespace) -> int:
         ExperimentOptions,
         run_experiment,
     )
+    from service.experiments.runner import SEED_STRIDE
 
     if args.name == "list":
         width = max(len(name) for name in EXPERIMENTS)
@@ -50,7 +51,10 @@ def _handle(args: argparse.Namespace) -> int:
     options = ExperimentOptions(
         seed=args.seed, out_dir=out_dir, actuators=tuple(args.actuator or ())
     )
-    print(f"experiment {args.name}: seed {options.seed}, output {out_dir}/")
+    print(
+        f"experiment {args.name}: seed {options.seed} (trial j runs with seed "
+        f"{options.seed}·{SEED_STRIDE} + j, listed per trial in the CSV), output {out_dir}/"
+    )
     try:
         result = run_experiment(args.name, options)
     except ExperimentError as error:

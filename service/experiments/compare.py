@@ -92,12 +92,14 @@ def run_cells(
     seed: int,
     trial_count: int = TRIAL_COUNT,
     duration_s: float = TRIAL_DURATION_S,
+    schedule_set: dict[str, list[FAlpha]] | None = None,
 ) -> list[Cell]:
-    """Every method on every (actuator, schedule) cell."""
+    """Every method on every (actuator, schedule) cell (``schedules()`` unless given)."""
     cells: list[Cell] = []
+    chosen = schedule_set if schedule_set is not None else schedules(trial_count)
     for actuator in actuators:
         simulator = PlantSimulator(actuator)
-        for schedule_name, schedule in schedules(trial_count).items():
+        for schedule_name, schedule in chosen.items():
             campaigns = run_side_by_side(
                 make_methods(simulator), simulator, schedule, duration_s, seed
             )

@@ -29,6 +29,9 @@ if TYPE_CHECKING:
 from service.experiments.simulator import PlantSimulator
 
 FIG11_TRIALS = (0, 5, 9, 10, 15)
+# the last two trials of each block: is what learning leaves reproducible, and in what?
+SETTLED_PAIRS = ((3, 4), (8, 9), (13, 14), (18, 19))
+PROFILE_BINS = 256
 HARMONICS = 100
 FIG11_ALPHA_SPAN = 3.0 * np.pi  # the 1.5 cycles a 1.5 s trial covers at 1 Hz
 
@@ -52,9 +55,35 @@ def learn_campaign(
     return simulator, campaign
 
 
+def _alpha_profile(alpha: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Mean of ``values`` in equal bins of α mod 2π (the α-periodic part)."""
+    bins = np.minimum((np.mod(alpha, 2 * np.pi) / (2 * np.pi) * PROFILE_BINS).astype(int),
+                      PROFILE_BINS - 1)
+    counts = np.bincount(bins, minlength=PROFILE_BINS)
+    profile: np.ndarray = np.bincount(bins, values, PROFILE_BINS) / np.maximum(counts, 1)
+    return profile
+
+
+def residual_correlations(campaign: Campaign) -> list[tuple[int, int, float, float, float]]:
+    """For each kept pair of settled trials at one f_α: (j, k, f_α, correlation of e_td in
+    time from the trial start, correlation of their α-periodic profiles)."""
+    found = []
+    frequencies = campaign.series("f_alpha_hz")
+    for first, second in SETTLED_PAIRS:
+        if first not in campaign.snapshots or second not in campaign.snapshots:
+            continue
+        a, b = campaign.snapshots[first], campaign.snapshots[second]
+        n = min(a.alpha.size, b.alpha.size)
+        in_time = float(np.corrcoef(a.trend_deviation[:n], b.trend_deviation[:n])[0, 1])
+        in_alpha = float(np.corrcoef(_alpha_profile(a.alpha, a.trend_deviation),
+                                     _alpha_profile(b.alpha, b.trend_deviation))[0, 1])
+        found.append((first, second, float(frequencies[first]), in_time, in_alpha))
+    return found
+
+
 def plot(campaign: Campaign, title: str) -> Figure:
     """Top: RMS(e), RMS(e_td) and the floor per trial; bottom: e and e_td versus α."""
-    kept = sorted(campaign.snapshots)
+    kept = [t for t in FIG11_TRIALS if t in campaign.snapshots]
     figure, axes = new_figure(2, max(len(kept), 1), 3.0 * max(len(kept), 1), 6.4)
     gs = axes[0][0].get_gridspec()
     for axis in axes[0]:
@@ -92,7 +121,8 @@ def plot(campaign: Campaign, title: str) -> Figure:
 
 def run(options: ExperimentOptions) -> ExperimentResult:
     actuator = options.actuators[0] if options.actuators else "default"
-    simulator, campaign = learn_campaign(actuator, options.seed)
+    kept = tuple(sorted({*FIG11_TRIALS, *(t for pair in SETTLED_PAIRS for t in pair)}))
+    simulator, campaign = learn_campaign(actuator, options.seed, keep_trials=kept)
     out = output_dir(options.out_dir)
     csv_path = write_csv(
         out / "fig10.csv", figures_rows([campaign], {"actuator": simulator.name})
@@ -107,4 +137,8 @@ def run(options: ExperimentOptions) -> ExperimentResult:
             f"| {figures.trial} | {figures.f_alpha_hz:g} | {figures.rms_error * 1e9:.2f} | "
             f"{figures.rms_trend_deviation * 1e9:.3f} | {figures.floor_ratio:.3g} |"
         )
+    lines += ["", "| settled trials | f_α [Hz] | e_td correlation in time | "
+              "correlation of the α-periodic profiles |", "|---|---|---|---|"]
+    for first, second, frequency, in_time, in_alpha in residual_correlations(campaign):
+        lines.append(f"| {first}, {second} | {frequency:g} | {in_time:.2f} | {in_alpha:.2f} |")
     return ExperimentResult("fig10", options.seed, [csv_path], [png_path], "\n".join(lines))

@@ -10,6 +10,8 @@
 2. Harmonics: M = 10, 50, 100, 200 on the Fig. 10 schedule.
 3. Sparse samples: at 10 Hz, trials of 0.12 … 1.5 s (1.2 … 15 samples per 1024 bins),
    binned table against the α-domain fits.
+4. Time-domain ILC on the raw error against the detrended error, with and without the
+   shears' hysteresis (why the comparison's time-ILC learns the detrended error).
 """
 
 from __future__ import annotations
@@ -29,7 +31,12 @@ from service.experiments.common import (
     require,
     save_figure,
 )
-from service.experiments.methods import AlphaDomainILC, BinnedCorrection, CompensationMethod
+from service.experiments.methods import (
+    AlphaDomainILC,
+    BinnedCorrection,
+    CompensationMethod,
+    TimeDomainILC,
+)
 from service.experiments.registry import ExperimentOptions, ExperimentResult
 from service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
 from service.experiments.simulator import PlantSimulator
@@ -78,10 +85,8 @@ def gain_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
         )
         simulator = PlantSimulator(params)
         method = _fourier(simulator.design)
-        method_name = f"gamma_c={scale:.2f}"
         campaign = run_campaign(method, simulator, constant_schedule(trial_count=trial_count),
-                                duration_s, seed)
-        campaign.method = method_name
+                                duration_s, seed, label=f"gamma_c={scale:.2f}")
         guard = divergence.DivergenceGuard(
             GUARD_GROWTH_TOLERANCE, GUARD_WINDOW, GUARD_FREQUENCY_MATCH
         )
@@ -118,10 +123,29 @@ def sparse_study(actuator: str, seed: int, trial_count: int = 6) -> list[tuple[f
             _fourier(design),
         ]
         for method in methods:
+            label = f"{method.name} N={round(duration * simulator.sample_rate_hz)}"
             campaign = run_campaign(method, simulator, constant_schedule(
-                CONSTANT_FREQUENCY_HZ, trial_count), duration, seed)
-            campaign.method = f"{method.name} N={round(duration * simulator.sample_rate_hz)}"
+                CONSTANT_FREQUENCY_HZ, trial_count), duration, seed, label=label)
             results.append((duration, campaign))
+    return results
+
+
+def time_ilc_study(actuator: str, seed: int, trial_count: int = 6,
+                   duration_s: float = TRIAL_DURATION_S) -> list[Campaign]:
+    """Time-domain ILC at 10 Hz: raw or detrended error, hysteresis on or off."""
+    base = PlantSimulator(actuator).params
+    results: list[Campaign] = []
+    for hysteresis in (True, False):
+        params = base if hysteresis else base.replace(hysteresis_model="none")
+        simulator = PlantSimulator(params)
+        design = simulator.design
+        for detrend in (False, True):
+            method = TimeDomainILC(simulator.nominal_volts, 1.0 / design.shear_gain,
+                                   design.step_size, design.voltage_max, detrend=detrend)
+            label = (f"time-ILC {'detrended' if detrend else 'raw'}, hysteresis "
+                     f"{'on' if hysteresis else 'off'}")
+            results.append(run_campaign(method, simulator, constant_schedule(
+                CONSTANT_FREQUENCY_HZ, trial_count), duration_s, seed, label=label))
     return results
 
 
@@ -131,9 +155,11 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     gains = gain_study(actuator, options.seed)
     harmonics = harmonics_study(actuator, options.seed)
     sparse = sparse_study(actuator, options.seed)
+    time_ilc = time_ilc_study(actuator, options.seed)
     rows = figures_rows([g.campaign for g in gains], {"study": "gain", "actuator": actuator})
     rows += figures_rows(harmonics, {"study": "harmonics", "actuator": actuator})
     rows += figures_rows([c for _, c in sparse], {"study": "sparse", "actuator": actuator})
+    rows += figures_rows(time_ilc, {"study": "time-ILC", "actuator": actuator})
     csv_path = write_csv(out / "robustness.csv", rows)
 
     figure, axes = new_figure(1, 3, 15.0, 4.2)
@@ -160,7 +186,7 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     png_path = save_figure(figure, out / "robustness.png")
 
     return ExperimentResult("robustness", options.seed, [csv_path], [png_path],
-                            summary(gains, harmonics, sparse))
+                            summary(gains, harmonics, sparse, time_ilc))
 
 
 def _ratios(campaign: Campaign, trials: tuple[int, ...]) -> str:
@@ -169,7 +195,7 @@ def _ratios(campaign: Campaign, trials: tuple[int, ...]) -> str:
 
 
 def summary(gains: list[GainRun], harmonics: list[Campaign],
-            sparse: list[tuple[float, Campaign]]) -> str:
+            sparse: list[tuple[float, Campaign]], time_ilc: list[Campaign]) -> str:
     """Markdown tables of the three studies."""
     lines = ["| ĉ error ε | true γ·c | e_td/floor after 1 | 3 | 10 | divergence guard |",
              "|---|---|---|---|---|---|"]
@@ -185,4 +211,8 @@ def summary(gains: list[GainRun], harmonics: list[Campaign],
     lines += ["", "| method, samples per trial | e_td/floor after 1 | after 5 |", "|---|---|---|"]
     for _, campaign in sparse:
         lines.append(f"| {campaign.method} | {_ratios(campaign, (1, len(campaign.figures) - 1))} |")
+    lines += ["", "| time-domain ILC at 10 Hz | RMS(e_td) [nm] in trials 0…5 |", "|---|---|"]
+    for campaign in time_ilc:
+        values = ", ".join(f"{v * 1e9:.3g}" for v in campaign.series("rms_trend_deviation"))
+        lines.append(f"| {campaign.method} | {values} |")
     return "\n".join(lines)

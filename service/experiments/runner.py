@@ -136,6 +136,7 @@ def run_campaign(
     seed: int,
     keep_trials: Iterable[int] = (),
     floors: NoiseFloors | None = None,
+    label: str | None = None,
 ) -> Campaign:
     """Run ``len(schedule)`` trials of one method, learning after each.
 
@@ -148,10 +149,11 @@ def run_campaign(
     seed : base seed; trial j uses ``trial_seed(seed, j)``.
     keep_trials : trial indices whose error and tables are kept for plots.
     floors : shared noise floors (a fresh cache when None).
+    label : name of the campaign in figures and CSV rows (default: the method's name).
     """
     floors = floors or NoiseFloors(simulator)
     keep = set(keep_trials)
-    campaign = Campaign(method.name)
+    campaign = Campaign(label or method.name)
     sample_count = round(duration_s * simulator.sample_rate_hz)
     for trial_index, f_alpha in enumerate(schedule):
         seed_j = trial_seed(seed, trial_index)
@@ -161,7 +163,7 @@ def run_campaign(
         deviation = remove_line(trial.alpha, error)
         campaign.figures.append(
             TrialFigures(
-                method=method.name,
+                method=campaign.method,
                 trial=trial_index,
                 seed=seed_j,
                 f_alpha_hz=mean_frequency(f_alpha, duration_s),

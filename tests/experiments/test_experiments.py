@@ -60,9 +60,18 @@ def test_fig7_through_the_cli_writes_csv_and_png(
     assert (tmp_path / "fig7.png").stat().st_size > 10_000
 
 
+def test_schedules_are_the_papers() -> None:
+    sets = compare.schedules()
+    assert sets["constant 10 Hz"] == [10.0] * 21
+    varying = sets["varying 1-21 Hz"]
+    assert varying[:5] == [1.0] * 5 and varying[5:10] == [10.0] * 5
+    assert varying[10:15] == [21.0] * 5 and varying[15:20] == [17.0] * 5 and varying[20] == 1.0
+
+
 def test_short_comparison_supports_its_conclusions() -> None:
-    cells = compare.run_cells(["default"], seed=4, trial_count=7, duration_s=1.1)
-    assert [c.schedule_name for c in cells] == ["constant 10 Hz", "varying 1-21 Hz"]
+    short = {"constant 10 Hz": [10.0] * 5, "varying 10-17 Hz": [10.0] * 4 + [17.0] * 2}
+    cells = compare.run_cells(["default"], seed=4, duration_s=0.4, schedule_set=short)
+    assert [c.schedule_name for c in cells] == list(short)
     assert [c.method for c in cells[0].campaigns] == list(compare.METHOD_ORDER)
     # trial 0 runs the nominal tables for every method: same seed, same noise, same figure
     assert len({c.figures[0].rms_trend_deviation for c in cells[1].campaigns}) == 1
