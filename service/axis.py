@@ -16,11 +16,12 @@ import time
 from collections.abc import Awaitable, Callable
 
 from service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from service.axis_loop import CampaignRunner, LiveValues
+from service.axis_loop import CampaignRunner
 from service.board_link import BoardSession
 from service.config import ActuatorConfig
 from service.learning_worker import LearningWorker, WorkerKind
 from service.ledger import Ledger, LedgerError
+from service.live_telemetry import LiveValues
 from service.observer import DaemonObserver
 
 log = logging.getLogger("piezo_ilc.axis")

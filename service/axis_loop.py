@@ -21,13 +21,9 @@ import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
-
-import numpy as np
 
 from drivers.errors import BoardError, UploadRejected
-from drivers.stream import TelemetryBatch
-from service.api.models import AxisState, SetParams, TelemetryPayload
+from service.api.models import AxisState, SetParams
 from service.board_link import BoardSession
 from service.campaign import Campaign, TrialPlan
 from service.config import ActuatorConfig, CampaignSettings
@@ -35,6 +31,7 @@ from service.divergence import DivergenceGuard
 from service.learning_link import LearningLink
 from service.learning_worker import LearningWorker
 from service.ledger import CampaignRecord, Ledger
+from service.live_telemetry import LiveValues, TelemetryPublisher
 from service.observer import DaemonObserver
 from service.trial import TrialData, TrialDataError, TrialRecorder
 from service.trial_record import TrialBookkeeper
@@ -45,7 +42,6 @@ CONNECT_TIMEOUT_S = 5.0  # opening a session includes the first heartbeat from t
 RECONNECT_PERIOD_S = 0.5  # how often a faulted axis probes for its board
 PROBE_TIMEOUT_S = 1.0  # clear_fault must be acknowledged by a live board within this
 TRIAL_SLACK_S = 5.0  # extra time a trial may take beyond 2x its planned duration
-TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
 
 
 class TrialTimeout(TimeoutError):
@@ -53,16 +49,6 @@ class TrialTimeout(TimeoutError):
 
 
 BOARD_FAULTS: tuple[type[BaseException], ...] = (BoardError, TimeoutError, TrialDataError, OSError)
-
-
-@dataclass
-class LiveValues:
-    """The latest values the status payload shows (mutated by the runner)."""
-
-    trial_progress: float = 0.0
-    step_frequency_hz: float = 0.0
-    alpha_rad: float = 0.0
-    position_m: float = 0.0
 
 
 class CampaignRunner:
@@ -340,7 +326,15 @@ class CampaignRunner:
             await session.enable()
             self._enabled = True
         profile_t0: float | None = None
-        publisher = _TelemetryPublisher(self, recorder)
+        publisher = TelemetryPublisher(
+            self.config.name,
+            self.config.metres_per_count,
+            self.learning.step_size,
+            self._decimation,
+            self._live,
+            self._observer,
+            recorder,
+        )
         stream = session.telemetry()
         try:
             async with asyncio.timeout(deadline_s):
@@ -394,44 +388,3 @@ class CampaignRunner:
             break
         self._session, self._enabled, self._board_crc = session, False, None
         await self._pause(f"board back after {reason}; resume to continue")
-
-
-class _TelemetryPublisher:
-    """Decimated live samples and status values, at most every TELEMETRY_PERIOD_S."""
-
-    def __init__(self, runner: CampaignRunner, recorder: TrialRecorder) -> None:
-        self._runner = runner
-        self._recorder = recorder
-        self._last = -float("inf")
-
-    def feed(self, chunk: TelemetryBatch, now: float) -> None:
-        runner = self._runner
-        if chunk.alpha.size == 0:
-            return
-        mpc = runner.config.metres_per_count
-        live = runner._live
-        live.alpha_rad = float(chunk.alpha[-1])
-        live.position_m = float(chunk.counts[-1]) * mpc
-        live.trial_progress = self._recorder.progress()
-        if now - self._last < TELEMETRY_PERIOD_S:
-            return
-        self._last = now
-        step = runner._decimation
-        alpha = chunk.alpha[::step]
-        position = chunk.counts[::step].astype(np.float64) * mpc
-        origin = self._recorder.origin  # the trial's first sample, once it has started
-        a0, y0 = (
-            (origin[0], origin[1] * mpc)
-            if origin is not None
-            else (float(alpha[0]), float(position[0]))
-        )
-        error = runner.learning.step_size * (alpha - a0) - (position - y0)
-        runner._observer.on_telemetry(
-            TelemetryPayload(
-                actuator=runner.config.name,
-                time_s=chunk.time_s[::step].tolist(),
-                alpha_rad=alpha.tolist(),
-                position_m=position.tolist(),
-                error_m=error.tolist(),
-            )
-        )

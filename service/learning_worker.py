@@ -107,17 +107,28 @@ class LearningWorker:
             )
         return self._pool
 
-    async def start(self) -> None:
+    async def start(self, wait_ready: bool = False) -> None:
         """Start the children now (they import while the first trial runs).
 
         Submitting to a fresh pool starts its processes in the submitting thread, so the
-        first submission is made from a worker thread, never from the event loop.
+        first submission is made from a worker thread, never from the event loop. With
+        ``wait_ready``, return once a child has finished its start-up.
         """
         if self._closed:
             raise LearningWorkerError("the learning worker is closed")
         pool = self._executor()
         if pool is not None:
-            await asyncio.to_thread(pool.submit, _ready)
+            ready = await asyncio.to_thread(pool.submit, _ready)
+            if wait_ready:
+                try:
+                    await asyncio.wrap_future(ready)
+                except BrokenProcessPool as exc:
+                    self._pool = None
+                    raise LearningWorkerError(
+                        f"the learning process did not start: {exc} (a script that embeds "
+                        "the daemon needs the `if __name__ == '__main__':` guard, or "
+                        "learning_worker = 'thread')"
+                    ) from exc
 
     async def learn(
         self,

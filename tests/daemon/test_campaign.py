@@ -37,8 +37,8 @@ def test_varying_profiles_integrate_to_whole_cycles(kind: ProfileKind) -> None:
     for index in range(4):
         plan = campaign.plan(index)
         profile = plan.profile
-        integral, _ = quad(lambda t: float(profile.frequency_at(t)), 0.0, profile.duration_s,
-                           limit=200, points=np.cumsum([s.duration_s for s in profile.segments]))
+        knots = np.cumsum([s.duration_s for s in profile.segments])
+        integral, _ = quad(profile.frequency_at, 0.0, profile.duration_s, limit=200, points=knots)
         assert integral == pytest.approx(plan.cycles, rel=1e-6)
         assert math.isclose(plan.cycles, round(plan.cycles))
     ramp = Campaign(CampaignSettings(profile=ProfileKind.RAMPS)).plan(0).profile

@@ -53,7 +53,7 @@ def test_trial_state_and_raw_commit_together(tmp_path: Path) -> None:
     campaign = ledger.start_campaign("x", 3, "{}")
     ledger.save_state("x", None, NewState(0, '{"s":0}', "{}", "initial"))
     for i in range(3):
-        trial_id, state_id = ledger.record_trial(
+        _, state_id = ledger.record_trial(
             _entry(campaign.id, i, i), NewState(i + 1, f'{{"s":{i + 1}}}', "{}"), _raw(),
             campaign_finished=i == 2,
         )

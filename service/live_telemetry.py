@@ -1,0 +1,81 @@
+"""What an axis shows while it runs: live status values and decimated telemetry payloads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.stream import TelemetryBatch
+from service.api.models import TelemetryPayload
+from service.observer import DaemonObserver
+from service.trial import TrialRecorder
+
+TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
+
+
+@dataclass
+class LiveValues:
+    """The latest values the status payload shows (mutated by the campaign runner)."""
+
+    trial_progress: float = 0.0
+    step_frequency_hz: float = 0.0
+    alpha_rad: float = 0.0
+    position_m: float = 0.0
+
+
+class TelemetryPublisher:
+    """Per trial: updates ``LiveValues`` on every batch and publishes every
+    ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the error
+    κ·(α − α₀) − (y − y₀) relative to the trial's first sample."""
+
+    def __init__(
+        self,
+        actuator: str,
+        metres_per_count: float,
+        step_size: float,
+        decimation: int,
+        live: LiveValues,
+        observer: DaemonObserver,
+        recorder: TrialRecorder,
+    ) -> None:
+        self._actuator = actuator
+        self._metres_per_count = metres_per_count
+        self._step_size = step_size
+        self._decimation = decimation
+        self._live = live
+        self._observer = observer
+        self._recorder = recorder
+        self._last = -float("inf")
+
+    def feed(self, chunk: TelemetryBatch, now: float) -> None:
+        """Take one batch received at loop time ``now`` [s]."""
+        if chunk.alpha.size == 0:
+            return
+        mpc = self._metres_per_count
+        live = self._live
+        live.alpha_rad = float(chunk.alpha[-1])
+        live.position_m = float(chunk.counts[-1]) * mpc
+        live.trial_progress = self._recorder.progress()
+        if now - self._last < TELEMETRY_PERIOD_S:
+            return
+        self._last = now
+        step = self._decimation
+        alpha = chunk.alpha[::step]
+        position = chunk.counts[::step].astype(np.float64) * mpc
+        origin = self._recorder.origin  # the trial's first sample, once it has started
+        a0, y0 = (
+            (origin[0], origin[1] * mpc)
+            if origin is not None
+            else (float(alpha[0]), float(position[0]))
+        )
+        error = self._step_size * (alpha - a0) - (position - y0)
+        self._observer.on_telemetry(
+            TelemetryPayload(
+                actuator=self._actuator,
+                time_s=chunk.time_s[::step].tolist(),
+                alpha_rad=alpha.tolist(),
+                position_m=position.tolist(),
+                error_m=error.tolist(),
+            )
+        )
