@@ -19,9 +19,9 @@ CHANNEL_NAMES = ("c1", "c2", "s1", "s2")
 
 def run(options: ExperimentOptions) -> ExperimentResult:
     actuator = options.actuators[0] if options.actuators else "default"
-    simulator, campaign = learn_campaign(actuator, options.seed, keep_trials=())
-    learned = campaign.next_tables_volts
-    assert learned is not None  # run_campaign always sets it
+    last = TRIAL_COUNT - 1
+    simulator, campaign = learn_campaign(actuator, options.seed, keep_trials=(last,))
+    learned = campaign.snapshots[last].tables_volts  # run in trial 20, learned from 0…19
     nominal = simulator.nominal_volts
     contact = np.asarray(simulator.nominal.contact, dtype=bool)
     angles = 2.0 * np.pi * np.arange(nominal.shape[1]) / nominal.shape[1]

@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from service.experiments.errors import TrialDataError
+from service.experiments.errors import ExperimentError, TrialDataError
 from service.experiments.methods import CompensationMethod, remove_line
 from service.experiments.trial import (
     Command,
@@ -116,10 +116,12 @@ class NoiseFloors:
 
     def __init__(self, simulator: TrialSimulator) -> None:
         self._simulator = simulator
-        self._cache: dict[tuple[int, int, float], float] = {}
+        self._cache: dict[tuple[int, float, float | int], float] = {}
 
     def get(self, trial: int, f_alpha: FAlpha, duration_s: float, seed: int) -> float:
-        key = (trial, seed, duration_s)
+        del trial  # the seed already names the trial; kept for readable call sites
+        profile = id(f_alpha) if callable(f_alpha) else float(f_alpha)
+        key = (seed, duration_s, profile)
         if key not in self._cache:
             floor = self._simulator.noise_floor(f_alpha, duration_s, seed)
             if not (math.isfinite(floor) and floor > 0.0):
@@ -177,7 +179,14 @@ def run_campaign(
             campaign.snapshots[trial_index] = TrialSnapshot(
                 trial.alpha, error, deviation, command.tables_volts.copy()
             )
-        method.learn(trial)
+        try:
+            method.learn(trial)
+        except ExperimentError:
+            raise
+        except ValueError as error:  # LearningError and friends: say which trial and method
+            raise TrialDataError(
+                f"{campaign.method} could not learn from trial {trial_index}: {error}"
+            ) from error
     campaign.next_tables_volts = method.command(sample_count).tables_volts.copy()
     return campaign
 

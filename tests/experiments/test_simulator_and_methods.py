@@ -105,3 +105,18 @@ def test_feed_forward_changes_shears_only_and_helps_the_first_trial() -> None:
         [NoLearning(simulator.nominal_volts), wrapped], simulator, [5.0], 0.4, seed=3
     )
     assert feed_forward.floor_ratios()[0] < 0.9 * nominal.floor_ratios()[0]
+
+
+def test_a_trial_the_learner_refuses_is_a_trial_data_error(simulator: PlantSimulator) -> None:
+    with pytest.raises(TrialDataError, match="could not learn from trial 0"):
+        run_campaign(_fourier(simulator), simulator, [1.0], 0.5, seed=0)  # half a cycle
+
+
+def test_noise_floors_depend_on_the_step_frequency(simulator: PlantSimulator) -> None:
+    from service.experiments.runner import NoiseFloors
+
+    floors = NoiseFloors(simulator)
+    slow = floors.get(0, 1.0, 1.1, seed=9)
+    fast = floors.get(0, 21.0, 1.1, seed=9)
+    assert slow != fast
+    assert floors.get(0, 1.0, 1.1, seed=9) == slow
