@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import logging
 import multiprocessing
 import os
 import threading
@@ -26,6 +27,8 @@ import numpy.typing as npt
 
 from service.learning import Learner, LearningError, LearningState, TrialMetrics
 from service.learning_config import LearningSettings
+
+log = logging.getLogger("piezo_ilc.daemon")
 
 SHUTDOWN_TIMEOUT_S = 10.0  # a child still learning when the daemon stops is waited this long
 PARENT_POLL_S = 0.5  # how soon an orphaned child (daemon killed with -9) exits
@@ -153,7 +156,11 @@ class LearningWorker:
         self._closed = True
         pool, self._pool = self._pool, None
         if pool is not None:
-            await asyncio.wait_for(
-                asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True),
-                SHUTDOWN_TIMEOUT_S,
-            )
+            try:
+                await asyncio.wait_for(
+                    asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True),
+                    SHUTDOWN_TIMEOUT_S,
+                )
+            except TimeoutError:
+                # the child finishes its update and exits on its own; stopping goes on
+                log.warning("learning process still busy after %.0f s", SHUTDOWN_TIMEOUT_S)
