@@ -103,3 +103,23 @@ def test_settings_round_trip_json() -> None:
     settings = ZenohSettings(connect=["tls/router.lab:7447"], commands="read-only")
     again = ZenohSettings.model_validate(json.loads(settings.model_dump_json()))
     assert again == settings
+
+
+def test_cli_connection_settings_from_a_daemon_config(tmp_path: Path) -> None:
+    import argparse
+
+    from service.cli.operator_cmd import settings_from_args
+
+    toml = tmp_path / "daemon.toml"
+    toml.write_text(
+        '[zenoh]\nlisten = ["tcp/127.0.0.1:7600"]\nprefix = "lab"\ncommands = "read-only"\n'
+        '[[actuators]]\nname = "x"\n'
+    )
+    args = argparse.Namespace(config=toml, prefix=None, zenoh_config=None, connect=None)
+    settings = settings_from_args(args)
+    assert settings.prefix == "lab" and settings.listen == ["tcp/127.0.0.1:7600"]
+    operator = zenoh_config(settings, SessionRole.OPERATOR)
+    assert value(operator, "connect/endpoints") == ["tcp/127.0.0.1:7600"]
+    args.connect, args.prefix = ["tcp/127.0.0.1:7700"], "other"
+    overridden = settings_from_args(args)
+    assert overridden.connect == ["tcp/127.0.0.1:7700"] and overridden.prefix == "other"
