@@ -9,7 +9,8 @@
    headroom to double the shear stroke.
 2. Harmonics: M = 10, 50, 100, 200 on the Fig. 10 schedule.
 3. Sparse samples: at 10 Hz, trials of 0.12 … 1.5 s (1.2 … 15 samples per 1024 bins),
-   binned table against the α-domain fits.
+   and 0.15 s trials with f_α ramping 5 → 21 Hz (non-equidistant in α), binned table
+   against the α-domain fit.
 4. Time-domain ILC on the raw error against the detrended error, with and without the
    shears' hysteresis (why the comparison's time-ILC learns the detrended error).
 """
@@ -40,10 +41,12 @@ from service.experiments.methods import (
 from service.experiments.registry import ExperimentOptions, ExperimentResult
 from service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
 from service.experiments.simulator import PlantSimulator
+from service.experiments.trial import FAlpha, FloatArray
 
 GAIN_ERRORS = (-0.6, -0.4, -0.2, 0.2, 1.0)  # ε: ĉ = c·(1 + ε)
 HARMONIC_COUNTS = (10, 50, 100, 200)
 SPARSE_DURATIONS_S = (0.12, 0.25, 0.5, 1.5)
+RAMP_DURATION_S = 0.15  # 5 → 21 Hz: 1.95 cycles, N = 1500
 ROBUSTNESS_STEP_SIZE = 1.5e-7  # κ/2: headroom for the doubled stroke c = ĉ/2 needs
 # The daemon's defaults (service.config): worse by 50 % for 2 trials at a matching f_α.
 GUARD_GROWTH_TOLERANCE = 0.5
@@ -111,21 +114,33 @@ def harmonics_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
     ]
 
 
+def ramp_profile(t: FloatArray) -> FloatArray:
+    """f_α rising linearly from 5 to 21 Hz over a trial of ``RAMP_DURATION_S``."""
+    frequency: FloatArray = 5.0 + (16.0 / RAMP_DURATION_S) * t
+    return frequency
+
+
 def sparse_study(actuator: str, seed: int, trial_count: int = 6) -> list[tuple[float, Campaign]]:
-    """Binned table and Fourier + slope at 10 Hz for shorter and shorter trials."""
+    """Binned table and Fourier + slope at 10 Hz for shorter and shorter trials, and in
+    short trials whose f_α ramps from 5 to 21 Hz (samples 4× denser in α at the start)."""
     simulator = PlantSimulator(actuator)
     design = simulator.design
     results: list[tuple[float, Campaign]] = []
-    for duration in SPARSE_DURATIONS_S:
+    cases: list[tuple[str, float, FAlpha]] = [
+        (f"10 Hz N={round(d * simulator.sample_rate_hz)}", d, CONSTANT_FREQUENCY_HZ)
+        for d in SPARSE_DURATIONS_S
+    ]
+    cases.append((f"ramp 5-21 Hz N={round(RAMP_DURATION_S * simulator.sample_rate_hz)}",
+                  RAMP_DURATION_S, ramp_profile))
+    for case, duration, f_alpha in cases:
         methods: list[CompensationMethod] = [
             BinnedCorrection(simulator.nominal_volts, 1.0 / design.shear_gain,
                              design.step_size, bin_count=1024),
             _fourier(design),
         ]
         for method in methods:
-            label = f"{method.name} N={round(duration * simulator.sample_rate_hz)}"
-            campaign = run_campaign(method, simulator, constant_schedule(
-                CONSTANT_FREQUENCY_HZ, trial_count), duration, seed, label=label)
+            campaign = run_campaign(method, simulator, [f_alpha] * trial_count, duration, seed,
+                                    label=f"{method.name} {case}")
             results.append((duration, campaign))
     return results
 
@@ -178,7 +193,7 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     for _, campaign in sparse:
         axes[0][2].semilogy(campaign.series("trial"), campaign.floor_ratios(), ".-",
                             label=campaign.method)
-    axes[0][2].set_title("samples per trial at 10 Hz (1024 bins)", fontsize=9)
+    axes[0][2].set_title("samples per trial (1024 bins)", fontsize=9)
     for axis in axes[0]:
         axis.set_xlabel("trial")
         axis.legend(fontsize=6)
