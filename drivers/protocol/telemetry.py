@@ -63,13 +63,21 @@ class RawTelemetry:
 _EMPTY = np.zeros(0, dtype=np.int64)
 
 
+def _join(frames: Sequence[bytes | bytearray], size: int) -> tuple[bytes, int]:
+    """The frames of exactly ``size`` bytes concatenated, and how many were not."""
+    data = b"".join(frames)
+    if len(data) == size * len(frames) and all(len(f) == size for f in frames):
+        return data, 0
+    good = [bytes(f) for f in frames if len(f) == size]
+    return b"".join(good), len(frames) - len(good)
+
+
 def decode_classic(frames: Sequence[bytes | bytearray]) -> RawTelemetry:
     """Decode classic telemetry frames; frames of the wrong length are counted and dropped."""
-    good = [bytes(f) for f in frames if len(f) == CLASSIC_FRAME_BYTES]
-    malformed = len(frames) - len(good)
-    if not good:
+    data, malformed = _join(frames, CLASSIC_FRAME_BYTES)
+    if not data:
         return RawTelemetry(_EMPTY, _EMPTY, _EMPTY, malformed)
-    words = np.frombuffer(b"".join(good), dtype="<u8")
+    words = np.frombuffer(data, dtype="<u8")
     sequence = (words & np.uint64(0xFFFF)).astype(np.int64)
     alpha = ((words >> np.uint64(16)) & np.uint64(0xFFFFFF)).astype(np.int64)
     counts = ((words >> np.uint64(40)) & np.uint64(0xFFFFFF)).astype(np.int64)
@@ -82,11 +90,10 @@ def decode_fd(frames: Sequence[bytes | bytearray]) -> RawTelemetry:
 
     Frames of the wrong length or with a sample count outside 1..7 are counted and dropped.
     """
-    good = [bytes(f) for f in frames if len(f) == FD_FRAME_BYTES]
-    malformed = len(frames) - len(good)
-    if not good:
+    data, malformed = _join(frames, FD_FRAME_BYTES)
+    if not data:
         return RawTelemetry(_EMPTY, _EMPTY, _EMPTY, malformed)
-    records = np.frombuffer(b"".join(good), dtype=FD_DTYPE)
+    records = np.frombuffer(data, dtype=FD_DTYPE)
     count = records["sample_count"].astype(np.int64)
     valid = (count >= 1) & (count <= TELEMETRY_FD_SAMPLES)
     malformed += int(np.count_nonzero(~valid))
