@@ -61,6 +61,7 @@ class TrialRecorder:
         self.cycles = cycles
         self.seq_step = seq_step
         self._start_alpha: float | None = None
+        self._boundary: float | None = None
         self._end_alpha: float | None = None
         self._chunks: list[tuple[npt.NDArray[np.float64], ...]] = []
         self._counts: list[npt.NDArray[np.int64]] = []
@@ -124,7 +125,11 @@ class TrialRecorder:
             raise TrialDataError("alpha ran backwards inside a trial (unwrapped alpha expected)")
         self._last_alpha = float(a[-1])
         if self._start_alpha is None:
-            boundary = TWO_PI * math.ceil(float(a[0]) / TWO_PI - 1e-9)
+            if self._boundary is None:
+                # The first multiple of 2π at or after the first sample seen; fixed once,
+                # since the crossing may fall between two batches.
+                self._boundary = TWO_PI * math.ceil(float(a[0]) / TWO_PI - 1e-9)
+            boundary = self._boundary
             inside = np.nonzero(a >= boundary)[0]
             if inside.size == 0:
                 return False  # still in the run-in towards the first cycle boundary

@@ -82,9 +82,9 @@ def daemon_config(tmp_path: Path, actuators: list[dict[str, Any]], **top: Any) -
 
 @contextmanager
 def boards(
-    *node_ids: int, seed: int = 0, **kwargs: Any
+    *node_ids: int, seed: int = 0, fd: bool = True, **kwargs: Any
 ) -> Iterator[tuple[str, list[SimulatedBoard]]]:
-    """Started simulated boards (FD) on a fresh virtual channel; stopped on exit."""
+    """Started simulated boards (FD unless ``fd=False``) on a fresh virtual channel."""
     channel = f"daemon-test-{uuid.uuid4().hex[:8]}"
     buses: list[can.BusABC] = []
     started: list[SimulatedBoard] = []
@@ -93,7 +93,7 @@ def boards(
             # one bus object per board: python-can allows one notifier per bus
             bus = can.Bus(interface="virtual", channel=channel)
             buses.append(bus)
-            board = SimulatedBoard(bus, node_id=node, fd=True, seed=seed + index, **kwargs)
+            board = SimulatedBoard(bus, node_id=node, fd=fd, seed=seed + index, **kwargs)
             board.start()
             started.append(board)
         yield channel, started

@@ -152,3 +152,34 @@ async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
     # the bus traffic was recorded (bus.log_path) and reads back with python-can
     frames = list(can.LogReader(str(recording)))
     assert len(frames) > 100
+
+
+@pytest.mark.timeout(120)
+async def test_classic_can_decimated_telemetry_with_loss(tmp_path: Path) -> None:
+    # Classic CAN carries every 10th sample (1 kHz): loss is counted in samples sent. At
+    # exactly 10 Hz those samples repeat the same 100 angles every cycle, fewer than the
+    # 202 basis functions: refused with the learning core's reason; 9.7 Hz is learned.
+    with boards(1, fd=False) as (channel, (board,)):
+        board.telemetry_drop_fraction = 0.10
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True, fd=False, bus={"fd": False},
+            campaign={"trials": 2, "step_frequencies_hz": [10.0, 9.7],
+                      "cycles_per_trial": 10})])
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
+                             AxisState.PAUSED)
+        finally:
+            await daemon.stop()
+    assert len(recorder.trials) == 2
+    for t in recorder.trials:
+        total = t.samples_received + t.samples_lost
+        assert 900 <= total <= 1100  # about 10 cycles at 10 Hz, 1 kHz telemetry
+        assert 0.04 < t.samples_lost / total < 0.16
+    refused, learned = recorder.trials
+    assert not refused.update_applied
+    assert refused.reason is not None and "TooFewDistinctAngles" in refused.reason
+    assert learned.update_applied, learned.reason

@@ -92,3 +92,19 @@ def test_classic_decimated_sequence_counts_missing_samples() -> None:
     recorder = TrialRecorder(cycles=2, seq_step=10)
     assert recorder.feed(t[keep], a[keep], c[keep], q[keep])
     assert recorder.result().samples_lost == 20
+
+
+def test_boundary_crossed_between_batches_starts_the_trial() -> None:
+    # 100 samples per cycle in batches of 10: every crossing of 2π falls between batches.
+    t, a, c, q = _stream(0.05, 10.0, 2000, rate=1000.0)
+    recorder = TrialRecorder(cycles=2, seq_step=1)
+    done = False
+    for start in range(0, a.size, 10):
+        s = slice(start, start + 10)
+        done = recorder.feed(t[s], a[s], c[s], q[s])
+        if done:
+            break
+    assert done
+    data = recorder.result()
+    assert data.start_alpha == pytest.approx(TWO_PI)
+    assert data.alpha[0] - TWO_PI < TWO_PI * 10.0 / 1000.0
