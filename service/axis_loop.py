@@ -5,7 +5,7 @@
 1. make sure the board holds the current tables (upload to the inactive bank, activate);
 2. run the trial: stream the f_alpha profile, cut the telemetry from a cycle boundary to
    the last whole cycle (``service.trial.TrialRecorder``);
-3. learn in a worker thread (the event loop keeps ISO-TP and the set-point stream fed);
+3. learn in a worker process (the event loop keeps ISO-TP and the set-point stream fed);
 4. commit the trial, its learned state and raw samples in one ledger transaction, and
    only then adopt the new state in memory;
 5. feed the divergence guard; on divergence revert to the best state and pause.
@@ -80,7 +80,6 @@ class CampaignRunner:
         self._session: BoardSession | None = None
         self._enabled = False
         self._board_crc: int | None = None
-        self._bank: int | None = None
         self._pause_reason: str | None = None
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
@@ -272,7 +271,7 @@ class CampaignRunner:
         except UploadRejected as exc:
             await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
             return False
-        self._board_crc, self._bank = crc, bank
+        self._board_crc = crc
         await self._books.record_upload(crc, bank)
         return True
 
