@@ -82,7 +82,7 @@ class LearningLink:
 
     def decode(self, stored: StoredState) -> LearningState:
         try:
-            return LearningState.from_json(stored.state_json)
+            return LearningState.from_json(stored.state_json, self.learner.config)
         except ValueError as exc:
             raise LedgerCorruptError(
                 f"learned_states row {stored.id} of {stored.actuator} does not decode: {exc}"
