@@ -5,6 +5,11 @@ The wire fields wrap (classic: sequence every 6.5 s, alpha every 256 cycles, cou
 representative), counts the samples missing between sequence numbers, and anchors on the
 heartbeat (full alpha, position and board time) at the start and after any gap long
 enough to make the nearest-representative rule ambiguous.
+
+Loss is counted in telemetry blocks: classic CAN sends one sample from each block of
+``TELEMETRY_CLASSIC_DECIMATION`` board samples, at a dithered offset inside the block, so
+consecutive classic samples are 1..19 board samples apart and only the block number
+(index // 10) says how many frames are missing. On CAN FD a block is one sample.
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ class TelemetryBatch:
     """Consecutive telemetry samples of one board, unwrapped.
 
     ``lost`` counts the samples detected missing before and within this batch (gaps in
-    the sequence); ``seq`` says exactly which samples are present.
+    the telemetry block numbers, ``seq // block_size``); ``seq`` says exactly which board
+    samples are present.
     """
 
     seq: npt.NDArray[np.int64]
@@ -77,13 +83,16 @@ class TelemetryUnwrapper:
         self._seq_mod = FD_SEQUENCE_MODULUS if fd else CLASSIC_SEQUENCE_MODULUS
         self._alpha_mod = FD_ALPHA_MODULUS if fd else CLASSIC_ALPHA_MODULUS
         self._counts_mod = FD_COUNTS_MODULUS if fd else CLASSIC_COUNTS_MODULUS
-        self.step = 1 if fd else TELEMETRY_CLASSIC_DECIMATION
+        # board samples per telemetry block: each block yields one sample (or, on FD, is one)
+        self.block_size = 1 if fd else TELEMETRY_CLASSIC_DECIMATION
         self._last: _Anchor | None = None
         self._status: _Anchor | None = None
         # sequence of the last sample before a re-anchor on the heartbeat: the gap up to
         # the next sample still counts as lost (None after a restart: nothing to compare)
         self._seq_before_gap: int | None = None
         self.resyncs = 0
+        # classic samples discarded for want of a heartbeat anchor (see feed)
+        self.unanchored = 0
 
     def note_status(self, board_time_s: float, alpha_rad: float, counts: int) -> None:
         """Record the latest heartbeat (full-range values) as an anchor."""
@@ -103,9 +112,14 @@ class TelemetryUnwrapper:
         self._status = None
         self._seq_before_gap = None
 
-    def _reference(self, raw: RawTelemetry, index: int) -> _Anchor:
+    def _reference(self, raw: RawTelemetry, index: int) -> _Anchor | None:
         if self._status is not None:
             return self._status
+        if not self.fd:
+            # The 16-bit classic sequence gives the board index only modulo 2^16, which is
+            # not a multiple of the block size: without the heartbeat's board time neither
+            # a sample's time nor its block (the loss count) is known, so it is not used.
+            return None
         return _Anchor(int(raw.sequence[index]), int(raw.alpha[index]), int(raw.counts[index]))
 
     def feed(self, raw: RawTelemetry) -> TelemetryBatch | None:
@@ -122,6 +136,10 @@ class TelemetryUnwrapper:
             previous = self._last
             fresh = previous is None
             reference = self._reference(raw, start) if previous is None else previous
+            if reference is None:
+                self.unanchored += n - start
+                n = start  # the rest waits for a heartbeat (at most one heartbeat period)
+                break
             d_seq = _centered(
                 np.diff(raw.sequence[start:], prepend=reference.seq), self._seq_mod
             )
@@ -142,11 +160,14 @@ class TelemetryUnwrapper:
             seq[start:end] = reference.seq + np.cumsum(d_seq[:length])
             alpha[start:end] = reference.alpha + np.cumsum(d_alpha[:length])
             counts[start:end] = reference.counts + np.cumsum(d_counts[:length])
-            gaps = d_seq[:length] if not fresh else d_seq[1:length]
-            lost += int(np.sum(np.maximum(np.rint(gaps / self.step).astype(np.int64) - 1, 0)))
+            # one sample per block: the missing frames are the block numbers skipped
+            blocks = seq[start:end] // self.block_size
+            if not fresh:
+                blocks = np.concatenate(([reference.seq // self.block_size], blocks))
+            lost += int(np.sum(np.maximum(np.diff(blocks) - 1, 0)))
             if fresh and self._seq_before_gap is not None:
-                gap = int(seq[start]) - self._seq_before_gap
-                lost += max(round(gap / self.step) - 1, 0)
+                gap = int(blocks[0]) - self._seq_before_gap // self.block_size
+                lost += max(gap - 1, 0)
             self._seq_before_gap = None
             self._last = _Anchor(int(seq[end - 1]), int(alpha[end - 1]), int(counts[end - 1]))
             if end < n:
@@ -155,6 +176,9 @@ class TelemetryUnwrapper:
                 self._status = None  # the heartbeat anchor predates the restart
                 self.resyncs += 1
             start = end
+        if n == 0:
+            return None
+        seq, alpha, counts = seq[:n], alpha[:n], counts[:n]
         return TelemetryBatch(
             seq=seq,
             time_s=seq.astype(np.float64) / SAMPLE_RATE_HZ,

@@ -314,7 +314,7 @@ class CampaignRunner:
 
     async def _run_trial(self, session: BoardSession, plan: TrialPlan) -> TrialData:
         self._set_state(AxisState.RUNNING, None)
-        recorder = TrialRecorder(plan.cycles, seq_step=session.seq_step)
+        recorder = TrialRecorder(plan.cycles, block_size=session.telemetry_block_size)
         profile = plan.profile
         run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the first boundary
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S

@@ -36,8 +36,8 @@ class BoardSession(Protocol):
     """What an axis needs from its board."""
 
     @property
-    def seq_step(self) -> int:
-        """Sequence increment between telemetry samples (1 FD, 10 classic)."""
+    def telemetry_block_size(self) -> int:
+        """Board samples per telemetry block, one sample sent per block (1 FD, 10 classic)."""
         ...
 
     async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
@@ -132,7 +132,7 @@ class ClientSession:
         self.client = client
 
     @property
-    def seq_step(self) -> int:
+    def telemetry_block_size(self) -> int:
         return 1 if self.client.fd else TELEMETRY_CLASSIC_DECIMATION
 
     async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:

@@ -48,18 +48,20 @@ class TrialRecorder:
     ----------
     cycles : int
         Whole step cycles the trial covers.
-    seq_step : int
-        Sequence-number increment between consecutive telemetry samples (1 for CAN FD,
-        the decimation for classic CAN, whose telemetry carries every 10th board sample).
+    block_size : int
+        Board samples per telemetry block, each of which yields one telemetry sample: 1 for
+        CAN FD, the decimation (10) for classic CAN, which sends one sample per block at a
+        dithered offset, so a sample's block is ``seq // block_size`` and the gaps between
+        sequence numbers (1..19 board samples) say nothing by themselves.
     """
 
-    def __init__(self, cycles: int, seq_step: int = 1) -> None:
+    def __init__(self, cycles: int, block_size: int = 1) -> None:
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
-        if seq_step < 1:
-            raise ValueError(f"seq_step must be >= 1, got {seq_step}")
+        if block_size < 1:
+            raise ValueError(f"block_size must be >= 1, got {block_size}")
         self.cycles = cycles
-        self.seq_step = seq_step
+        self.block_size = block_size
         self._start_alpha: float | None = None
         self._boundary: float | None = None
         self._end_alpha: float | None = None
@@ -67,7 +69,7 @@ class TrialRecorder:
         self._counts: list[npt.NDArray[np.int64]] = []
         self._lost = 0
         self._last_alpha = -math.inf
-        self._last_seq: int | None = None
+        self._last_block: int | None = None
         self.done = False
 
     @property
@@ -103,9 +105,9 @@ class TrialRecorder:
     ) -> bool:
         """Add one batch; True once the window is complete.
 
-        With ``seq`` (unwrapped sample sequence numbers) the samples lost inside the window
-        are counted exactly from the gaps; without it, ``lost`` (samples missing before
-        this batch) is added for batches inside the window.
+        With ``seq`` (unwrapped board sample indices) the samples lost inside the window
+        are counted exactly from the gaps in the block numbers; without it, ``lost``
+        (samples missing before this batch) is added for batches inside the window.
         """
         if self.done:
             return True
@@ -147,13 +149,15 @@ class TrialRecorder:
         if q is not None:
             q = q[:end]
             if q.size:
-                step = self.seq_step
-                previous = q[0] - step if self._last_seq is None else self._last_seq
-                gaps = np.rint(np.diff(np.concatenate(([previous], q))) / step) - 1
+                blocks = q // self.block_size
+                # the window's first sample has no predecessor inside the window
+                previous = blocks[0] - 1 if self._last_block is None else self._last_block
+                gaps = np.diff(np.concatenate(([previous], blocks))) - 1
                 if np.any(gaps < 0):
-                    raise TrialDataError("telemetry sequence numbers ran backwards")
+                    raise TrialDataError(
+                        "telemetry sequence numbers ran backwards (or repeated a block)")
                 self._lost += int(gaps.sum())
-                self._last_seq = int(q[-1])
+                self._last_block = int(blocks[-1])
         else:
             self._lost += int(max(lost, 0))
         if a.size:

@@ -61,6 +61,30 @@ DEFAULT_VOLTAGE_RANGE = (-250.0, 250.0)
 MAX_LAG_S = 0.5
 # How long stop() waits for the board thread before giving up on it.
 STOP_JOIN_TIMEOUT_S = 5.0
+# Odd 64-bit constants of SplitMix64 (Steele, Lea, Flood 2014), the mixer of dither_offsets.
+_SPLITMIX_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_SPLITMIX_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_SPLITMIX_M2 = np.uint64(0x94D049BB133111EB)
+
+
+def dither_offsets(blocks: npt.NDArray[np.int64], seed: int) -> npt.NDArray[np.int64]:
+    """Offset 0..TELEMETRY_CLASSIC_DECIMATION-1 of the sample classic telemetry sends from
+    each block of board samples (block b = indices 10b .. 10b+9).
+
+    A hash of (block, seed), not a stateful generator: the choice for a block does not
+    depend on how ticks, overruns or a reset cut the sample stream, so the same block
+    always yields the same sample. The host never needs it: each frame carries the index.
+    """
+    with np.errstate(over="ignore"):  # the mixer works modulo 2^64 on purpose
+        # the (block + 1)-th SplitMix64 state from the seed, then its output mixer
+        z = (blocks.astype(np.uint64) + np.uint64(1)) * _SPLITMIX_GAMMA
+        z += np.uint64(seed % (1 << 64))
+        z = (z ^ (z >> np.uint64(30))) * _SPLITMIX_M1
+        z = (z ^ (z >> np.uint64(27))) * _SPLITMIX_M2
+        z ^= z >> np.uint64(31)
+    offsets: npt.NDArray[np.int64] = (z % np.uint64(TELEMETRY_CLASSIC_DECIMATION)).astype(
+        np.int64)
+    return offsets
 
 
 
@@ -438,7 +462,10 @@ class SimulatedBoard:
             frames = telemetry.encode_fd(int(seq[0]), alpha_raw, counts)
             base = TELEMETRY_FD_ID
         else:
-            keep = seq % TELEMETRY_CLASSIC_DECIMATION == 0
+            # one sample per block of TELEMETRY_CLASSIC_DECIMATION, at the block's dithered
+            # offset: a fixed offset would phase-lock to any f_alpha dividing 1 kHz
+            block = TELEMETRY_CLASSIC_DECIMATION
+            keep = seq % block == dither_offsets(seq // block, self.seed)
             seq, alpha_raw, counts = seq[keep], alpha_raw[keep], counts[keep]
             frames = telemetry.encode_classic(seq, alpha_raw, counts)
             base = TELEMETRY_ID

@@ -29,7 +29,9 @@ ISOTP_BOARD_TO_HOST_ID = 0x610
 # Board sample clock: the plant, the encoder and the telemetry sequence run at this rate.
 SAMPLE_RATE_HZ = 10_000
 # Classic CAN cannot carry 10 kHz one sample per frame (about 7 kHz of 8-byte frames fill
-# 1 Mbit/s), so classic telemetry sends every 10th sample: 1 kHz, about 12 % bus load.
+# 1 Mbit/s), so classic telemetry sends one sample from each block of 10 (indices 10k ..
+# 10k+9): 1 kHz, about 12 % bus load. The sample's offset in its block is pseudo-random
+# (dithered), so an f_alpha dividing 1 kHz does not see the same angles every cycle.
 TELEMETRY_CLASSIC_DECIMATION = 10
 # Samples in one 64-byte CAN FD telemetry frame (8-byte header + 7 x 8 bytes).
 TELEMETRY_FD_SAMPLES = 7

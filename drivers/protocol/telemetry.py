@@ -1,6 +1,6 @@
 """Numpy batch codec of the telemetry frames (checked bit for bit against cantools).
 
-Classic CAN (``TELEMETRY``, 8 bytes, one sample every 10th board sample)::
+Classic CAN (``TELEMETRY``, 8 bytes, one board sample from each block of 10)::
 
     bits 0..15   sequence        board sample index mod 2^16
     bits 16..39  alpha           alpha mod 256 cycles, 2^16 units per cycle

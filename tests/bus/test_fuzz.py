@@ -32,7 +32,9 @@ def _feed(batch: list[bytes]) -> None:
         raw = decode_batch(batch)
         expected_len = 8 if not fd else 64
         assert raw.malformed >= sum(len(f) != expected_len for f in batch)
-        result = TelemetryUnwrapper(fd=fd).feed(raw)
+        unwrapper = TelemetryUnwrapper(fd=fd)
+        unwrapper.note_status(0.0, 0.0, 0)  # classic samples are unwrapped only once anchored
+        result = unwrapper.feed(raw)
         if result is not None:
             assert np.all(np.isfinite(result.alpha_rad))
             assert result.lost >= 0

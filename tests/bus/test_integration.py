@@ -6,10 +6,16 @@ import numpy as np
 import pytest
 
 from drivers.client import BoardClient
-from drivers.protocol.constants import BoardState
+from drivers.protocol.constants import (
+    ALPHA_SCALE_RAD,
+    ALPHA_UNITS_PER_CYCLE,
+    TELEMETRY_CLASSIC_DECIMATION,
+    BoardState,
+)
 from drivers.protocol.tables import table_crc32
 from drivers.stream import TelemetryBatch
-from tests.bus.conftest import Rig, reference_codes
+from sim_bus.board_plant import TableFollowingPlant
+from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
 
 KAPPA_M_PER_RAD = 3e-7
 METRES_PER_COUNT = 0.5e-6 / 4096
@@ -121,3 +127,49 @@ async def test_board_on_a_transport_shares_its_notifier() -> None:
         host.close()
         sim.stop()
         board_side.close()
+
+
+@pytest.mark.timeout(60)
+async def test_classic_telemetry_is_dithered_at_a_frequency_dividing_1khz() -> None:
+    # 10 Hz divides the 1 kHz classic frame rate: every 10th sample would give the same 100
+    # angles every cycle (fewer than the 202 basis functions of M = 100). One sample at a
+    # dithered offset in each block of ten gives new angles every cycle.
+    with open_virtual_rig(False, keep_truth=True,
+                          plant=lambda _seed: TableFollowingPlant()) as rig:
+        sim = rig.board
+        assert sim is not None
+        async with BoardClient(rig.transport, rig.node_id, fd=False) as board:
+            result = await board.upload_tables(reference_codes(256))
+            await board.activate_bank(result.bank)
+            await board.enable()
+            board.set_step_frequency(STEP_FREQUENCY_HZ)
+            updates = board.status_updates()
+            async for status in updates:
+                if status.state is BoardState.WALKING:
+                    break
+            updates.close()
+            batches = await _collect(board, 2.0)
+            await board.stop()
+            await board.disable()
+            stats = board.stats
+    seq = np.concatenate([b.seq for b in batches])
+    alpha = np.concatenate([b.alpha_rad for b in batches])
+    counts = np.concatenate([b.counts for b in batches])
+    # every received sample is the board's sample at its index (placed at its true time)
+    truth_seq, truth_alpha, truth_counts = sim.truth_arrays()
+    index = np.searchsorted(truth_seq, seq)
+    assert np.array_equal(truth_seq[index], seq)
+    assert np.array_equal(np.rint(alpha / ALPHA_SCALE_RAD).astype(np.int64), truth_alpha[index])
+    assert np.array_equal(counts, truth_counts[index])
+    # one sample from each block of ten, none lost on the virtual bus
+    blocks = seq // TELEMETRY_CLASSIC_DECIMATION
+    assert np.all(np.diff(blocks) == 1)
+    assert stats.samples_lost == 0 and sum(b.lost for b in batches) == 0
+    assert np.any(seq % TELEMETRY_CLASSIC_DECIMATION != 0)
+    # Distinct angles in the protocol's quantum (2^16 per cycle). At exactly 10 Hz the
+    # board's own 10 kHz grid holds only 1000 angles per cycle, so 1000 is the ceiling;
+    # 20 cycles of random offsets reach about 1000·(1 − 0.9^20) ≈ 880 of them.
+    angles = np.rint(alpha / ALPHA_SCALE_RAD).astype(np.int64) % ALPHA_UNITS_PER_CYCLE
+    distinct = np.unique(angles).size
+    print(f"classic 10 Hz, {seq.size} samples over 2 s: {distinct} distinct angles")
+    assert distinct > 800  # four times the 202 basis functions of M = 100

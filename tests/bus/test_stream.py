@@ -51,6 +51,44 @@ def test_classic_counts_lost_frames_and_keeps_samples_in_place() -> None:
     np.testing.assert_allclose(batch.time_s, seq[delivered] / 10_000)
 
 
+def test_classic_dithered_blocks_count_lost_frames_exactly() -> None:
+    # one sample per block of ten at a pseudo-random offset: consecutive samples are 1..19
+    # board samples apart, so only block numbers (index // 10) count the lost frames
+    rng = np.random.default_rng(5)
+    blocks = np.arange(1_000_000 // 10, 1_000_000 // 10 + 20_000, dtype=np.int64)
+    seq = blocks * 10 + rng.integers(0, 10, blocks.size)
+    alpha, counts = seq * 300, seq * -30_000
+    delivered = rng.random(seq.size) > 0.1
+    delivered[0] = True
+    frames = telemetry.encode_classic(seq, alpha, counts)
+    sent = [f for f, d in zip(frames, delivered, strict=True) if d]
+    unwrapper = TelemetryUnwrapper(fd=False)
+    unwrapper.note_status(seq[0] / 10_000, alpha[0] * ALPHA_SCALE_RAD, int(counts[0]))
+    batches = [unwrapper.feed(telemetry.decode_classic(sent[i : i + 97]))
+               for i in range(0, len(sent), 97)]
+    got = [b for b in batches if b is not None]
+    assert sum(b.lost for b in got) == int(np.count_nonzero(~delivered))
+    assert np.array_equal(np.concatenate([b.seq for b in got]), seq[delivered])
+    assert np.array_equal(np.concatenate([b.counts for b in got]), counts[delivered])
+    np.testing.assert_allclose(np.concatenate([b.time_s for b in got]),
+                               seq[delivered] / 10_000)
+
+
+def test_classic_samples_before_the_first_heartbeat_are_not_used() -> None:
+    # 2^16 is not a multiple of 10: the u16 sequence of a board up for 100 s fixes neither
+    # the time nor the block of a sample, so the unwrapper waits for the heartbeat
+    seq = 1_000_000 + np.arange(0, 500, 10, dtype=np.int64)
+    alpha, counts = seq * 30, seq * 2
+    frames = telemetry.encode_classic(seq, alpha, counts)
+    unwrapper = TelemetryUnwrapper(fd=False)
+    assert unwrapper.feed(telemetry.decode_classic(frames[:20])) is None
+    assert unwrapper.unanchored == 20
+    unwrapper.note_status(seq[20] / 10_000, alpha[20] * ALPHA_SCALE_RAD, int(counts[20]))
+    batch = unwrapper.feed(telemetry.decode_classic(frames[20:]))
+    assert batch is not None
+    assert np.array_equal(batch.seq, seq[20:]) and batch.lost == 0
+
+
 def test_heartbeat_anchors_the_first_classic_sample() -> None:
     # board has run 100 s: the 16-bit sequence and 24-bit fields have wrapped many times
     seq, alpha, counts = _truth(50, start=1_000_000, rate=3000, count_rate=20_000)

@@ -156,9 +156,9 @@ async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(120)
 async def test_classic_can_decimated_telemetry_with_loss(tmp_path: Path) -> None:
-    # Classic CAN carries every 10th sample (1 kHz): loss is counted in samples sent. At
-    # exactly 10 Hz those samples repeat the same 100 angles every cycle, fewer than the
-    # 202 basis functions: refused with the learning core's reason; 9.7 Hz is learned.
+    # Classic CAN carries one sample per block of ten (1 kHz): loss is counted in blocks.
+    # The sample's offset in its block is dithered, so even at exactly 10 Hz, which divides
+    # 1 kHz, the angles do not repeat every cycle: both trials are learned from (M = 100).
     with boards(1, fd=False) as (channel, (board,)):
         board.telemetry_drop_fraction = 0.10
         config = daemon_config(tmp_path, [actuator(
@@ -179,7 +179,31 @@ async def test_classic_can_decimated_telemetry_with_loss(tmp_path: Path) -> None
         total = t.samples_received + t.samples_lost
         assert 900 <= total <= 1100  # about 10 cycles at 10 Hz, 1 kHz telemetry
         assert 0.04 < t.samples_lost / total < 0.16
-    refused, learned = recorder.trials
-    assert not refused.update_applied
-    assert refused.reason is not None and "TooFewDistinctAngles" in refused.reason
-    assert learned.update_applied, learned.reason
+        assert t.update_applied, t.reason
+
+
+@pytest.mark.timeout(120)
+async def test_classic_can_at_10_hz_is_learned_from_with_exact_loss(tmp_path: Path) -> None:
+    # Before dithering, a 10 Hz trial on classic CAN saw 100 angles and was refused
+    # (TooFewDistinctAngles for the 202 basis functions of the default M = 100).
+    with boards(1, fd=False) as (channel, _):
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True, fd=False, bus={"fd": False},
+            campaign={"trials": 1, "step_frequencies_hz": [10.0], "cycles_per_trial": 10})])
+        assert config.actuators[0].learning.harmonics == 100
+        recorder = Recorder()
+        daemon = Daemon(config)
+        daemon.add_observer(recorder)
+        await daemon.start()
+        try:
+            await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
+                             AxisState.PAUSED)
+        finally:
+            await daemon.stop()
+    (trial,) = recorder.trials
+    assert trial.update_applied, trial.reason
+    # nothing is lost on the virtual bus, and the window is counted in blocks: one
+    # sample per block of ten board samples, 10 cycles at 10 Hz = 1000 blocks
+    assert trial.samples_lost == 0
+    assert 990 <= trial.samples_received <= 1010
+    assert _ledger_trials(config.ledger.path, "x") == [(0, 0, 1)]

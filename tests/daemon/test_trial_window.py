@@ -89,15 +89,34 @@ def test_classic_decimated_sequence_counts_missing_samples() -> None:
     q = q * 10  # classic CAN: every 10th board sample, board sequence numbers
     keep = np.ones(a.size, dtype=bool)
     keep[50:70] = False
-    recorder = TrialRecorder(cycles=2, seq_step=10)
+    recorder = TrialRecorder(cycles=2, block_size=10)
     assert recorder.feed(t[keep], a[keep], c[keep], q[keep])
     assert recorder.result().samples_lost == 20
+
+
+def test_classic_dithered_sequence_counts_missing_blocks() -> None:
+    # one sample per block of ten at a dithered offset: gaps of 1..19 board samples
+    # between kept samples; only the skipped block numbers are losses
+    rng = np.random.default_rng(7)
+    blocks = np.arange(3000, dtype=np.int64)
+    q = blocks * 10 + rng.integers(0, 10, blocks.size)
+    t = q / 10_000.0
+    a = TWO_PI * 10.0 * t
+    c = np.round(a * 1000).astype(np.int64)
+    keep = rng.random(blocks.size) > 0.1
+    recorder = TrialRecorder(cycles=2, block_size=10)
+    assert recorder.feed(t[keep], a[keep], c[keep], q[keep])
+    data = recorder.result()
+    inside = keep & (a >= TWO_PI) & (a <= 3 * TWO_PI)
+    first, last = np.flatnonzero(inside)[[0, -1]]
+    assert data.samples_received == int(np.count_nonzero(inside))
+    assert data.samples_lost == int(np.count_nonzero(~keep[first:last + 1]))
 
 
 def test_boundary_crossed_between_batches_starts_the_trial() -> None:
     # 100 samples per cycle in batches of 10: every crossing of 2π falls between batches.
     t, a, c, q = _stream(0.05, 10.0, 2000, rate=1000.0)
-    recorder = TrialRecorder(cycles=2, seq_step=1)
+    recorder = TrialRecorder(cycles=2, block_size=1)
     done = False
     for start in range(0, a.size, 10):
         s = slice(start, start + 10)
