@@ -93,11 +93,12 @@ def test_gain_one_over_c_reaches_the_noise_floor_in_one_update(seed: int) -> Non
     )
     first = learner.learn(state, alpha, y0)
     y1 = pure_gain_positions(learner, first.state, alpha, C_HAT, d)
-    y1 = y1 + noise * rng.standard_normal(alpha.size)
-    second = learner.learn(first.state, alpha, y1)
+    noise1 = noise * rng.standard_normal(alpha.size)
+    second = learner.learn(first.state, alpha, y1 + noise1)
     assert first.metrics.rms_error > 50 * noise
-    # after one update only the noise (and its tiny fitted part) is left
-    assert second.metrics.rms_error < 3 * noise
+    # after one update only the noise (and its tiny fitted part) is left; e is referenced
+    # to the first sample (e = κ(α − α₀) − (y − y₀)), whose noise offsets all of it
+    assert second.metrics.rms_error < 3 * noise + abs(noise1[0])
 
 
 def test_nominal_tables_of_the_initial_state_and_learned_tables_differ() -> None:
