@@ -50,7 +50,18 @@ class LearningSettings(BaseModel):
     rbf_width: float = Field(0.0, ge=0.0, description="RBF width [rad]; 0 = half spacing")
     slope: bool = True
     constant: bool = True
-    forgetting: float = Field(1.0, gt=0.0, le=1.0, description="q in theta <- q·theta + ...")
+    # Range, NaN and length are checked by LearningConfig (via _builds_a_config), which
+    # names the offending harmonic; a pydantic constraint here would not know the length.
+    forgetting: float | tuple[float, ...] = Field(
+        1.0,
+        description="q in theta <- Q·(theta + gamma·theta_e): one q in (0, 1] for every "
+        "parameter, or a list with one q per Fourier harmonic",
+    )
+    forgetting_cutoff_harmonic: int | None = Field(
+        None,
+        ge=1,
+        description="with a single q: harmonic i > i_c gets q·(i_c/i)^2 (low-pass roll-off)",
+    )
 
     @model_validator(mode="after")
     def _builds_a_config(self) -> Self:
@@ -89,6 +100,7 @@ class LearningSettings(BaseModel):
             slope=self.slope,
             constant=self.constant,
             forgetting=self.forgetting,
+            forgetting_cutoff_harmonic=self.forgetting_cutoff_harmonic,
         )
 
     def to_config(self) -> LearningConfig:

@@ -29,7 +29,13 @@ _OVERRIDES: tuple[tuple[str, str, type, str], ...] = (
     ("--voltage-max", "voltage_max", float, "symmetric voltage range [V]"),
     ("--rbf-count", "rbf_count", int, "periodic radial basis functions (0 = none)"),
     ("--rbf-width", "rbf_width", float, "RBF width [rad] (0 = half the spacing)"),
-    ("--forgetting", "forgetting", float, "forgetting factor q in (0, 1]"),
+    ("--forgetting", "forgetting", float, "forgetting factor q in (0, 1], every parameter"),
+    (
+        "--forgetting-cutoff",
+        "forgetting_cutoff_harmonic",
+        int,
+        "harmonic i_c above which q rolls off as q·(i_c/i)^2",
+    ),
 )
 
 

@@ -12,7 +12,7 @@ from service.learning.basis import (
     SlopeBasis,
     parameter_names,
 )
-from service.learning.config import DEFAULT_GAIN_RATIO, LearningConfig
+from service.learning.config import DEFAULT_GAIN_RATIO, LearningConfig, rolloff_forgetting
 from service.learning.delta import delta_functions, unit_delta, unit_delta_slope
 from service.learning.design import (
     DEFAULT_SHEAR_GAIN,
@@ -80,6 +80,7 @@ __all__ = [
     "nominal_tables",
     "nominal_volts",
     "parameter_names",
+    "rolloff_forgetting",
     "trend_deviation",
     "trial_metrics",
     "unit_delta",

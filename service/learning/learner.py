@@ -48,7 +48,8 @@ class LearningOutcome:
 
 
 class Learner:
-    """α-domain ILC: θ_u ← q·θ_u + γ·θ_e, θ_e the least-squares fit of the trial's error."""
+    """α-domain ILC: θ_u ← Q·(θ_u + γ·θ_e), θ_e the least-squares fit of the trial's error
+    and Q the diagonal robustness filter of the configuration (``forgetting``)."""
 
     def __init__(self, config: LearningConfig) -> None:
         self.config = config
@@ -66,10 +67,19 @@ class Learner:
         self._applied = np.concatenate(
             [np.full(f.size, f.applied, dtype=bool) for f in self.families]
         )
+        forgetting = config.forgetting_factors()
+        forgetting.flags.writeable = False
+        self.forgetting = forgetting  # diagonal of Q, θ order
+        self._forgetting_record = tuple(float(q) for q in forgetting)
 
     def initial_state(self) -> LearningState:
         """Iteration 0, no correction: the nominal tables."""
-        return LearningState(iteration=0, theta_u=np.zeros(self.size), basis=self.basis)
+        return LearningState(
+            iteration=0,
+            theta_u=np.zeros(self.size),
+            basis=self.basis,
+            forgetting=self._forgetting_record,
+        )
 
     def error_of(self, alpha: npt.ArrayLike, position: npt.ArrayLike) -> FloatArray:
         """e = κ·(α − α₀) − (y − y₀) [m] for one trial (validated 1-D arrays)."""
@@ -151,10 +161,18 @@ class Learner:
         metrics = trial_metrics(a, error)
         fit = self.fit(a, error)
         step = self.config.learning_gain * fit.theta
-        theta = self.config.forgetting * state.theta_u + step
+        # Q outside the sum (u ← Q(u + L·e), the ILC Q-filter form): per trial a harmonic
+        # contracts by q_i·(1 − γc), so 0 < γc < 2 still suffices for every 0 < q_i <= 1
+        # (q·θ + γ·θ_e would need γc < 1 + q_i, eroding the margin for c ≠ ĉ).
+        theta = self.forgetting * (state.theta_u + step)
         # estimated-only terms (the constant) are not integrated: they hold the latest
         # estimate, so a long campaign cannot wind them up
         theta = np.where(self._applied, theta, step)
         theta, tables, limits = self._limited(theta)
-        new_state = LearningState(iteration=state.iteration + 1, theta_u=theta, basis=self.basis)
+        new_state = LearningState(
+            iteration=state.iteration + 1,
+            theta_u=theta,
+            basis=self.basis,
+            forgetting=self._forgetting_record,
+        )
         return LearningOutcome(new_state, metrics, tables, limits, fit.theta, fit)

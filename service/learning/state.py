@@ -1,4 +1,5 @@
-"""Learning state: the iteration count and learned parameters θ_u, with a JSON form."""
+"""Learning state: the iteration count, learned parameters θ_u and the robustness filter
+they were learned with, with a JSON form."""
 
 from __future__ import annotations
 
@@ -11,13 +12,17 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from service.learning.basis import parameter_names
 from service.learning.config import LearningConfig
 from service.learning.errors import StateMismatch
 
 FloatArray = npt.NDArray[np.float64]
 
 STATE_FORMAT = "piezo-ilc/learning-state"
-STATE_VERSION = 1
+STATE_VERSION = 2
+# Version 1 predates the recorded filter: still read, as a state whose filter is unknown.
+LEGACY_STATE_VERSION = 1
+_KEYS = frozenset({"format", "version", "iteration", "basis", "theta_u"})
 _FOURIER = re.compile(r"^fourier\((\d+)\)$")
 _RBF = re.compile(r"^rbf\((\d+),([^)]+)\)$")
 
@@ -33,6 +38,16 @@ def family_size(description: str) -> int:
     raise StateMismatch(f"unknown basis family description {description!r}")
 
 
+def _factors(value: object) -> tuple[float, ...]:
+    """The ``forgetting`` list of a version-2 state (StateMismatch when malformed)."""
+    if not (
+        isinstance(value, list)
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
+    ):
+        raise StateMismatch("forgetting must be a list of numbers, one per parameter")
+    return tuple(float(x) for x in value)
+
+
 def _integer(value: object) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
         raise StateMismatch(f"iteration must be an integer, got {value!r}")
@@ -42,11 +57,18 @@ def _integer(value: object) -> int:
 @dataclass(frozen=True, eq=False)
 class LearningState:
     """Learned correction after ``iteration`` updates: θ_u [V per basis unit] in the order
-    of ``basis`` (family descriptions). ``theta_u`` is read-only."""
+    of ``basis`` (family descriptions). ``theta_u`` is read-only.
+
+    ``forgetting`` is the diagonal of the filter Q it was learned with, one factor per
+    parameter in θ order (:meth:`LearningConfig.forgetting_factors`), or None when unknown
+    (a version-1 state): a filter is part of what the state converges to, so a state is
+    only continued under the filter it was learned with, as for the basis.
+    """
 
     iteration: int
     theta_u: FloatArray
     basis: tuple[str, ...]
+    forgetting: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         theta = np.array(self.theta_u, dtype=np.float64)
@@ -66,6 +88,15 @@ class LearningState:
             raise StateMismatch(
                 f"theta_u has {theta.shape[0]} values but basis {list(basis)} has {expected}"
             )
+        if self.forgetting is not None:
+            factors = tuple(float(q) for q in self.forgetting)
+            if len(factors) != theta.shape[0]:
+                raise StateMismatch(
+                    f"forgetting has {len(factors)} factors but theta_u has {theta.shape[0]}"
+                )
+            if not all(0.0 < q <= 1.0 for q in factors):  # also refuses NaN
+                raise StateMismatch("forgetting factors must all be in (0, 1]")
+            object.__setattr__(self, "forgetting", factors)
         theta.flags.writeable = False
         object.__setattr__(self, "theta_u", theta)
         object.__setattr__(self, "basis", basis)
@@ -76,6 +107,7 @@ class LearningState:
         return (
             self.iteration == other.iteration
             and self.basis == other.basis
+            and self.forgetting == other.forgetting
             and np.array_equal(self.theta_u, other.theta_u)
         )
 
@@ -87,43 +119,71 @@ class LearningState:
         return self.theta_u
 
     def check_matches(self, config: LearningConfig) -> None:
-        """Raise StateMismatch unless this state's basis is the configuration's."""
-        wanted = tuple(f.description for f in config.basis_families())
+        """Raise StateMismatch unless this state's basis, and its filter when recorded,
+        are the configuration's (factors compared exactly: they round-trip JSON)."""
+        families = config.basis_families()
+        wanted = tuple(f.description for f in families)
         if self.basis != wanted:
             raise StateMismatch(
                 f"state basis {list(self.basis)} does not match the configuration's "
                 f"{list(wanted)}: start a new state or use the configuration it was learned with"
             )
+        if self.forgetting is None:
+            return
+        configured = config.forgetting_factors()
+        for name, learned, wanted_q in zip(
+            parameter_names(families), self.forgetting, configured, strict=True
+        ):
+            if learned != wanted_q:
+                raise StateMismatch(
+                    f"state forgetting filter does not match the configuration's (first at "
+                    f"{name}: q = {learned!r} learned, {float(wanted_q)!r} configured): "
+                    "start a new state or use the configuration it was learned with"
+                )
 
     def to_json(self) -> str:
-        """JSON text; floats are written with round-trip precision."""
-        return json.dumps(
-            {
-                "format": STATE_FORMAT,
-                "version": STATE_VERSION,
-                "iteration": self.iteration,
-                "basis": list(self.basis),
-                "theta_u": [float(x) for x in self.theta_u],
-            },
-            indent=1,
-        )
+        """JSON text; floats are written with round-trip precision. A state without a
+        recorded filter is written as version 1, so it reads back as it was."""
+        data: dict[str, Any] = {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION if self.forgetting is not None else LEGACY_STATE_VERSION,
+            "iteration": self.iteration,
+            "basis": list(self.basis),
+            "theta_u": [float(x) for x in self.theta_u],
+        }
+        if self.forgetting is not None:
+            data["forgetting"] = list(self.forgetting)
+        return json.dumps(data, indent=1)
 
     @classmethod
     def from_json(cls, text: str, config: LearningConfig | None = None) -> LearningState:
-        """Parse and validate; with ``config``, also refuse a state of another basis."""
+        """Parse and validate; with ``config``, also refuse a state of another basis or
+        (version 2) another forgetting filter."""
         try:
             data: Any = json.loads(text)
         except (json.JSONDecodeError, TypeError) as exc:
             raise StateMismatch(f"learning state is not valid JSON: {exc}") from exc
         if not isinstance(data, dict):
             raise StateMismatch("learning state must be a JSON object")
-        if data.get("format") != STATE_FORMAT or data.get("version") != STATE_VERSION:
+        version = data.get("version")
+        if (
+            data.get("format") != STATE_FORMAT
+            or isinstance(version, bool)
+            or version not in (LEGACY_STATE_VERSION, STATE_VERSION)
+        ):
             raise StateMismatch(
-                f"not a learning state of format {STATE_FORMAT!r} version {STATE_VERSION}"
+                f"not a learning state of format {STATE_FORMAT!r} version "
+                f"{LEGACY_STATE_VERSION} or {STATE_VERSION}"
             )
-        extra = set(data) - {"format", "version", "iteration", "basis", "theta_u"}
+        keys = _KEYS | {"forgetting"} if version == STATE_VERSION else _KEYS
+        extra = set(data) - keys
         if extra:
             raise StateMismatch(f"unknown keys in learning state: {sorted(extra)}")
+        forgetting: tuple[float, ...] | None = None
+        if version == STATE_VERSION:
+            if "forgetting" not in data:
+                raise StateMismatch(f"a version {STATE_VERSION} state needs 'forgetting'")
+            forgetting = _factors(data["forgetting"])
         basis, theta = data.get("basis"), data.get("theta_u")
         if not (isinstance(basis, list) and all(isinstance(d, str) for d in basis)):
             raise StateMismatch("basis must be a list of family descriptions")
@@ -137,6 +197,7 @@ class LearningState:
             iteration=_integer(data.get("iteration")),
             theta_u=np.asarray(theta, float),
             basis=tuple(basis),
+            forgetting=forgetting,
         )
         if config is not None:
             state.check_matches(config)
