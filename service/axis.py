@@ -115,7 +115,7 @@ class Axis:
             step_frequency_hz=self.live.step_frequency_hz,
             alpha_rad=self.live.alpha_rad,
             position_m=self.live.position_m,
-            faults=list(self._faults),
+            faults=[*self._faults, *(f"board: {name}" for name in runner.board_faults())],
             reason=self._reason,
             time_unix_s=time.time(),
         )

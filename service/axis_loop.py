@@ -86,6 +86,10 @@ class CampaignRunner:
         self.guard = self._new_guard()
         self._books = TrialBookkeeper(config, ledger, observer, self.learning, worker)
 
+    def board_faults(self) -> list[str]:
+        """Fault bits latched on the board, as its latest heartbeat reports them."""
+        return [] if self._session is None else self._session.board_faults()
+
     @property
     def iteration(self) -> int:
         return self.learning.iteration

@@ -17,7 +17,7 @@ import numpy.typing as npt
 from drivers.bus import BusConfig, CanTransport
 from drivers.client import BoardClient
 from drivers.errors import BusError
-from drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION
+from drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
 from drivers.stream import TelemetryBatch
 from service.config import ActuatorConfig, BusSettings
 
@@ -59,6 +59,10 @@ class BoardSession(Protocol):
     def set_step_frequency(self, frequency_hz: float) -> None: ...
 
     def telemetry(self) -> TelemetryStream: ...
+
+    def board_faults(self) -> list[str]:
+        """Names of the fault bits the board's latest heartbeat reports as latched."""
+        ...
 
     async def close(self) -> None: ...
 
@@ -162,6 +166,14 @@ class ClientSession:
 
     def telemetry(self) -> TelemetryStream:
         return self.client.telemetry()
+
+    def board_faults(self) -> list[str]:
+        status = self.client.status
+        if status is None:
+            return []
+        # POWER_ON only tells that the board (re)started; it is not a fault of the board.
+        latched = status.fault_flags & ~FaultFlag.POWER_ON
+        return [flag.name for flag in FaultFlag if flag and flag in latched and flag.name]
 
     async def close(self) -> None:
         await self.client.close()

@@ -70,9 +70,14 @@ async def test_command_state_machine(tmp_path: Path) -> None:
             assert axis.state is AxisState.FAULT
             assert axis.reason == "emergency stop by operator"
             await wait_for(lambda: board.state is BoardState.FAULT, "board in FAULT")
+            # the board's latched bits reach the status payload (POWER_ON is not a fault)
+            await wait_for(lambda: "board: ESTOP" in axis.status().faults, "board e-stop bit")
+            assert "board: POWER_ON" not in axis.status().faults
             await axis.start()  # clears the fault and continues
             await wait_for(lambda: axis.state is AxisState.RUNNING, "running after e-stop")
             assert board.state is not BoardState.FAULT
+            await wait_for(lambda: not any(f.startswith("board:") for f in axis.status().faults),
+                           "board faults cleared")
 
             await axis.abort()
             assert axis.state is AxisState.IDLE
