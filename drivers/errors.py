@@ -1,19 +1,20 @@
 """Exception hierarchy of the board driver (one root, builtins mixed in where apt).
 
-Catch :class:`BoardError` for everything the driver raises on purpose. A real
-``asyncio.CancelledError`` is never turned into one of these.
+Catch :class:`BoardError` for everything the driver raises on purpose (the codec's
+:class:`ProtocolError` included). A real ``asyncio.CancelledError`` is never turned into
+one of these.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+# The root and the protocol's error are defined with the protocol (which must not depend
+# on the host side) and re-exported here: ``drivers.errors.BoardError`` is the same class.
+from drivers.protocol.errors import BoardError, ProtocolError
+
 if TYPE_CHECKING:
     from drivers.protocol.constants import CommandResult, UploadStatus
-
-
-class BoardError(Exception):
-    """Root of every error raised by ``drivers``."""
 
 
 class BoardTimeout(BoardError, TimeoutError):
@@ -57,5 +58,15 @@ class BusOff(BusError):
     """The CAN controller went bus-off: it no longer takes part in bus traffic."""
 
 
-class ProtocolError(BoardError, ValueError):
-    """Malformed data: a frame, a table transfer or an argument outside the protocol."""
+__all__ = [
+    "BoardError",
+    "BoardLost",
+    "BoardReset",
+    "BoardTimeout",
+    "BusError",
+    "BusOff",
+    "CommandNacked",
+    "NotConnected",
+    "ProtocolError",
+    "UploadRejected",
+]

@@ -24,7 +24,6 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from drivers.errors import ProtocolError
 from drivers.protocol import codec, telemetry
 from drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
@@ -50,6 +49,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
+from drivers.protocol.errors import ProtocolError
 from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
 from drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
 from sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables

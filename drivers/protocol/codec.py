@@ -1,7 +1,7 @@
 """Pure wire codec of the low-rate messages: bytes <-> frozen dataclasses, via the DBC.
 
 Every encoder and decoder goes through cantools and ``piezo_board.dbc``, so the bus can
-be read with standard tools. Decoders raise :class:`drivers.errors.ProtocolError` on a
+be read with standard tools. Decoders raise :class:`drivers.protocol.errors.ProtocolError` on a
 wrong length or a value outside its enumeration; they never return half a message.
 Telemetry, the one high-rate message, has its own numpy codec in ``telemetry.py``.
 """
@@ -17,7 +17,6 @@ from typing import Any, TypeVar
 import cantools
 import cantools.database
 
-from drivers.errors import ProtocolError
 from drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     MAX_STEP_FREQUENCY_HZ,
@@ -28,6 +27,7 @@ from drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
 )
+from drivers.protocol.errors import ProtocolError
 
 DBC_NAME = "piezo_board.dbc"
 _E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus)

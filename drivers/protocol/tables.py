@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from drivers.errors import ProtocolError
 from drivers.protocol.constants import (
     TABLE_BANKS,
     TABLE_CHANNELS,
@@ -31,6 +30,7 @@ from drivers.protocol.constants import (
     TABLE_MIN_LENGTH,
     UploadStatus,
 )
+from drivers.protocol.errors import ProtocolError
 
 MAGIC = b"PZTB"
 FORMAT_VERSION = 1
