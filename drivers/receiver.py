@@ -1,0 +1,176 @@
+"""Receive side of the client: the board's frames, handed over by the notifier thread and
+decoded on the event loop.
+
+Threading: python-can's notifier thread calls :meth:`FrameReceiver.on_frame`, which only
+appends to a deque and schedules one drain on the loop. The drain decodes in bus order,
+assembles heartbeats (STATUS_POSITION + STATUS_MOTION + STATUS -> :class:`BoardStatus`),
+detects board restarts, unwraps telemetry, keeps the receive counters and hands the
+results to the client's callbacks, on the loop and in bus order. Malformed and unknown
+frames are counted, never raised.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from drivers.board_status import BoardStatus, Counters
+from drivers.errors import ProtocolError
+from drivers.protocol import codec
+from drivers.protocol import telemetry as telemetry_codec
+from drivers.protocol.constants import (
+    COMMAND_ACK_ID,
+    STATUS_ID,
+    STATUS_MOTION_ID,
+    STATUS_POSITION_ID,
+    TELEMETRY_FD_ID,
+    TELEMETRY_ID,
+    UPLOAD_RESULT_ID,
+    FaultFlag,
+    split_id,
+)
+from drivers.stream import TelemetryBatch, TelemetryUnwrapper
+from drivers.timeouts import RESET_DETECTION_S
+
+
+def call_in_loop(loop: asyncio.AbstractEventLoop | None, callback: Any, *args: Any) -> None:
+    """Schedule ``callback(*args)`` on ``loop`` from another thread (dropped once it closed)."""
+    if loop is None or loop.is_closed():
+        return
+    with contextlib.suppress(RuntimeError):  # loop closed between check and call
+        loop.call_soon_threadsafe(callback, *args)
+
+
+class FrameReceiver:
+    """Decodes one board's frames for :class:`drivers.client.BoardClient`."""
+
+    def __init__(self, counters: Counters, *, fd: bool,
+                 on_status: Callable[[BoardStatus, bool], None],
+                 on_telemetry: Callable[[TelemetryBatch], None],
+                 on_ack: Callable[[codec.CommandAck], None],
+                 on_upload_result: Callable[[codec.UploadResultFrame], None]) -> None:
+        """``on_status(status, restarted)``: a complete heartbeat; ``restarted``: the board
+        restarted since the previous one (its clock went back, or POWER_ON reappeared)."""
+        self._on_status_cb = on_status
+        self._on_telemetry_cb = on_telemetry
+        self._on_ack_cb = on_ack
+        self._on_upload_result_cb = on_upload_result
+        self._counters = counters
+        self._unwrapper = TelemetryUnwrapper(fd=fd)
+        self._inbox: collections.deque[can.Message] = collections.deque()
+        self._drain_scheduled = False
+        self._wake_lock = threading.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._closed = False
+        self._motion: codec.StatusMotionFrame | None = None
+        self._position: codec.StatusPositionFrame | None = None
+        self.status: BoardStatus | None = None
+        """Latest complete heartbeat, None before the first one."""
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Frames from now on are decoded on ``loop``."""
+        self._loop = loop
+
+    def close(self) -> None:
+        """Frames from now on (and those not yet drained) are dropped."""
+        self._closed = True
+
+    # ------------------------------------------------ thread side (notifier)
+    def on_frame(self, msg: can.Message) -> None:
+        self._inbox.append(msg)
+        with self._wake_lock:
+            if self._drain_scheduled:
+                return
+            self._drain_scheduled = True
+        call_in_loop(self._loop, self._drain)
+
+    # ------------------------------------------------ loop side
+    def _drain(self) -> None:
+        with self._wake_lock:
+            self._drain_scheduled = False
+        if self._closed:
+            self._inbox.clear()
+            return
+        classic: list[bytearray] = []
+        fd: list[bytearray] = []
+        while self._inbox:
+            msg = self._inbox.popleft()
+            base, _ = split_id(msg.arbitration_id)
+            try:
+                if base == TELEMETRY_ID:
+                    classic.append(msg.data)
+                elif base == TELEMETRY_FD_ID:
+                    fd.append(msg.data)
+                elif base in (STATUS_POSITION_ID, STATUS_MOTION_ID, STATUS_ID) and (
+                    classic or fd
+                ):
+                    # keep bus order: telemetry received before a heartbeat is unwrapped
+                    # before that heartbeat may re-anchor the stream
+                    self._inbox.appendleft(msg)
+                    self._flush_telemetry(classic, fd)
+                    classic, fd = [], []
+                elif base == STATUS_POSITION_ID:
+                    self._position = codec.decode_status_position(msg.data)
+                elif base == STATUS_MOTION_ID:
+                    self._motion = codec.decode_status_motion(msg.data)
+                elif base == STATUS_ID:
+                    self._on_status(codec.decode_status(msg.data))
+                elif base == COMMAND_ACK_ID:
+                    self._on_ack_cb(codec.decode_command_ack(msg.data))
+                elif base == UPLOAD_RESULT_ID:
+                    self._on_upload_result_cb(codec.decode_upload_result(msg.data))
+                else:
+                    raise ProtocolError(f"unknown frame id {msg.arbitration_id:#x}")
+            except ProtocolError:
+                self._counters.add("malformed_frames")
+        self._flush_telemetry(classic, fd)
+
+    def _flush_telemetry(self, classic: list[bytearray], fd: list[bytearray]) -> None:
+        if classic:
+            self._on_telemetry(telemetry_codec.decode_classic(classic), len(classic))
+        if fd:
+            self._on_telemetry(telemetry_codec.decode_fd(fd), len(fd))
+
+    def _on_telemetry(self, raw: telemetry_codec.RawTelemetry, frame_count: int) -> None:
+        self._counters.add("telemetry_frames", frame_count)
+        self._counters.add("malformed_frames", raw.malformed)
+        resyncs = self._unwrapper.resyncs
+        batch = self._unwrapper.feed(raw)
+        self._counters.add("resyncs", self._unwrapper.resyncs - resyncs)
+        if batch is None:
+            return
+        self._counters.add("samples_received", len(batch))
+        self._counters.add("samples_lost", batch.lost)
+        self._on_telemetry_cb(batch)
+
+    def _on_status(self, frame: codec.StatusFrame) -> None:
+        motion, position = self._motion, self._position
+        if motion is None or position is None:
+            return  # the first heartbeat is complete only once its parts have arrived
+        status = BoardStatus(
+            state=frame.state, fault_flags=frame.fault_flags, active_bank=frame.active_bank,
+            activation_pending=frame.activation_pending, banks_valid=frame.banks_valid,
+            table_crc=frame.table_crc, alpha_rad=motion.alpha_rad,
+            step_frequency_hz=motion.step_frequency_hz,
+            position_counts=position.position_counts, time=position.board_time_s,
+            malformed_frames=frame.malformed_frames,
+        )
+        previous = self.status
+        self.status = status
+        self._counters.add("status_frames")
+        restarted = previous is not None and (
+            status.time < previous.time - RESET_DETECTION_S
+            or (FaultFlag.POWER_ON in status.fault_flags
+                and FaultFlag.POWER_ON not in previous.fault_flags)
+        )
+        if restarted:
+            self._counters.add("board_resets")
+            self._unwrapper.reset()
+        self._unwrapper.note_status(status.time, status.alpha_rad, status.position_counts)
+        self._on_status_cb(status, restarted)
