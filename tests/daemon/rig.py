@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import uuid
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator, Callable, Iterator
+from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ from service.api.models import (
 )
 from service.axis import Axis
 from service.config import DaemonConfig, config_from_mapping
+from service.daemon import Daemon
 from sim_bus.board import SimulatedBoard
 
 # Deadlines are generous: the machine is shared and has two cores.
@@ -119,3 +120,16 @@ async def wait_state(axis: Axis, *states: AxisState, timeout_s: float = STATE_TI
     await wait_for(lambda: axis.state in states,
                    f"{axis.name} in {[s.value for s in states]} (is {axis.state.value}, "
                    f"reason {axis.reason!r})", timeout_s)
+
+
+@asynccontextmanager
+async def running_daemon(config: DaemonConfig) -> AsyncIterator[tuple[Daemon, Recorder]]:
+    """A started daemon with a ``Recorder`` attached; stopped on leaving the block."""
+    recorder = Recorder()
+    daemon = Daemon(config)
+    daemon.add_observer(recorder)
+    await daemon.start()
+    try:
+        yield daemon, recorder
+    finally:
+        await daemon.stop()

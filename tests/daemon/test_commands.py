@@ -11,7 +11,15 @@ from drivers.protocol.constants import BoardState
 from service.api.models import AxisState, SetParams
 from service.axis import CommandRejected
 from service.daemon import Daemon, DaemonError
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_for, wait_state
+from tests.daemon.rig import (
+    Recorder,
+    actuator,
+    boards,
+    daemon_config,
+    running_daemon,
+    wait_for,
+    wait_state,
+)
 
 
 def _campaigns(path: Path) -> list[tuple[int, str, str | None]]:
@@ -101,11 +109,7 @@ async def test_command_state_machine(tmp_path: Path) -> None:
 async def test_set_params_validates_then_applies(tmp_path: Path) -> None:
     with boards(1) as (channel, _):
         config = daemon_config(tmp_path, [actuator("x", channel)])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             with pytest.raises(CommandRejected, match="set refused"):
                 await axis.set_params(SetParams(learning_gain=1e12))  # gamma*c_hat > 2
@@ -119,8 +123,6 @@ async def test_set_params_validates_then_applies(tmp_path: Path) -> None:
             await axis.start()
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
-        finally:
-            await daemon.stop()
     assert len(recorder.trials) == 4
     assert all(t.mean_step_frequency_hz == pytest.approx(20.0) for t in recorder.trials)
     assert all("2 cycles" in t.profile for t in recorder.trials)
@@ -154,11 +156,7 @@ async def test_absent_board_faults_and_retries(tmp_path: Path) -> None:
 async def test_stop_while_learning_then_start_repeats_nothing(tmp_path: Path) -> None:
     with boards(1) as (channel, _):
         config = daemon_config(tmp_path, [actuator("x", channel, campaign={"trials": 3})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, _):
             axis = daemon.axes["x"]
             await axis.start()
             await wait_state(axis, AxisState.LEARNING)
@@ -167,7 +165,5 @@ async def test_stop_while_learning_then_start_repeats_nothing(tmp_path: Path) ->
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
             rows = daemon.ledger.trial_rows("x")
-        finally:
-            await daemon.stop()
     assert [r["trial_index"] for r in rows] == [0, 1, 2]
     assert [r["iteration"] for r in rows] == [0, 1, 2]

@@ -8,10 +8,9 @@ from pathlib import Path
 import pytest
 
 from service.api.models import AxisState
-from service.daemon import Daemon
 from service.learning import LearningState
 from sim_bus.plant import load_actuator
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
+from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
 @pytest.mark.timeout(120)
@@ -28,11 +27,7 @@ async def test_diverging_learning_is_reverted_and_paused(tmp_path: Path) -> None
         config = daemon_config(tmp_path, [actuator(
             "x", channel, autostart=True, learning={"gain_ratio": 1.5},
             campaign={"trials": 12, "step_frequencies_hz": [10.0], "cycles_per_trial": 3})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_state(axis, AxisState.PAUSED, AxisState.IDLE, AxisState.FAULT)
             assert axis.state is AxisState.PAUSED, axis.reason
@@ -40,8 +35,6 @@ async def test_diverging_learning_is_reverted_and_paused(tmp_path: Path) -> None
             paused_reason = axis.reason
             stored = daemon.ledger.latest_state("x")
             rows = daemon.ledger.trial_rows("x")
-        finally:
-            await daemon.stop()
     trials = recorder.trials
     assert len(trials) < 12
     tripped = trials[-1]

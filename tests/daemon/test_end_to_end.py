@@ -8,9 +8,8 @@ from pathlib import Path
 import pytest
 
 from service.api.models import AxisState
-from service.daemon import Daemon
 from sim_bus.plant import load_actuator, noise_floor
-from tests.daemon.rig import Recorder, boards, daemon_config, wait_state
+from tests.daemon.rig import boards, daemon_config, running_daemon, wait_state
 
 FLOOR_FACTOR = 1.5
 
@@ -25,19 +24,13 @@ async def test_default_campaign_converges_to_noise_floor(
             "name": "x", "node_id": 1, "fd": True, "autostart": True,
             "bus": {"interface": "virtual", "channel": channel, "fd": True},
         }])  # default campaign: 20 trials cycling 1, 10, 21, 17 Hz
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED,
                              timeout_s=300.0)
             assert axis.state is AxisState.IDLE, axis.reason
             assert axis.reason == "campaign finished"
             history = axis.history(100)
-        finally:
-            await daemon.stop()
 
     trials = recorder.trials_of("x")
     assert [t.trial_index for t in trials] == list(range(20))

@@ -10,8 +10,14 @@ import pytest
 
 from drivers.protocol.constants import UploadStatus
 from service.api.models import AxisState
-from service.daemon import Daemon
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_for, wait_state
+from tests.daemon.rig import (
+    actuator,
+    boards,
+    daemon_config,
+    running_daemon,
+    wait_for,
+    wait_state,
+)
 
 
 def _ledger_trials(path: Path, name: str) -> list[tuple[int, int, int]]:
@@ -28,11 +34,7 @@ async def test_board_lost_mid_trial_faults_keeps_state_and_recovers(tmp_path: Pa
         config = daemon_config(tmp_path, [actuator(
             "x", channel, autostart=True,
             campaign={"trials": 4, "cycles_per_trial": 10})])  # 1 s trials at 10 Hz
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_for(lambda: len(recorder.trials) >= 1 and axis.state is AxisState.RUNNING
                            and axis.live.trial_progress > 0.2, "second trial under way")
@@ -54,8 +56,6 @@ async def test_board_lost_mid_trial_faults_keeps_state_and_recovers(tmp_path: Pa
             await axis.resume()
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
-        finally:
-            await daemon.stop()
     rows = _ledger_trials(config.ledger.path, "x")
     assert [r[0] for r in rows] == [0, 1, 2, 3]  # the interrupted trial was re-run, once
     assert [r[1] for r in rows] == [0, 1, 2, 3]
@@ -66,11 +66,7 @@ async def test_board_lost_mid_trial_faults_keeps_state_and_recovers(tmp_path: Pa
 async def test_rejected_upload_keeps_old_tables_and_pauses(tmp_path: Path) -> None:
     with boards(1) as (channel, (board,)):
         config = daemon_config(tmp_path, [actuator("x", channel, autostart=True)])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_for(lambda: axis.state is AxisState.RUNNING, "first trial running")
             first_crc = recorder.waveforms[0].table_crc32
@@ -92,8 +88,6 @@ async def test_rejected_upload_keeps_old_tables_and_pauses(tmp_path: Path) -> No
             assert axis.state is AxisState.IDLE, axis.reason
             assert board.table_crcs[board.active_bank] == recorder.waveforms[-1].table_crc32
             assert len(recorder.waveforms) == 4  # one accepted upload per trial
-        finally:
-            await daemon.stop()
 
 
 @pytest.mark.timeout(120)
@@ -102,15 +96,9 @@ async def test_ten_percent_telemetry_loss_is_learned_from(tmp_path: Path) -> Non
         board.telemetry_drop_fraction = 0.10
         config = daemon_config(tmp_path, [actuator(
             "x", channel, autostart=True, campaign={"trials": 3, "cycles_per_trial": 5})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
                              AxisState.PAUSED)
-        finally:
-            await daemon.stop()
     trials = recorder.trials
     assert len(trials) == 3
     for t in trials:
@@ -132,16 +120,10 @@ async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
             "x", channel, autostart=True, max_loss_fraction=0.05,
             bus={"log_path": str(recording)},
             campaign={"trials": 2, "cycles_per_trial": 3})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE
-        finally:
-            await daemon.stop()
     assert len(recorder.trials) == 2
     for t in recorder.trials:
         assert not t.update_applied
@@ -165,15 +147,9 @@ async def test_classic_can_decimated_telemetry_with_loss(tmp_path: Path) -> None
             "x", channel, autostart=True, fd=False, bus={"fd": False},
             campaign={"trials": 2, "step_frequencies_hz": [10.0, 9.7],
                       "cycles_per_trial": 10})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
                              AxisState.PAUSED)
-        finally:
-            await daemon.stop()
     assert len(recorder.trials) == 2
     for t in recorder.trials:
         total = t.samples_received + t.samples_lost
@@ -191,15 +167,9 @@ async def test_classic_can_at_10_hz_is_learned_from_with_exact_loss(tmp_path: Pa
             "x", channel, autostart=True, fd=False, bus={"fd": False},
             campaign={"trials": 1, "step_frequencies_hz": [10.0], "cycles_per_trial": 10})])
         assert config.actuators[0].learning.harmonics == 100
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             await wait_state(daemon.axes["x"], AxisState.IDLE, AxisState.FAULT,
                              AxisState.PAUSED)
-        finally:
-            await daemon.stop()
     (trial,) = recorder.trials
     assert trial.update_applied, trial.reason
     # nothing is lost on the virtual bus, and the window is counted in blocks: one

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from service.api.models import AxisState
-from service.daemon import Daemon
 from service.learning import LearningState
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
+from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
 @pytest.mark.timeout(180)
@@ -23,19 +22,13 @@ async def test_two_boards_one_bus(tmp_path: Path) -> None:
                      campaign={"trials": 3, "step_frequencies_hz": [21.0],
                                "cycles_per_trial": 6}),
         ])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axes = daemon.axes
             assert set(axes) == {"a", "b"}
             for axis in axes.values():
                 await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
                 assert axis.state is AxisState.IDLE, axis.reason
             states = {n: daemon.ledger.latest_state(n) for n in ("a", "b")}
-        finally:
-            await daemon.stop()
     trials_a, trials_b = recorder.trials_of("a"), recorder.trials_of("b")
     assert [t.trial_index for t in trials_a] == [0, 1, 2, 3]
     assert [t.trial_index for t in trials_b] == [0, 1, 2]

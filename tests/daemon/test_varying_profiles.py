@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from service.api.models import AxisState
-from service.daemon import Daemon
 from service.trial import TWO_PI
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
+from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
 @pytest.mark.timeout(120)
@@ -20,11 +19,7 @@ async def test_varying_profile_trials(tmp_path: Path, profile: str) -> None:
         config = daemon_config(tmp_path, [actuator("x", channel, autostart=True, campaign={
             "trials": 3, "profile": profile, "step_frequencies_hz": [4.0, 16.0],
             "cycles_per_trial": None, "min_duration_s": 1.0})])
-        recorder = Recorder()
-        daemon = Daemon(config)
-        daemon.add_observer(recorder)
-        await daemon.start()
-        try:
+        async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
@@ -34,8 +29,6 @@ async def test_varying_profile_trials(tmp_path: Path, profile: str) -> None:
             # process): the board's watchdog then holds alpha for a tick. Reported, and
             # harmless to the fit, which needs neither equidistant nor moving samples.
             print(f"board fault flags {board.fault_flags!r}, overruns {board.overruns}")
-        finally:
-            await daemon.stop()
     assert all(t.update_applied for t in recorder.trials), [t.reason for t in recorder.trials]
     rms = [t.metrics.rms_trend_deviation_m for t in recorder.trials if t.metrics is not None]
     assert rms[-1] < rms[0]
