@@ -13,9 +13,9 @@ import numpy.typing as npt
 
 from service.learning.basis import parameter_names, total_size
 from service.learning.config import LearningConfig
-from service.learning.errors import MalformedTrial, NonFiniteData
+from service.learning.errors import MalformedTrial
 from service.learning.fit import FitResult, NormalEquations
-from service.learning.metrics import TrialMetrics, trial_metrics
+from service.learning.metrics import TrialMetrics, trial_metrics, validated_trial
 from service.learning.state import LearningState
 from service.learning.tables import CHANNELS, WaveformTables, nominal_tables
 
@@ -83,14 +83,7 @@ class Learner:
 
     def error_of(self, alpha: npt.ArrayLike, position: npt.ArrayLike) -> FloatArray:
         """e = κ·(α − α₀) − (y − y₀) [m] for one trial (validated 1-D arrays)."""
-        a = np.asarray(alpha, dtype=np.float64)
-        y = np.asarray(position, dtype=np.float64)
-        if a.ndim != 1 or y.shape != a.shape or a.shape[0] < 2:
-            raise MalformedTrial(
-                f"alpha and position must be 1-D of equal length >= 2, got {a.shape}, {y.shape}"
-            )
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(y))):
-            raise NonFiniteData("alpha or position contains NaN or infinite values")
+        a, y = validated_trial(alpha, position, "position")
         error: FloatArray = self.config.design.step_size * (a - a[0]) - (y - y[0])
         return error
 

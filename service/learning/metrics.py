@@ -29,16 +29,19 @@ class TrialMetrics:
     alpha_coverage: float
 
 
-def _validated(alpha: npt.ArrayLike, error: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+def validated_trial(
+    alpha: npt.ArrayLike, values: npt.ArrayLike, what: str = "error"
+) -> tuple[FloatArray, FloatArray]:
+    """``alpha`` and the trial's ``values`` (error or position) as checked 1-D float arrays."""
     a = np.asarray(alpha, dtype=np.float64)
-    e = np.asarray(error, dtype=np.float64)
-    if a.ndim != 1 or e.shape != a.shape or a.shape[0] < 2:
+    v = np.asarray(values, dtype=np.float64)
+    if a.ndim != 1 or v.shape != a.shape or a.shape[0] < 2:
         raise MalformedTrial(
-            f"alpha and error must be 1-D of equal length >= 2, got {a.shape} and {e.shape}"
+            f"alpha and {what} must be 1-D of equal length >= 2, got {a.shape} and {v.shape}"
         )
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(e))):
-        raise NonFiniteData("alpha or error contains NaN or infinite values")
-    return a, e
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(v))):
+        raise NonFiniteData(f"alpha or {what} contains NaN or infinite values")
+    return a, v
 
 
 def _trend(a: FloatArray, e: FloatArray) -> tuple[float, float, float]:
@@ -65,7 +68,7 @@ def trend_deviation(alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
     ndarray
         e_td [m], shape (N,).
     """
-    a, e = _validated(alpha, error)
+    a, e = validated_trial(alpha, error)
     centre, offset, slope = _trend(a, e)
     deviation: FloatArray = e - offset - slope * (a - centre)
     return deviation
@@ -73,7 +76,7 @@ def trend_deviation(alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
 
 def trial_metrics(alpha: npt.ArrayLike, error: npt.ArrayLike) -> TrialMetrics:
     """RMS error, RMS of e_td, trend slope, max |e|, sample count and α coverage."""
-    a, e = _validated(alpha, error)
+    a, e = validated_trial(alpha, error)
     centre, offset, slope = _trend(a, e)
     deviation = e - offset - slope * (a - centre)
     return TrialMetrics(
