@@ -227,28 +227,30 @@ class CampaignRunner:
 
     async def halt_board(self, timeout_s: float) -> None:
         """Best effort: f_alpha to 0, stop, disable. Errors are logged, not raised."""
-        session = self._session
-        self._live.step_frequency_hz = 0.0
-        if session is None:
-            return
-        try:
-            session.set_step_frequency(0.0)
-            await asyncio.wait_for(session.stop(), timeout_s)
-            await asyncio.wait_for(session.disable(), timeout_s)
-        except BOARD_FAULTS as exc:
-            log.warning("axis=%s halt incomplete: %s", self.config.name, exc)
-        self._enabled = False
+        await self._bring_to_rest(
+            timeout_s, "halt incomplete", lambda board: board.stop(), lambda board: board.disable()
+        )
 
     async def estop_board(self, timeout_s: float) -> None:
+        """Best effort: f_alpha to 0, then the board's emergency stop."""
+        await self._bring_to_rest(timeout_s, "e-stop not acknowledged", lambda board: board.estop())
+
+    async def _bring_to_rest(
+        self,
+        timeout_s: float,
+        failure: str,
+        *commands: Callable[[BoardSession], Awaitable[None]],
+    ) -> None:
         session = self._session
         self._live.step_frequency_hz = 0.0
         if session is None:
             return
         try:
             session.set_step_frequency(0.0)
-            await asyncio.wait_for(session.estop(), timeout_s)
+            for command in commands:
+                await asyncio.wait_for(command(session), timeout_s)
         except BOARD_FAULTS as exc:
-            log.warning("axis=%s e-stop not acknowledged: %s", self.config.name, exc)
+            log.warning("axis=%s %s: %s", self.config.name, failure, exc)
         self._enabled = False
 
     async def close_session(self) -> None:
