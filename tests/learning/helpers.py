@@ -4,11 +4,14 @@ the pure-gain α-domain model of the paper."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+import pytest
 
 from service.learning import Learner, LearningState, design_matrix
+from service.learning_config import SettingsFileError, load_learning_settings
 
 FloatArray = npt.NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
@@ -82,3 +85,10 @@ def step_profile_alpha(
     t = np.arange(f.shape[0]) / rate_hz
     alpha = alpha0 + TWO_PI * np.concatenate([[0.0], np.cumsum(f[:-1]) / rate_hz])
     return t, alpha
+
+
+def assert_settings_refused(path: Path, toml_text: str, match: str) -> None:
+    """Write ``toml_text`` to ``path`` and check the settings loader refuses it with ``match``."""
+    path.write_text(toml_text)
+    with pytest.raises(SettingsFileError, match=match):
+        load_learning_settings(path)

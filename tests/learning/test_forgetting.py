@@ -23,8 +23,8 @@ from service.learning import (
     parameter_names,
     rolloff_forgetting,
 )
-from service.learning_config import LearningSettings, SettingsFileError, load_learning_settings
-from tests.learning.helpers import pure_gain_positions, step_profile_alpha
+from service.learning_config import LearningSettings, load_learning_settings
+from tests.learning.helpers import assert_settings_refused, pure_gain_positions, step_profile_alpha
 
 FloatArray = npt.NDArray[np.float64]
 C_HAT = 3e-9
@@ -260,15 +260,17 @@ def test_settings_take_a_float_a_list_or_a_cutoff(tmp_path: Path) -> None:
     config = load_learning_settings(path).to_config()
     assert config.forgetting_cutoff_harmonic == 50
     assert config.harmonic_forgetting[49] == 0.9 and config.harmonic_forgetting[99] < 0.9
-    path.write_text("[learning]\nharmonics = 3\nforgetting = [1.0, 0.5]\n")
-    with pytest.raises(SettingsFileError, match="2 factors but there are 3 harmonics"):
-        load_learning_settings(path)
-    path.write_text("[learning]\nforgetting_cutof = 50\n")
-    with pytest.raises(SettingsFileError, match="forgetting_cutof: unknown key"):
-        load_learning_settings(path)
-    path.write_text("[learning]\nforgetting_cutoff_harmonic = 0\n")
-    with pytest.raises(SettingsFileError, match="forgetting_cutoff_harmonic"):
-        load_learning_settings(path)
+    assert_settings_refused(
+        path,
+        "[learning]\nharmonics = 3\nforgetting = [1.0, 0.5]\n",
+        "2 factors but there are 3 harmonics",
+    )
+    assert_settings_refused(
+        path, "[learning]\nforgetting_cutof = 50\n", "forgetting_cutof: unknown key"
+    )
+    assert_settings_refused(
+        path, "[learning]\nforgetting_cutoff_harmonic = 0\n", "forgetting_cutoff_harmonic"
+    )
 
 
 def test_command_line_overrides(tmp_path: Path) -> None:

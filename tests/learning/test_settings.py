@@ -8,6 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from service.learning_config import LearningSettings, SettingsFileError, load_learning_settings
+from tests.learning.helpers import assert_settings_refused
 
 
 def test_defaults_build_the_default_config() -> None:
@@ -39,17 +40,11 @@ def test_toml_file_with_overrides(tmp_path: Path) -> None:
 
 def test_unknown_and_bad_keys_are_named(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
-    path.write_text("[learning]\nharmonix = 20\n")
-    with pytest.raises(SettingsFileError, match="harmonix: unknown key"):
-        load_learning_settings(path)
-    path.write_text("[learnin]\nharmonics = 20\n")
-    with pytest.raises(SettingsFileError, match="unknown top-level keys \\['learnin'\\]"):
-        load_learning_settings(path)
-    path.write_text("[learning]\ntable_length = 1000\n")
-    with pytest.raises(SettingsFileError, match="power of two"):
-        load_learning_settings(path)
-    path.write_text("[learning\n")
-    with pytest.raises(SettingsFileError, match="not valid TOML"):
-        load_learning_settings(path)
+    assert_settings_refused(path, "[learning]\nharmonix = 20\n", "harmonix: unknown key")
+    assert_settings_refused(
+        path, "[learnin]\nharmonics = 20\n", "unknown top-level keys \\['learnin'\\]"
+    )
+    assert_settings_refused(path, "[learning]\ntable_length = 1000\n", "power of two")
+    assert_settings_refused(path, "[learning\n", "not valid TOML")
     with pytest.raises(SettingsFileError, match="cannot read"):
         load_learning_settings(tmp_path / "missing.toml")
