@@ -21,13 +21,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.bus import CanTransport
-from drivers.client import BoardClient
-from drivers.protocol import codec, telemetry
-from drivers.protocol.busload import frame_time_s
-from drivers.protocol.constants import SAMPLE_RATE_HZ
-from sim_bus.board import SimulatedBoard
-from sim_bus.board_plant import TableFollowingPlant
+from piezo_ilc.drivers.bus import CanTransport
+from piezo_ilc.drivers.client import BoardClient
+from piezo_ilc.drivers.protocol import codec, telemetry
+from piezo_ilc.drivers.protocol.busload import frame_time_s
+from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ
+from piezo_ilc.sim_bus.board import SimulatedBoard
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
 
 def bench_decode(samples: int = 200_000) -> None:

@@ -37,9 +37,9 @@ def measure(repeats: int, harmonics: int, actuator: str) -> dict[int, float]:
     import numpy as np
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # a plain checkout
-    from service.experiments.simulator import PlantSimulator
-    from service.experiments.trial import Command
-    from service.learning import Learner, LearningConfig
+    from piezo_ilc.service.experiments.simulator import PlantSimulator
+    from piezo_ilc.service.experiments.trial import Command
+    from piezo_ilc.service.learning import Learner, LearningConfig
 
     T = TypeVar("T")
 

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.learning import (
+from piezo_ilc.service.learning import (
     ConstantBasis,
     FourierBasis,
     Learner,
@@ -31,7 +31,7 @@ from service.learning import (
     SlopeBasis,
     dense_least_squares,
 )
-from service.learning.basis import BasisFamily
+from piezo_ilc.service.learning.basis import BasisFamily
 
 RATE_HZ = 10_000.0
 TOLERANCE = 1e-8

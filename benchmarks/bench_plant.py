@@ -13,8 +13,7 @@ import statistics
 import time
 
 import numpy as np
-
-from sim_bus.plant import (
+from piezo_ilc.sim_bus.plant import (
     ActuatorParams,
     StepperPlant,
     load_actuator,

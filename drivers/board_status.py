@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from drivers.protocol.constants import BoardState, FaultFlag
+from piezo_ilc.drivers.protocol.constants import BoardState, FaultFlag
 
 
 @dataclass(frozen=True)

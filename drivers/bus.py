@@ -17,9 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import can
-
-from drivers.errors import BusError, BusOff, ProtocolError
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.errors import BusError, BusOff, ProtocolError
+from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
     ISOTP_BOARD_TO_HOST_ID,
     ISOTP_HOST_TO_BOARD_ID,
@@ -27,7 +26,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
-from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
+from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
 
 # SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
 # hands error frames over with this class in the arbitration id.

@@ -20,11 +20,10 @@ from typing import Any, Self
 import can
 import numpy as np
 import numpy.typing as npt
-
-from drivers.board_status import BoardStatus, ClientStats, Counters, UploadResult
-from drivers.bus import CanTransport
-from drivers.control import CommandChannel, SetpointStream
-from drivers.errors import (
+from piezo_ilc.drivers.board_status import BoardStatus, ClientStats, Counters, UploadResult
+from piezo_ilc.drivers.bus import CanTransport
+from piezo_ilc.drivers.control import CommandChannel, SetpointStream
+from piezo_ilc.drivers.errors import (
     BoardError,
     BoardLost,
     BoardReset,
@@ -33,13 +32,13 @@ from drivers.errors import (
     NotConnected,
     ProtocolError,
 )
-from drivers.protocol import codec
-from drivers.protocol.constants import TABLE_BANKS, Command, frame_id
-from drivers.protocol.tables import encode_transfer, table_crc32, validate_codes
-from drivers.receiver import FrameReceiver, call_in_loop
-from drivers.stream import TelemetryBatch
-from drivers.subscription import END, Subscription
-from drivers.timeouts import (
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import TABLE_BANKS, Command, frame_id
+from piezo_ilc.drivers.protocol.tables import encode_transfer, table_crc32, validate_codes
+from piezo_ilc.drivers.receiver import FrameReceiver, call_in_loop
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.drivers.subscription import END, Subscription
+from piezo_ilc.drivers.timeouts import (
     ACTIVATION_TIMEOUT_S,
     BOARD_SILENT_TIMEOUT_S,
     COMMAND_ACK_TIMEOUT_S,
@@ -52,7 +51,7 @@ from drivers.timeouts import (
     UPLOAD_PER_FRAME_TIMEOUT_S,
     ClientTimeouts,
 )
-from drivers.upload import TableUploader
+from piezo_ilc.drivers.upload import TableUploader
 
 __all__ = [  # the named timeouts (drivers.timeouts) are re-exported, as before the split
     "ACTIVATION_TIMEOUT_S", "BOARD_SILENT_TIMEOUT_S", "COMMAND_ACK_TIMEOUT_S",

@@ -18,10 +18,10 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 
-from drivers.board_status import Counters
-from drivers.errors import BoardError, BoardTimeout, BusError, CommandNacked
-from drivers.protocol import codec
-from drivers.protocol.constants import COMMAND_ID, SETPOINT_ID, Command, CommandResult
+from piezo_ilc.drivers.board_status import Counters
+from piezo_ilc.drivers.errors import BoardError, BoardTimeout, BusError, CommandNacked
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import COMMAND_ID, SETPOINT_ID, Command, CommandResult
 
 
 class CommandChannel:

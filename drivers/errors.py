@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 
 # The root and the protocol's error are defined with the protocol (which must not depend
 # on the host side) and re-exported here: ``drivers.errors.BoardError`` is the same class.
-from drivers.protocol.errors import BoardError, ProtocolError
+from piezo_ilc.drivers.protocol.errors import BoardError, ProtocolError
 
 if TYPE_CHECKING:
-    from drivers.protocol.constants import CommandResult, UploadStatus
+    from piezo_ilc.drivers.protocol.constants import CommandResult, UploadStatus
 
 
 class BoardTimeout(BoardError, TimeoutError):

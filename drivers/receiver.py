@@ -19,12 +19,11 @@ from collections.abc import Callable
 from typing import Any
 
 import can
-
-from drivers.board_status import BoardStatus, Counters
-from drivers.errors import ProtocolError
-from drivers.protocol import codec
-from drivers.protocol import telemetry as telemetry_codec
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.board_status import BoardStatus, Counters
+from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol import telemetry as telemetry_codec
+from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ACK_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
@@ -35,8 +34,8 @@ from drivers.protocol.constants import (
     FaultFlag,
     split_id,
 )
-from drivers.stream import TelemetryBatch, TelemetryUnwrapper
-from drivers.timeouts import RESET_DETECTION_S
+from piezo_ilc.drivers.stream import TelemetryBatch, TelemetryUnwrapper
+from piezo_ilc.drivers.timeouts import RESET_DETECTION_S
 
 
 def call_in_loop(loop: asyncio.AbstractEventLoop | None, callback: Any, *args: Any) -> None:

@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     CLASSIC_ALPHA_MODULUS,
     CLASSIC_COUNTS_MODULUS,
@@ -30,7 +29,7 @@ from drivers.protocol.constants import (
     SAMPLE_RATE_HZ,
     TELEMETRY_CLASSIC_DECIMATION,
 )
-from drivers.protocol.telemetry import RawTelemetry
+from piezo_ilc.drivers.protocol.telemetry import RawTelemetry
 
 # A gap longer than this (board clock, from the heartbeat) re-anchors on the heartbeat:
 # well below the shortest wrap (classic sequence: 2^15 samples = 3.3 s).

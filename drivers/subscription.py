@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any, Generic, Self, TypeVar
 
-from drivers.board_status import Counters
+from piezo_ilc.drivers.board_status import Counters
 
 # Items kept for a slow consumer before the oldest are dropped (and counted).
 SUBSCRIPTION_QUEUE_LENGTH = 1000

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.errors import ProtocolError
-from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S
+from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S
 
 # The board heartbeats at 20 Hz; 2 s is 40 periods, enough for a board still booting.
 CONNECT_TIMEOUT_S = 2.0

@@ -12,13 +12,12 @@ import asyncio
 from collections.abc import Callable
 
 import isotp
-
-from drivers.board_status import UploadResult
-from drivers.bus import IsoTpLink
-from drivers.errors import BoardError, BoardTimeout, BusError, UploadRejected
-from drivers.protocol import codec
-from drivers.protocol.constants import UploadStatus
-from drivers.timeouts import ISOTP_IDLE_TIMEOUT_S, SUPERVISOR_PERIOD_S
+from piezo_ilc.drivers.board_status import UploadResult
+from piezo_ilc.drivers.bus import IsoTpLink
+from piezo_ilc.drivers.errors import BoardError, BoardTimeout, BusError, UploadRejected
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import UploadStatus
+from piezo_ilc.drivers.timeouts import ISOTP_IDLE_TIMEOUT_S, SUPERVISOR_PERIOD_S
 
 # How often a new upload looks whether a cut-short transfer has ended (a fifth of the
 # supervisor period: short against the 1 s ISO-TP timeout it waits out).

@@ -15,14 +15,14 @@ import logging
 import time
 from collections.abc import Awaitable, Callable
 
-from service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from service.axis_loop import CampaignRunner
-from service.board_link import BoardSession
-from service.config import ActuatorConfig
-from service.learning_worker import LearningWorker, WorkerKind
-from service.ledger import Ledger, LedgerError
-from service.live_telemetry import LiveValues
-from service.observer import DaemonObserver
+from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
+from piezo_ilc.service.axis_loop import CampaignRunner
+from piezo_ilc.service.board_link import BoardSession
+from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
+from piezo_ilc.service.ledger import Ledger, LedgerError
+from piezo_ilc.service.live_telemetry import LiveValues
+from piezo_ilc.service.observer import DaemonObserver
 
 log = logging.getLogger("piezo_ilc.axis")
 

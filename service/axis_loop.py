@@ -22,19 +22,19 @@ import logging
 import time
 from collections.abc import Awaitable, Callable
 
-from drivers.errors import BoardError, UploadRejected
-from service.api.models import AxisState, SetParams
-from service.board_link import BoardSession
-from service.campaign import Campaign, TrialPlan
-from service.config import ActuatorConfig, CampaignSettings
-from service.divergence import DivergenceGuard
-from service.learning_link import LearningLink
-from service.learning_worker import LearningWorker
-from service.ledger import CampaignRecord, Ledger
-from service.live_telemetry import LiveValues, TelemetryPublisher
-from service.observer import DaemonObserver
-from service.trial import TrialData, TrialDataError, TrialRecorder
-from service.trial_record import TrialBookkeeper
+from piezo_ilc.drivers.errors import BoardError, UploadRejected
+from piezo_ilc.service.api.models import AxisState, SetParams
+from piezo_ilc.service.board_link import BoardSession
+from piezo_ilc.service.campaign import Campaign, TrialPlan
+from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
+from piezo_ilc.service.divergence import DivergenceGuard
+from piezo_ilc.service.learning_link import LearningLink
+from piezo_ilc.service.learning_worker import LearningWorker
+from piezo_ilc.service.ledger import CampaignRecord, Ledger
+from piezo_ilc.service.live_telemetry import LiveValues, TelemetryPublisher
+from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.trial import TrialData, TrialDataError, TrialRecorder
+from piezo_ilc.service.trial_record import TrialBookkeeper
 
 log = logging.getLogger("piezo_ilc.axis")
 

@@ -13,13 +13,12 @@ from typing import Any, Protocol, Self
 import can
 import numpy as np
 import numpy.typing as npt
-
-from drivers.bus import BusConfig, CanTransport
-from drivers.client import BoardClient
-from drivers.errors import BusError
-from drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
-from drivers.stream import TelemetryBatch
-from service.config import ActuatorConfig, BusSettings
+from piezo_ilc.drivers.bus import BusConfig, CanTransport
+from piezo_ilc.drivers.client import BoardClient
+from piezo_ilc.drivers.errors import BusError
+from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.service.config import ActuatorConfig, BusSettings
 
 
 class TelemetryStream(Protocol):

@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from service.config import CampaignSettings, ProfileKind
+from piezo_ilc.service.config import CampaignSettings, ProfileKind
 
 
 class ProfileError(ValueError):

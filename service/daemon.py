@@ -17,13 +17,13 @@ from collections.abc import Mapping
 from enum import StrEnum
 from types import MappingProxyType
 
-from service.axis import Axis, CommandRejected
-from service.board_link import BoardSession, BusPool
-from service.config import ActuatorConfig, DaemonConfig
-from service.learning import LearningError
-from service.learning_worker import LearningWorker
-from service.ledger import Ledger, LedgerError
-from service.observer import DaemonObserver, ObserverFanout
+from piezo_ilc.service.axis import Axis, CommandRejected
+from piezo_ilc.service.board_link import BoardSession, BusPool
+from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
+from piezo_ilc.service.learning import LearningError
+from piezo_ilc.service.learning_worker import LearningWorker
+from piezo_ilc.service.ledger import Ledger, LedgerError
+from piezo_ilc.service.observer import DaemonObserver, ObserverFanout
 
 __all__ = ["CommandRejected", "Daemon", "DaemonError", "DaemonObserver", "DaemonState"]
 
@@ -78,7 +78,7 @@ class Daemon:
         self._fanout.remove(observer)
 
     async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
-        from service.board_link import open_session
+        from piezo_ilc.service.board_link import open_session
 
         return await open_session(self._pool, actuator)
 

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-
-from service.api.models import TrialMetricsPayload
-from service.learning import (
+from piezo_ilc.service.api.models import TrialMetricsPayload
+from piezo_ilc.service.learning import (
     Learner,
     LearningOutcome,
     LearningState,
@@ -19,8 +18,8 @@ from service.learning import (
     WaveformTables,
     trial_metrics,
 )
-from service.learning_config import LearningSettings
-from service.ledger import LedgerCorruptError, NewState, StoredState
+from piezo_ilc.service.learning_config import LearningSettings
+from piezo_ilc.service.ledger import LedgerCorruptError, NewState, StoredState
 
 
 def metrics_payload(metrics: TrialMetrics) -> TrialMetricsPayload:

@@ -24,9 +24,8 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning import Learner, LearningError, LearningState, TrialMetrics
-from service.learning_config import LearningSettings
+from piezo_ilc.service.learning import Learner, LearningError, LearningState, TrialMetrics
+from piezo_ilc.service.learning_config import LearningSettings
 
 log = logging.getLogger("piezo_ilc.daemon")
 

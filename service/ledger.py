@@ -20,8 +20,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from service.api.models import HistoryEntry, TrialMetricsPayload
-from service.ledger_records import (
+from piezo_ilc.service.api.models import HistoryEntry, TrialMetricsPayload
+from piezo_ilc.service.ledger_records import (
     SCHEMA_SQL,
     SCHEMA_VERSION,
     CampaignRecord,

@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from service.api.models import TrialMetricsPayload
+from piezo_ilc.service.api.models import TrialMetricsPayload
 
 SCHEMA_VERSION = 1
 

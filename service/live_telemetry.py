@@ -5,11 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from drivers.stream import TelemetryBatch
-from service.api.models import TelemetryPayload
-from service.observer import DaemonObserver
-from service.trial import TrialRecorder
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.service.api.models import TelemetryPayload
+from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.trial import TrialRecorder
 
 TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
 

@@ -17,8 +17,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from service.ledger import Ledger, LedgerError, RawSamples
+from piezo_ilc.service.ledger import Ledger, LedgerError, RawSamples
 
 DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)
 TRIALS_SHOWN = 3  # trials drawn in the alpha/time panels when none are chosen
@@ -75,7 +74,7 @@ def ledger_actuators(path: Path) -> list[str]:
 def _series(
     index: int, frequency: float, raw: RawSamples, step_size: float, mpc: float
 ) -> TrialSeries | None:
-    from service.learning import trend_deviation
+    from piezo_ilc.service.learning import trend_deviation
 
     if raw.alpha.size < 3:
         return None
@@ -106,8 +105,8 @@ def load_report_data(
 
     The ledger stores encoder counts; ``metres_per_count`` turns them into position.
     """
-    from service.learning import Learner, LearningState
-    from service.learning_config import LearningSettings
+    from piezo_ilc.service.learning import Learner, LearningState
+    from piezo_ilc.service.learning_config import LearningSettings
 
     path = Path(ledger_path)
     if not path.is_file():

@@ -16,16 +16,16 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from service.api.models import TrialMetricsPayload, TrialPayload, WaveformPayload
-from service.campaign import TrialPlan
-from service.config import ActuatorConfig
-from service.divergence import DivergenceGuard
-from service.learning import LearningError, LearningState
-from service.learning_link import LearningLink, metrics_payload
-from service.learning_worker import LearningWorker, WorkerOutcome
-from service.ledger import CampaignRecord, Ledger, NewState, RawSamples, TrialEntry
-from service.observer import DaemonObserver
-from service.trial import TWO_PI, TrialData
+from piezo_ilc.service.api.models import TrialMetricsPayload, TrialPayload, WaveformPayload
+from piezo_ilc.service.campaign import TrialPlan
+from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.divergence import DivergenceGuard
+from piezo_ilc.service.learning import LearningError, LearningState
+from piezo_ilc.service.learning_link import LearningLink, metrics_payload
+from piezo_ilc.service.learning_worker import LearningWorker, WorkerOutcome
+from piezo_ilc.service.ledger import CampaignRecord, Ledger, NewState, RawSamples, TrialEntry
+from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.trial import TWO_PI, TrialData
 
 log = logging.getLogger("piezo_ilc.axis")
 

@@ -23,9 +23,8 @@ from typing import Any
 import can
 import numpy as np
 import numpy.typing as npt
-
-from drivers.protocol import codec, telemetry
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol import codec, telemetry
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     COMMAND_ACK_ID,
     COMMAND_ID,
@@ -49,10 +48,10 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
-from drivers.protocol.errors import ProtocolError
-from drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
-from drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
-from sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables
+from piezo_ilc.drivers.protocol.errors import ProtocolError
+from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
+from piezo_ilc.drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_VOLTAGE_RANGE = (-250.0, 250.0)

@@ -28,7 +28,7 @@ PlantFactory = Callable[[int], Any]
 def real_plant_factory(params: Any | None) -> PlantFactory | None:
     """StepperPlant from sim_bus.plant when that package imports, else None."""
     try:
-        plant_module = importlib.import_module("sim_bus.plant")
+        plant_module = importlib.import_module("piezo_ilc.sim_bus.plant")
     except ImportError:
         return None
     actuator = params if params is not None else plant_module.load_actuator("default")

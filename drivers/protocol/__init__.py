@@ -3,7 +3,7 @@
 Shared by the host driver and the simulated board; no I/O here.
 """
 
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     BoardState,
     Command,
     CommandResult,

@@ -16,8 +16,7 @@ from typing import Any, TypeVar
 
 import cantools
 import cantools.database
-
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     MAX_STEP_FREQUENCY_HZ,
     TABLE_BANKS,
@@ -27,7 +26,7 @@ from drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
 )
-from drivers.protocol.errors import ProtocolError
+from piezo_ilc.drivers.protocol.errors import ProtocolError
 
 DBC_NAME = "piezo_board.dbc"
 _E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus)
@@ -36,7 +35,7 @@ _E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus)
 @cache
 def database() -> Any:
     """The protocol's cantools database, loaded once from the DBC next to this module."""
-    text = resources.files("drivers.protocol").joinpath(DBC_NAME).read_text()
+    text = resources.files("piezo_ilc.drivers.protocol").joinpath(DBC_NAME).read_text()
     return cantools.database.load_string(text, database_format="dbc", strict=True)
 
 

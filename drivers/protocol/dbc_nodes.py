@@ -8,7 +8,7 @@ through cantools' database API, so they are the same objects written the same wa
 
 Regenerate after editing ``piezo_board.dbc``::
 
-    python -m drivers.protocol.dbc_nodes
+    python -m piezo_ilc.drivers.protocol.dbc_nodes
 
 The codec keeps using ``piezo_board.dbc``; a test checks that the committed companion
 equals :func:`all_nodes_dbc_text` and decodes what the codec encodes for any node.
@@ -25,15 +25,14 @@ from typing import Any
 import cantools
 import cantools.database
 from cantools.database.can import Bus, Database, Message
-
-from drivers.protocol.codec import DBC_NAME
-from drivers.protocol.constants import NODE_COUNT, frame_id
+from piezo_ilc.drivers.protocol.codec import DBC_NAME
+from piezo_ilc.drivers.protocol.constants import NODE_COUNT, frame_id
 
 NODES_DBC_NAME = "piezo_board_nodes.dbc"
 _COMMENT = (
     "Piezo stepper amplifier board protocol (piezo-ilc), every node: message <NAME>_N<n> "
     "is <NAME> of piezo_board.dbc for node n (n = 0..15) at id base + n. GENERATED from "
-    "piezo_board.dbc by python -m drivers.protocol.dbc_nodes: do not edit. ISO-TP table "
+    "piezo_board.dbc by python -m piezo_ilc.drivers.protocol.dbc_nodes: do not edit. ISO-TP table "
     "transfer: host 0x600 + n, board 0x610 + n. See PROTOCOL.md."
 )
 
@@ -86,7 +85,7 @@ def all_nodes_database(base: Any) -> Database:
 def all_nodes_dbc_text(base_text: str | None = None) -> str:
     """The text of ``piezo_board_nodes.dbc`` for ``base_text`` (default: the shipped DBC)."""
     if base_text is None:
-        base_text = resources.files("drivers.protocol").joinpath(DBC_NAME).read_text()
+        base_text = resources.files("piezo_ilc.drivers.protocol").joinpath(DBC_NAME).read_text()
     base = cantools.database.load_string(base_text, database_format="dbc", strict=True)
     text: str = all_nodes_database(base).as_dbc_string()
     return text.replace("\r\n", "\n")  # the repository's text files end lines with LF
@@ -96,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     """Write the all-nodes DBC next to ``piezo_board.dbc`` (or to the path given)."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) > 1:
-        print("usage: python -m drivers.protocol.dbc_nodes [OUTPUT.dbc]", file=sys.stderr)
+        print("usage: python -m piezo_ilc.drivers.protocol.dbc_nodes [OUTPUT.dbc]", file=sys.stderr)
         return 2
     target = Path(args[0]) if args else Path(__file__).with_name(NODES_DBC_NAME)
     target.write_text(all_nodes_dbc_text(), newline="\n")

@@ -14,8 +14,7 @@ from typing import Any
 
 import can
 import isotp
-
-from drivers.protocol.constants import ISOTP_MAX_FRAME_SIZE
+from piezo_ilc.drivers.protocol.constants import ISOTP_MAX_FRAME_SIZE
 
 # The receiver asks for a flow control every 32 frames: a sender never floods a SocketCAN
 # queue, and a lost receiver is noticed within one block.

@@ -22,15 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     TABLE_BANKS,
     TABLE_CHANNELS,
     TABLE_MAX_LENGTH,
     TABLE_MIN_LENGTH,
     UploadStatus,
 )
-from drivers.protocol.errors import ProtocolError
+from piezo_ilc.drivers.protocol.errors import ProtocolError
 
 MAGIC = b"PZTB"
 FORMAT_VERSION = 1

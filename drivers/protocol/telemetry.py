@@ -23,8 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     CLASSIC_ALPHA_MODULUS,
     CLASSIC_COUNTS_MODULUS,
     CLASSIC_SEQUENCE_MODULUS,

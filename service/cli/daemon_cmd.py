@@ -56,7 +56,7 @@ def register(subparsers: Any) -> None:
 async def _serve(config: Any, with_zenoh: bool) -> None:
     import contextlib
 
-    from service.daemon import Daemon
+    from piezo_ilc.service.daemon import Daemon
 
     daemon = Daemon(config)
     await daemon.start()
@@ -78,11 +78,11 @@ async def _attach_operator_surface(daemon: Any, config: Any) -> Any:
 
     log = logging.getLogger("piezo_ilc.daemon")
     try:
-        module = importlib.import_module("service.zenoh_api.server")
+        module = importlib.import_module("piezo_ilc.service.zenoh_api.server")
     except ImportError:
         log.warning("zenoh operator surface not available (service.zenoh_api.server)")
         return None
-    from service.daemon import DaemonError
+    from piezo_ilc.service.daemon import DaemonError
 
     try:
         return await module.attach(daemon, config.zenoh)
@@ -93,10 +93,10 @@ async def _attach_operator_surface(daemon: Any, config: Any) -> Any:
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from drivers.errors import BoardError
-    from service.config import ConfigError, load_config
-    from service.daemon import DaemonError
-    from service.ledger import LedgerError
+    from piezo_ilc.drivers.errors import BoardError
+    from piezo_ilc.service.config import ConfigError, load_config
+    from piezo_ilc.service.daemon import DaemonError
+    from piezo_ilc.service.ledger import LedgerError
 
     try:
         config = load_config(args.config)

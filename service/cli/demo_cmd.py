@@ -18,10 +18,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from piezo_ilc.service.cli.watch_cmd import LiveView
+    from piezo_ilc.service.config import DaemonConfig
     from rich.console import Console
-
-    from service.cli.watch_cmd import LiveView
-    from service.config import DaemonConfig
 
 DEMO_ACTUATOR = "x"
 DEMO_TIMEOUT_S = 600.0  # the default campaign takes ~1 min; a loaded machine gets headroom
@@ -59,7 +58,7 @@ def free_loopback_port() -> int:
 
 def demo_config(run_dir: Path, channel: str, port: int, args: argparse.Namespace) -> DaemonConfig:
     """The embedded configuration: one FD board, defaults everywhere else."""
-    from service.config import config_from_mapping
+    from piezo_ilc.service.config import config_from_mapping
 
     campaign: dict[str, Any] = {}
     if args.trials is not None:
@@ -89,9 +88,8 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
     """Show progress until the campaign ends; True when it finished normally."""
     import asyncio
 
+    from piezo_ilc.service.api.models import AxisState
     from rich.live import Live
-
-    from service.api.models import AxisState
 
     started = time.monotonic()
     seen_active = False
@@ -139,13 +137,12 @@ async def _run_demo(
     import asyncio
 
     import can
-
-    from service.cli.watch_cmd import LiveView
-    from service.daemon import Daemon
-    from service.zenoh_api.client import OperatorClient
-    from service.zenoh_api.server import attach
-    from service.zenoh_api.settings import ZenohSettings
-    from sim_bus.board import SimulatedBoard
+    from piezo_ilc.service.cli.watch_cmd import LiveView
+    from piezo_ilc.service.daemon import Daemon
+    from piezo_ilc.service.zenoh_api.client import OperatorClient
+    from piezo_ilc.service.zenoh_api.server import attach
+    from piezo_ilc.service.zenoh_api.settings import ZenohSettings
+    from piezo_ilc.sim_bus.board import SimulatedBoard
 
     channel = config.actuators[0].bus.channel
     endpoint = config.zenoh.listen[0]
@@ -224,15 +221,14 @@ def _summary(console: Console, result: dict[str, Any]) -> tuple[float, float]:
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
+    from piezo_ilc.service.report import ReportError, build_report
     from rich.console import Console
-
-    from service.report import ReportError, build_report
 
     console = Console()
     run_dir: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     began = time.monotonic()
-    from service.config import ConfigError
+    from piezo_ilc.service.config import ConfigError
 
     try:
         config = demo_config(

@@ -10,7 +10,7 @@ from typing import Any
 
 def register(subparsers: Any) -> None:
     """Add the ``experiment`` sub-command."""
-    from service.experiments.registry import DEFAULT_OUT_ROOT, DEFAULT_SEED, EXPERIMENTS
+    from piezo_ilc.service.experiments.registry import DEFAULT_OUT_ROOT, DEFAULT_SEED, EXPERIMENTS
 
     parser = subparsers.add_parser(
         "experiment",
@@ -33,14 +33,14 @@ def register(subparsers: Any) -> None:
 
 
 def _handle(args: argparse.Namespace) -> int:
-    from service.experiments.errors import ExperimentError
-    from service.experiments.registry import (
+    from piezo_ilc.service.experiments.errors import ExperimentError
+    from piezo_ilc.service.experiments.registry import (
         DEFAULT_OUT_ROOT,
         EXPERIMENTS,
         ExperimentOptions,
         run_experiment,
     )
-    from service.experiments.runner import SEED_STRIDE
+    from piezo_ilc.service.experiments.runner import SEED_STRIDE
 
     if args.name == "list":
         width = max(len(name) for name in EXPERIMENTS)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from service.cli.tables_cmd import (
+from piezo_ilc.service.cli.tables_cmd import (
     add_learning_arguments,
     load_state,
     settings_from_args,
@@ -78,8 +78,8 @@ def read_trial(path: Path) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.floa
 
 
 def _handle(args: argparse.Namespace) -> int:
-    from service.learning import Learner, LearningError
-    from service.learning_config import SettingsFileError
+    from piezo_ilc.service.learning import Learner, LearningError
+    from piezo_ilc.service.learning_config import SettingsFileError
 
     try:
         learner = Learner(settings_from_args(args).to_learning_config())

@@ -15,15 +15,15 @@ import sys
 from collections.abc import Callable, Sequence
 
 COMMAND_MODULES = (
-    "service.cli.tables_cmd",
-    "service.cli.learn_cmd",
-    "service.cli.sim_cmd",
-    "service.cli.daemon_cmd",
-    "service.cli.operator_cmd",
-    "service.cli.watch_cmd",
-    "service.cli.report_cmd",
-    "service.cli.demo_cmd",
-    "service.cli.experiment_cmd",
+    "piezo_ilc.service.cli.tables_cmd",
+    "piezo_ilc.service.cli.learn_cmd",
+    "piezo_ilc.service.cli.sim_cmd",
+    "piezo_ilc.service.cli.daemon_cmd",
+    "piezo_ilc.service.cli.operator_cmd",
+    "piezo_ilc.service.cli.watch_cmd",
+    "piezo_ilc.service.cli.report_cmd",
+    "piezo_ilc.service.cli.demo_cmd",
+    "piezo_ilc.service.cli.experiment_cmd",
 )
 
 Handler = Callable[[argparse.Namespace], int]

@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from service.zenoh_api.client import OperatorClient
-    from service.zenoh_api.settings import ZenohSettings
+    from piezo_ilc.service.zenoh_api.client import OperatorClient
+    from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
 EXIT_OK = 0
 EXIT_REFUSED = 1  # the daemon answered: not allowed now, or invalid arguments
@@ -88,11 +88,11 @@ def register(subparsers: Any) -> None:
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     """ZenohSettings from --config (its [zenoh] table) and the explicit options."""
-    from service.zenoh_api.settings import ZenohSettings
+    from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
     settings = ZenohSettings()
     if args.config is not None:
-        from service.config import load_config
+        from piezo_ilc.service.config import load_config
 
         settings = load_config(args.config).zenoh
     updates: dict[str, Any] = {}
@@ -114,11 +114,10 @@ def _fail(message: str, code: int) -> int:
 
 def with_client(args: argparse.Namespace, action: Any) -> int:
     """Open a client, run ``action(client)``, map every failure to an exit code."""
+    from piezo_ilc.service.config import ConfigError
+    from piezo_ilc.service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
+    from piezo_ilc.service.zenoh_api.errors import MalformedReply, QueryRefused, ZenohApiError
     from pydantic import ValidationError
-
-    from service.config import ConfigError
-    from service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
-    from service.zenoh_api.errors import MalformedReply, QueryRefused, ZenohApiError
 
     try:
         settings = settings_from_args(args)
@@ -230,7 +229,7 @@ def run_history(args: argparse.Namespace) -> int:
 
 
 def run_schemas(args: argparse.Namespace) -> int:
-    from service.api.models import schema_documents
+    from piezo_ilc.service.api.models import schema_documents
 
     documents = schema_documents()
     out: Path = args.out

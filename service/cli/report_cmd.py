@@ -25,7 +25,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.report import ReportError, build_report
+    from piezo_ilc.service.report import ReportError, build_report
 
     trials = None
     if args.trials:

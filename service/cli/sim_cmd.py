@@ -41,10 +41,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def run_sim(args: argparse.Namespace) -> int:
-    from drivers.bus import BusConfig, open_bus
-    from drivers.errors import BoardError
-    from sim_bus.board import SimulatedBoard
-    from sim_bus.board_plant import TableFollowingPlant
+    from piezo_ilc.drivers.bus import BusConfig, open_bus
+    from piezo_ilc.drivers.errors import BoardError
+    from piezo_ilc.sim_bus.board import SimulatedBoard
+    from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
     if not 0 <= args.node_id <= 15:
         print(f"error: --node-id {args.node_id} outside 0..15", file=sys.stderr)
@@ -54,7 +54,7 @@ def run_sim(args: argparse.Namespace) -> int:
         plant = lambda _seed: TableFollowingPlant()  # noqa: E731
     else:
         try:
-            from sim_bus.plant import load_actuator
+            from piezo_ilc.sim_bus.plant import load_actuator
 
             plant = load_actuator(args.actuator)
         except (ImportError, ValueError, OSError) as exc:

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from service.learning import Learner, LearningState
-    from service.learning_config import LearningSettings
+    from piezo_ilc.service.learning import Learner, LearningState
+    from piezo_ilc.service.learning_config import LearningSettings
 
 CSV_HEADER = "alpha_rad,c1_V,c2_V,s1_V,s2_V,contact1,contact2"
 
@@ -55,7 +55,7 @@ def add_learning_arguments(parser: argparse.ArgumentParser) -> None:
 
 def settings_from_args(args: argparse.Namespace) -> LearningSettings:
     """LearningSettings from ``--config`` and overrides (SettingsFileError on bad input)."""
-    from service.learning_config import load_learning_settings
+    from piezo_ilc.service.learning_config import load_learning_settings
 
     overrides: dict[str, Any] = {
         field: getattr(args, f"set_{field}") for _, field, _, _ in _OVERRIDES
@@ -65,7 +65,7 @@ def settings_from_args(args: argparse.Namespace) -> LearningSettings:
 
 def load_state(learner: Learner, path: Path) -> LearningState:
     """The state stored at ``path``, validated against the learner's configuration."""
-    from service.learning import LearningState
+    from piezo_ilc.service.learning import LearningState
 
     return LearningState.from_json(path.read_text(encoding="utf-8"), learner.config)
 
@@ -112,8 +112,8 @@ def tables_csv(volts: Any, contact: Any, alpha: Any) -> str:
 
 
 def _handle(args: argparse.Namespace) -> int:
-    from service.learning import Learner, LearningError
-    from service.learning_config import SettingsFileError
+    from piezo_ilc.service.learning import Learner, LearningError
+    from piezo_ilc.service.learning_config import SettingsFileError
 
     try:
         learner = Learner(settings_from_args(args).to_learning_config())

@@ -14,10 +14,9 @@ import time
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from piezo_ilc.service.api.models import HistoryEntry, StatusPayload, TrialPayload
     from pydantic import BaseModel
     from rich.console import RenderableType
-
-    from service.api.models import HistoryEntry, StatusPayload, TrialPayload
 
 SPARK = "▁▂▃▄▅▆▇█"
 TREND_LENGTH = 30  # trials shown in the sparkline
@@ -59,7 +58,7 @@ class LiveView:
         self.last_malformed: str | None = None
 
     def on_payload(self, payload: BaseModel) -> None:
-        from service.api.models import StatusPayload, TrialPayload
+        from piezo_ilc.service.api.models import StatusPayload, TrialPayload
 
         with self._lock:
             if isinstance(payload, StatusPayload):
@@ -143,7 +142,7 @@ class LiveView:
 
 
 def register(subparsers: Any) -> None:
-    from service.cli.operator_cmd import add_connection_options
+    from piezo_ilc.service.cli.operator_cmd import add_connection_options
 
     parser = subparsers.add_parser("watch", help="live view of every actuator (Ctrl-C ends)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
@@ -152,12 +151,11 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from piezo_ilc.service.cli.operator_cmd import with_client
+    from piezo_ilc.service.zenoh_api.client import OperatorClient
+    from piezo_ilc.service.zenoh_api.errors import ZenohApiError
     from rich.console import Console
     from rich.live import Live
-
-    from service.cli.operator_cmd import with_client
-    from service.zenoh_api.client import OperatorClient
-    from service.zenoh_api.errors import ZenohApiError
 
     console = Console()
 

@@ -7,14 +7,14 @@ alternatives, on the simulated actuator with the learning core (no bus, no async
 ``run_side_by_side`` on any ``runner.TrialSimulator``, and ``simulator.PlantSimulator``.
 """
 
-from service.experiments.errors import (
+from piezo_ilc.service.experiments.errors import (
     ExperimentError,
     MethodConfigError,
     MissingPiece,
     TrialDataError,
     UnknownExperiment,
 )
-from service.experiments.registry import (
+from piezo_ilc.service.experiments.registry import (
     EXPERIMENTS,
     ExperimentOptions,
     ExperimentResult,

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from service.experiments.errors import MissingPiece
-from service.experiments.trial import FAlpha
+from piezo_ilc.service.experiments.errors import MissingPiece
+from piezo_ilc.service.experiments.trial import FAlpha
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

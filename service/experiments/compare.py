@@ -11,8 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from service.experiments.common import (
+from piezo_ilc.service.experiments.common import (
     CONVERGED_MULTIPLE,
     FIG10_FREQUENCIES_HZ,
     REPORT_AFTER,
@@ -25,17 +24,17 @@ from service.experiments.common import (
     output_dir,
     save_figure,
 )
-from service.experiments.methods import (
+from piezo_ilc.service.experiments.methods import (
     AlphaDomainILC,
     BinnedCorrection,
     CompensationMethod,
     NoLearning,
     TimeDomainILC,
 )
-from service.experiments.registry import ACTUATORS, ExperimentOptions, ExperimentResult
-from service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
-from service.experiments.simulator import PlantSimulator
-from service.experiments.trial import FAlpha
+from piezo_ilc.service.experiments.registry import ACTUATORS, ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
+from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.experiments.trial import FAlpha
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -65,7 +64,7 @@ def schedules(trial_count: int = TRIAL_COUNT) -> dict[str, list[FAlpha]]:
 
 def make_methods(simulator: PlantSimulator, gain_ratio: float = 1.0) -> list[CompensationMethod]:
     """The five methods, all with the same learning gain γ = gain_ratio / ĉ."""
-    from service.learning import LearningConfig
+    from piezo_ilc.service.learning import LearningConfig
 
     design = simulator.design
     nominal = simulator.nominal_volts

@@ -8,11 +8,10 @@ retraction changes (the δ functions of the slope term).
 from __future__ import annotations
 
 import numpy as np
-
-from service.experiments.common import TRIAL_COUNT, new_figure, output_dir, save_figure
-from service.experiments.fig10 import learn_campaign
-from service.experiments.registry import ExperimentOptions, ExperimentResult
-from service.experiments.runner import write_csv
+from piezo_ilc.service.experiments.common import TRIAL_COUNT, new_figure, output_dir, save_figure
+from piezo_ilc.service.experiments.fig10 import learn_campaign
+from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.runner import write_csv
 
 CHANNEL_NAMES = ("c1", "c2", "s1", "s2")
 

@@ -9,7 +9,7 @@ way, and the rate-dependent slope change at every change of f_α remains in both
 
 from __future__ import annotations
 
-from service.experiments.common import (
+from piezo_ilc.service.experiments.common import (
     FIG13_FREQUENCIES_HZ,
     TRIAL_COUNT,
     TRIAL_DURATION_S,
@@ -19,11 +19,11 @@ from service.experiments.common import (
     output_dir,
     save_figure,
 )
-from service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
-from service.experiments.methods import AlphaDomainILC, CompensationMethod, NoLearning
-from service.experiments.registry import ExperimentOptions, ExperimentResult
-from service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
-from service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
+from piezo_ilc.service.experiments.methods import AlphaDomainILC, CompensationMethod, NoLearning
+from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
+from piezo_ilc.service.experiments.simulator import PlantSimulator
 
 DEFAULT_ACTUATOR = "stiff-hysteretic"
 HARMONICS = 100
@@ -33,7 +33,7 @@ def campaigns(
     actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
     duration_s: float = TRIAL_DURATION_S,
 ) -> tuple[PlantSimulator, list[Campaign]]:
-    from service.learning import LearningConfig
+    from piezo_ilc.service.learning import LearningConfig
 
     simulator = PlantSimulator(actuator)
     design = simulator.design

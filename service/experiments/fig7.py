@@ -9,18 +9,17 @@ which are time-equidistant and therefore spaced differently in α at every frequ
 from __future__ import annotations
 
 import numpy as np
-
-from service.experiments.common import new_figure, output_dir, require, save_figure
-from service.experiments.registry import ExperimentOptions, ExperimentResult
-from service.experiments.runner import trial_seed, write_csv
-from service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.experiments.common import new_figure, output_dir, require, save_figure
+from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.runner import trial_seed, write_csv
+from piezo_ilc.service.experiments.simulator import PlantSimulator
 
 DURATION_S = 2.0  # two cycles at 1 Hz: the common α range of all four trials
 ZOOM_RAD = (3.05, 3.2)  # around the takeover at α ≈ π, where e_td changes fastest
 
 
 def run(options: ExperimentOptions) -> ExperimentResult:
-    plant = require("sim_bus.plant")
+    plant = require("piezo_ilc.sim_bus.plant")
     actuator = options.actuators[0] if options.actuators else "default"
     simulator = PlantSimulator(actuator)
     seed = trial_seed(options.seed, 0)

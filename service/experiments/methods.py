@@ -20,9 +20,8 @@ import math
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-
-from service.experiments.errors import MethodConfigError
-from service.experiments.trial import (
+from piezo_ilc.service.experiments.errors import MethodConfigError
+from piezo_ilc.service.experiments.trial import (
     SHEAR_CHANNELS,
     Command,
     FloatArray,
@@ -31,7 +30,7 @@ from service.experiments.trial import (
 )
 
 if TYPE_CHECKING:
-    from service.learning import LearningConfig
+    from piezo_ilc.service.learning import LearningConfig
 
 
 class CompensationMethod(Protocol):
@@ -242,7 +241,7 @@ class AlphaDomainILC:
     def __init__(
         self, name: str, config: LearningConfig, learn_trend_deviation: bool = False
     ) -> None:
-        from service.learning import Learner
+        from piezo_ilc.service.learning import Learner
 
         self._name = name
         self._step_size = config.design.step_size

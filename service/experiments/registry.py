@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from service.experiments.errors import UnknownExperiment
+from piezo_ilc.service.experiments.errors import UnknownExperiment
 
 DEFAULT_OUT_ROOT = Path("runs/experiments")
 DEFAULT_SEED = 0
@@ -54,28 +54,28 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
     for spec in (
         ExperimentSpec(
             "fig7", "trendline deviation at 1, π, 2√6, 8 Hz in time and in α",
-            "service.experiments.fig7",
+            "piezo_ilc.service.experiments.fig7",
         ),
         ExperimentSpec(
             "fig10", "20 trials over 1, 10, 21, 17 Hz, M = 100 + slope: RMS(e), RMS(e_td), "
             "error versus α at trials 0, 5, 9, 10, 15 (Fig. 11)",
-            "service.experiments.fig10",
+            "piezo_ilc.service.experiments.fig10",
         ),
         ExperimentSpec(
             "fig12", "learned shear waveforms at trial 20 against the nominal ones",
-            "service.experiments.fig12",
+            "piezo_ilc.service.experiments.fig12",
         ),
         ExperimentSpec(
             "fig13", "1, 5, 8, 3 Hz with hysteresis: learning with and without a hysteresis "
-            "feed-forward", "service.experiments.fig13",
+            "feed-forward", "piezo_ilc.service.experiments.fig13",
         ),
         ExperimentSpec(
             "compare", "five methods side by side, both actuators, constant and varying f_α",
-            "service.experiments.compare",
+            "piezo_ilc.service.experiments.compare",
         ),
         ExperimentSpec(
             "robustness", "gain errors of ĉ (γ·c = 2.5 … 0.5) with the divergence guard, and "
-            "M = 10, 50, 100, 200", "service.experiments.robustness",
+            "M = 10, 50, 100, 200", "piezo_ilc.service.experiments.robustness",
         ),
     )
 }

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from service.experiments.common import (
+from piezo_ilc.service.experiments.common import (
     CONSTANT_FREQUENCY_HZ,
     FIG10_FREQUENCIES_HZ,
     TRIAL_COUNT,
@@ -32,16 +32,16 @@ from service.experiments.common import (
     require,
     save_figure,
 )
-from service.experiments.methods import (
+from piezo_ilc.service.experiments.methods import (
     AlphaDomainILC,
     BinnedCorrection,
     CompensationMethod,
     TimeDomainILC,
 )
-from service.experiments.registry import ExperimentOptions, ExperimentResult
-from service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
-from service.experiments.simulator import PlantSimulator
-from service.experiments.trial import FAlpha, FloatArray
+from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
+from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.experiments.trial import FAlpha, FloatArray
 
 GAIN_ERRORS = (-0.6, -0.4, -0.2, 0.2, 1.0)  # ε: ĉ = c·(1 + ε)
 HARMONIC_COUNTS = (10, 50, 100, 200)
@@ -64,7 +64,7 @@ class GainRun:
 
 
 def _fourier(design: object, harmonics: int = 100, gain_ratio: float = 1.0) -> AlphaDomainILC:
-    from service.learning import LearningConfig, WaveformDesign
+    from piezo_ilc.service.learning import LearningConfig, WaveformDesign
 
     assert isinstance(design, WaveformDesign)
     return AlphaDomainILC(
@@ -77,7 +77,7 @@ def _fourier(design: object, harmonics: int = 100, gain_ratio: float = 1.0) -> A
 def gain_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
                duration_s: float = TRIAL_DURATION_S) -> list[GainRun]:
     """One campaign per ε at constant 10 Hz, each trial fed to a fresh DivergenceGuard."""
-    divergence = require("service.divergence")
+    divergence = require("piezo_ilc.service.divergence")
     base = PlantSimulator(actuator).params.replace(step_size_m_per_rad=ROBUSTNESS_STEP_SIZE)
     runs: list[GainRun] = []
     for gain_error in GAIN_ERRORS:

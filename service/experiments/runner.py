@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-
-from service.experiments.errors import ExperimentError, TrialDataError
-from service.experiments.methods import CompensationMethod, remove_line
-from service.experiments.trial import (
+from piezo_ilc.service.experiments.errors import ExperimentError, TrialDataError
+from piezo_ilc.service.experiments.methods import CompensationMethod, remove_line
+from piezo_ilc.service.experiments.trial import (
     Command,
     FAlpha,
     FloatArray,

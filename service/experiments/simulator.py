@@ -12,10 +12,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from service.experiments.common import require
-from service.experiments.errors import TrialDataError
-from service.experiments.trial import (
+from piezo_ilc.service.experiments.common import require
+from piezo_ilc.service.experiments.errors import TrialDataError
+from piezo_ilc.service.experiments.trial import (
     SHEAR_CHANNELS,
     Command,
     FAlpha,
@@ -25,15 +24,15 @@ from service.experiments.trial import (
 )
 
 if TYPE_CHECKING:
-    from service.learning import WaveformDesign
-    from sim_bus.plant import ActuatorParams
+    from piezo_ilc.service.learning import WaveformDesign
+    from piezo_ilc.sim_bus.plant import ActuatorParams
 
 TABLE_LENGTH = 1024
 
 
 def design_for(params: ActuatorParams) -> WaveformDesign:
     """The waveform design matching an actuator's design values (κ, ĉ, range, threshold)."""
-    learning = require("service.learning")
+    learning = require("piezo_ilc.service.learning")
     design: WaveformDesign = learning.WaveformDesign(
         step_size=params.step_size_m_per_rad,
         shear_gain=params.nominal_shear_gain_m_per_v,
@@ -55,8 +54,8 @@ class PlantSimulator:
     def __init__(
         self, actuator: str | Path | ActuatorParams, table_length: int = TABLE_LENGTH
     ) -> None:
-        plant = require("sim_bus.plant")
-        learning = require("service.learning")
+        plant = require("piezo_ilc.sim_bus.plant")
+        learning = require("piezo_ilc.service.learning")
         if isinstance(actuator, str | Path):
             try:
                 self.params: ActuatorParams = plant.load_actuator(actuator)
@@ -91,7 +90,7 @@ class PlantSimulator:
         Sampled with the plant's own interpolation, so a zero offset reproduces
         ``run_trial`` bit for bit.
         """
-        trial_module = require("sim_bus.plant.trial")
+        trial_module = require("piezo_ilc.sim_bus.plant.trial")
         volts: FloatArray = trial_module.sample_tables(command.tables_volts, alpha)
         offset = command.shear_offset_volts
         if offset is not None:
@@ -110,7 +109,7 @@ class PlantSimulator:
         offset, the same steps are taken (warm-up walk at f_α(0), then the trial) with the
         offset added to both shears during the recorded samples only.
         """
-        plant_module = require("sim_bus.plant")
+        plant_module = require("piezo_ilc.sim_bus.plant")
         try:
             if command.shear_offset_volts is None:
                 record = plant_module.run_trial(
@@ -127,8 +126,8 @@ class PlantSimulator:
     def _run_with_offset(
         self, command: Command, f_alpha: FAlpha, duration_s: float, seed: int
     ) -> TrialData:
-        trial_module = require("sim_bus.plant.trial")
-        plant_module = require("sim_bus.plant")
+        trial_module = require("piezo_ilc.sim_bus.plant.trial")
+        plant_module = require("piezo_ilc.sim_bus.plant")
         t = self.time_axis(duration_s)
         f_samples = trial_module.step_frequency_samples(f_alpha, t)
         alpha: FloatArray = trial_module.commutation_angle(t, f_samples, 0.0)
@@ -144,7 +143,7 @@ class PlantSimulator:
 
     def noise_floor(self, f_alpha: FAlpha, duration_s: float, seed: int) -> float:
         """RMS(e_td) with a perfect compensation of the α-reproducible part [m]."""
-        plant_module = require("sim_bus.plant")
+        plant_module = require("piezo_ilc.sim_bus.plant")
         floor: float = plant_module.noise_floor(
             self.params, f_alpha, duration_s, seed=seed, tables_volts=self.nominal_volts
         )

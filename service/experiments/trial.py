@@ -13,8 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from service.experiments.errors import TrialDataError
+from piezo_ilc.service.experiments.errors import TrialDataError
 
 FloatArray = npt.NDArray[np.float64]
 FAlpha = float | Callable[[FloatArray], FloatArray]

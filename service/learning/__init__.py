@@ -4,7 +4,7 @@ Pure numpy/scipy: no I/O, no asyncio. Method: Aarnoudse et al., Mechatronics 94 
 103016. See docs/learning.md.
 """
 
-from service.learning.basis import (
+from piezo_ilc.service.learning.basis import (
     BasisFamily,
     ConstantBasis,
     FourierBasis,
@@ -12,15 +12,15 @@ from service.learning.basis import (
     SlopeBasis,
     parameter_names,
 )
-from service.learning.config import DEFAULT_GAIN_RATIO, LearningConfig, rolloff_forgetting
-from service.learning.delta import delta_functions, unit_delta, unit_delta_slope
-from service.learning.design import (
+from piezo_ilc.service.learning.config import DEFAULT_GAIN_RATIO, LearningConfig, rolloff_forgetting
+from piezo_ilc.service.learning.delta import delta_functions, unit_delta, unit_delta_slope
+from piezo_ilc.service.learning.design import (
     DEFAULT_SHEAR_GAIN,
     DEFAULT_STEP_SIZE,
     DEFAULT_VOLTAGE_MAX,
     WaveformDesign,
 )
-from service.learning.errors import (
+from piezo_ilc.service.learning.errors import (
     ConfigurationError,
     DesignError,
     IllConditioned,
@@ -31,11 +31,16 @@ from service.learning.errors import (
     StateMismatch,
     TooFewDistinctAngles,
 )
-from service.learning.fit import FitResult, NormalEquations, dense_least_squares, design_matrix
-from service.learning.learner import Learner, LearningOutcome, VoltageLimit
-from service.learning.metrics import TrialMetrics, trend_deviation, trial_metrics
-from service.learning.state import LearningState
-from service.learning.tables import (
+from piezo_ilc.service.learning.fit import (
+    FitResult,
+    NormalEquations,
+    dense_least_squares,
+    design_matrix,
+)
+from piezo_ilc.service.learning.learner import Learner, LearningOutcome, VoltageLimit
+from piezo_ilc.service.learning.metrics import TrialMetrics, trend_deviation, trial_metrics
+from piezo_ilc.service.learning.state import LearningState
+from piezo_ilc.service.learning.tables import (
     CHANNELS,
     DAC_FULL_SCALE,
     WaveformTables,

@@ -14,10 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.delta import delta_functions
-from service.learning.design import TWO_PI, WaveformDesign
-from service.learning.errors import ConfigurationError
+from piezo_ilc.service.learning.delta import delta_functions
+from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
+from piezo_ilc.service.learning.errors import ConfigurationError
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -8,17 +8,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.basis import (
+from piezo_ilc.service.learning.basis import (
     BasisFamily,
     ConstantBasis,
     FourierBasis,
     PeriodicRBFBasis,
     SlopeBasis,
 )
-from service.learning.design import DEFAULT_SHEAR_GAIN, TWO_PI, WaveformDesign
-from service.learning.errors import ConfigurationError, DesignError
-from service.learning.tables import check_table_length
+from piezo_ilc.service.learning.design import DEFAULT_SHEAR_GAIN, TWO_PI, WaveformDesign
+from piezo_ilc.service.learning.errors import ConfigurationError, DesignError
+from piezo_ilc.service.learning.tables import check_table_length
 
 DEFAULT_GAIN_RATIO = 0.5  # γ·ĉ: halves the error per trial and still converges for c < 4ĉ
 

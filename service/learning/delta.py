@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.design import TWO_PI, WaveformDesign
+from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from service.learning.errors import DesignError
+from piezo_ilc.service.learning.errors import DesignError
 
 TWO_PI = 2.0 * math.pi
 

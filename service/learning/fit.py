@@ -25,16 +25,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import scipy.sparse
-
-from service.learning.basis import (
+from piezo_ilc.service.learning.basis import (
     BasisFamily,
     ConstantBasis,
     FourierBasis,
     PeriodicRBFBasis,
     total_size,
 )
-from service.learning.design import TWO_PI
-from service.learning.errors import (
+from piezo_ilc.service.learning.design import TWO_PI
+from piezo_ilc.service.learning.errors import (
     IllConditioned,
     IncompleteCycleCoverage,
     MalformedTrial,

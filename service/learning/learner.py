@@ -10,14 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.basis import parameter_names, total_size
-from service.learning.config import LearningConfig
-from service.learning.errors import MalformedTrial
-from service.learning.fit import FitResult, NormalEquations
-from service.learning.metrics import TrialMetrics, trial_metrics, validated_trial
-from service.learning.state import LearningState
-from service.learning.tables import CHANNELS, WaveformTables, nominal_tables
+from piezo_ilc.service.learning.basis import parameter_names, total_size
+from piezo_ilc.service.learning.config import LearningConfig
+from piezo_ilc.service.learning.errors import MalformedTrial
+from piezo_ilc.service.learning.fit import FitResult, NormalEquations
+from piezo_ilc.service.learning.metrics import TrialMetrics, trial_metrics, validated_trial
+from piezo_ilc.service.learning.state import LearningState
+from piezo_ilc.service.learning.tables import CHANNELS, WaveformTables, nominal_tables
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -11,10 +11,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.basis import parameter_names
-from service.learning.config import LearningConfig
-from service.learning.errors import StateMismatch
+from piezo_ilc.service.learning.basis import parameter_names
+from piezo_ilc.service.learning.config import LearningConfig
+from piezo_ilc.service.learning.errors import StateMismatch
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -8,10 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-
-from service.learning.delta import delta_functions
-from service.learning.design import TWO_PI, WaveformDesign
-from service.learning.errors import DesignError
+from piezo_ilc.service.learning.delta import delta_functions
+from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
+from piezo_ilc.service.learning.errors import DesignError
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

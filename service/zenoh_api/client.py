@@ -13,9 +13,7 @@ from types import TracebackType
 from typing import TypeVar
 
 import zenoh
-from pydantic import BaseModel, ValidationError
-
-from service.api.models import (
+from piezo_ilc.service.api.models import (
     CommandReply,
     ErrorReply,
     HistoryReply,
@@ -25,10 +23,16 @@ from service.api.models import (
     TrialPayload,
     WaveformPayload,
 )
-from service.zenoh_api.errors import MalformedReply, NoReply, QueryRefused, UnknownActuator
-from service.zenoh_api.keys import DAEMON_CHUNK, KeySpace
-from service.zenoh_api.session import SessionRole, open_session
-from service.zenoh_api.settings import ZenohSettings
+from piezo_ilc.service.zenoh_api.errors import (
+    MalformedReply,
+    NoReply,
+    QueryRefused,
+    UnknownActuator,
+)
+from piezo_ilc.service.zenoh_api.keys import DAEMON_CHUNK, KeySpace
+from piezo_ilc.service.zenoh_api.session import SessionRole, open_session
+from piezo_ilc.service.zenoh_api.settings import ZenohSettings
+from pydantic import BaseModel, ValidationError
 
 # start may connect to the board and upload tables before the axis answers.
 COMMAND_TIMEOUT_S = 30.0

@@ -16,9 +16,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
-
-from service.api.models import StatusPayload, TelemetryPayload, TrialPayload, WaveformPayload
-from service.zenoh_api.keys import KeySpace
+from piezo_ilc.service.api.models import (
+    StatusPayload,
+    TelemetryPayload,
+    TrialPayload,
+    WaveformPayload,
+)
+from piezo_ilc.service.zenoh_api.keys import KeySpace
 
 QUEUE_CAPACITY = 1024  # puts waiting for the worker; a few seconds of every topic at full rate
 STATUS_MIN_INTERVAL_S = 0.2  # status "a few Hz": same-state updates closer than this are merged

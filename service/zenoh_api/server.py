@@ -15,9 +15,7 @@ from collections.abc import Mapping
 from typing import Protocol
 
 import zenoh
-from pydantic import BaseModel, ValidationError
-
-from service.api.models import (
+from piezo_ilc.service.api.models import (
     MOTION_COMMANDS,
     AxisState,
     CommandName,
@@ -28,12 +26,13 @@ from service.api.models import (
     SetParams,
     StatusPayload,
 )
-from service.axis import CommandRejected
-from service.observer import DaemonObserver
-from service.zenoh_api.keys import KeySpace, check_actuator_name
-from service.zenoh_api.publisher import ZenohPublisher
-from service.zenoh_api.session import SessionRole, open_session
-from service.zenoh_api.settings import CommandAccess, ZenohSettings
+from piezo_ilc.service.axis import CommandRejected
+from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
+from piezo_ilc.service.zenoh_api.publisher import ZenohPublisher
+from piezo_ilc.service.zenoh_api.session import SessionRole, open_session
+from piezo_ilc.service.zenoh_api.settings import CommandAccess, ZenohSettings
+from pydantic import BaseModel, ValidationError
 
 log = logging.getLogger("piezo_ilc.zenoh")
 

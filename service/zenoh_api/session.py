@@ -7,9 +7,12 @@ from collections.abc import Sequence
 from enum import StrEnum
 
 import zenoh
-
-from service.zenoh_api.errors import DaemonUnreachable, SessionOpenFailed, ZenohConfigError
-from service.zenoh_api.settings import ZenohSettings
+from piezo_ilc.service.zenoh_api.errors import (
+    DaemonUnreachable,
+    SessionOpenFailed,
+    ZenohConfigError,
+)
+from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
 
 class SessionRole(StrEnum):

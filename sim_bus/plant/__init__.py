@@ -3,7 +3,7 @@
 Pure numpy/scipy; the only I/O is reading actuator TOML files.
 """
 
-from sim_bus.plant.analysis import (
+from piezo_ilc.sim_bus.plant.analysis import (
     FIG7_FREQUENCIES_HZ,
     AlphaReproducibility,
     alpha_reproducibility,
@@ -11,11 +11,11 @@ from sim_bus.plant.analysis import (
     noise_floor,
     trend_deviation,
 )
-from sim_bus.plant.errors import ActuatorConfigError, PlantError, PlantInputError
-from sim_bus.plant.params import ActuatorParams, builtin_actuators, load_actuator
-from sim_bus.plant.plant import PlantChunk, StepperPlant
-from sim_bus.plant.reference import reference_tables
-from sim_bus.plant.trial import TrialRecord, run_trial, sample_tables
+from piezo_ilc.sim_bus.plant.errors import ActuatorConfigError, PlantError, PlantInputError
+from piezo_ilc.sim_bus.plant.params import ActuatorParams, builtin_actuators, load_actuator
+from piezo_ilc.sim_bus.plant.plant import PlantChunk, StepperPlant
+from piezo_ilc.sim_bus.plant.reference import reference_tables
+from piezo_ilc.sim_bus.plant.trial import TrialRecord, run_trial, sample_tables
 
 __all__ = [
     "FIG7_FREQUENCIES_HZ",

@@ -7,11 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from sim_bus.plant.errors import PlantInputError
-from sim_bus.plant.params import ActuatorParams
-from sim_bus.plant.reference import reference_tables
-from sim_bus.plant.trial import StepFrequency, TrialRecord, run_trial, validated_tables
+from piezo_ilc.sim_bus.plant.errors import PlantInputError
+from piezo_ilc.sim_bus.plant.params import ActuatorParams
+from piezo_ilc.sim_bus.plant.reference import reference_tables
+from piezo_ilc.sim_bus.plant.trial import StepFrequency, TrialRecord, run_trial, validated_tables
 
 FloatArray = npt.NDArray[np.float64]
 

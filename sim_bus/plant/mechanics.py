@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from sim_bus.plant.operators import clamp_scan
-from sim_bus.plant.params import ActuatorParams
+from piezo_ilc.sim_bus.plant.operators import clamp_scan
+from piezo_ilc.sim_bus.plant.params import ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -16,9 +16,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from sim_bus.plant.errors import ActuatorConfigError
+from piezo_ilc.sim_bus.plant.errors import ActuatorConfigError
 
 HYSTERESIS_MODELS = ("none", "prandtl-ishlinskii", "bouc-wen")
+_PACKAGE = __name__.rpartition(".")[0]  # the shipped actuators live beside this module
 
 
 @dataclass(frozen=True)
@@ -231,7 +232,7 @@ def params_from_mapping(document: dict[str, Any], *, source: str = "<mapping>") 
 
 def builtin_actuators() -> tuple[str, ...]:
     """Names of the actuator descriptions shipped with the package."""
-    folder = resources.files("sim_bus.plant").joinpath("actuators")
+    folder = resources.files(_PACKAGE).joinpath("actuators")
     return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml")))
 
 
@@ -240,7 +241,7 @@ def load_actuator(name_or_path: str | Path) -> ActuatorParams:
     text: str
     source = str(name_or_path)
     if isinstance(name_or_path, str) and name_or_path in builtin_actuators():
-        resource = resources.files("sim_bus.plant").joinpath("actuators", f"{name_or_path}.toml")
+        resource = resources.files(_PACKAGE).joinpath("actuators", f"{name_or_path}.toml")
         text = resource.read_text(encoding="utf-8")
     else:
         path = Path(name_or_path)

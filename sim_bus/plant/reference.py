@@ -16,9 +16,8 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-
-from sim_bus.plant.errors import PlantInputError
-from sim_bus.plant.params import ActuatorParams
+from piezo_ilc.sim_bus.plant.errors import PlantInputError
+from piezo_ilc.sim_bus.plant.params import ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
 TWO_PI = 2.0 * math.pi

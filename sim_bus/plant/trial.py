@@ -8,10 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from sim_bus.plant.errors import PlantInputError
-from sim_bus.plant.params import ActuatorParams
-from sim_bus.plant.plant import StepperPlant
+from piezo_ilc.sim_bus.plant.errors import PlantInputError
+from piezo_ilc.sim_bus.plant.params import ActuatorParams
+from piezo_ilc.sim_bus.plant.plant import StepperPlant
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

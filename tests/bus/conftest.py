@@ -18,11 +18,11 @@ import can
 import numpy as np
 import numpy.typing as npt
 import pytest
+from piezo_ilc.drivers.bus import BusConfig, CanTransport
+from piezo_ilc.drivers.client import ClientTimeouts
+from piezo_ilc.sim_bus.board import SimulatedBoard
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
-from drivers.bus import BusConfig, CanTransport
-from drivers.client import ClientTimeouts
-from sim_bus.board import SimulatedBoard
-from sim_bus.board_plant import TableFollowingPlant
 from tests.conftest import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,7 +49,7 @@ def reference_codes(length: int = 1024) -> npt.NDArray[np.int16]:
     """Walking tables as DAC codes: the plant issue's reference tables when available,
     else a hand-made walk (clamp square waves, shear ramps)."""
     try:
-        from sim_bus.plant import load_actuator, reference_tables
+        from piezo_ilc.sim_bus.plant import load_actuator, reference_tables
 
         volts = reference_tables(load_actuator("default"), length)
     except ImportError:
@@ -92,7 +92,7 @@ def remote_rig(fd: bool) -> Iterator[Rig]:
     server_thread = threading.Thread(target=server.serve_forever, daemon=True)
     server_thread.start()
     url = f"ws://127.0.0.1:{port}/"
-    command = [sys.executable, "-m", "service.cli.main", "sim", "--interface", "remote",
+    command = [sys.executable, "-m", "piezo_ilc.service.cli.main", "sim", "--interface", "remote",
                "--channel", url, "--node-id", "3", "--actuator", "default"]
     if fd:
         command.append("--fd")

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.errors import ProtocolError
-from drivers.protocol import codec, telemetry
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.protocol import codec, telemetry
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     BoardState,
     Command,
@@ -21,7 +20,7 @@ from drivers.protocol.constants import (
     frame_id,
     split_id,
 )
-from drivers.protocol.tables import (
+from piezo_ilc.drivers.protocol.tables import (
     HEADER_SIZE,
     TransferRejected,
     decode_transfer,

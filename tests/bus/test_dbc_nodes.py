@@ -9,9 +9,8 @@ import cantools
 import cantools.database
 import numpy as np
 import pytest
-
-from drivers.protocol import codec, telemetry
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol import codec, telemetry
+from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ACK_ID,
     COMMAND_ID,
     NODE_COUNT,
@@ -29,11 +28,15 @@ from drivers.protocol.constants import (
     UploadStatus,
     frame_id,
 )
-from drivers.protocol.dbc_nodes import NODES_DBC_NAME, all_nodes_dbc_text, node_message_name
+from piezo_ilc.drivers.protocol.dbc_nodes import (
+    NODES_DBC_NAME,
+    all_nodes_dbc_text,
+    node_message_name,
+)
 
 
 def _nodes_database() -> Any:
-    text = resources.files("drivers.protocol").joinpath(NODES_DBC_NAME).read_text()
+    text = resources.files("piezo_ilc.drivers.protocol").joinpath(NODES_DBC_NAME).read_text()
     return cantools.database.load_string(text, database_format="dbc", strict=True)
 
 
@@ -61,9 +64,9 @@ def _frames() -> list[tuple[int, bytes]]:
 
 
 def test_committed_file_is_the_generated_text() -> None:
-    committed = resources.files("drivers.protocol").joinpath(NODES_DBC_NAME).read_text()
+    committed = resources.files("piezo_ilc.drivers.protocol").joinpath(NODES_DBC_NAME).read_text()
     assert committed == all_nodes_dbc_text(), (
-        f"{NODES_DBC_NAME} is stale: run python -m drivers.protocol.dbc_nodes"
+        f"{NODES_DBC_NAME} is stale: run python -m piezo_ilc.drivers.protocol.dbc_nodes"
     )
 
 

@@ -8,9 +8,8 @@ import math
 import can
 import numpy as np
 import pytest
-
-from drivers.client import BoardClient, ClientState
-from drivers.errors import (
+from piezo_ilc.drivers.client import BoardClient, ClientState
+from piezo_ilc.drivers.errors import (
     BoardLost,
     BoardReset,
     BoardTimeout,
@@ -19,7 +18,7 @@ from drivers.errors import (
     CommandNacked,
     UploadRejected,
 )
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     COMMAND_ID,
     STATUS_ID,
@@ -28,9 +27,10 @@ from drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
 )
-from drivers.protocol.tables import encode_transfer
-from drivers.stream import TelemetryBatch
-from sim_bus.board_plant import TableFollowingPlant
+from piezo_ilc.drivers.protocol.tables import encode_transfer
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
+
 from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
 
 
@@ -294,7 +294,7 @@ async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
 
 
 async def test_connect_to_an_absent_board_times_out() -> None:
-    from drivers.errors import NotConnected
+    from piezo_ilc.drivers.errors import NotConnected
 
     with open_virtual_rig(False, plant=IDEAL) as rig:
         board = BoardClient(rig.transport, 7)  # nobody answers as node 7

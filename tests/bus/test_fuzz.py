@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from drivers.errors import ProtocolError
-from drivers.protocol import codec, telemetry
-from drivers.stream import TelemetryUnwrapper
+from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.protocol import codec, telemetry
+from piezo_ilc.drivers.stream import TelemetryUnwrapper
 
 _DECODERS = (
     codec.decode_command, codec.decode_command_ack, codec.decode_setpoint,

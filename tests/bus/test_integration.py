@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from drivers.client import BoardClient
-from drivers.protocol.constants import (
+from piezo_ilc.drivers.client import BoardClient
+from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     ALPHA_UNITS_PER_CYCLE,
     TELEMETRY_CLASSIC_DECIMATION,
     BoardState,
 )
-from drivers.protocol.tables import table_crc32
-from drivers.stream import TelemetryBatch
-from sim_bus.board_plant import TableFollowingPlant
+from piezo_ilc.drivers.protocol.tables import table_crc32
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
+
 from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
 
 KAPPA_M_PER_RAD = 3e-7
@@ -81,10 +81,9 @@ async def test_walk_on_bus(rig: Rig) -> None:
 @pytest.mark.parametrize("node_ids", [(2, 9)])
 async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None:
     import can
-
-    from drivers.bus import BusConfig, CanTransport
-    from sim_bus.board import SimulatedBoard
-    from sim_bus.board_plant import TableFollowingPlant
+    from piezo_ilc.drivers.bus import BusConfig, CanTransport
+    from piezo_ilc.sim_bus.board import SimulatedBoard
+    from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
     buses = [can.Bus(interface="virtual", channel="shared-two") for _ in node_ids]
     boards = [SimulatedBoard(bus, node, lambda _s: TableFollowingPlant())
@@ -109,10 +108,9 @@ async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None
 
 async def test_board_on_a_transport_shares_its_notifier() -> None:
     import can
-
-    from drivers.bus import BusConfig, CanTransport
-    from sim_bus.board import SimulatedBoard
-    from sim_bus.board_plant import TableFollowingPlant
+    from piezo_ilc.drivers.bus import BusConfig, CanTransport
+    from piezo_ilc.sim_bus.board import SimulatedBoard
+    from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
     board_side = CanTransport(can.Bus(interface="virtual", channel="on-transport"),
                               owns_bus=True)

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import can
 import pytest
+from piezo_ilc.drivers.bus import BusConfig, CanTransport
+from piezo_ilc.drivers.client import BoardClient
+from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import SETPOINT_ID, STATUS_ID, split_id
+from piezo_ilc.sim_bus.board import SimulatedBoard
+from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
-from drivers.bus import BusConfig, CanTransport
-from drivers.client import BoardClient
-from drivers.errors import ProtocolError
-from drivers.protocol import codec
-from drivers.protocol.constants import SETPOINT_ID, STATUS_ID, split_id
-from sim_bus.board import SimulatedBoard
-from sim_bus.board_plant import TableFollowingPlant
 from tests.bus.conftest import reference_codes
 
 

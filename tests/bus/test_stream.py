@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from drivers.protocol import telemetry
-from drivers.protocol.constants import ALPHA_SCALE_RAD
-from drivers.stream import TelemetryUnwrapper
+from piezo_ilc.drivers.protocol import telemetry
+from piezo_ilc.drivers.protocol.constants import ALPHA_SCALE_RAD
+from piezo_ilc.drivers.stream import TelemetryUnwrapper
 
 
 def _truth(n: int, start: int = 0, rate: int = 400, count_rate: int = -30_000):

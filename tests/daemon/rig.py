@@ -10,18 +10,17 @@ from pathlib import Path
 from typing import Any
 
 import can
-
-from service.api.models import (
+from piezo_ilc.service.api.models import (
     AxisState,
     StatusPayload,
     TelemetryPayload,
     TrialPayload,
     WaveformPayload,
 )
-from service.axis import Axis
-from service.config import DaemonConfig, config_from_mapping
-from service.daemon import Daemon
-from sim_bus.board import SimulatedBoard
+from piezo_ilc.service.axis import Axis
+from piezo_ilc.service.config import DaemonConfig, config_from_mapping
+from piezo_ilc.service.daemon import Daemon
+from piezo_ilc.sim_bus.board import SimulatedBoard
 
 # Deadlines are generous: the machine is shared and has two cores.
 STATE_TIMEOUT_S = 60.0

@@ -6,10 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from piezo_ilc.service.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
+from piezo_ilc.service.config import CampaignSettings, ProfileKind
 from scipy.integrate import quad
-
-from service.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
-from service.config import CampaignSettings, ProfileKind
 
 
 def test_default_campaign_cycles_the_paper_schedule() -> None:

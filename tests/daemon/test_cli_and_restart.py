@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.cli.main import main
+from piezo_ilc.service.daemon import Daemon, DaemonError
 
-from service.api.models import AxisState
-from service.cli.main import main
-from service.daemon import Daemon, DaemonError
 from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
 
 
@@ -85,7 +85,7 @@ def test_daemon_process_with_zenoh_stops_cleanly_on_sigterm(tmp_path: Path) -> N
     log = tmp_path / "daemon.log"
     with log.open("wb") as out:
         process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli.main", "daemon", "--config", str(path)],
+            [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config", str(path)],
             cwd=Path(__file__).resolve().parents[2], stdout=out, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + 90.0

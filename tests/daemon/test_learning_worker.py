@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from service.learning import IncompleteCycleCoverage, Learner, LearningError, LearningState
-from service.learning_config import LearningSettings
-from service.learning_worker import LearningWorker, LearningWorkerError, WorkerKind
-from service.trial import TWO_PI
+from piezo_ilc.service.learning import (
+    IncompleteCycleCoverage,
+    Learner,
+    LearningError,
+    LearningState,
+)
+from piezo_ilc.service.learning_config import LearningSettings
+from piezo_ilc.service.learning_worker import LearningWorker, LearningWorkerError, WorkerKind
+from piezo_ilc.service.trial import TWO_PI
 
 
 def _samples(cycles: float, n: int = 20_000) -> tuple[np.ndarray, np.ndarray]:

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from service.api.models import TrialMetricsPayload
-from service.ledger import (
+from piezo_ilc.service.api.models import TrialMetricsPayload
+from piezo_ilc.service.ledger import (
     Ledger,
     LedgerCorruptError,
     LedgerError,

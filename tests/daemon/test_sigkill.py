@@ -22,10 +22,10 @@ from pathlib import Path
 import can
 import pytest
 from can_remote.server import RemoteServer
+from piezo_ilc.drivers.protocol.constants import ISOTP_HOST_TO_BOARD_ID, BoardState, frame_id
+from piezo_ilc.service.learning import LearningState
+from piezo_ilc.sim_bus.board import SimulatedBoard
 
-from drivers.protocol.constants import ISOTP_HOST_TO_BOARD_ID, BoardState, frame_id
-from service.learning import LearningState
-from sim_bus.board import SimulatedBoard
 from tests.conftest import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -91,7 +91,7 @@ class DaemonProcess:
         self.log = log
         self._log_file = log.open("ab")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli.main", "daemon", "--config", str(config),
+            [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config", str(config),
              "--no-zenoh"],
             cwd=REPO, stdout=self._log_file, stderr=subprocess.STDOUT,
         )

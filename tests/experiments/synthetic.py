@@ -8,9 +8,8 @@ plant of the method page, with nothing borrowed from the real simulator.
 from __future__ import annotations
 
 import numpy as np
-
-from service.experiments.methods import remove_line
-from service.experiments.trial import (
+from piezo_ilc.service.experiments.methods import remove_line
+from piezo_ilc.service.experiments.trial import (
     Command,
     FAlpha,
     FloatArray,

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from service.experiments.errors import MethodConfigError, TrialDataError
-from service.experiments.methods import (
+from piezo_ilc.service.experiments.errors import MethodConfigError, TrialDataError
+from piezo_ilc.service.experiments.methods import (
     BinnedCorrection,
     NoLearning,
     TimeDomainILC,
     remove_line,
 )
-from service.experiments.runner import run_campaign, run_side_by_side
-from service.experiments.trial import Command, TrialData, alpha_of_time, sample_tables
+from piezo_ilc.service.experiments.runner import run_campaign, run_side_by_side
+from piezo_ilc.service.experiments.trial import Command, TrialData, alpha_of_time, sample_tables
+
 from tests.experiments.synthetic import SHEAR_GAIN, STEP_SIZE, SyntheticPlant
 
 GAIN = 1.0 / SHEAR_GAIN

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from service.cli.main import main
-from service.experiments import compare, fig10, fig13, robustness
-from service.experiments.errors import UnknownExperiment
-from service.experiments.registry import (
+from piezo_ilc.service.cli.main import main
+from piezo_ilc.service.experiments import compare, fig10, fig13, robustness
+from piezo_ilc.service.experiments.errors import UnknownExperiment
+from piezo_ilc.service.experiments.registry import (
     EXPERIMENTS,
     ExperimentOptions,
     get_experiment,

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from service.experiments.errors import MethodConfigError, TrialDataError
-from service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
-from service.experiments.methods import AlphaDomainILC, NoLearning, TimeDomainILC
-from service.experiments.runner import run_campaign, run_side_by_side
-from service.experiments.simulator import PlantSimulator
-from service.experiments.trial import Command
-from sim_bus.plant import load_actuator, run_trial
+from piezo_ilc.service.experiments.errors import MethodConfigError, TrialDataError
+from piezo_ilc.service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
+from piezo_ilc.service.experiments.methods import AlphaDomainILC, NoLearning, TimeDomainILC
+from piezo_ilc.service.experiments.runner import run_campaign, run_side_by_side
+from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.experiments.trial import Command
+from piezo_ilc.sim_bus.plant import load_actuator, run_trial
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +19,7 @@ def simulator() -> PlantSimulator:
 
 
 def _fourier(simulator: PlantSimulator, **kwargs: object) -> AlphaDomainILC:
-    from service.learning import LearningConfig
+    from piezo_ilc.service.learning import LearningConfig
 
     design = simulator.design
     config = LearningConfig(design=design, learning_gain=1.0 / design.shear_gain, **kwargs)
@@ -67,7 +66,7 @@ def test_learning_reaches_the_floor_and_time_ilc_breaks_on_a_rate_change(
 
 
 def test_rbf_variant_learns_the_trend_deviation(simulator: PlantSimulator) -> None:
-    from service.learning import LearningConfig
+    from piezo_ilc.service.learning import LearningConfig
 
     design = simulator.design
     config = LearningConfig(design=design, learning_gain=1.0 / design.shear_gain,
@@ -113,7 +112,7 @@ def test_a_trial_the_learner_refuses_is_a_trial_data_error(simulator: PlantSimul
 
 
 def test_noise_floors_depend_on_the_step_frequency(simulator: PlantSimulator) -> None:
-    from service.experiments.runner import NoiseFloors
+    from piezo_ilc.service.experiments.runner import NoiseFloors
 
     floors = NoiseFloors(simulator)
     slow = floors.get(0, 1.0, 1.1, seed=9)

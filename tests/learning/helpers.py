@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import pytest
-
-from service.learning import Learner, LearningState, design_matrix
-from service.learning_config import SettingsFileError, load_learning_settings
+from piezo_ilc.service.learning import Learner, LearningState, design_matrix
+from piezo_ilc.service.learning_config import SettingsFileError, load_learning_settings
 
 FloatArray = npt.NDArray[np.float64]
 TWO_PI = 2.0 * np.pi

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from service.learning import (
+from piezo_ilc.service.learning import (
     ConstantBasis,
     FourierBasis,
     IllConditioned,
@@ -20,7 +19,7 @@ from service.learning import (
     dense_least_squares,
     design_matrix,
 )
-from service.learning.basis import BasisFamily
+from piezo_ilc.service.learning.basis import BasisFamily
 
 TWO_PI = 2 * np.pi
 

@@ -12,9 +12,8 @@ import numpy.typing as npt
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from service.cli.tables_cmd import add_learning_arguments, settings_from_args
-from service.learning import (
+from piezo_ilc.service.cli.tables_cmd import add_learning_arguments, settings_from_args
+from piezo_ilc.service.learning import (
     ConfigurationError,
     Learner,
     LearningConfig,
@@ -23,7 +22,8 @@ from service.learning import (
     parameter_names,
     rolloff_forgetting,
 )
-from service.learning_config import LearningSettings, load_learning_settings
+from piezo_ilc.service.learning_config import LearningSettings, load_learning_settings
+
 from tests.learning.helpers import assert_settings_refused, pure_gain_positions, step_profile_alpha
 
 FloatArray = npt.NDArray[np.float64]

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from service.learning import (
+from piezo_ilc.service.learning import (
     ConfigurationError,
     IncompleteCycleCoverage,
     Learner,
@@ -24,6 +23,7 @@ from service.learning import (
     trend_deviation,
     trial_metrics,
 )
+
 from tests.learning.helpers import pure_gain_positions, step_profile_alpha
 
 C_HAT = 3e-9

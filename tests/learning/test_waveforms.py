@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from service.learning import (
+from piezo_ilc.service.learning import (
     DAC_FULL_SCALE,
     DesignError,
     WaveformDesign,
     WaveformTables,
     nominal_tables,
 )
+
 from tests.learning.helpers import table_following_positions
 
 LENGTHS = [256, 512, 1024, 2048, 4096]

@@ -10,9 +10,9 @@ from __future__ import annotations
 import asyncio
 import time
 
-from service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from service.axis import CommandRejected
-from service.learning import DEFAULT_SHEAR_GAIN
+from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
+from piezo_ilc.service.axis import CommandRejected
+from piezo_ilc.service.learning import DEFAULT_SHEAR_GAIN
 
 
 class FakeAxis:

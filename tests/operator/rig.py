@@ -13,12 +13,11 @@ from pathlib import Path
 from typing import Any
 
 import can
-
-from service.config import DaemonConfig, config_from_mapping
-from service.daemon import Daemon
-from service.zenoh_api.server import OperatorSurface, attach
-from service.zenoh_api.settings import ZenohSettings
-from sim_bus.board import SimulatedBoard
+from piezo_ilc.service.config import DaemonConfig, config_from_mapping
+from piezo_ilc.service.daemon import Daemon
+from piezo_ilc.service.zenoh_api.server import OperatorSurface, attach
+from piezo_ilc.service.zenoh_api.settings import ZenohSettings
+from piezo_ilc.sim_bus.board import SimulatedBoard
 
 REPO = Path(__file__).resolve().parents[2]
 STATE_TIMEOUT_S = 60.0  # generous: two shared cores
@@ -97,7 +96,7 @@ async def run_cli(*argv: str, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.Co
 
     def call() -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "-m", "service.cli.main", *argv],
+            [sys.executable, "-m", "piezo_ilc.service.cli.main", *argv],
             cwd=REPO,
             capture_output=True,
             text=True,

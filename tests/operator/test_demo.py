@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from piezo_ilc.service.cli.main import main
+from piezo_ilc.service.report import load_report_data
 
-from service.cli.main import main
-from service.report import load_report_data
 from tests.operator.rig import REPO
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -38,7 +38,7 @@ def test_short_demo_learns_and_writes_a_report(
 def test_full_demo_from_the_command_line(tmp_path: Path) -> None:
     """The README's first command: the default campaign, report in runs/demo-<time>/."""
     result = subprocess.run(
-        [sys.executable, "-m", "service.cli.main", "demo", "--no-live"],
+        [sys.executable, "-m", "piezo_ilc.service.cli.main", "demo", "--no-live"],
         cwd=tmp_path,
         capture_output=True,
         text=True,

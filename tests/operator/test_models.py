@@ -8,15 +8,15 @@ import subprocess
 import sys
 
 import pytest
-from pydantic import ValidationError
-
-from service.api.models import (
+from piezo_ilc.service.api.models import (
     ALL_PAYLOADS,
     AxisState,
     SetParams,
     StatusPayload,
     schema_documents,
 )
+from pydantic import ValidationError
+
 from tests.operator.rig import REPO
 from tests.operator.schema_check import SCHEMA_DIR, errors, load_schema
 
@@ -32,7 +32,7 @@ def test_schemas_check_command_detects_drift(tmp_path: object) -> None:
     from pathlib import Path
 
     out = Path(str(tmp_path))
-    run = [sys.executable, "-m", "service.cli.main", "schemas", "--out", str(out)]
+    run = [sys.executable, "-m", "piezo_ilc.service.cli.main", "schemas", "--out", str(out)]
     assert subprocess.run(run, cwd=REPO, capture_output=True).returncode == 0
     assert subprocess.run([*run, "--check"], cwd=REPO, capture_output=True).returncode == 0
     (out / "StatusPayload.json").write_text("{}\n")

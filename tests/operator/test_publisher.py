@@ -5,10 +5,10 @@ from __future__ import annotations
 import threading
 import time
 
-from service.api.models import AxisState, StatusPayload, TelemetryPayload
-from service.zenoh_api import publisher as publisher_module
-from service.zenoh_api.keys import KeySpace
-from service.zenoh_api.publisher import QUEUE_CAPACITY, ZenohPublisher
+from piezo_ilc.service.api.models import AxisState, StatusPayload, TelemetryPayload
+from piezo_ilc.service.zenoh_api import publisher as publisher_module
+from piezo_ilc.service.zenoh_api.keys import KeySpace
+from piezo_ilc.service.zenoh_api.publisher import QUEUE_CAPACITY, ZenohPublisher
 
 
 class StalledSession:

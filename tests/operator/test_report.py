@@ -7,12 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from service.api.models import TrialMetricsPayload
-from service.learning import Learner, trial_metrics
-from service.learning_config import LearningSettings
-from service.ledger import Ledger, NewState, RawSamples, TrialEntry
-from service.report import (
+from piezo_ilc.service.api.models import TrialMetricsPayload
+from piezo_ilc.service.learning import Learner, trial_metrics
+from piezo_ilc.service.learning_config import LearningSettings
+from piezo_ilc.service.ledger import Ledger, NewState, RawSamples, TrialEntry
+from piezo_ilc.service.report import (
     DEFAULT_METRES_PER_COUNT,
     ReportError,
     build_report,
@@ -135,7 +134,7 @@ def test_report_errors_are_specific(tmp_path: Path) -> None:
 
 
 def test_report_cli(tmp_path: Path) -> None:
-    from service.cli.main import main
+    from piezo_ilc.service.cli.main import main
 
     ledger = tmp_path / "ledger.sqlite3"
     write_ledger(ledger)

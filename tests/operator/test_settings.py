@@ -7,12 +7,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from piezo_ilc.service.zenoh_api.errors import DaemonUnreachable, ZenohConfigError
+from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
+from piezo_ilc.service.zenoh_api.session import SessionRole, open_session, zenoh_config
+from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT, ZenohSettings
 from pydantic import ValidationError
 
-from service.zenoh_api.errors import DaemonUnreachable, ZenohConfigError
-from service.zenoh_api.keys import KeySpace, check_actuator_name
-from service.zenoh_api.session import SessionRole, open_session, zenoh_config
-from service.zenoh_api.settings import DEFAULT_ENDPOINT, ZenohSettings
 from tests.conftest import free_tcp_port
 
 
@@ -108,7 +108,7 @@ def test_settings_round_trip_json() -> None:
 def test_cli_connection_settings_from_a_daemon_config(tmp_path: Path) -> None:
     import argparse
 
-    from service.cli.operator_cmd import settings_from_args
+    from piezo_ilc.service.cli.operator_cmd import settings_from_args
 
     toml = tmp_path / "daemon.toml"
     toml.write_text(

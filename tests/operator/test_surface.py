@@ -11,9 +11,7 @@ from typing import Any, TypeVar
 import pytest
 import pytest_asyncio
 import zenoh
-from pydantic import BaseModel
-
-from service.api.models import (
+from piezo_ilc.service.api.models import (
     AxisState,
     CommandReply,
     SetParams,
@@ -21,10 +19,12 @@ from service.api.models import (
     TrialPayload,
     WaveformPayload,
 )
-from service.zenoh_api.client import OperatorClient
-from service.zenoh_api.errors import NoReply, QueryRefused, UnknownActuator
-from service.zenoh_api.server import OperatorSurface
-from service.zenoh_api.settings import CommandAccess, ZenohSettings
+from piezo_ilc.service.zenoh_api.client import OperatorClient
+from piezo_ilc.service.zenoh_api.errors import NoReply, QueryRefused, UnknownActuator
+from piezo_ilc.service.zenoh_api.server import OperatorSurface
+from piezo_ilc.service.zenoh_api.settings import CommandAccess, ZenohSettings
+from pydantic import BaseModel
+
 from tests.conftest import free_tcp_port
 from tests.operator.fake_axis import FakeAxis
 from tests.operator.rig import wait_for

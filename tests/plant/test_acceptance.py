@@ -10,9 +10,8 @@ import math
 
 import numpy as np
 import pytest
-
-from service.learning import WaveformDesign, nominal_tables
-from sim_bus.plant import (
+from piezo_ilc.service.learning import WaveformDesign, nominal_tables
+from piezo_ilc.sim_bus.plant import (
     FIG7_FREQUENCIES_HZ,
     ActuatorParams,
     alpha_reproducibility,

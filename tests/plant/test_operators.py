@@ -6,8 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
-
-from sim_bus.plant.operators import clamp_scan, play_mean, play_operators
+from piezo_ilc.sim_bus.plant.operators import clamp_scan, play_mean, play_operators
 
 
 def sequential_clamp(lo: np.ndarray, hi: np.ndarray, initial: float) -> np.ndarray:

@@ -6,9 +6,13 @@ import math
 from pathlib import Path
 
 import pytest
-
-from sim_bus.plant import ActuatorConfigError, ActuatorParams, builtin_actuators, load_actuator
-from sim_bus.plant.params import SECTIONS
+from piezo_ilc.sim_bus.plant import (
+    ActuatorConfigError,
+    ActuatorParams,
+    builtin_actuators,
+    load_actuator,
+)
+from piezo_ilc.sim_bus.plant.params import SECTIONS
 
 DEFAULT_TOML = Path(__file__).parents[2] / "sim_bus" / "plant" / "actuators" / "default.toml"
 

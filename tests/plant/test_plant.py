@@ -10,8 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
-
-from sim_bus.plant import (
+from piezo_ilc.sim_bus.plant import (
     PlantInputError,
     StepperPlant,
     load_actuator,

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
-
-from sim_bus.plant import (
+from piezo_ilc.sim_bus.plant import (
     PlantInputError,
     StepperPlant,
     load_actuator,

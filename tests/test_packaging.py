@@ -1,0 +1,79 @@
+"""The distribution installs one import name, ``piezo_ilc``, mapped from the folders the
+repository keeps at the top (service/, drivers/, sim_bus/)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = {"service": "piezo_ilc.service", "drivers": "piezo_ilc.drivers",
+           "sim_bus": "piezo_ilc.sim_bus"}
+
+
+def pyproject() -> dict[str, object]:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+
+
+def test_the_package_list_names_every_package_folder() -> None:
+    setuptools = pyproject()["tool"]["setuptools"]  # type: ignore[index]
+    assert setuptools["package-dir"] == {v: k for k, v in FOLDERS.items()}
+    on_disk = {
+        ".".join((FOLDERS[init.relative_to(ROOT).parts[0]], *init.relative_to(ROOT).parts[1:-1]))
+        for folder in FOLDERS
+        for init in (ROOT / folder).rglob("__init__.py")
+    }
+    assert set(setuptools["packages"]) == on_disk
+
+
+@pytest.mark.timeout(600)
+def test_the_wheel_has_one_top_level_name_and_runs_from_anywhere(tmp_path: Path) -> None:
+    # Built offline (the tests run in a network namespace): the dev extras carry setuptools.
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+         "-w", str(tmp_path / "dist"), str(ROOT)],
+        check=True, cwd=tmp_path,
+    )
+    (wheel,) = (tmp_path / "dist").glob("piezo_ilc-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert top == {"piezo_ilc"}
+    assert "piezo_ilc/drivers/protocol/piezo_board.dbc" in names
+    assert "piezo_ilc/sim_bus/plant/actuators/default.toml" in names
+    assert "piezo_ilc/service/py.typed" in names
+
+    # A fresh venv: the wheel installed into it, its dependencies seen through a path
+    # entry to this environment's site-packages (no network here, no editable hook).
+    venv = tmp_path / "fresh"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
+                    str(wheel)], check=True)
+    fresh_site = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True, capture_output=True, text=True).stdout.strip()
+    Path(fresh_site, "deps-from-dev-venv.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    run = subprocess.run([str(venv / "bin" / "piezo-ilc"), "tables", "-o", "lut.csv"],
+                         cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    header = (elsewhere / "lut.csv").read_text().splitlines()[0]
+    assert header == "alpha_rad,c1_V,c2_V,s1_V,s2_V,contact1,contact2"
+    where = subprocess.run(
+        [str(python), "-c", "import piezo_ilc.service as s; print(s.__file__)"],
+        cwd=elsewhere, env=env, check=True, capture_output=True, text=True).stdout
+    assert where.startswith(fresh_site), where
+    bare = subprocess.run([str(python), "-c", "import service"], cwd=elsewhere, env=env,
+                          capture_output=True, text=True)
+    assert bare.returncode != 0, "the wheel must not install a top-level 'service'"
