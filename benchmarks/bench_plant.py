@@ -13,6 +13,7 @@ import statistics
 import time
 
 import numpy as np
+
 from piezo_ilc.sim_bus.plant import (
     ActuatorParams,
     StepperPlant,

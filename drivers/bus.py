@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+
 from piezo_ilc.drivers.errors import BusError, BusOff, ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,

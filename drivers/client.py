@@ -20,6 +20,7 @@ from typing import Any, Self
 import can
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.board_status import BoardStatus, ClientStats, Counters, UploadResult
 from piezo_ilc.drivers.bus import CanTransport
 from piezo_ilc.drivers.control import CommandChannel, SetpointStream

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 import can
+
 from piezo_ilc.drivers.board_status import BoardStatus, Counters
 from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol import codec

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     CLASSIC_ALPHA_MODULUS,

@@ -12,6 +12,7 @@ import asyncio
 from collections.abc import Callable
 
 import isotp
+
 from piezo_ilc.drivers.board_status import UploadResult
 from piezo_ilc.drivers.bus import IsoTpLink
 from piezo_ilc.drivers.errors import BoardError, BoardTimeout, BusError, UploadRejected

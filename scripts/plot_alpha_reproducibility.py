@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from piezo_ilc.service.learning import WaveformDesign, nominal_tables
     from piezo_ilc.sim_bus.plant import PlantError, alpha_reproducibility, load_actuator
 

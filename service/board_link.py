@@ -13,6 +13,7 @@ from typing import Any, Protocol, Self
 import can
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BusError

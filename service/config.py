@@ -18,12 +18,13 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
 from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 ENV_PREFIX = "PIEZO_ILC_"
 ENV_NESTED_DELIMITER = "__"

@@ -10,13 +10,14 @@ import tomllib
 from pathlib import Path
 from typing import Any, Self
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
 from piezo_ilc.service.learning import (
     DEFAULT_GAIN_RATIO,
     LearningConfig,
     LearningError,
     WaveformDesign,
 )
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
 class SettingsFileError(ValueError):

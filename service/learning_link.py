@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.api.models import TrialMetricsPayload
 from piezo_ilc.service.learning import (
     Learner,

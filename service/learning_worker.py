@@ -24,6 +24,7 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning import Learner, LearningError, LearningState, TrialMetrics
 from piezo_ilc.service.learning_config import LearningSettings
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.api.models import TrialMetricsPayload
 
 SCHEMA_VERSION = 1

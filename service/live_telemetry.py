@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import TelemetryPayload
 from piezo_ilc.service.observer import DaemonObserver

@@ -5,7 +5,12 @@ from __future__ import annotations
 import logging
 from typing import Protocol
 
-from piezo_ilc.service.api.models import StatusPayload, TelemetryPayload, TrialPayload, WaveformPayload
+from piezo_ilc.service.api.models import (
+    StatusPayload,
+    TelemetryPayload,
+    TrialPayload,
+    WaveformPayload,
+)
 
 log = logging.getLogger("piezo_ilc.daemon")
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.ledger import Ledger, LedgerError, RawSamples
 
 DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)

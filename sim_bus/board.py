@@ -23,6 +23,7 @@ from typing import Any
 import can
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
@@ -50,8 +51,13 @@ from piezo_ilc.drivers.protocol.constants import (
 )
 from piezo_ilc.drivers.protocol.errors import ProtocolError
 from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
-from piezo_ilc.drivers.protocol.tables import TransferRejected, decode_transfer, peek_bank
-from piezo_ilc.sim_bus.board_plant import TableFollowingPlant, real_plant_factory, sample_tables
+from piezo_ilc.drivers.protocol.tables import (
+    TransferRejected,
+    decode_transfer,
+    peek_bank,
+    sample_tables,
+)
+from piezo_ilc.sim_bus.board_plant import physics_plant_factory
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_VOLTAGE_RANGE = (-250.0, 250.0)
@@ -120,8 +126,7 @@ class SimulatedBoard:
             self._plant_factory: Callable[[int], Any] = plant
             self.voltage_range = DEFAULT_VOLTAGE_RANGE
         else:
-            factory = real_plant_factory(plant)
-            self._plant_factory = factory or (lambda _seed: TableFollowingPlant())
+            self._plant_factory = physics_plant_factory(plant)
             self.voltage_range = (
                 (float(plant.voltage_min), float(plant.voltage_max))
                 if plant is not None else DEFAULT_VOLTAGE_RANGE

@@ -1,5 +1,5 @@
-"""Plants for the simulated board: the physics plant of ``sim_bus.plant`` when it imports,
-else a minimal plant that follows the tables; and table interpolation at alpha.
+"""Plants for the simulated board: the physics plant of ``sim_bus.plant`` for an actuator,
+or a minimal plant that follows the tables.
 
 The minimal plant (TableFollowingPlant): the mover moves with the shear of the group in
 contact (clamp at or above the contact threshold): Δx = ĉ·Δs, averaged over the groups
@@ -9,8 +9,6 @@ positions follow the uploaded tables.
 
 from __future__ import annotations
 
-import importlib
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -18,37 +16,19 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from piezo_ilc.drivers.protocol.constants import METRES_PER_COUNT
+from piezo_ilc.sim_bus.plant import ActuatorParams, StepperPlant, load_actuator
+
 DEFAULT_SHEAR_GAIN_M_PER_V = 3e-9
 DEFAULT_CONTACT_THRESHOLD_V = 0.0
-METRES_PER_COUNT = 0.5e-6 / 4096
-_TWO_PI = 2.0 * math.pi
 PlantFactory = Callable[[int], Any]
 
 
-def real_plant_factory(params: Any | None) -> PlantFactory | None:
-    """StepperPlant from sim_bus.plant when that package imports, else None."""
-    try:
-        plant_module = importlib.import_module("piezo_ilc.sim_bus.plant")
-    except ImportError:
-        return None
-    actuator = params if params is not None else plant_module.load_actuator("default")
-    stepper = plant_module.StepperPlant
-    return lambda seed: stepper(actuator, seed)
+def physics_plant_factory(params: ActuatorParams | None) -> PlantFactory:
+    """Seed -> StepperPlant of ``params`` (the shipped default actuator when None)."""
+    actuator = params if params is not None else load_actuator("default")
+    return lambda seed: StepperPlant(actuator, seed)
 
-
-def sample_tables(tables: npt.NDArray[np.float64], alpha: npt.NDArray[np.float64]
-                  ) -> npt.NDArray[np.float64]:
-    """Tables (4, L) linearly interpolated at alpha (periodic, entry i at 2π·i/L)."""
-    length = tables.shape[1]
-    position = alpha * (length / _TWO_PI)
-    lower = np.floor(position)
-    fraction = position - lower
-    index = lower.astype(np.int64) % length
-    upper = (index + 1) % length
-    result: npt.NDArray[np.float64] = tables[:, index] * (1.0 - fraction) + (
-        tables[:, upper] * fraction
-    )
-    return result
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 import cantools
 import cantools.database
+
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     MAX_STEP_FREQUENCY_HZ,

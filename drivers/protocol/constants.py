@@ -56,6 +56,14 @@ FD_COUNTS_MODULUS = 1 << 32
 # by less than half its 256-cycle wrap between frames; 200 Hz is far above the 21 Hz used.
 MAX_STEP_FREQUENCY_HZ = 200.0
 
+# DAC scaling of the tables: code = round(V / DAC_FULL_SCALE_V * DAC_CODE_MAX), symmetric.
+DAC_FULL_SCALE_V = 250.0
+DAC_CODE_MAX = 32767
+# Encoder: sin/cos with a 0.5 µm signal period, interpolated to 4096 counts per period.
+ENCODER_PERIOD_M = 0.5e-6
+ENCODER_COUNTS_PER_PERIOD = 4096
+METRES_PER_COUNT = ENCODER_PERIOD_M / ENCODER_COUNTS_PER_PERIOD
+
 # Table transfers (ISO-TP payload = 16-byte header + 4 x L int16 little-endian).
 TABLE_CHANNELS = 4
 TABLE_MIN_LENGTH = 256

@@ -25,6 +25,7 @@ from typing import Any
 import cantools
 import cantools.database
 from cantools.database.can import Bus, Database, Message
+
 from piezo_ilc.drivers.protocol.codec import DBC_NAME
 from piezo_ilc.drivers.protocol.constants import NODE_COUNT, frame_id
 

@@ -14,6 +14,7 @@ from typing import Any
 
 import can
 import isotp
+
 from piezo_ilc.drivers.protocol.constants import ISOTP_MAX_FRAME_SIZE
 
 # The receiver asks for a flow control every 32 frames: a sender never floods a SocketCAN

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.protocol.constants import (
     TABLE_BANKS,
     TABLE_CHANNELS,
@@ -44,6 +45,37 @@ class TransferRejected(ProtocolError):
     def __init__(self, status: UploadStatus, message: str) -> None:
         self.status = status
         super().__init__(message)
+
+
+def sample_tables(tables: npt.ArrayLike, alpha: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The board's output rule: tables (C, L) linearly interpolated at ``alpha``.
+
+    Entry i sits at α_i = 2π·i/L and the tables are periodic (L − 1 interpolates towards
+    entry 0), so any α, unwrapped or not, gives the same value as α mod 2π.
+
+    Parameters
+    ----------
+    tables : array_like, shape (C, L)
+        One row per channel (c1, c2, s1, s2 for the board), volts or codes.
+    alpha : array_like, shape (N,)
+        Commutation angles [rad], any range.
+
+    Returns
+    -------
+    numpy.ndarray, shape (C, N)
+    """
+    values = np.asarray(tables, dtype=np.float64)
+    length = values.shape[1]
+    position = np.asarray(alpha, dtype=np.float64) * (length / (2.0 * np.pi))
+    lower = np.floor(position)
+    fraction = position - lower
+    index = np.mod(lower.astype(np.int64), length)
+    following = index + 1
+    following[following == length] = 0
+    result: npt.NDArray[np.float64] = (
+        values[:, index] * (1.0 - fraction) + values[:, following] * fraction
+    )
+    return result
 
 
 @dataclass(frozen=True)

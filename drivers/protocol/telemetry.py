@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.drivers.protocol.constants import (
     CLASSIC_ALPHA_MODULUS,
     CLASSIC_COUNTS_MODULUS,

@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from piezo_ilc.service.cli.watch_cmd import LiveView
     from piezo_ilc.service.config import DaemonConfig
-    from rich.console import Console
 
 DEMO_ACTUATOR = "x"
 DEMO_TIMEOUT_S = 600.0  # the default campaign takes ~1 min; a loaded machine gets headroom
@@ -88,8 +89,9 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
     """Show progress until the campaign ends; True when it finished normally."""
     import asyncio
 
-    from piezo_ilc.service.api.models import AxisState
     from rich.live import Live
+
+    from piezo_ilc.service.api.models import AxisState
 
     started = time.monotonic()
     seen_active = False
@@ -137,6 +139,7 @@ async def _run_demo(
     import asyncio
 
     import can
+
     from piezo_ilc.service.cli.watch_cmd import LiveView
     from piezo_ilc.service.daemon import Daemon
     from piezo_ilc.service.zenoh_api.client import OperatorClient
@@ -221,8 +224,9 @@ def _summary(console: Console, result: dict[str, Any]) -> tuple[float, float]:
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from piezo_ilc.service.report import ReportError, build_report
     from rich.console import Console
+
+    from piezo_ilc.service.report import ReportError, build_report
 
     console = Console()
     run_dir: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")

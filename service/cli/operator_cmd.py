@@ -114,10 +114,11 @@ def _fail(message: str, code: int) -> int:
 
 def with_client(args: argparse.Namespace, action: Any) -> int:
     """Open a client, run ``action(client)``, map every failure to an exit code."""
+    from pydantic import ValidationError
+
     from piezo_ilc.service.config import ConfigError
     from piezo_ilc.service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
     from piezo_ilc.service.zenoh_api.errors import MalformedReply, QueryRefused, ZenohApiError
-    from pydantic import ValidationError
 
     try:
         settings = settings_from_args(args)

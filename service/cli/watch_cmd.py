@@ -14,9 +14,10 @@ import time
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from piezo_ilc.service.api.models import HistoryEntry, StatusPayload, TrialPayload
     from pydantic import BaseModel
     from rich.console import RenderableType
+
+    from piezo_ilc.service.api.models import HistoryEntry, StatusPayload, TrialPayload
 
 SPARK = "▁▂▃▄▅▆▇█"
 TREND_LENGTH = 30  # trials shown in the sparkline
@@ -151,11 +152,12 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.live import Live
+
     from piezo_ilc.service.cli.operator_cmd import with_client
     from piezo_ilc.service.zenoh_api.client import OperatorClient
     from piezo_ilc.service.zenoh_api.errors import ZenohApiError
-    from rich.console import Console
-    from rich.live import Live
 
     console = Console()
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
 from piezo_ilc.service.experiments.common import (
     CONVERGED_MULTIPLE,
     FIG10_FREQUENCIES_HZ,

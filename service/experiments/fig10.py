@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+
 from piezo_ilc.service.experiments.common import (
     FIG10_FREQUENCIES_HZ,
     TRIAL_COUNT,

@@ -8,6 +8,7 @@ retraction changes (the δ functions of the slope term).
 from __future__ import annotations
 
 import numpy as np
+
 from piezo_ilc.service.experiments.common import TRIAL_COUNT, new_figure, output_dir, save_figure
 from piezo_ilc.service.experiments.fig10 import learn_campaign
 from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult

@@ -9,6 +9,7 @@ which are time-equidistant and therefore spaced differently in α at every frequ
 from __future__ import annotations
 
 import numpy as np
+
 from piezo_ilc.service.experiments.common import new_figure, output_dir, require, save_figure
 from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import trial_seed, write_csv

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
 from piezo_ilc.service.experiments.errors import MethodConfigError
 from piezo_ilc.service.experiments.methods import CompensationMethod
 from piezo_ilc.service.experiments.trial import SHEAR_CHANNELS, Command, FloatArray, TrialData

@@ -20,6 +20,7 @@ import math
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
 from piezo_ilc.service.experiments.errors import MethodConfigError
 from piezo_ilc.service.experiments.trial import (
     SHEAR_CHANNELS,

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+
 from piezo_ilc.service.experiments.errors import ExperimentError, TrialDataError
 from piezo_ilc.service.experiments.methods import CompensationMethod, remove_line
 from piezo_ilc.service.experiments.trial import (

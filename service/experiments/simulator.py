@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.service.experiments.common import require
 from piezo_ilc.service.experiments.errors import TrialDataError
 from piezo_ilc.service.experiments.trial import (
@@ -90,8 +92,7 @@ class PlantSimulator:
         Sampled with the plant's own interpolation, so a zero offset reproduces
         ``run_trial`` bit for bit.
         """
-        trial_module = require("piezo_ilc.sim_bus.plant.trial")
-        volts: FloatArray = trial_module.sample_tables(command.tables_volts, alpha)
+        volts: FloatArray = sample_tables(command.tables_volts, alpha)
         offset = command.shear_offset_volts
         if offset is not None:
             if offset.shape != alpha.shape:
@@ -136,7 +137,7 @@ class PlantSimulator:
         if warmup_n > 0:
             lead = np.arange(-warmup_n, 0) / self.sample_rate_hz
             lead_alpha = 2.0 * np.pi * f_samples[0] * lead
-            plant.step(trial_module.sample_tables(command.tables_volts, lead_alpha))
+            plant.step(sample_tables(command.tables_volts, lead_alpha))
         chunk = plant.step(self.volts_for(command, alpha))
         position = np.asarray(chunk.encoder_counts, dtype=np.float64) * self.params.metres_per_count
         return TrialData(t, alpha, position, mean_frequency(f_alpha, duration_s))

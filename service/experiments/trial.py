@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.experiments.errors import TrialDataError
 
 FloatArray = npt.NDArray[np.float64]
@@ -93,26 +94,6 @@ def tracking_error(alpha: FloatArray, position: FloatArray, step_size: float) ->
     error: FloatArray = step_size * (alpha - alpha[0]) - (position - position[0])
     return error
 
-
-def sample_tables(tables_volts: FloatArray, alpha: FloatArray) -> FloatArray:
-    """Voltages of periodic tables at the angles ``alpha``, linear interpolation that wraps.
-
-    Parameters
-    ----------
-    tables_volts : (C, L) tables, entry i at α_i = 2π·i/L.
-    alpha : (N,) angles [rad], any range (taken modulo 2π).
-
-    Returns
-    -------
-    (C, N) voltages.
-    """
-    length = tables_volts.shape[1]
-    position_in_table = np.mod(alpha, 2.0 * np.pi) * (length / (2.0 * np.pi))
-    lower = np.floor(position_in_table).astype(np.int64) % length
-    upper = (lower + 1) % length
-    weight = position_in_table - np.floor(position_in_table)
-    result: FloatArray = tables_volts[:, lower] * (1.0 - weight) + tables_volts[:, upper] * weight
-    return result
 
 
 def alpha_of_time(f_alpha: FAlpha, t: FloatArray) -> FloatArray:

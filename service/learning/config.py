@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.basis import (
     BasisFamily,
     ConstantBasis,

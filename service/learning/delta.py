@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
 
 FloatArray = npt.NDArray[np.float64]

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import scipy.sparse
+
 from piezo_ilc.service.learning.basis import (
     BasisFamily,
     ConstantBasis,

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.basis import parameter_names, total_size
 from piezo_ilc.service.learning.config import LearningConfig
 from piezo_ilc.service.learning.errors import MalformedTrial

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.errors import MalformedTrial, NonFiniteData
 
 FloatArray = npt.NDArray[np.float64]

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.basis import parameter_names
 from piezo_ilc.service.learning.config import LearningConfig
 from piezo_ilc.service.learning.errors import StateMismatch

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.service.learning.delta import delta_functions
 from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
 from piezo_ilc.service.learning.errors import DesignError

@@ -13,6 +13,8 @@ from types import TracebackType
 from typing import TypeVar
 
 import zenoh
+from pydantic import BaseModel, ValidationError
+
 from piezo_ilc.service.api.models import (
     CommandReply,
     ErrorReply,
@@ -32,7 +34,6 @@ from piezo_ilc.service.zenoh_api.errors import (
 from piezo_ilc.service.zenoh_api.keys import DAEMON_CHUNK, KeySpace
 from piezo_ilc.service.zenoh_api.session import SessionRole, open_session
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
-from pydantic import BaseModel, ValidationError
 
 # start may connect to the board and upload tables before the axis answers.
 COMMAND_TIMEOUT_S = 30.0

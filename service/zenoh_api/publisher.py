@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
+
 from piezo_ilc.service.api.models import (
     StatusPayload,
     TelemetryPayload,

@@ -15,6 +15,8 @@ from collections.abc import Mapping
 from typing import Protocol
 
 import zenoh
+from pydantic import BaseModel, ValidationError
+
 from piezo_ilc.service.api.models import (
     MOTION_COMMANDS,
     AxisState,
@@ -32,7 +34,6 @@ from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
 from piezo_ilc.service.zenoh_api.publisher import ZenohPublisher
 from piezo_ilc.service.zenoh_api.session import SessionRole, open_session
 from piezo_ilc.service.zenoh_api.settings import CommandAccess, ZenohSettings
-from pydantic import BaseModel, ValidationError
 
 log = logging.getLogger("piezo_ilc.zenoh")
 

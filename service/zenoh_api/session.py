@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from enum import StrEnum
 
 import zenoh
+
 from piezo_ilc.service.zenoh_api.errors import (
     DaemonUnreachable,
     SessionOpenFailed,

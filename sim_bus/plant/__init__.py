@@ -15,7 +15,7 @@ from piezo_ilc.sim_bus.plant.errors import ActuatorConfigError, PlantError, Plan
 from piezo_ilc.sim_bus.plant.params import ActuatorParams, builtin_actuators, load_actuator
 from piezo_ilc.sim_bus.plant.plant import PlantChunk, StepperPlant
 from piezo_ilc.sim_bus.plant.reference import reference_tables
-from piezo_ilc.sim_bus.plant.trial import TrialRecord, run_trial, sample_tables
+from piezo_ilc.sim_bus.plant.trial import TrialRecord, run_trial
 
 __all__ = [
     "FIG7_FREQUENCIES_HZ",
@@ -34,6 +34,5 @@ __all__ = [
     "noise_floor",
     "reference_tables",
     "run_trial",
-    "sample_tables",
     "trend_deviation",
 ]

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.sim_bus.plant.errors import PlantInputError
 from piezo_ilc.sim_bus.plant.params import ActuatorParams
 from piezo_ilc.sim_bus.plant.reference import reference_tables

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.sim_bus.plant.operators import clamp_scan
 from piezo_ilc.sim_bus.plant.params import ActuatorParams
 

@@ -18,12 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import lfilter
+
 from piezo_ilc.sim_bus.plant.bouc_wen import BoucWenShape, bouc_wen
 from piezo_ilc.sim_bus.plant.errors import PlantInputError
 from piezo_ilc.sim_bus.plant.mechanics import ContactState, contact_mechanics
 from piezo_ilc.sim_bus.plant.operators import clamp_scan, play_mean
 from piezo_ilc.sim_bus.plant.params import ActuatorParams
-from scipy.signal import lfilter
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

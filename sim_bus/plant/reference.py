@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 import numpy.typing as npt
+
 from piezo_ilc.sim_bus.plant.errors import PlantInputError
 from piezo_ilc.sim_bus.plant.params import ActuatorParams
 

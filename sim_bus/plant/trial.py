@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.sim_bus.plant.errors import PlantInputError
 from piezo_ilc.sim_bus.plant.params import ActuatorParams
 from piezo_ilc.sim_bus.plant.plant import StepperPlant
@@ -57,18 +59,6 @@ def validated_tables(tables_volts: npt.ArrayLike) -> FloatArray:
         raise PlantInputError("tables contain NaN or infinity")
     return tables
 
-
-def sample_tables(tables: FloatArray, alpha: FloatArray) -> FloatArray:
-    """Tables (4, L) linearly interpolated at ``alpha``, periodic: entry i at 2π·i/L."""
-    length = tables.shape[1]
-    position = np.asarray(alpha, dtype=np.float64) * (length / (2.0 * math.pi))
-    lower = np.floor(position)
-    fraction = position - lower
-    index = np.mod(lower.astype(np.int64), length)
-    following = index + 1
-    following[following == length] = 0
-    result: FloatArray = tables[:, index] * (1.0 - fraction) + tables[:, following] * fraction
-    return result
 
 
 def step_frequency_samples(f_alpha: StepFrequency, t: FloatArray) -> FloatArray:

@@ -18,11 +18,11 @@ import can
 import numpy as np
 import numpy.typing as npt
 import pytest
+
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
 from piezo_ilc.drivers.client import ClientTimeouts
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-
 from tests.conftest import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]

@@ -9,6 +9,7 @@ import cantools
 import cantools.database
 import numpy as np
 import pytest
+
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ACK_ID,

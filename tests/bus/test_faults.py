@@ -8,6 +8,7 @@ import math
 import can
 import numpy as np
 import pytest
+
 from piezo_ilc.drivers.client import BoardClient, ClientState
 from piezo_ilc.drivers.errors import (
     BoardLost,
@@ -30,7 +31,6 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import encode_transfer
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-
 from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.stream import TelemetryUnwrapper

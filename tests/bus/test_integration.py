@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
@@ -14,7 +15,6 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import table_crc32
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-
 from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
 
 KAPPA_M_PER_RAD = 3e-7
@@ -81,6 +81,7 @@ async def test_walk_on_bus(rig: Rig) -> None:
 @pytest.mark.parametrize("node_ids", [(2, 9)])
 async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None:
     import can
+
     from piezo_ilc.drivers.bus import BusConfig, CanTransport
     from piezo_ilc.sim_bus.board import SimulatedBoard
     from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
@@ -108,6 +109,7 @@ async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None
 
 async def test_board_on_a_transport_shares_its_notifier() -> None:
     import can
+
     from piezo_ilc.drivers.bus import BusConfig, CanTransport
     from piezo_ilc.sim_bus.board import SimulatedBoard
     from piezo_ilc.sim_bus.board_plant import TableFollowingPlant

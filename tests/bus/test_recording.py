@@ -6,6 +6,7 @@ from pathlib import Path
 
 import can
 import pytest
+
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import ProtocolError
@@ -13,7 +14,6 @@ from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import SETPOINT_ID, STATUS_ID, split_id
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-
 from tests.bus.conftest import reference_codes
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from piezo_ilc.drivers.protocol import telemetry
 from piezo_ilc.drivers.protocol.constants import ALPHA_SCALE_RAD
 from piezo_ilc.drivers.stream import TelemetryUnwrapper

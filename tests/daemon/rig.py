@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+
 from piezo_ilc.service.api.models import (
     AxisState,
     StatusPayload,

@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.integrate import quad
+
 from piezo_ilc.service.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
-from scipy.integrate import quad
 
 
 def test_default_campaign_cycles_the_paper_schedule() -> None:

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.daemon import Daemon, DaemonError
-
 from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
 
 

@@ -6,11 +6,11 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.drivers.protocol.constants import BoardState
 from piezo_ilc.service.api.models import AxisState, SetParams
 from piezo_ilc.service.axis import CommandRejected
 from piezo_ilc.service.daemon import Daemon, DaemonError
-
 from tests.daemon.rig import (
     Recorder,
     actuator,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.service.config import (
     DEFAULT_METRES_PER_COUNT,
     ConfigError,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from piezo_ilc.service.divergence import Divergence, DivergenceGuard
 
 SCHEDULE = (1.0, 10.0, 21.0, 17.0)

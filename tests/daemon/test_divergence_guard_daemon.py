@@ -6,10 +6,10 @@ import dataclasses
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.learning import LearningState
 from piezo_ilc.sim_bus.plant import load_actuator
-
 from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 

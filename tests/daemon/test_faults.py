@@ -7,9 +7,9 @@ from pathlib import Path
 
 import can
 import pytest
+
 from piezo_ilc.drivers.protocol.constants import UploadStatus
 from piezo_ilc.service.api.models import AxisState
-
 from tests.daemon.rig import (
     actuator,
     boards,

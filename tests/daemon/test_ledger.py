@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.api.models import TrialMetricsPayload
 from piezo_ilc.service.ledger import (
     Ledger,

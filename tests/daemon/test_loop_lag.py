@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.campaign import FAlphaProfile, TrialPlan
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.divergence import DivergenceGuard
@@ -20,7 +21,6 @@ from piezo_ilc.service.ledger import Ledger
 from piezo_ilc.service.trial import TWO_PI, TrialData
 from piezo_ilc.service.trial_record import TrialBookkeeper
 from piezo_ilc.sim_bus.board import SimulatedBoard
-
 from tests.daemon.rig import Recorder
 
 # the board halts when its set-point stream is silent this long

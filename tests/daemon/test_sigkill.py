@@ -22,10 +22,10 @@ from pathlib import Path
 import can
 import pytest
 from can_remote.server import RemoteServer
+
 from piezo_ilc.drivers.protocol.constants import ISOTP_HOST_TO_BOARD_ID, BoardState, frame_id
 from piezo_ilc.service.learning import LearningState
 from piezo_ilc.sim_bus.board import SimulatedBoard
-
 from tests.conftest import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.trial import TWO_PI, TrialDataError, TrialRecorder
 
 

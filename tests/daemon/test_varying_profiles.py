@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.trial import TWO_PI
-
 from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 

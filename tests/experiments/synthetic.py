@@ -8,6 +8,8 @@ plant of the method page, with nothing borrowed from the real simulator.
 from __future__ import annotations
 
 import numpy as np
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.service.experiments.methods import remove_line
 from piezo_ilc.service.experiments.trial import (
     Command,
@@ -16,7 +18,6 @@ from piezo_ilc.service.experiments.trial import (
     TrialData,
     alpha_of_time,
     mean_frequency,
-    sample_tables,
 )
 
 STEP_SIZE = 3e-7

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.service.experiments.errors import MethodConfigError, TrialDataError
 from piezo_ilc.service.experiments.methods import (
     BinnedCorrection,
@@ -12,8 +14,7 @@ from piezo_ilc.service.experiments.methods import (
     remove_line,
 )
 from piezo_ilc.service.experiments.runner import run_campaign, run_side_by_side
-from piezo_ilc.service.experiments.trial import Command, TrialData, alpha_of_time, sample_tables
-
+from piezo_ilc.service.experiments.trial import Command, TrialData, alpha_of_time
 from tests.experiments.synthetic import SHEAR_GAIN, STEP_SIZE, SyntheticPlant
 
 GAIN = 1.0 / SHEAR_GAIN

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.experiments import compare, fig10, fig13, robustness
 from piezo_ilc.service.experiments.errors import UnknownExperiment

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.experiments.errors import MethodConfigError, TrialDataError
 from piezo_ilc.service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
 from piezo_ilc.service.experiments.methods import AlphaDomainILC, NoLearning, TimeDomainILC

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import pytest
+
 from piezo_ilc.service.learning import Learner, LearningState, design_matrix
 from piezo_ilc.service.learning_config import SettingsFileError, load_learning_settings
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.learning import LearningState, nominal_tables
-
 from tests.learning.helpers import step_profile_alpha, table_following_positions
 
 C_TRUE = 3.3e-9  # the plant's shear gain: 10 % above ĉ, so a slope is learned too

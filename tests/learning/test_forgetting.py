@@ -12,6 +12,7 @@ import numpy.typing as npt
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from piezo_ilc.service.cli.tables_cmd import add_learning_arguments, settings_from_args
 from piezo_ilc.service.learning import (
     ConfigurationError,
@@ -23,7 +24,6 @@ from piezo_ilc.service.learning import (
     rolloff_forgetting,
 )
 from piezo_ilc.service.learning_config import LearningSettings, load_learning_settings
-
 from tests.learning.helpers import assert_settings_refused, pure_gain_positions, step_profile_alpha
 
 FloatArray = npt.NDArray[np.float64]

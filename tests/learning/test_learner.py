@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from piezo_ilc.service.learning import (
     ConfigurationError,
     IncompleteCycleCoverage,
@@ -23,7 +24,6 @@ from piezo_ilc.service.learning import (
     trend_deviation,
     trial_metrics,
 )
-
 from tests.learning.helpers import pure_gain_positions, step_profile_alpha
 
 C_HAT = 3e-9

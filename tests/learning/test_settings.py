@@ -5,13 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
+
 from piezo_ilc.service.learning_config import (
     LearningSettings,
     SettingsFileError,
     load_learning_settings,
 )
-from pydantic import ValidationError
-
 from tests.learning.helpers import assert_settings_refused
 
 

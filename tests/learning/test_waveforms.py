@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from piezo_ilc.service.learning import (
     DAC_FULL_SCALE,
     DesignError,
@@ -15,7 +16,6 @@ from piezo_ilc.service.learning import (
     WaveformTables,
     nominal_tables,
 )
-
 from tests.learning.helpers import table_following_positions
 
 LENGTHS = [256, 512, 1024, 2048, 4096]

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+
 from piezo_ilc.service.config import DaemonConfig, config_from_mapping
 from piezo_ilc.service.daemon import Daemon
 from piezo_ilc.service.zenoh_api.server import OperatorSurface, attach

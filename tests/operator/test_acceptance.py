@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from piezo_ilc.service.api.models import AxisState
 
+from piezo_ilc.service.api.models import AxisState
 from tests.conftest import free_tcp_port
 from tests.operator.rig import (
     REPO,

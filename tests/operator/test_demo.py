@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.report import load_report_data
-
 from tests.operator.rig import REPO
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

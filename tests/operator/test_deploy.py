@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
 from piezo_ilc.service.zenoh_api.session import SessionRole, zenoh_config
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
-
 from tests.operator.rig import REPO
 
 DEPLOY = REPO / "deploy"

@@ -8,6 +8,8 @@ import subprocess
 import sys
 
 import pytest
+from pydantic import ValidationError
+
 from piezo_ilc.service.api.models import (
     ALL_PAYLOADS,
     AxisState,
@@ -15,8 +17,6 @@ from piezo_ilc.service.api.models import (
     StatusPayload,
     schema_documents,
 )
-from pydantic import ValidationError
-
 from tests.operator.rig import REPO
 from tests.operator.schema_check import SCHEMA_DIR, errors, load_schema
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.api.models import TrialMetricsPayload
 from piezo_ilc.service.learning import Learner, trial_metrics
 from piezo_ilc.service.learning_config import LearningSettings

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from pydantic import ValidationError
+
 from piezo_ilc.service.zenoh_api.errors import DaemonUnreachable, ZenohConfigError
 from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
 from piezo_ilc.service.zenoh_api.session import SessionRole, open_session, zenoh_config
 from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT, ZenohSettings
-from pydantic import ValidationError
-
 from tests.conftest import free_tcp_port
 
 

@@ -11,6 +11,8 @@ from typing import Any, TypeVar
 import pytest
 import pytest_asyncio
 import zenoh
+from pydantic import BaseModel
+
 from piezo_ilc.service.api.models import (
     AxisState,
     CommandReply,
@@ -23,8 +25,6 @@ from piezo_ilc.service.zenoh_api.client import OperatorClient
 from piezo_ilc.service.zenoh_api.errors import NoReply, QueryRefused, UnknownActuator
 from piezo_ilc.service.zenoh_api.server import OperatorSurface
 from piezo_ilc.service.zenoh_api.settings import CommandAccess, ZenohSettings
-from pydantic import BaseModel
-
 from tests.conftest import free_tcp_port
 from tests.operator.fake_axis import FakeAxis
 from tests.operator.rig import wait_for

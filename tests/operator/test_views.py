@@ -6,12 +6,12 @@ import asyncio
 import math
 import time
 
+from rich.console import Console
+
 from piezo_ilc.service.api.models import AxisState, StatusPayload, TrialMetricsPayload, TrialPayload
 from piezo_ilc.service.cli.watch_cmd import LiveView, bar, sparkline
 from piezo_ilc.service.zenoh_api.server import OperatorSurface
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
-from rich.console import Console
-
 from tests.conftest import free_tcp_port
 from tests.operator.fake_axis import FakeAxis
 from tests.operator.rig import run_cli

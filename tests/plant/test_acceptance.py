@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+
 from piezo_ilc.service.learning import WaveformDesign, nominal_tables
 from piezo_ilc.sim_bus.plant import (
     FIG7_FREQUENCIES_HZ,

@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
-from piezo_ilc.sim_bus.plant import StepperPlant, load_actuator, reference_tables, sample_tables
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
+from piezo_ilc.sim_bus.plant import StepperPlant, load_actuator, reference_tables
 from piezo_ilc.sim_bus.plant.bouc_wen import BoucWenShape, bouc_wen
 
 SHAPE = BoucWenShape.from_fraction(0.2, 30.0)

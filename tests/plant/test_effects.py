@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from piezo_ilc.sim_bus.plant import StepperPlant, load_actuator
 
 RATE = 10_000.0

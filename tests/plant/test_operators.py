@@ -6,6 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
+
 from piezo_ilc.sim_bus.plant.operators import clamp_scan, play_mean, play_operators
 
 

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import pytest
+
 from piezo_ilc.sim_bus.plant import (
     ActuatorConfigError,
     ActuatorParams,

@@ -10,12 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.sim_bus.plant import (
     PlantInputError,
     StepperPlant,
     load_actuator,
     reference_tables,
-    sample_tables,
 )
 
 RATE = 10_000.0

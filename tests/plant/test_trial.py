@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
+
+from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.sim_bus.plant import (
     PlantInputError,
     StepperPlant,
     load_actuator,
     reference_tables,
     run_trial,
-    sample_tables,
     trend_deviation,
 )
 
