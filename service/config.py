@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
+from piezo_ilc.service.config_files import (
+    SettingsFileError,
+    describe_validation_error,
+    read_toml,
+)
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
@@ -203,13 +207,7 @@ class DaemonConfig(BaseSettings):
 
 def _format_validation_error(error: ValidationError, source: str) -> str:
     lines = [f"invalid configuration {source}:"]
-    for item in error.errors():
-        location = ""
-        for part in item["loc"]:
-            location += (
-                f"[{part}]" if isinstance(part, int) else (f".{part}" if location else str(part))
-            )
-        lines.append(f"  {location or '<root>'}: {item['msg']}")
+    lines += [f"  {line}" for line in describe_validation_error(error)]
     return "\n".join(lines)
 
 
@@ -243,13 +241,8 @@ def load_config(path: str | Path) -> DaemonConfig:
         The file is missing or unreadable, is not valid TOML, or fails validation (the
         message names each key and what is wrong with it).
     """
-    file = Path(path)
     try:
-        text = file.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"cannot read configuration {file}: {exc.strerror or exc}") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"configuration {file} is not valid TOML: {exc}") from exc
-    return config_from_mapping(data, source=str(file))
+        data = read_toml(path, "configuration")
+    except SettingsFileError as exc:
+        raise ConfigError(str(exc)) from exc
+    return config_from_mapping(data, source=str(path))

@@ -6,22 +6,22 @@ from the ``[learning]`` table of a TOML file (:func:`load_learning_settings`).
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from piezo_ilc.service.config_files import (
+    SettingsFileError,
+    describe_validation_error,
+    read_toml,
+)
 from piezo_ilc.service.learning import (
     DEFAULT_GAIN_RATIO,
     LearningConfig,
     LearningError,
     WaveformDesign,
 )
-
-
-class SettingsFileError(ValueError):
-    """A learning configuration file cannot be read or does not validate."""
 
 
 class LearningSettings(BaseModel):
@@ -108,22 +108,14 @@ class LearningSettings(BaseModel):
         return self.to_learning_config()
 
 
-def describe_validation_error(error: ValidationError) -> str:
-    """One line per problem: ``key: message`` (unknown keys are named as such)."""
-    lines = []
-    for item in error.errors():
-        where = ".".join(str(part) for part in item["loc"]) or "learning"
-        message = "unknown key" if item["type"] == "extra_forbidden" else item["msg"]
-        lines.append(f"{where}: {message}")
-    return "; ".join(lines)
-
-
 def learning_settings(data: dict[str, Any], source: str = "settings") -> LearningSettings:
     """Validate a mapping; SettingsFileError with ``key: message`` lines on failure."""
     try:
         return LearningSettings.model_validate(data)
     except ValidationError as exc:
-        raise SettingsFileError(f"{source}: {describe_validation_error(exc)}") from exc
+        raise SettingsFileError(
+            f"{source}: {'; '.join(describe_validation_error(exc, 'learning'))}"
+        ) from exc
     except LearningError as exc:  # pragma: no cover - pydantic wraps it, kept for safety
         raise SettingsFileError(f"{source}: {exc}") from exc
 
@@ -137,12 +129,7 @@ def load_learning_settings(
     source = "defaults"
     if path is not None:
         source = str(path)
-        try:
-            document = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise SettingsFileError(f"cannot read {path}: {exc.strerror or exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise SettingsFileError(f"{path}: not valid TOML: {exc}") from exc
+        document = read_toml(path, "learning settings")
         unknown = sorted(set(document) - {"learning"})
         if unknown:
             raise SettingsFileError(

@@ -78,6 +78,38 @@ def sample_tables(tables: npt.ArrayLike, alpha: npt.ArrayLike) -> npt.NDArray[np
     return result
 
 
+def blend_weight(
+    step_frequency_hz: npt.ArrayLike, low_knot_hz: float, high_knot_hz: float
+) -> npt.NDArray[np.float64]:
+    """Weight of the high bank when the board blends two banks by the step frequency.
+
+    The board's output at |f_α| between two knots f_lo < f_hi is the blend
+    (1 − w)·T_lo(α) + w·T_hi(α), linear in ln|f_α|::
+
+        w = clip((ln|f_α| − ln f_lo) / (ln f_hi − ln f_lo), 0, 1)
+
+    so below the low knot (f_α = 0 included) the low bank runs alone, above the high knot
+    the high bank. Equal knots (a single-bank selection) give w = 0.
+
+    Parameters
+    ----------
+    step_frequency_hz : array_like
+        f_α in use [Hz], either sign.
+    low_knot_hz, high_knot_hz : float
+        Knot frequencies of the two banks [Hz], 0 < low <= high.
+    """
+    if not (0.0 < low_knot_hz <= high_knot_hz and np.isfinite(high_knot_hz)):
+        raise ValueError(f"need 0 < low knot <= high knot, got {low_knot_hz}, {high_knot_hz}")
+    f = np.abs(np.asarray(step_frequency_hz, dtype=np.float64))
+    if high_knot_hz == low_knot_hz:
+        return np.zeros_like(f)
+    with np.errstate(divide="ignore"):
+        log_f = np.log(f)
+    span = np.log(high_knot_hz) - np.log(low_knot_hz)
+    weight: npt.NDArray[np.float64] = np.clip((log_f - np.log(low_knot_hz)) / span, 0.0, 1.0)
+    return weight
+
+
 @dataclass(frozen=True)
 class TableTransfer:
     """One decoded and verified transfer: the bank and its (4, L) int16 codes."""

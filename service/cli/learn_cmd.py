@@ -78,8 +78,8 @@ def read_trial(path: Path) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.floa
 
 
 def _handle(args: argparse.Namespace) -> int:
+    from piezo_ilc.service.config_files import SettingsFileError
     from piezo_ilc.service.learning import Learner, LearningError
-    from piezo_ilc.service.learning_config import SettingsFileError
 
     try:
         learner = Learner(settings_from_args(args).to_learning_config())

@@ -112,8 +112,8 @@ def tables_csv(volts: Any, contact: Any, alpha: Any) -> str:
 
 
 def _handle(args: argparse.Namespace) -> int:
+    from piezo_ilc.service.config_files import SettingsFileError
     from piezo_ilc.service.learning import Learner, LearningError
-    from piezo_ilc.service.learning_config import SettingsFileError
 
     try:
         learner = Learner(settings_from_args(args).to_learning_config())

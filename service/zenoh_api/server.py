@@ -29,6 +29,7 @@ from piezo_ilc.service.api.models import (
     StatusPayload,
 )
 from piezo_ilc.service.axis import CommandRejected
+from piezo_ilc.service.config_files import describe_validation_error
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
 from piezo_ilc.service.zenoh_api.publisher import ZenohPublisher
@@ -78,15 +79,6 @@ class ObservedDaemon(Protocol):
     def add_observer(self, observer: DaemonObserver) -> None: ...
 
     def remove_observer(self, observer: DaemonObserver) -> None: ...
-
-
-def _validation_summary(error: ValidationError) -> str:
-    """One line per problem: 'field: message'."""
-    parts = []
-    for item in error.errors():
-        where = ".".join(str(p) for p in item["loc"]) or "arguments"
-        parts.append(f"{where}: {item['msg']}")
-    return "; ".join(parts)
 
 
 def _is_concrete(chunk: str) -> bool:
@@ -293,7 +285,8 @@ class OperatorSurface:
             try:
                 params = SetParams.model_validate_json(data or b"{}")
             except ValidationError as exc:
-                return refused(f"invalid arguments for set: {_validation_summary(exc)}")
+                problems = "; ".join(describe_validation_error(exc, "arguments"))
+                return refused(f"invalid arguments for set: {problems}")
         elif command in MOTION_COMMANDS and data.strip() not in (b"", b"{}", b"null"):
             return refused(f"{name} takes no arguments, got {data[:80]!r}")
         try:

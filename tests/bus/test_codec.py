@@ -175,3 +175,15 @@ def test_table_codes_are_validated_before_sending() -> None:
             encode_transfer(bad, 0)  # type: ignore[arg-type]
     with pytest.raises(ProtocolError):
         encode_transfer(np.zeros((4, 256), np.int16), 2)
+
+
+def test_blend_weight_is_linear_in_log_frequency_and_clipped() -> None:
+    from piezo_ilc.drivers.protocol.tables import blend_weight
+
+    f = np.array([0.0, 0.5, 1.0, np.sqrt(10.0), 10.0, 20.0, -np.sqrt(10.0)])
+    np.testing.assert_allclose(
+        blend_weight(f, 1.0, 10.0), [0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 0.5], rtol=0, atol=1e-12
+    )
+    np.testing.assert_array_equal(blend_weight(f, 4.0, 4.0), np.zeros(f.size))
+    with pytest.raises(ValueError, match="low knot"):
+        blend_weight(f, 10.0, 1.0)

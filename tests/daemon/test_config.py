@@ -45,7 +45,7 @@ def test_defaults(tmp_path: Path) -> None:
 
 def test_unknown_key_is_named(tmp_path: Path) -> None:
     text = MINIMAL + "[actuators.campaign]\ntrails = 5\n"
-    with pytest.raises(ConfigError, match=r"actuators\[0\]\.campaign\.trails: Extra inputs"):
+    with pytest.raises(ConfigError, match=r"actuators\[0\]\.campaign\.trails: unknown key"):
         load_config(_write(tmp_path, text))
 
 

@@ -10,8 +10,9 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from piezo_ilc.service.config_files import SettingsFileError
 from piezo_ilc.service.learning import Learner, LearningState, design_matrix
-from piezo_ilc.service.learning_config import SettingsFileError, load_learning_settings
+from piezo_ilc.service.learning_config import load_learning_settings
 
 FloatArray = npt.NDArray[np.float64]
 TWO_PI = 2.0 * np.pi

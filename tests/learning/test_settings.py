@@ -7,11 +7,8 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from piezo_ilc.service.learning_config import (
-    LearningSettings,
-    SettingsFileError,
-    load_learning_settings,
-)
+from piezo_ilc.service.config_files import SettingsFileError
+from piezo_ilc.service.learning_config import LearningSettings, load_learning_settings
 from tests.learning.helpers import assert_settings_refused
 
 

@@ -104,7 +104,7 @@ async def test_bad_commands_get_a_reason_and_never_reach_the_axis(stack: Stack) 
         ("set", b'{"learning_gain": -1}'): "learning_gain: Input should be greater than 0",
         ("set", b'{"step_frequencies_hz": [NaN]}'): "invalid arguments for set",
         ("set", b'{"step_frequencies_hz": [1e9]}'): "less than or equal to 100",
-        ("set", b'{"gain": 1}'): "gain: Extra inputs are not permitted",
+        ("set", b'{"gain": 1}'): "gain: unknown key",
     }
     for (name, payload), expected in cases.items():
         reply = await call(client.command_raw, "a", name, payload)
