@@ -18,7 +18,7 @@ from enum import StrEnum
 from types import MappingProxyType
 
 from piezo_ilc.service.axis import Axis, CommandRejected
-from piezo_ilc.service.board_link import BoardSession, BusPool
+from piezo_ilc.service.axis.board import BoardSession, BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
 from piezo_ilc.service.learning import LearningError
 from piezo_ilc.service.learning_worker import LearningWorker
@@ -78,7 +78,7 @@ class Daemon:
         self._fanout.remove(observer)
 
     async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
-        from piezo_ilc.service.board_link import open_session
+        from piezo_ilc.service.axis.board import open_session
 
         return await open_session(self._pool, actuator)
 

@@ -77,7 +77,7 @@ def _fourier(design: object, harmonics: int = 100, gain_ratio: float = 1.0) -> A
 def gain_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
                duration_s: float = TRIAL_DURATION_S) -> list[GainRun]:
     """One campaign per ε at constant 10 Hz, each trial fed to a fresh DivergenceGuard."""
-    divergence = require("piezo_ilc.service.divergence")
+    divergence = require("piezo_ilc.service.axis.divergence")
     base = PlantSimulator(actuator).params.replace(step_size_m_per_rad=ROBUSTNESS_STEP_SIZE)
     runs: list[GainRun] = []
     for gain_error in GAIN_ERRORS:

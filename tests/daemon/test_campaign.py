@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from piezo_ilc.service.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
+from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
 
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from piezo_ilc.service.divergence import Divergence, DivergenceGuard
+from piezo_ilc.service.axis.divergence import Divergence, DivergenceGuard
 
 SCHEDULE = (1.0, 10.0, 21.0, 17.0)
 

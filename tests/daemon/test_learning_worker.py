@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from piezo_ilc.service.axis.window import TWO_PI
 from piezo_ilc.service.learning import (
     IncompleteCycleCoverage,
     Learner,
@@ -13,7 +14,6 @@ from piezo_ilc.service.learning import (
 )
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import LearningWorker, LearningWorkerError, WorkerKind
-from piezo_ilc.service.trial import TWO_PI
 
 
 def _samples(cycles: float, n: int = 20_000) -> tuple[np.ndarray, np.ndarray]:

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_ilc.service.campaign import FAlphaProfile, TrialPlan
+from piezo_ilc.service.axis.bookkeeping import TrialBookkeeper
+from piezo_ilc.service.axis.campaign import FAlphaProfile, TrialPlan
+from piezo_ilc.service.axis.divergence import DivergenceGuard
+from piezo_ilc.service.axis.learning import LearningLink
+from piezo_ilc.service.axis.window import TWO_PI, TrialData
 from piezo_ilc.service.config import ActuatorConfig
-from piezo_ilc.service.divergence import DivergenceGuard
-from piezo_ilc.service.learning_link import LearningLink
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
 from piezo_ilc.service.ledger import Ledger
-from piezo_ilc.service.trial import TWO_PI, TrialData
-from piezo_ilc.service.trial_record import TrialBookkeeper
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from tests.daemon.rig import Recorder
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from piezo_ilc.service.trial import TWO_PI, TrialDataError, TrialRecorder
+from piezo_ilc.service.axis.window import TWO_PI, TrialDataError, TrialRecorder
 
 
 def _stream(alpha0: float, f_hz: float, n: int, rate: float = 10_000.0):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_ilc.service.api.models import AxisState
-from piezo_ilc.service.trial import TWO_PI
+from piezo_ilc.service.axis.window import TWO_PI
 from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 

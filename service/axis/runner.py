@@ -24,17 +24,17 @@ from collections.abc import Awaitable, Callable
 
 from piezo_ilc.drivers.errors import BoardError, UploadRejected
 from piezo_ilc.service.api.models import AxisState, SetParams
-from piezo_ilc.service.board_link import BoardSession
-from piezo_ilc.service.campaign import Campaign, TrialPlan
+from piezo_ilc.service.axis.board import BoardSession
+from piezo_ilc.service.axis.bookkeeping import TrialBookkeeper
+from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
+from piezo_ilc.service.axis.divergence import DivergenceGuard
+from piezo_ilc.service.axis.learning import LearningLink
+from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
+from piezo_ilc.service.axis.window import TrialData, TrialDataError, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
-from piezo_ilc.service.divergence import DivergenceGuard
-from piezo_ilc.service.learning_link import LearningLink
 from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import CampaignRecord, Ledger
-from piezo_ilc.service.live_telemetry import LiveValues, TelemetryPublisher
 from piezo_ilc.service.observer import DaemonObserver
-from piezo_ilc.service.trial import TrialData, TrialDataError, TrialRecorder
-from piezo_ilc.service.trial_record import TrialBookkeeper
 
 log = logging.getLogger("piezo_ilc.axis")
 

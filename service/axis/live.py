@@ -8,8 +8,8 @@ import numpy as np
 
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import TelemetryPayload
+from piezo_ilc.service.axis.window import TrialRecorder
 from piezo_ilc.service.observer import DaemonObserver
-from piezo_ilc.service.trial import TrialRecorder
 
 TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
 

@@ -16,12 +16,12 @@ import time
 from collections.abc import Awaitable, Callable
 
 from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from piezo_ilc.service.axis_loop import CampaignRunner
-from piezo_ilc.service.board_link import BoardSession
+from piezo_ilc.service.axis.board import BoardSession
+from piezo_ilc.service.axis.live import LiveValues
+from piezo_ilc.service.axis.runner import CampaignRunner
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
 from piezo_ilc.service.ledger import Ledger, LedgerError
-from piezo_ilc.service.live_telemetry import LiveValues
 from piezo_ilc.service.observer import DaemonObserver
 
 log = logging.getLogger("piezo_ilc.axis")

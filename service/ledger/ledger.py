@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from piezo_ilc.service.api.models import HistoryEntry, TrialMetricsPayload
-from piezo_ilc.service.ledger_records import (
+from piezo_ilc.service.ledger.records import (
     SCHEMA_SQL,
     SCHEMA_VERSION,
     CampaignRecord,
@@ -30,18 +30,6 @@ from piezo_ilc.service.ledger_records import (
     StoredState,
     TrialEntry,
 )
-
-__all__ = [
-    "SCHEMA_VERSION",
-    "CampaignRecord",
-    "Ledger",
-    "LedgerCorruptError",
-    "LedgerError",
-    "NewState",
-    "RawSamples",
-    "StoredState",
-    "TrialEntry",
-]
 
 BUSY_TIMEOUT_S = 10.0  # another process (report, CLI history) may hold a read lock briefly
 

@@ -17,15 +17,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from piezo_ilc.service.api.models import TrialMetricsPayload, TrialPayload, WaveformPayload
-from piezo_ilc.service.campaign import TrialPlan
+from piezo_ilc.service.axis.campaign import TrialPlan
+from piezo_ilc.service.axis.divergence import DivergenceGuard
+from piezo_ilc.service.axis.learning import LearningLink, metrics_payload
+from piezo_ilc.service.axis.window import TWO_PI, TrialData
 from piezo_ilc.service.config import ActuatorConfig
-from piezo_ilc.service.divergence import DivergenceGuard
 from piezo_ilc.service.learning import LearningError, LearningState
-from piezo_ilc.service.learning_link import LearningLink, metrics_payload
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerOutcome
 from piezo_ilc.service.ledger import CampaignRecord, Ledger, NewState, RawSamples, TrialEntry
 from piezo_ilc.service.observer import DaemonObserver
-from piezo_ilc.service.trial import TWO_PI, TrialData
 
 log = logging.getLogger("piezo_ilc.axis")
 
