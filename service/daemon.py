@@ -17,21 +17,16 @@ from collections.abc import Mapping
 from enum import StrEnum
 from types import MappingProxyType
 
-from piezo_ilc.service.axis import Axis, CommandRejected
+from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.axis.board import BoardSession, BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
+from piezo_ilc.service.errors import CommandRejected, DaemonError, LedgerError, StartupError
 from piezo_ilc.service.learning import LearningError
 from piezo_ilc.service.learning_worker import LearningWorker
-from piezo_ilc.service.ledger import Ledger, LedgerError
+from piezo_ilc.service.ledger import Ledger
 from piezo_ilc.service.observer import DaemonObserver, ObserverFanout
 
-__all__ = ["CommandRejected", "Daemon", "DaemonError", "DaemonObserver", "DaemonState"]
-
 log = logging.getLogger("piezo_ilc.daemon")
-
-
-class DaemonError(RuntimeError):
-    """The daemon cannot start (bus unreachable, ledger unusable) or was misused."""
 
 
 class DaemonState(StrEnum):
@@ -107,7 +102,7 @@ class Daemon:
                 try:
                     await axis.load()
                 except (LearningError, LedgerError) as exc:
-                    raise DaemonError(f"axis {actuator.name}: {exc}") from exc
+                    raise StartupError(f"axis {actuator.name}: {exc}") from exc
                 self._axes[actuator.name] = axis
         except BaseException:
             await self._close_resources()

@@ -27,11 +27,10 @@ import numpy.typing as npt
 
 from piezo_ilc.service.learning import Learner, LearningError, LearningState, TrialMetrics
 from piezo_ilc.service.learning_config import LearningSettings
+from piezo_ilc.service.timeouts import LEARNING_SHUTDOWN_TIMEOUT_S, ORPHAN_POLL_S
 
 log = logging.getLogger("piezo_ilc.daemon")
 
-SHUTDOWN_TIMEOUT_S = 10.0  # a child still learning when the daemon stops is waited this long
-PARENT_POLL_S = 0.5  # how soon an orphaned child (daemon killed with -9) exits
 
 
 class WorkerKind(StrEnum):
@@ -74,7 +73,7 @@ def _exit_with_parent(parent_pid: int) -> None:
     # A child blocked on the pool's queue never sees EOF when the daemon is killed (its
     # siblings hold the queue's write end too), so it watches for being orphaned.
     while os.getppid() == parent_pid:
-        time.sleep(PARENT_POLL_S)
+        time.sleep(ORPHAN_POLL_S)
     os._exit(0)
 
 
@@ -159,8 +158,8 @@ class LearningWorker:
             try:
                 await asyncio.wait_for(
                     asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True),
-                    SHUTDOWN_TIMEOUT_S,
+                    LEARNING_SHUTDOWN_TIMEOUT_S,
                 )
             except TimeoutError:
                 # the child finishes its update and exits on its own; stopping goes on
-                log.warning("learning process still busy after %.0f s", SHUTDOWN_TIMEOUT_S)
+                log.warning("learning process still busy after %.0f s", LEARNING_SHUTDOWN_TIMEOUT_S)

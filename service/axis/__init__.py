@@ -1,5 +1,5 @@
 """One actuator axis: its lifecycle state, command rules, campaign runner and trial books."""
 
-from piezo_ilc.service.axis.axis import Axis, CommandRejected
+from piezo_ilc.service.axis.axis import Axis
 
-__all__ = ["Axis", "CommandRejected"]
+__all__ = ["Axis"]

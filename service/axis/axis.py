@@ -20,26 +20,18 @@ from piezo_ilc.service.axis.board import BoardSession
 from piezo_ilc.service.axis.live import LiveValues
 from piezo_ilc.service.axis.runner import CampaignRunner
 from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.errors import CommandRejected, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
-from piezo_ilc.service.ledger import Ledger, LedgerError
+from piezo_ilc.service.ledger import Ledger
 from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.timeouts import ESTOP_TIMEOUT_S, HALT_TIMEOUT_S
 
 log = logging.getLogger("piezo_ilc.axis")
 
-HALT_TIMEOUT_S = 2.0  # a board that does not acknowledge stop within this is treated as lost
-ESTOP_TIMEOUT_S = 1.0  # e-stop must not wait on a dead board; the board watchdog covers it
 
 _ACTIVE = frozenset(
     {AxisState.CONNECTING, AxisState.UPLOADING, AxisState.RUNNING, AxisState.LEARNING}
 )
-
-
-class CommandRejected(ValueError):
-    """A command that is not allowed in the current state, or has invalid arguments."""
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
 
 
 SessionOpener = Callable[[ActuatorConfig], Awaitable[BoardSession]]

@@ -16,10 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
-
-
-class ProfileError(ValueError):
-    """A profile that cannot be run (empty, non-positive or non-finite values)."""
+from piezo_ilc.service.errors import ProfileError
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 from piezo_ilc.drivers.errors import BoardError, UploadRejected
 from piezo_ilc.service.api.models import AxisState, SetParams
@@ -30,25 +31,45 @@ from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
-from piezo_ilc.service.axis.window import TrialData, TrialDataError, TrialRecorder
+from piezo_ilc.service.axis.window import TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
+from piezo_ilc.service.errors import BoardUnresponsive, TrialDataError, TrialTimeout
 from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import CampaignRecord, Ledger
 from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.timeouts import (
+    CONNECT_TIMEOUT_S,
+    HALT_TIMEOUT_S,
+    PROBE_TIMEOUT_S,
+    RECOVERY_FIRST_RETRY_S,
+    TRIAL_SLACK_S,
+)
 
 log = logging.getLogger("piezo_ilc.axis")
 
-CONNECT_TIMEOUT_S = 5.0  # opening a session includes the first heartbeat from the board
-RECONNECT_PERIOD_S = 0.5  # how often a faulted axis probes for its board
-PROBE_TIMEOUT_S = 1.0  # clear_fault must be acknowledged by a live board within this
-TRIAL_SLACK_S = 5.0  # extra time a trial may take beyond 2x its planned duration
+T = TypeVar("T")
+
+# What "the board is away or misbehaving" means to an axis: the driver's errors and the
+# daemon's own verdicts on board behaviour. Builtins (OSError, TimeoutError) are not in it:
+# a host bug that raises one must surface as an internal error, not as a board fault.
+BOARD_FAULTS: tuple[type[BaseException], ...] = (
+    BoardError,
+    BoardUnresponsive,
+    TrialTimeout,
+    TrialDataError,
+)
 
 
-class TrialTimeout(TimeoutError):
-    """The trial's alpha range was not covered in time (board stalled or stream silent)."""
-
-
-BOARD_FAULTS: tuple[type[BaseException], ...] = (BoardError, TimeoutError, TrialDataError, OSError)
+async def bounded(operation: Awaitable[T], timeout_s: float, what: str) -> T:
+    """``operation`` within ``timeout_s``, else BoardUnresponsive naming ``what``."""
+    scope = asyncio.timeout(timeout_s)
+    try:
+        async with scope:
+            return await operation
+    except TimeoutError as exc:
+        if not scope.expired():
+            raise  # the operation's own timeout (a driver BoardTimeout), not ours
+        raise BoardUnresponsive(f"{what}: no answer within {timeout_s:g} s") from exc
 
 
 class CampaignRunner:
@@ -141,7 +162,7 @@ class CampaignRunner:
         await self.load()
         if clear_fault and self._session is not None:
             with contextlib.suppress(*BOARD_FAULTS):
-                await asyncio.wait_for(self._session.clear_fault(), PROBE_TIMEOUT_S)
+                await bounded(self._session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
         if self.campaign is None:
             record = await asyncio.to_thread(
                 self._ledger.start_campaign,
@@ -220,7 +241,7 @@ class CampaignRunner:
     async def _ensure_session(self) -> BoardSession:
         if self._session is None:
             self._set_state(AxisState.CONNECTING, None)
-            self._session = await asyncio.wait_for(self._open(self.config), CONNECT_TIMEOUT_S)
+            self._session = await bounded(self._open(self.config), CONNECT_TIMEOUT_S, "connect")
             self._enabled = False
             self._board_crc = None
         return self._session
@@ -248,7 +269,7 @@ class CampaignRunner:
         try:
             session.set_step_frequency(0.0)
             for command in commands:
-                await asyncio.wait_for(command(session), timeout_s)
+                await bounded(command(session), timeout_s, failure)
         except BOARD_FAULTS as exc:
             log.warning("axis=%s %s: %s", self.config.name, failure, exc)
         self._enabled = False
@@ -290,7 +311,7 @@ class CampaignRunner:
             except BOARD_FAULTS as exc:
                 await self._fault_and_recover(exc)
                 continue
-            await self.halt_board(CONNECT_TIMEOUT_S)
+            await self.halt_board(HALT_TIMEOUT_S)
             self.forget_campaign()
             return True
 
@@ -376,11 +397,11 @@ class CampaignRunner:
         await self.close_session()
         await self.mark_campaign("paused", reason)
         while True:
-            await asyncio.sleep(RECONNECT_PERIOD_S)
+            await asyncio.sleep(RECOVERY_FIRST_RETRY_S)
             session: BoardSession | None = None
             try:
-                session = await asyncio.wait_for(self._open(self.config), CONNECT_TIMEOUT_S)
-                await asyncio.wait_for(session.clear_fault(), PROBE_TIMEOUT_S)
+                session = await bounded(self._open(self.config), CONNECT_TIMEOUT_S, "connect")
+                await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
             except BaseException as probe_error:
                 # Close a half-opened session on every exit, cancellation included.
                 if session is not None:

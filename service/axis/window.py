@@ -14,11 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from piezo_ilc.service.errors import TrialDataError
+
 TWO_PI = 2.0 * math.pi
-
-
-class TrialDataError(ValueError):
-    """Telemetry that cannot belong to one trial (non-finite, alpha running backwards)."""
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ async def _attach_operator_surface(daemon: Any, config: Any) -> Any:
     except ImportError:
         log.warning("zenoh operator surface not available (service.zenoh_api.server)")
         return None
-    from piezo_ilc.service.daemon import DaemonError
+    from piezo_ilc.service.errors import DaemonError
 
     try:
         return await module.attach(daemon, config.zenoh)
@@ -95,8 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
     from piezo_ilc.drivers.errors import BoardError
     from piezo_ilc.service.config import ConfigError, load_config
-    from piezo_ilc.service.daemon import DaemonError
-    from piezo_ilc.service.ledger import LedgerError
+    from piezo_ilc.service.errors import DaemonError, LedgerError
 
     try:
         config = load_config(args.config)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from piezo_ilc.service.api.models import HistoryEntry, TrialMetricsPayload
+from piezo_ilc.service.errors import LedgerCorruptError, LedgerError
 from piezo_ilc.service.ledger.records import (
     SCHEMA_SQL,
     SCHEMA_VERSION,
@@ -30,16 +31,7 @@ from piezo_ilc.service.ledger.records import (
     StoredState,
     TrialEntry,
 )
-
-BUSY_TIMEOUT_S = 10.0  # another process (report, CLI history) may hold a read lock briefly
-
-
-class LedgerError(RuntimeError):
-    """The ledger cannot be opened or written."""
-
-
-class LedgerCorruptError(LedgerError, ValueError):
-    """A stored row cannot be decoded (the message names the table and row)."""
+from piezo_ilc.service.timeouts import LEDGER_BUSY_TIMEOUT_S
 
 
 class Ledger:
@@ -54,7 +46,10 @@ class Ledger:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._conn: sqlite3.Connection | None = sqlite3.connect(
-                self.path, timeout=BUSY_TIMEOUT_S, check_same_thread=False, isolation_level=None
+                self.path,
+                timeout=LEDGER_BUSY_TIMEOUT_S,
+                check_same_thread=False,
+                isolation_level=None,
             )
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=FULL")

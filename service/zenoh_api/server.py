@@ -28,8 +28,8 @@ from piezo_ilc.service.api.models import (
     SetParams,
     StatusPayload,
 )
-from piezo_ilc.service.axis import CommandRejected
 from piezo_ilc.service.config_files import describe_validation_error
+from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
 from piezo_ilc.service.zenoh_api.publisher import ZenohPublisher

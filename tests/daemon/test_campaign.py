@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, ProfileError, ProfileSegment
+from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, ProfileSegment
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
+from piezo_ilc.service.errors import ProfileError
 
 
 def test_default_campaign_cycles_the_paper_schedule() -> None:

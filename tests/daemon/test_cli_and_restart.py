@@ -8,7 +8,8 @@ import pytest
 
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.cli.main import main
-from piezo_ilc.service.daemon import Daemon, DaemonError
+from piezo_ilc.service.daemon import Daemon
+from piezo_ilc.service.errors import DaemonError
 from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
 
 

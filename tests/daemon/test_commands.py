@@ -9,8 +9,8 @@ import pytest
 
 from piezo_ilc.drivers.protocol.constants import BoardState
 from piezo_ilc.service.api.models import AxisState, SetParams
-from piezo_ilc.service.axis import CommandRejected
-from piezo_ilc.service.daemon import Daemon, DaemonError
+from piezo_ilc.service.daemon import Daemon
+from piezo_ilc.service.errors import CommandRejected, DaemonError
 from tests.daemon.rig import (
     Recorder,
     actuator,

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_ilc.service.axis.window import TWO_PI, TrialDataError, TrialRecorder
+from piezo_ilc.service.axis.window import TWO_PI, TrialRecorder
+from piezo_ilc.service.errors import TrialDataError
 
 
 def _stream(alpha0: float, f_hz: float, n: int, rate: float = 10_000.0):

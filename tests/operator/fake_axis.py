@@ -11,7 +11,7 @@ import asyncio
 import time
 
 from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from piezo_ilc.service.axis import CommandRejected
+from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.learning import DEFAULT_SHEAR_GAIN
 
 
