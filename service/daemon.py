@@ -18,7 +18,8 @@ from enum import StrEnum
 from types import MappingProxyType
 
 from piezo_ilc.service.axis import Axis
-from piezo_ilc.service.axis.board import BoardSession, BusPool
+from piezo_ilc.service.axis.board import BoardSession, open_session
+from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
 from piezo_ilc.service.errors import CommandRejected, DaemonError, LedgerError, StartupError
 from piezo_ilc.service.learning import LearningError
@@ -73,8 +74,6 @@ class Daemon:
         self._fanout.remove(observer)
 
     async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
-        from piezo_ilc.service.axis.board import open_session
-
         return await open_session(self._pool, actuator)
 
     async def start(self) -> None:

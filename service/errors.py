@@ -49,3 +49,7 @@ class LedgerError(DaemonError):
 
 class LedgerCorruptError(LedgerError, ValueError):
     """A stored row cannot be decoded (the message names the table and row)."""
+
+
+class InvalidTransition(DaemonError, RuntimeError):
+    """A lifecycle transition the axis's transition table does not allow (a daemon bug)."""

@@ -8,7 +8,6 @@ the nominal ones, with each group's contact region shaded.
 
 from __future__ import annotations
 
-import json
 import math
 import sqlite3
 from dataclasses import dataclass
@@ -120,7 +119,7 @@ def load_report_data(
     elif actuator not in names:
         raise ReportError(f"{path} has no trials of {actuator!r} (has: {', '.join(names)})")
     try:
-        ledger = Ledger(path)
+        ledger = Ledger(path, read_only=True)
     except LedgerError as exc:
         raise ReportError(f"cannot open ledger {path}: {exc}") from exc
     try:
@@ -135,18 +134,17 @@ def load_report_data(
         step_size = float(learner.config.design.step_size)
         rms, rms_td, freq, applied = [], [], [], []
         for row in rows:
-            metrics: dict[str, Any] = json.loads(row["metrics_json"]) if row["metrics_json"] else {}
-            rms.append(metrics.get("rms_error_m", math.nan))
-            rms_td.append(metrics.get("rms_trend_deviation_m", math.nan))
-            freq.append(float(row["mean_step_frequency_hz"]))
-            applied.append(bool(row["update_applied"]))
-        with_raw = [i for i, row in enumerate(rows) if ledger.raw_samples(row["id"]) is not None]
+            rms.append(math.nan if row.metrics is None else row.metrics.rms_error_m)
+            rms_td.append(math.nan if row.metrics is None else row.metrics.rms_trend_deviation_m)
+            freq.append(row.mean_step_frequency_hz)
+            applied.append(row.update_applied)
+        with_raw = [i for i, row in enumerate(rows) if ledger.raw_samples(row.id) is not None]
         chosen = _pick(with_raw, TRIALS_SHOWN) if trials is None else trials
         series = []
         for number in chosen:
             if not 0 <= number < len(rows):
                 raise ReportError(f"trial {number} does not exist (0…{len(rows) - 1})")
-            raw = ledger.raw_samples(rows[number]["id"])
+            raw = ledger.raw_samples(rows[number].id)
             if raw is None:
                 raise ReportError(f"trial {number} has no raw samples (pruned by retention)")
             made = _series(number, freq[number], raw, step_size, metres_per_count)

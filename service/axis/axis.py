@@ -1,10 +1,11 @@
-"""One actuator axis: the lifecycle state machine and its operator commands.
+"""One actuator axis: the owner of its lifecycle state, and its operator commands.
 
-The campaign itself (connect, upload, trial, learn, record, recover) runs in one task
-owned by the axis (``service.axis_loop.CampaignRunner``); the commands here check the
-state, then steer that task: ``pause`` takes effect after the current trial has been
-learned from and recorded, ``stop``/``abort``/``estop`` cancel it and halt the board.
-Every transition goes through ``_set_state`` so observers see each one.
+The axis is the only writer of its state: commands are checked against the rule table
+(``service.axis.rules.COMMAND_RULES``), and what the campaign runner does comes in as
+``RunnerEvents``, each transition checked against ``TRANSITIONS``. The campaign itself
+(connect, upload, trial, learn, record, recover) runs in one task owned by the axis;
+``pause`` takes effect after the current trial has been learned from and recorded,
+``stop``/``abort``/``estop`` cancel the task and bring the board to rest.
 """
 
 from __future__ import annotations
@@ -16,29 +17,49 @@ import time
 from collections.abc import Awaitable, Callable
 
 from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from piezo_ilc.service.axis.board import BoardSession
+from piezo_ilc.service.axis.board import AxisBoard, BoardSession
 from piezo_ilc.service.axis.live import LiveValues
-from piezo_ilc.service.axis.runner import CampaignRunner
+from piezo_ilc.service.axis.recovery import RecoveryPolicy
+from piezo_ilc.service.axis.rules import (
+    AxisCommand,
+    AxisFacts,
+    check_command,
+    transition_allowed,
+)
+from piezo_ilc.service.axis.runner import CampaignProgress, CampaignRunner, Phase
 from piezo_ilc.service.config import ActuatorConfig
-from piezo_ilc.service.errors import CommandRejected, LedgerError
+from piezo_ilc.service.errors import CommandRejected, InvalidTransition, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
-from piezo_ilc.service.ledger import Ledger
+from piezo_ilc.service.ledger import CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import ESTOP_TIMEOUT_S, HALT_TIMEOUT_S
 
-log = logging.getLogger("piezo_ilc.axis")
-
-
-_ACTIVE = frozenset(
-    {AxisState.CONNECTING, AxisState.UPLOADING, AxisState.RUNNING, AxisState.LEARNING}
-)
-
+log = logging.getLogger(__name__)
 
 SessionOpener = Callable[[ActuatorConfig], Awaitable[BoardSession]]
 
 
+class _RunnerEvents:
+    """The runner's view of its axis: events in, state changes done by the axis."""
+
+    def __init__(self, axis: Axis) -> None:
+        self._axis = axis
+
+    def phase(self, phase: Phase) -> None:
+        self._axis._enter(AxisState(phase.value))
+
+    def paused(self, reason: str) -> None:
+        self._axis._enter(AxisState.PAUSED, reason)
+
+    def faulted(self, reason: str) -> None:
+        self._axis._enter(AxisState.FAULT, reason)
+
+    def progressed(self, progress: CampaignProgress) -> None:
+        self._axis._progress = progress
+
+
 class Axis:
-    """One actuator: its learning state, campaign task and board session."""
+    """One actuator: its lifecycle state, campaign task and board."""
 
     def __init__(
         self,
@@ -48,6 +69,7 @@ class Axis:
         observer: DaemonObserver,
         telemetry_decimation: int = 100,
         worker: LearningWorker | None = None,
+        recovery: RecoveryPolicy | None = None,
     ) -> None:
         self.config = config
         self.name = config.name
@@ -56,23 +78,26 @@ class Axis:
         self._state = AxisState.IDLE
         self._reason: str | None = None
         self._faults: list[str] = []
+        self._progress = CampaignProgress(None, None, None, 0)
         self.live = LiveValues()
+        self.board = AxisBoard(config.name, lambda: open_session(config))
         self._runner = CampaignRunner(
             config=config,
             ledger=ledger,
-            open_session=open_session,
+            board=self.board,
+            events=_RunnerEvents(self),
             observer=observer,
-            set_state=self._set_state,
             live=self.live,
             telemetry_decimation=telemetry_decimation,
             # without a daemon-owned worker, learn in the loop's thread pool
             worker=worker if worker is not None else LearningWorker(WorkerKind.THREAD),
+            recovery=recovery,
         )
         self._task: asyncio.Task[None] | None = None
         self._command_lock = asyncio.Lock()
         self._closed = False
 
-    # -- state ------------------------------------------------------------------------
+    # -- state ----------------------------------------------------------------------------
     @property
     def state(self) -> AxisState:
         return self._state
@@ -81,7 +106,24 @@ class Axis:
     def reason(self) -> str | None:
         return self._reason
 
-    def _set_state(self, state: AxisState, reason: str | None = None) -> None:
+    @property
+    def task_running(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    def _facts(self) -> AxisFacts:
+        return AxisFacts(
+            state=self._state,
+            task_running=self.task_running,
+            has_campaign=self._runner.has_campaign,
+            shut_down=self._closed,
+        )
+
+    def _enter(self, state: AxisState, reason: str | None = None) -> None:
+        """The one place the state changes (checked against the transition table)."""
+        if not transition_allowed(self._state, state):
+            raise InvalidTransition(
+                f"{self.name}: {self._state.value} -> {state.value} is not a transition"
+            )
         if state is AxisState.FAULT and reason:
             self._faults = [reason]
         elif state is not AxisState.FAULT:
@@ -89,25 +131,26 @@ class Axis:
         changed = (state, reason) != (self._state, self._reason)
         self._state, self._reason = state, reason
         if changed:
-            log.info("axis=%s state=%s reason=%s", self.name, state.value, reason or "-")
+            log.info(
+                "state changed", extra={"axis": self.name, "state": state.value, "reason": reason}
+            )
             self._observer.on_status(self.status())
 
     def status(self) -> StatusPayload:
         """The axis's current status payload."""
-        runner = self._runner
-        campaign = runner.campaign
+        progress = self._progress
         return StatusPayload(
             actuator=self.name,
             state=self._state,
-            campaign_id=None if campaign is None else campaign.id,
-            trial_index=None if campaign is None else runner.trial_index,
-            trial_count=None if campaign is None else campaign.trial_count,
+            campaign_id=progress.campaign_id,
+            trial_index=progress.trial_index,
+            trial_count=progress.trial_count,
             trial_progress=self.live.trial_progress,
-            iteration=runner.iteration,
-            step_frequency_hz=self.live.step_frequency_hz,
+            iteration=progress.iteration,
+            step_frequency_hz=self.board.commanded_hz,
             alpha_rad=self.live.alpha_rad,
             position_m=self.live.position_m,
-            faults=[*self._faults, *(f"board: {name}" for name in runner.board_faults())],
+            faults=[*self._faults, *(f"board: {name}" for name in self.board.faults())],
             reason=self._reason,
             time_unix_s=time.time(),
         )
@@ -118,31 +161,17 @@ class Axis:
             raise CommandRejected(f"history limit must be >= 1, got {limit}")
         return self._ledger.history(self.name, limit)
 
-    @property
-    def task_running(self) -> bool:
-        return self._task is not None and not self._task.done()
-
-    # -- lifecycle --------------------------------------------------------------------
+    # -- lifecycle ------------------------------------------------------------------------
     async def load(self) -> None:
         """Read the last committed learned state and any unfinished campaign."""
         await self._runner.load()
 
-    def _reject(self, command: str, allowed: str) -> CommandRejected:
-        return CommandRejected(
-            f"{command} is not allowed while {self.name} is {self._state.value}; {allowed}"
-        )
-
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
         async with self._command_lock:
-            if self._closed:
-                raise CommandRejected(f"{self.name} is shut down")
-            if self.task_running:
-                raise self._reject("start", "it is already running (use resume when paused)")
-            if self._state not in (AxisState.IDLE, AxisState.STOPPED, AxisState.FAULT):
-                raise self._reject("start", "allowed when idle, stopped or faulted")
+            check_command(AxisCommand.START, self._facts(), self.name)
             await self._runner.prepare_campaign(clear_fault=self._state is AxisState.FAULT)
-            self._set_state(AxisState.CONNECTING)
+            self._enter(AxisState.CONNECTING)
             self._task = asyncio.create_task(self._run(), name=f"axis-{self.name}")
 
     async def _run(self) -> None:
@@ -151,17 +180,17 @@ class Axis:
         except asyncio.CancelledError:
             raise
         except LedgerError as exc:  # disk full, file removed: nothing more can be recorded
-            log.error("axis=%s ledger failed: %s", self.name, exc)
-            await self._runner.halt_board(HALT_TIMEOUT_S)
-            self._set_state(AxisState.FAULT, f"ledger error: {exc}")
+            log.error("ledger failed", extra={"axis": self.name, "error": str(exc)})
+            await self.board.halt(HALT_TIMEOUT_S)
+            self._enter(AxisState.FAULT, f"ledger error: {exc}")
             return
         except Exception as exc:  # an internal bug: stop motion, report, keep the ledger
-            log.exception("axis=%s campaign task failed", self.name)
-            await self._runner.halt_board(HALT_TIMEOUT_S)
-            self._set_state(AxisState.FAULT, f"internal error: {type(exc).__name__}: {exc}")
+            log.exception("campaign task failed", extra={"axis": self.name})
+            await self.board.halt(HALT_TIMEOUT_S)
+            self._enter(AxisState.FAULT, f"internal error: {type(exc).__name__}: {exc}")
             return
         if finished:
-            self._set_state(AxisState.IDLE, "campaign finished")
+            self._enter(AxisState.IDLE, "campaign finished")
 
     async def _cancel_task(self) -> None:
         task, self._task = self._task, None
@@ -178,15 +207,13 @@ class Axis:
     async def pause(self) -> None:
         """Pause after the current trial has been learned from and recorded."""
         async with self._command_lock:
-            if not (self.task_running and self._state in _ACTIVE):
-                raise self._reject("pause", "allowed while a campaign is running")
+            check_command(AxisCommand.PAUSE, self._facts(), self.name)
             self._runner.request_pause("paused by operator")
 
     async def resume(self) -> None:
         """Continue a paused campaign."""
         async with self._command_lock:
-            if self._state is not AxisState.PAUSED or not self.task_running:
-                raise self._reject("resume", "allowed when paused")
+            check_command(AxisCommand.RESUME, self._facts(), self.name)
             if not self._runner.resume():
                 raise CommandRejected(
                     f"{self.name} cannot resume yet: {self._reason or 'board not available'}"
@@ -195,36 +222,34 @@ class Axis:
     async def stop(self) -> None:
         """Stop now: discard the running trial, halt the board; start continues later."""
         async with self._command_lock:
-            if not self.task_running:
-                raise self._reject("stop", "nothing is running")
+            check_command(AxisCommand.STOP, self._facts(), self.name)
             await self._cancel_task()
-            await self._runner.halt_board(HALT_TIMEOUT_S)
-            await self._runner.mark_campaign("paused", "stopped by operator")
-            self._set_state(AxisState.STOPPED, "stopped by operator")
+            await self.board.halt(HALT_TIMEOUT_S)
+            await self._runner.mark_campaign(CampaignStatus.PAUSED, "stopped by operator")
+            self._enter(AxisState.STOPPED, "stopped by operator")
 
     async def abort(self) -> None:
         """Abandon the campaign: discard the running trial, halt, mark it aborted."""
         async with self._command_lock:
-            if self._runner.campaign is None and not self.task_running:
-                raise self._reject("abort", "there is no campaign to abort")
+            check_command(AxisCommand.ABORT, self._facts(), self.name)
             await self._cancel_task()
-            await self._runner.halt_board(HALT_TIMEOUT_S)
-            await self._runner.mark_campaign("aborted", "aborted by operator")
+            await self.board.halt(HALT_TIMEOUT_S)
+            await self._runner.mark_campaign(CampaignStatus.ABORTED, "aborted by operator")
             self._runner.forget_campaign()
-            self._set_state(AxisState.IDLE, "campaign aborted by operator")
+            self._enter(AxisState.IDLE, "campaign aborted by operator")
 
     async def estop(self) -> None:
         """Emergency stop: the board first, then the task; always accepted."""
         async with self._command_lock:
-            await self._runner.estop_board(ESTOP_TIMEOUT_S)
+            check_command(AxisCommand.ESTOP, self._facts(), self.name)
+            await self.board.estop(ESTOP_TIMEOUT_S)
             await self._cancel_task()
-            self._set_state(AxisState.FAULT, "emergency stop by operator")
+            self._enter(AxisState.FAULT, "emergency stop by operator")
 
     async def set_params(self, params: SetParams) -> None:
         """Change gain, trial length or frequencies; applies from the next trial."""
         async with self._command_lock:
-            if self._closed:
-                raise CommandRejected(f"{self.name} is shut down")
+            check_command(AxisCommand.SET, self._facts(), self.name)
             try:
                 await self._runner.apply_params(params)
             except ValueError as exc:
@@ -239,7 +264,7 @@ class Axis:
             self._closed = True
             was_running = self.task_running
             await self._cancel_task()
-            await self._runner.halt_board(HALT_TIMEOUT_S)
-            await self._runner.close_session()
+            await self.board.halt(HALT_TIMEOUT_S)
+            await self.board.close()
             if was_running:
-                self._set_state(AxisState.STOPPED, reason)
+                self._enter(AxisState.STOPPED, reason)

@@ -1,25 +1,57 @@
-"""The daemon's view of one board: a session over a python-can bus shared per channel.
+"""An axis's view of its board: the session protocol, the client behind it, and
+``AxisBoard``, which owns the session and brings the board to rest.
 
-Several axes on one physical bus share one ``drivers.bus.CanTransport`` (``BusPool``);
-each axis holds one ``BoardSession`` (a ``drivers.client.BoardClient`` behind a narrow
-protocol, so the axis's loop reads as the procedure and the tests see what is used).
+Each axis holds one ``BoardSession`` (a ``drivers.client.BoardClient`` behind a narrow
+protocol, so the campaign reads as the procedure and the tests see what is used), on a
+transport shared per bus (``service.buses.BusPool``). ``AxisBoard`` is shared by the axis
+(stop, e-stop, status) and its campaign runner (connect, trials, recovery).
 """
 
 from __future__ import annotations
 
 import asyncio
-from typing import Any, Protocol, Self
+import contextlib
+import logging
+from collections.abc import Awaitable, Callable
+from typing import Protocol, Self, TypeVar
 
-import can
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.drivers.bus import BusConfig, CanTransport
 from piezo_ilc.drivers.client import BoardClient
-from piezo_ilc.drivers.errors import BusError
+from piezo_ilc.drivers.errors import BoardError
 from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
 from piezo_ilc.drivers.stream import TelemetryBatch
-from piezo_ilc.service.config import ActuatorConfig, BusSettings
+from piezo_ilc.service.buses import BusPool
+from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.errors import BoardUnresponsive, TrialDataError, TrialTimeout
+from piezo_ilc.service.timeouts import CONNECT_TIMEOUT_S, PROBE_TIMEOUT_S
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+# What "the board is away or misbehaving" means to an axis: the driver's errors and the
+# daemon's own verdicts on board behaviour. Builtins (OSError, TimeoutError) are not in it:
+# a host bug that raises one must surface as an internal error, not as a board fault.
+BOARD_FAULTS: tuple[type[BaseException], ...] = (
+    BoardError,
+    BoardUnresponsive,
+    TrialTimeout,
+    TrialDataError,
+)
+
+
+async def bounded(operation: Awaitable[T], timeout_s: float, what: str) -> T:
+    """``operation`` within ``timeout_s``, else BoardUnresponsive naming ``what``."""
+    scope = asyncio.timeout(timeout_s)
+    try:
+        async with scope:
+            return await operation
+    except TimeoutError as exc:
+        if not scope.expired():
+            raise  # the operation's own timeout (a driver BoardTimeout), not ours
+        raise BoardUnresponsive(f"{what}: no answer within {timeout_s:g} s") from exc
 
 
 class TelemetryStream(Protocol):
@@ -65,68 +97,6 @@ class BoardSession(Protocol):
         ...
 
     async def close(self) -> None: ...
-
-
-def bus_config(settings: BusSettings) -> BusConfig:
-    """The driver's bus configuration for these settings."""
-    kwargs: dict[str, Any] = {
-        "interface": settings.interface,
-        "channel": settings.channel,
-        "bitrate": settings.bitrate,
-        "fd": settings.fd,
-    }
-    if settings.data_bitrate is not None:
-        kwargs["data_bitrate"] = settings.data_bitrate
-    if settings.log_path is not None:
-        kwargs["log_path"] = settings.log_path
-    return BusConfig(**kwargs)
-
-
-def _open_transport(settings: BusSettings) -> CanTransport:
-    config = bus_config(settings)
-    if not settings.options:
-        return CanTransport.open(config)
-    # Extra back-end arguments (e.g. python-can-remote's): open the bus here, the
-    # transport owns and closes it.
-    try:
-        kwargs: dict[str, Any] = {"interface": settings.interface, "channel": settings.channel}
-        if settings.interface != "socketcan":
-            kwargs["bitrate"] = settings.bitrate
-        if settings.fd:
-            kwargs["fd"] = True
-        kwargs.update(settings.options)
-        bus = can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise BusError(f"cannot open {settings.interface}:{settings.channel}: {exc}") from exc
-    try:
-        return CanTransport(bus, log_path=settings.log_path, owns_bus=True)
-    except BaseException:
-        bus.shutdown()
-        raise
-
-
-class BusPool:
-    """One transport per (interface, channel), shared by the axes that use it."""
-
-    def __init__(self) -> None:
-        self._transports: dict[tuple[str, str], CanTransport] = {}
-        self._lock = asyncio.Lock()
-
-    async def acquire(self, settings: BusSettings) -> CanTransport:
-        """The transport of this bus, opened on first use (BusError when unreachable)."""
-        async with self._lock:
-            transport = self._transports.get(settings.key())
-            if transport is None or transport.closed:
-                transport = await asyncio.to_thread(_open_transport, settings)
-                self._transports[settings.key()] = transport
-            return transport
-
-    async def close_all(self) -> None:
-        """Close every transport (idempotent)."""
-        async with self._lock:
-            transports, self._transports = list(self._transports.values()), {}
-        for transport in transports:
-            await asyncio.to_thread(transport.close)
 
 
 class ClientSession:
@@ -185,3 +155,87 @@ async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
     client = BoardClient(transport, config.node_id, fd=config.fd)
     await client.connect()
     return ClientSession(client)
+
+
+class AxisBoard:
+    """One axis's board: the session (opened, lost, reopened), what the daemon last told
+    it (step frequency, enabled, the tables it runs) and the commands that stop it."""
+
+    def __init__(self, name: str, open_session: Callable[[], Awaitable[BoardSession]]) -> None:
+        self.name = name
+        self._open = open_session
+        self.session: BoardSession | None = None
+        self.enabled = False
+        self.running_crc: int | None = None  # CRC of the tables the board runs, as confirmed
+        self.commanded_hz = 0.0  # the step frequency last sent
+
+    async def connect(self) -> BoardSession:
+        """The open session, opened now if there is none (BOARD_FAULTS when away)."""
+        if self.session is None:
+            self.adopt(await bounded(self._open(), CONNECT_TIMEOUT_S, "connect"))
+        assert self.session is not None
+        return self.session
+
+    def adopt(self, session: BoardSession) -> None:
+        """Take a freshly opened session (it knows nothing of tables or enable yet)."""
+        self.session, self.enabled, self.running_crc = session, False, None
+
+    async def probe(self) -> BoardSession:
+        """Open a new session and have the board acknowledge clear_fault; a half-opened
+        session is closed on every failure (cancellation included)."""
+        session = await bounded(self._open(), CONNECT_TIMEOUT_S, "connect")
+        try:
+            await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
+        except BaseException:
+            with contextlib.suppress(*BOARD_FAULTS):
+                await session.close()
+            raise
+        return session
+
+    def set_step_frequency(self, frequency_hz: float) -> None:
+        """Stream ``frequency_hz`` from now on (kept as the commanded value without a session)."""
+        self.commanded_hz = frequency_hz
+        if self.session is not None:
+            self.session.set_step_frequency(frequency_hz)
+
+    def faults(self) -> list[str]:
+        """Fault bits latched on the board, as its latest heartbeat reports them."""
+        return [] if self.session is None else self.session.board_faults()
+
+    async def halt(self, timeout_s: float) -> None:
+        """Best effort: f_alpha to 0, stop, disable. Errors are logged, not raised."""
+        await self._bring_to_rest(
+            timeout_s, "halt incomplete", lambda board: board.stop(), lambda board: board.disable()
+        )
+
+    async def estop(self, timeout_s: float) -> None:
+        """Best effort: f_alpha to 0, then the board's emergency stop."""
+        await self._bring_to_rest(timeout_s, "e-stop not acknowledged", lambda board: board.estop())
+
+    async def _bring_to_rest(
+        self,
+        timeout_s: float,
+        failure: str,
+        *commands: Callable[[BoardSession], Awaitable[None]],
+    ) -> None:
+        self.commanded_hz = 0.0
+        session = self.session
+        if session is None:
+            return
+        try:
+            session.set_step_frequency(0.0)
+            for command in commands:
+                await bounded(command(session), timeout_s, failure)
+        except BOARD_FAULTS as exc:
+            log.warning(failure, extra={"axis": self.name, "error": str(exc)})
+        self.enabled = False
+
+    async def close(self) -> None:
+        """Close the session (idempotent; errors are logged)."""
+        session, self.session = self.session, None
+        self.enabled, self.running_crc, self.commanded_hz = False, None, 0.0
+        if session is not None:
+            try:
+                await session.close()
+            except BOARD_FAULTS as exc:
+                log.warning("close failed", extra={"axis": self.name, "error": str(exc)})

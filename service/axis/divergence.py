@@ -22,6 +22,7 @@ class Divergence:
 
     reason: str
     best_iteration: int
+    best_state_id: int | None = None  # the ledger row of that state, when observed with one
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,7 @@ class _Observation:
     iteration: int
     step_frequency_hz: float
     rms_trend_deviation: float
+    state_id: int | None
 
 
 class DivergenceGuard:
@@ -100,7 +102,11 @@ class DivergenceGuard:
         return min(self._history, key=lambda o: o.rms_trend_deviation).iteration
 
     def observe(
-        self, iteration: int, step_frequency_hz: float, rms_trend_deviation: float
+        self,
+        iteration: int,
+        step_frequency_hz: float,
+        rms_trend_deviation: float,
+        state_id: int | None = None,
     ) -> Divergence | None:
         """Record one trial; return a ``Divergence`` when the guard trips, else None.
 
@@ -112,6 +118,8 @@ class DivergenceGuard:
             Representative (mean) f_alpha of the trial, > 0.
         rms_trend_deviation : float
             RMS(e_td) of the trial [m], finite and >= 0.
+        state_id : int, optional
+            Ledger row of the state that ran, so a trip can name the row to restore.
 
         Raises
         ------
@@ -125,7 +133,7 @@ class DivergenceGuard:
             raise ValueError(
                 f"rms_trend_deviation must be finite and >= 0, got {rms_trend_deviation}"
             )
-        current = _Observation(iteration, step_frequency_hz, rms_trend_deviation)
+        current = _Observation(iteration, step_frequency_hz, rms_trend_deviation, state_id)
         self._history.append(current)
         comparable = [
             o for o in self._history if self._comparable(o.step_frequency_hz, step_frequency_hz)
@@ -146,5 +154,6 @@ class DivergenceGuard:
                     f"{rms_trend_deviation:.3e} m at iteration {iteration}"
                 ),
                 best_iteration=best.iteration,
+                best_state_id=best.state_id,
             )
         return None

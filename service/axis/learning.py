@@ -13,14 +13,13 @@ import numpy.typing as npt
 from piezo_ilc.service.api.models import TrialMetricsPayload
 from piezo_ilc.service.learning import (
     Learner,
-    LearningOutcome,
     LearningState,
     TrialMetrics,
     WaveformTables,
     trial_metrics,
 )
 from piezo_ilc.service.learning_config import LearningSettings
-from piezo_ilc.service.ledger import LedgerCorruptError, NewState, StoredState
+from piezo_ilc.service.ledger import LedgerCorruptError, NewState, StateSource, StoredState
 
 
 def metrics_payload(metrics: TrialMetrics) -> TrialMetricsPayload:
@@ -71,7 +70,9 @@ class LearningLink:
     # -- adopting states --------------------------------------------------------------
     def initial_new_state(self) -> NewState:
         state = self.learner.initial_state()
-        return NewState(state.iteration, state.to_json(), self.config_json, source="initial")
+        return NewState(
+            state.iteration, state.to_json(), self.config_json, source=StateSource.INITIAL
+        )
 
     def adopt_initial(self, state_id: int) -> None:
         self.adopt(self.learner.initial_state(), state_id)
@@ -100,16 +101,9 @@ class LearningLink:
         learner = Learner(settings.to_config())
         self.settings, self.learner = settings, learner
 
-    # -- work done in a worker thread -------------------------------------------------
-    def learn(
-        self, alpha: npt.NDArray[np.float64], position: npt.NDArray[np.float64]
-    ) -> LearningOutcome:
-        """One learning update from a trial (call through ``asyncio.to_thread``)."""
-        return self.learner.learn(self.state, alpha, position)
-
     def metrics_only(
         self, alpha: npt.NDArray[np.float64], position: npt.NDArray[np.float64]
     ) -> TrialMetrics:
-        """Metrics of a trial that is not learned from (same error definition)."""
-        error = self.step_size * (alpha - alpha[0]) - (position - position[0])
-        return trial_metrics(alpha, error)
+        """Metrics of a trial that is not learned from (the learner's error definition;
+        pure numpy, safe in a worker thread)."""
+        return trial_metrics(alpha, self.learner.error_of(alpha, position))

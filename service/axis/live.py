@@ -9,6 +9,7 @@ import numpy as np
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import TelemetryPayload
 from piezo_ilc.service.axis.window import TrialRecorder
+from piezo_ilc.service.learning import Learner
 from piezo_ilc.service.observer import DaemonObserver
 
 TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
@@ -16,24 +17,23 @@ TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
 
 @dataclass
 class LiveValues:
-    """The latest values the status payload shows (mutated by the campaign runner)."""
+    """The latest motion values the status payload shows (written by the telemetry path)."""
 
     trial_progress: float = 0.0
-    step_frequency_hz: float = 0.0
     alpha_rad: float = 0.0
     position_m: float = 0.0
 
 
 class TelemetryPublisher:
     """Per trial: updates ``LiveValues`` on every batch and publishes every
-    ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the error
-    κ·(α − α₀) − (y − y₀) relative to the trial's first sample."""
+    ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the learner's
+    tracking error relative to the trial's first sample."""
 
     def __init__(
         self,
         actuator: str,
         metres_per_count: float,
-        step_size: float,
+        learner: Learner,
         decimation: int,
         live: LiveValues,
         observer: DaemonObserver,
@@ -41,7 +41,7 @@ class TelemetryPublisher:
     ) -> None:
         self._actuator = actuator
         self._metres_per_count = metres_per_count
-        self._step_size = step_size
+        self._learner = learner
         self._decimation = decimation
         self._live = live
         self._observer = observer
@@ -69,7 +69,8 @@ class TelemetryPublisher:
             if origin is not None
             else (float(alpha[0]), float(position[0]))
         )
-        error = self._step_size * (alpha - a0) - (position - y0)
+        # the error is measured from the origin: prepend it, drop it from the result
+        error = self._learner.error_of(np.r_[a0, alpha], np.r_[y0, position])[1:]
         self._observer.on_telemetry(
             TelemetryPayload(
                 actuator=self._actuator,

@@ -9,35 +9,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from typing import Any
+
+from piezo_ilc.service.logs import configure_logging
 
 EXIT_OK = 0
 EXIT_BAD_CONFIG = 2
 EXIT_CANNOT_START = 3
 
 
-class StructuredFormatter(logging.Formatter):
-    """One line per record: ``ts=... level=... logger=... msg="..."``."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-        message = record.getMessage().replace('"', "'")
-        line = (
-            f'ts={stamp}.{int(record.msecs):03d}Z level={record.levelname} '
-            f'logger={record.name} msg="{message}"'
-        )
-        if record.exc_info:
-            line += " exc=" + repr(self.formatException(record.exc_info))
-        return line
-
-
-def configure_logging(level: str) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(StructuredFormatter())
-    root = logging.getLogger()
-    root.handlers[:] = [handler]
-    root.setLevel(level)
 
 
 def register(subparsers: Any) -> None:

@@ -1,78 +1,58 @@
-"""The ledger's schema and the records that go in and come out (no I/O but SQL text)."""
+"""What goes into the ledger and what comes out: typed records, enums for every status.
+
+No I/O here. Rows come out of the ledger decoded (``TrialRow.metrics`` is a payload, not
+JSON text); a row that does not decode is a ``LedgerCorruptError`` naming the table and
+row, raised by the ledger, never a traceback further up.
+"""
 
 from __future__ import annotations
 
 import io
+import zipfile
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.service.api.models import TrialMetricsPayload
 
-SCHEMA_VERSION = 1
+# Largest raw-sample blob the ledger decodes: a 10 kHz trial of an hour is ~100 MB of
+# arrays; a blob that inflates beyond this is corrupt (or hostile), not data.
+MAX_RAW_SAMPLES_BYTES = 512 * 1024 * 1024
 
-SCHEMA_SQL = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS campaigns (
-    id INTEGER PRIMARY KEY,
-    actuator TEXT NOT NULL,
-    created_unix_s REAL NOT NULL,
-    trial_count INTEGER NOT NULL,
-    settings_json TEXT NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('running', 'paused', 'finished', 'aborted')),
-    reason TEXT,
-    next_trial_index INTEGER NOT NULL DEFAULT 0
-);
-CREATE TABLE IF NOT EXISTS learned_states (
-    id INTEGER PRIMARY KEY,
-    actuator TEXT NOT NULL,
-    campaign_id INTEGER REFERENCES campaigns(id),
-    iteration INTEGER NOT NULL,
-    state_json TEXT NOT NULL,
-    config_json TEXT NOT NULL,
-    source TEXT NOT NULL CHECK (source IN ('initial', 'learned', 'revert')),
-    created_unix_s REAL NOT NULL
-);
-CREATE TABLE IF NOT EXISTS table_sets (
-    id INTEGER PRIMARY KEY,
-    actuator TEXT NOT NULL,
-    learned_state_id INTEGER REFERENCES learned_states(id),
-    crc32 INTEGER NOT NULL,
-    table_length INTEGER NOT NULL,
-    bank INTEGER NOT NULL,
-    limited INTEGER NOT NULL,
-    uploaded_unix_s REAL NOT NULL
-);
-CREATE TABLE IF NOT EXISTS trials (
-    id INTEGER PRIMARY KEY,
-    campaign_id INTEGER NOT NULL REFERENCES campaigns(id),
-    actuator TEXT NOT NULL,
-    trial_index INTEGER NOT NULL,
-    iteration INTEGER NOT NULL,
-    ran_state_id INTEGER REFERENCES learned_states(id),
-    table_crc32 INTEGER,
-    profile TEXT NOT NULL,
-    profile_json TEXT NOT NULL,
-    mean_step_frequency_hz REAL NOT NULL,
-    samples_received INTEGER NOT NULL,
-    samples_lost INTEGER NOT NULL,
-    metrics_json TEXT,
-    update_applied INTEGER NOT NULL,
-    reason TEXT,
-    new_state_id INTEGER REFERENCES learned_states(id),
-    started_unix_s REAL NOT NULL,
-    finished_unix_s REAL NOT NULL,
-    UNIQUE (campaign_id, trial_index)
-);
-CREATE TABLE IF NOT EXISTS raw_samples (
-    trial_id INTEGER PRIMARY KEY REFERENCES trials(id) ON DELETE CASCADE,
-    sample_count INTEGER NOT NULL,
-    data BLOB NOT NULL
-);
-CREATE INDEX IF NOT EXISTS trials_by_actuator ON trials(actuator, id);
-CREATE INDEX IF NOT EXISTS states_by_actuator ON learned_states(actuator, id);
-"""
+
+class CampaignStatus(StrEnum):
+    RUNNING = "running"
+    PAUSED = "paused"
+    FINISHED = "finished"
+    ABORTED = "aborted"
+
+
+UNFINISHED = (CampaignStatus.RUNNING, CampaignStatus.PAUSED)
+
+
+class StateSource(StrEnum):
+    """Where a stored learned state came from."""
+
+    INITIAL = "initial"  # the nominal tables of a new actuator
+    LEARNED = "learned"  # the update of a trial
+    REVERT = "revert"  # a copy of an earlier state, restored by the divergence guard
+
+
+class TrialVerdict(StrEnum):
+    """What the daemon decided about a finished trial."""
+
+    LEARNED = "learned"  # the update was applied
+    REFUSED = "refused"  # recorded, not learned from (the reason says why)
+    REVERTED = "reverted"  # the divergence guard discarded the update, restored the best
+
+
+class WindowKind(StrEnum):
+    """What kind of motion a trial row records."""
+
+    CAMPAIGN = "campaign"  # a planned trial of a learning campaign
+    OPERATION = "operation"  # a whole-cycle window of normal operation, learned from
 
 
 @dataclass(frozen=True)
@@ -81,7 +61,7 @@ class CampaignRecord:
     actuator: str
     trial_count: int
     settings_json: str
-    status: str
+    status: CampaignStatus
     reason: str | None
     next_trial_index: int
 
@@ -94,7 +74,7 @@ class StoredState:
     iteration: int
     state_json: str
     config_json: str
-    source: str
+    source: StateSource
 
 
 @dataclass(frozen=True)
@@ -104,7 +84,18 @@ class NewState:
     iteration: int
     state_json: str
     config_json: str
-    source: str = "learned"
+    source: StateSource = StateSource.LEARNED
+
+
+@dataclass(frozen=True)
+class TableSetRow:
+    """One table upload the board confirmed."""
+
+    id: int
+    learned_state_id: int | None
+    crc32: int
+    bank: int
+    knot_step_frequency_hz: float | None
 
 
 @dataclass(frozen=True)
@@ -122,19 +113,30 @@ class RawSamples:
 
     @classmethod
     def decode(cls, blob: bytes) -> RawSamples:
+        """The arrays of a blob (ValueError when it is not what ``encode`` wrote)."""
+        try:
+            with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+                inflated = sum(info.file_size for info in archive.infolist())
+        except zipfile.BadZipFile as exc:
+            raise ValueError(f"not an npz archive: {exc}") from exc
+        if inflated > MAX_RAW_SAMPLES_BYTES:
+            raise ValueError(f"inflates to {inflated} bytes (> {MAX_RAW_SAMPLES_BYTES})")
         with np.load(io.BytesIO(blob), allow_pickle=False) as data:
-            return cls(
-                time_s=np.asarray(data["time_s"], dtype=np.float64),
-                alpha=np.asarray(data["alpha"], dtype=np.float64),
-                counts=np.asarray(data["counts"], dtype=np.int64),
-            )
+            arrays = {name: np.asarray(data[name]) for name in ("time_s", "alpha", "counts")}
+        if not all(a.ndim == 1 and a.size == arrays["alpha"].size for a in arrays.values()):
+            raise ValueError("arrays are not 1-D of one length")
+        return cls(
+            time_s=arrays["time_s"].astype(np.float64),
+            alpha=arrays["alpha"].astype(np.float64),
+            counts=arrays["counts"].astype(np.int64),
+        )
 
 
 @dataclass(frozen=True)
 class TrialEntry:
-    """A finished trial, as the axis hands it to ``record_trial``."""
+    """A finished trial (or operation window), as the axis hands it to ``record_trial``."""
 
-    campaign_id: int
+    campaign_id: int | None
     actuator: str
     trial_index: int
     iteration: int
@@ -146,7 +148,41 @@ class TrialEntry:
     samples_received: int
     samples_lost: int
     metrics: TrialMetricsPayload | None
-    update_applied: bool
+    verdict: TrialVerdict
     reason: str | None
     started_unix_s: float
     finished_unix_s: float
+    kind: WindowKind = WindowKind.CAMPAIGN
+
+    @property
+    def update_applied(self) -> bool:
+        return self.verdict is TrialVerdict.LEARNED
+
+
+@dataclass(frozen=True)
+class TrialRow:
+    """A committed trial as stored, decoded."""
+
+    id: int
+    campaign_id: int | None
+    actuator: str
+    kind: WindowKind
+    trial_index: int
+    iteration: int
+    ran_state_id: int | None
+    table_crc32: int | None
+    profile: str
+    profile_json: str
+    mean_step_frequency_hz: float
+    samples_received: int
+    samples_lost: int
+    metrics: TrialMetricsPayload | None
+    verdict: TrialVerdict
+    reason: str | None
+    new_state_id: int | None
+    started_unix_s: float
+    finished_unix_s: float
+
+    @property
+    def update_applied(self) -> bool:
+        return self.verdict is TrialVerdict.LEARNED

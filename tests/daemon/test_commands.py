@@ -165,5 +165,5 @@ async def test_stop_while_learning_then_start_repeats_nothing(tmp_path: Path) ->
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
             rows = daemon.ledger.trial_rows("x")
-    assert [r["trial_index"] for r in rows] == [0, 1, 2]
-    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert [r.trial_index for r in rows] == [0, 1, 2]
+    assert [r.iteration for r in rows] == [0, 1, 2]

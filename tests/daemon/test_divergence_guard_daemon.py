@@ -9,6 +9,7 @@ import pytest
 
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.learning import LearningState
+from piezo_ilc.service.ledger import StateSource, TrialVerdict
 from piezo_ilc.sim_bus.plant import load_actuator
 from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
@@ -44,8 +45,9 @@ async def test_diverging_learning_is_reverted_and_paused(tmp_path: Path) -> None
     print("\nRMS(e_td) per trial [nm]:", [round(r * 1e9, 2) for r in rms],
           f"-> reverted to iteration {trials[best].iteration}")
     assert rms[-1] > 1.5 * rms[best]
-    assert stored is not None and stored.source == "revert"
+    assert stored is not None and stored.source is StateSource.REVERT
     assert stored.iteration == trials[best].iteration
     assert LearningState.from_json(stored.state_json).iteration == stored.iteration
-    assert rows[-1]["reason"].startswith("divergence guard")
-    assert rows[-1]["new_state_id"] == stored.id  # revert committed with the trial
+    assert rows[-1].verdict is TrialVerdict.REVERTED
+    assert rows[-1].reason is not None and rows[-1].reason.startswith("divergence guard")
+    assert rows[-1].new_state_id == stored.id  # revert committed with the trial

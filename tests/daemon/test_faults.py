@@ -23,7 +23,7 @@ from tests.daemon.rig import (
 def _ledger_trials(path: Path, name: str) -> list[tuple[int, int, int]]:
     with sqlite3.connect(path) as conn:
         rows = conn.execute(
-            "SELECT trial_index, iteration, update_applied FROM trials WHERE actuator=? "
+            "SELECT trial_index, iteration, verdict = 'learned' FROM trials WHERE actuator=? "
             "ORDER BY id", (name,)).fetchall()
     return [(int(a), int(b), int(c)) for a, b, c in rows]
 

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piezo_ilc.service.axis.bookkeeping import TrialBookkeeper
+from piezo_ilc.service.axis.books import TrialBooks
 from piezo_ilc.service.axis.campaign import FAlphaProfile, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.window import TWO_PI, TrialData
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
-from piezo_ilc.service.ledger import Ledger
+from piezo_ilc.service.ledger import Ledger, TrialVerdict
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from tests.daemon.rig import Recorder
 
@@ -64,13 +64,13 @@ async def test_learning_never_stalls_the_loop(
     learning = LearningLink(config.learning)
     recorder = Recorder()
     worker = LearningWorker(WorkerKind.PROCESS, max_workers=1)  # the daemon's default
-    books = TrialBookkeeper(config, ledger, recorder, learning, worker)
+    books = TrialBooks(config, ledger, recorder, learning, worker)
     campaign = ledger.start_campaign("x", MEASURED_TRIALS + 1, "{}")
     data = _trial(100_000)
 
     position = data.position(config.metres_per_count)
     started = time.perf_counter()
-    learning.learn(data.alpha, position)  # the same update, measured on its own
+    learning.learner.learn(learning.state, data.alpha, position)  # the update on its own
     compute_s = time.perf_counter() - started
 
     lines = []
@@ -79,18 +79,18 @@ async def test_learning_never_stalls_the_loop(
         # first trial has been run
         await worker.start(wait_ready=True)
         warm = TrialPlan(0, data.cycles, FAlphaProfile.constant(12.0, 10.0))
-        await books.learn_and_record(campaign, warm, data, DivergenceGuard(), 0.0)
+        await books.close_trial(campaign, warm, data, DivergenceGuard(), 0.0)
         for index in range(1, MEASURED_TRIALS + 1):
             plan = TrialPlan(index, data.cycles, FAlphaProfile.constant(12.0, 10.0))
             stop = asyncio.Event()
             monitor = asyncio.create_task(_max_lag(stop))
             await asyncio.sleep(0.05)  # the monitor is running before the work starts
             started = time.perf_counter()
-            result = await books.learn_and_record(campaign, plan, data, DivergenceGuard(), 0.0)
+            closed = await books.close_trial(campaign, plan, data, DivergenceGuard(), 0.0)
             elapsed_s = time.perf_counter() - started
             stop.set()
             worst_lag_s = await monitor
-            assert result.update_applied, result.reason
+            assert closed.verdict.kind is TrialVerdict.LEARNED, closed.verdict.reason
             lines.append((index, elapsed_s, worst_lag_s))
     finally:
         await worker.close()
@@ -100,13 +100,13 @@ async def test_learning_never_stalls_the_loop(
     # GIL the loop shares; on a busy host its lag can exceed the watchdog.
     thread_worker = LearningWorker(WorkerKind.THREAD)
     thread_ledger = Ledger(tmp_path / "t.db")
-    thread_books = TrialBookkeeper(config, thread_ledger, recorder,
+    thread_books = TrialBooks(config, thread_ledger, recorder,
                                    LearningLink(config.learning), thread_worker)
     thread_campaign = thread_ledger.start_campaign("x", 1, "{}")
     stop = asyncio.Event()
     monitor = asyncio.create_task(_max_lag(stop))
     await asyncio.sleep(0.05)
-    await thread_books.learn_and_record(
+    await thread_books.close_trial(
         thread_campaign, TrialPlan(0, data.cycles, FAlphaProfile.constant(12.0, 10.0)),
         data, DivergenceGuard(), 0.0)
     stop.set()

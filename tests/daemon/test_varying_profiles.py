@@ -24,7 +24,7 @@ async def test_varying_profile_trials(tmp_path: Path, profile: str) -> None:
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
             assert axis.state is AxisState.IDLE, axis.reason
             rows = daemon.ledger.trial_rows("x")
-            raws = [daemon.ledger.raw_samples(r["id"]) for r in rows]
+            raws = [daemon.ledger.raw_samples(r.id) for r in rows]
             # A loaded machine may starve the set-point stream (board and daemon share this
             # process): the board's watchdog then holds alpha for a tick. Reported, and
             # harmless to the fit, which needs neither equidistant nor moving samples.
@@ -39,10 +39,10 @@ async def test_varying_profile_trials(tmp_path: Path, profile: str) -> None:
         window = int(0.15 * rate)
         f_start = (raw.alpha[window] - raw.alpha[0]) / TWO_PI / (window / rate)
         f_end = (raw.alpha[-1] - raw.alpha[-1 - window]) / TWO_PI / (window / rate)
-        assert max(f_start, f_end) / min(f_start, f_end) > 1.8, (row["profile"], f_start, f_end)
+        assert max(f_start, f_end) / min(f_start, f_end) > 1.8, (row.profile, f_start, f_end)
         # and the trial is a whole number of cycles from a cycle boundary
         cycles = (raw.alpha[-1] - raw.alpha[0]) / TWO_PI
         assert abs(cycles - round(cycles)) < 0.01
         stalls = int(np.sum(np.diff(raw.alpha) <= 0))
         assert np.all(np.diff(raw.alpha) >= 0), stalls
-        print(row["profile"], f"{f_start=:.2f} {f_end=:.2f} stalled samples {stalls}")
+        print(row.profile, f"{f_start=:.2f} {f_end=:.2f} stalled samples {stalls}")

@@ -1,8 +1,8 @@
 """A small but real implementation of the axis interface the Zenoh surface drives.
 
-It keeps a state machine with the same rules as ``service.axis.Axis`` for the commands
-the tests use, records every call, and can hold a command open (``gate``) to test
-shutdown with a command in flight.
+It keeps the axis's lifecycle facts and decides every command with the axis's own rule
+table (``service.axis.rules``), records every call, and can hold a command open (``gate``)
+to test shutdown with a command in flight.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import asyncio
 import time
 
 from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
+from piezo_ilc.service.axis.rules import COMMAND_RULES, AxisCommand, AxisFacts, check_command
 from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.learning import DEFAULT_SHEAR_GAIN
 
@@ -18,7 +19,7 @@ from piezo_ilc.service.learning import DEFAULT_SHEAR_GAIN
 class FakeAxis:
     def __init__(self, name: str, trials: int = 3) -> None:
         self.name = name
-        self._state = AxisState.IDLE
+        self._facts = AxisFacts(AxisState.IDLE, task_running=False, has_campaign=False)
         self.calls: list[str] = []
         self.params: list[SetParams] = []
         self.gate: asyncio.Event | None = None  # when set by a test, start waits on it
@@ -41,51 +42,58 @@ class FakeAxis:
 
     @property
     def state(self) -> AxisState:
-        return self._state
+        return self._facts.state
+
+    def force(self, facts: AxisFacts) -> None:
+        """Put the double in any lifecycle situation (tests of the rules)."""
+        self._facts = facts
+
+    def would_accept(self, command: AxisCommand) -> bool:
+        return COMMAND_RULES[command].allows(self._facts)
 
     def status(self) -> StatusPayload:
-        return StatusPayload(actuator=self.name, state=self._state, time_unix_s=time.time())
+        return StatusPayload(actuator=self.name, state=self.state, time_unix_s=time.time())
 
     def history(self, limit: int = 100) -> list[HistoryEntry]:
         if limit < 1:
             raise CommandRejected(f"history limit must be >= 1, got {limit}")
         return self._history[-limit:]
 
-    def _require(self, command: str, *states: AxisState) -> None:
-        self.calls.append(command)
-        if self._state not in states:
-            raise CommandRejected(
-                f"{command} is not allowed while {self.name} is {self._state.value}"
-            )
+    def _command(self, command: AxisCommand) -> None:
+        self.calls.append(command.value)
+        check_command(command, self._facts, self.name)
+
+    def _become(self, state: AxisState, task_running: bool, has_campaign: bool) -> None:
+        self._facts = AxisFacts(state, task_running, has_campaign)
 
     async def start(self) -> None:
-        self._require("start", AxisState.IDLE, AxisState.STOPPED, AxisState.FAULT)
+        self._command(AxisCommand.START)
         if self.gate is not None:
             await self.gate.wait()
-        self._state = AxisState.RUNNING
+        self._become(AxisState.RUNNING, task_running=True, has_campaign=True)
 
     async def pause(self) -> None:
-        self._require("pause", AxisState.RUNNING)
-        self._state = AxisState.PAUSED
+        self._command(AxisCommand.PAUSE)
+        self._become(AxisState.PAUSED, task_running=True, has_campaign=True)
 
     async def resume(self) -> None:
-        self._require("resume", AxisState.PAUSED)
-        self._state = AxisState.RUNNING
+        self._command(AxisCommand.RESUME)
+        self._become(AxisState.RUNNING, task_running=True, has_campaign=True)
 
     async def stop(self) -> None:
-        self._require("stop", AxisState.RUNNING, AxisState.PAUSED)
-        self._state = AxisState.STOPPED
+        self._command(AxisCommand.STOP)
+        self._become(AxisState.STOPPED, task_running=False, has_campaign=True)
 
     async def abort(self) -> None:
-        self._require("abort", AxisState.RUNNING, AxisState.PAUSED, AxisState.STOPPED)
-        self._state = AxisState.IDLE
+        self._command(AxisCommand.ABORT)
+        self._become(AxisState.IDLE, task_running=False, has_campaign=False)
 
     async def estop(self) -> None:
-        self.calls.append("estop")
-        self._state = AxisState.FAULT
+        self._command(AxisCommand.ESTOP)
+        self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign)
 
     async def set_params(self, params: SetParams) -> None:
-        self.calls.append("set")
+        self._command(AxisCommand.SET)
         if params.learning_gain is not None and params.learning_gain >= 2 / DEFAULT_SHEAR_GAIN:
             raise CommandRejected(
                 f"set refused: learning_gain {params.learning_gain:g} is outside the "

@@ -11,7 +11,14 @@ import pytest
 from piezo_ilc.service.api.models import TrialMetricsPayload
 from piezo_ilc.service.learning import Learner, trial_metrics
 from piezo_ilc.service.learning_config import LearningSettings
-from piezo_ilc.service.ledger import Ledger, NewState, RawSamples, TrialEntry
+from piezo_ilc.service.ledger import (
+    Ledger,
+    NewState,
+    RawSamples,
+    StateSource,
+    TrialEntry,
+    TrialVerdict,
+)
 from piezo_ilc.service.report import (
     DEFAULT_METRES_PER_COUNT,
     ReportError,
@@ -44,7 +51,9 @@ def write_ledger(path: Path, retention: int = 50) -> list[float]:
     try:
         campaign = ledger.start_campaign("x", TRIALS, "{}")
         ledger.save_state(
-            "x", campaign.id, NewState(0, state.to_json(), settings.model_dump_json(), "initial")
+            "x",
+            campaign.id,
+            NewState(0, state.to_json(), settings.model_dump_json(), StateSource.INITIAL),
         )
         for index in range(TRIALS):
             raw = disturbed_trial([2.0, 10.0][index % 2], index, correction=index / TRIALS)
@@ -74,7 +83,7 @@ def write_ledger(path: Path, retention: int = 50) -> list[float]:
                     sample_count=metrics.sample_count,
                     alpha_coverage_rad=metrics.alpha_coverage,
                 ),
-                update_applied=True,
+                verdict=TrialVerdict.LEARNED,
                 reason=None,
                 started_unix_s=0.0,
                 finished_unix_s=1.0,

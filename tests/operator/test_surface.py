@@ -79,7 +79,8 @@ async def test_commands_follow_the_axis_state_machine(stack: Stack) -> None:
     reply = await call(client.command, "a", "start")
     assert reply == CommandReply(ok=True, command="start", actuator="a", state=AxisState.RUNNING)
     again = await call(client.command, "a", "start")
-    assert not again.ok and again.reason == "start is not allowed while a is running"
+    assert not again.ok
+    assert (again.reason or "").startswith("start is not allowed while a is running")
     assert again.state is AxisState.RUNNING
     for name, state in (
         ("pause", AxisState.PAUSED),

@@ -1,0 +1,184 @@
+"""The axis's rules, as data: which command is allowed when, and which state follows which.
+
+One table for the operator commands (used by ``Axis``, by every test double, and checked
+against the table in docs/daemon.md by a test) and one for the lifecycle transitions
+(``Axis`` refuses any other, so a runner bug cannot put an axis in an impossible state).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from types import MappingProxyType
+
+from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.errors import CommandRejected
+
+IDLE, CONNECTING, UPLOADING = AxisState.IDLE, AxisState.CONNECTING, AxisState.UPLOADING
+RUNNING, LEARNING, PAUSED = AxisState.RUNNING, AxisState.LEARNING, AxisState.PAUSED
+FAULT, STOPPED = AxisState.FAULT, AxisState.STOPPED
+
+ALL_STATES = frozenset(AxisState)
+CAMPAIGN_ACTIVE = frozenset({CONNECTING, UPLOADING, RUNNING, LEARNING})
+
+
+class AxisCommand(StrEnum):
+    """The operator commands of an axis (``piezo/<actuator>/cmd/<command>``)."""
+
+    START = "start"
+    PAUSE = "pause"
+    RESUME = "resume"
+    STOP = "stop"
+    ABORT = "abort"
+    ESTOP = "estop"
+    SET = "set"
+
+
+class TaskCondition(StrEnum):
+    """What a command needs of the axis's campaign task besides the state."""
+
+    ANY = "any"
+    RUNNING = "running"  # the campaign task must be running
+    NOT_RUNNING = "not running"  # it must not be
+    RUNNING_OR_CAMPAIGN = "running, or an unfinished campaign"
+
+
+@dataclass(frozen=True)
+class AxisFacts:
+    """What the command rules look at."""
+
+    state: AxisState
+    task_running: bool
+    has_campaign: bool
+    shut_down: bool = False
+
+
+@dataclass(frozen=True)
+class CommandRule:
+    """When ``command`` is allowed, what it does, and how a refusal says so."""
+
+    command: AxisCommand
+    states: frozenset[AxisState]
+    task: TaskCondition
+    effect: str
+    allowed_hint: str
+
+    def task_allows(self, facts: AxisFacts) -> bool:
+        if self.task is TaskCondition.RUNNING:
+            return facts.task_running
+        if self.task is TaskCondition.NOT_RUNNING:
+            return not facts.task_running
+        if self.task is TaskCondition.RUNNING_OR_CAMPAIGN:
+            return facts.task_running or facts.has_campaign
+        return True
+
+    def allows(self, facts: AxisFacts) -> bool:
+        return facts.state in self.states and self.task_allows(facts)
+
+
+def _rule(
+    command: AxisCommand,
+    states: frozenset[AxisState],
+    task: TaskCondition,
+    effect: str,
+    allowed_hint: str,
+) -> tuple[AxisCommand, CommandRule]:
+    return command, CommandRule(command, states, task, effect, allowed_hint)
+
+
+COMMAND_RULES: Mapping[AxisCommand, CommandRule] = MappingProxyType(
+    dict(
+        [
+            _rule(
+                AxisCommand.START,
+                frozenset({IDLE, STOPPED, FAULT}),
+                TaskCondition.NOT_RUNNING,
+                "continue the unfinished campaign, or open a new one; in fault, clears the "
+                "board fault first",
+                "allowed when idle, stopped or faulted",
+            ),
+            _rule(
+                AxisCommand.PAUSE,
+                CAMPAIGN_ACTIVE,
+                TaskCondition.RUNNING,
+                "pause after the current trial has been learned from and committed",
+                "allowed while a campaign is running",
+            ),
+            _rule(
+                AxisCommand.RESUME,
+                frozenset({PAUSED}),
+                TaskCondition.RUNNING,
+                "continue the paused campaign",
+                "allowed when paused",
+            ),
+            _rule(
+                AxisCommand.STOP,
+                ALL_STATES,
+                TaskCondition.RUNNING,
+                "discard the running trial, halt the board (f_α 0, stop, disable); the "
+                "campaign stays resumable → stopped",
+                "nothing is running",
+            ),
+            _rule(
+                AxisCommand.ABORT,
+                ALL_STATES,
+                TaskCondition.RUNNING_OR_CAMPAIGN,
+                "as stop, and mark the campaign aborted → idle",
+                "there is no campaign to abort",
+            ),
+            _rule(
+                AxisCommand.ESTOP,
+                ALL_STATES,
+                TaskCondition.ANY,
+                "e-stop the board first, then cancel the task → fault",
+                "always allowed",
+            ),
+            _rule(
+                AxisCommand.SET,
+                ALL_STATES,
+                TaskCondition.ANY,
+                "γ (checked against 0 < γĉ < 2), cycles per trial, frequencies; validated "
+                "completely before anything changes; applies from the next trial",
+                "always allowed",
+            ),
+        ]
+    )
+)
+
+
+def check_command(command: AxisCommand, facts: AxisFacts, axis_name: str) -> None:
+    """Raise CommandRejected with the reason unless ``command`` is allowed now."""
+    if facts.shut_down and command is not AxisCommand.ESTOP:
+        raise CommandRejected(f"{axis_name} is shut down")
+    rule = COMMAND_RULES[command]
+    if not rule.allows(facts):
+        hint = rule.allowed_hint
+        if not rule.task_allows(facts) and rule.task is TaskCondition.NOT_RUNNING:
+            hint = "it is already running (use resume when paused)"
+        raise CommandRejected(
+            f"{command.value} is not allowed while {axis_name} is {facts.state.value}; {hint}"
+        )
+
+
+# Lifecycle transitions an axis may make (from -> to). Everything an axis does goes
+# through one of these; FAULT, STOPPED and IDLE are reachable from every state because
+# a fault, a stop or an abort may come at any moment.
+_ALWAYS = frozenset({FAULT, STOPPED, IDLE})
+TRANSITIONS: Mapping[AxisState, frozenset[AxisState]] = MappingProxyType(
+    {
+        IDLE: _ALWAYS | {CONNECTING},
+        STOPPED: _ALWAYS | {CONNECTING},
+        FAULT: _ALWAYS | {CONNECTING, PAUSED},
+        CONNECTING: _ALWAYS | {CONNECTING, UPLOADING, RUNNING, PAUSED},
+        UPLOADING: _ALWAYS | {CONNECTING, RUNNING, PAUSED},
+        RUNNING: _ALWAYS | {CONNECTING, LEARNING, PAUSED},
+        LEARNING: _ALWAYS | {CONNECTING, UPLOADING, RUNNING, PAUSED},
+        PAUSED: _ALWAYS | {CONNECTING},
+    }
+)
+
+
+def transition_allowed(current: AxisState, new: AxisState) -> bool:
+    """True when an axis may go from ``current`` to ``new`` (staying put always may)."""
+    return new is current or new in TRANSITIONS[current]

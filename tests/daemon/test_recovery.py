@@ -1,0 +1,180 @@
+"""Recovery policy: capped exponential backoff, and the fault → recover → paused path of an
+axis, run in milliseconds without a board (fake session, injected sleep and clock)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Self
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from piezo_ilc.drivers.errors import BoardLost
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.axis import Axis
+from piezo_ilc.service.axis.board import BOARD_FAULTS, BoardSession
+from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
+from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.ledger import CampaignStatus, Ledger
+from tests.daemon.rig import Recorder, wait_state
+
+
+class FakeClock:
+    """Sleep and clock that advance simulated time only."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    async def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds
+        await asyncio.sleep(0)
+
+    def clock(self) -> float:
+        return self.now
+
+
+def test_backoff_doubles_up_to_its_cap() -> None:
+    backoff = Backoff(first_s=0.5, factor=2.0, max_s=10.0)
+    assert [backoff.delay(n) for n in range(7)] == [0.5, 1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
+    assert backoff.delay(10_000) == 10.0  # a board away for days does not overflow
+    with pytest.raises(ValueError, match="first_s"):
+        Backoff(first_s=0.0)
+    with pytest.raises(ValueError, match="factor"):
+        Backoff(factor=0.5)
+
+
+async def test_recover_retries_board_faults_with_backoff() -> None:
+    fake = FakeClock()
+    policy = RecoveryPolicy(Backoff(0.5, 2.0, 3.0), BOARD_FAULTS, fake.sleep, fake.clock)
+    failures = 4
+
+    async def probe() -> str:
+        nonlocal failures
+        if failures:
+            failures -= 1
+            raise BoardLost("silent")
+        return "session"
+
+    recovered = await policy.recover(probe)
+    assert (recovered.value, recovered.attempts) == ("session", 5)
+    assert fake.sleeps == [0.5, 1.0, 2.0, 3.0, 3.0]
+    assert recovered.waited_s == pytest.approx(9.5, abs=1e-12)
+
+
+async def test_a_bug_in_the_probe_is_not_retried() -> None:
+    fake = FakeClock()
+    policy = RecoveryPolicy(Backoff(), BOARD_FAULTS, fake.sleep, fake.clock)
+
+    async def probe() -> None:
+        raise OSError("a host bug, not the board")
+
+    with pytest.raises(OSError, match="host bug"):
+        await policy.recover(probe)
+    assert len(fake.sleeps) == 1
+
+
+class _Stream:
+    def __init__(self, error: BaseException) -> None:
+        self._error = error
+
+    def __aiter__(self) -> Self:
+        return self
+
+    async def __anext__(self) -> TelemetryBatch:
+        await asyncio.sleep(0)
+        raise self._error
+
+    def close(self) -> None:
+        pass
+
+
+class FakeSession:
+    """A board session whose telemetry stops with ``BoardLost`` at once."""
+
+    telemetry_block_size = 1
+
+    def __init__(self, log: list[str]) -> None:
+        self.log = log
+
+    async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
+        self.log.append("upload")
+        return 1
+
+    async def activate_bank(self, bank: int) -> None:
+        self.log.append(f"activate {bank}")
+
+    async def enable(self) -> None:
+        self.log.append("enable")
+
+    async def disable(self) -> None:
+        self.log.append("disable")
+
+    async def stop(self) -> None:
+        self.log.append("stop")
+
+    async def estop(self) -> None:
+        self.log.append("estop")
+
+    async def clear_fault(self) -> None:
+        self.log.append("clear_fault")
+
+    def set_step_frequency(self, frequency_hz: float) -> None:
+        pass
+
+    def telemetry(self) -> _Stream:
+        return _Stream(BoardLost("no heartbeat for 1 s"))
+
+    def board_faults(self) -> list[str]:
+        return []
+
+    async def close(self) -> None:
+        self.log.append("close")
+
+
+async def test_fault_recover_pause_without_a_board(tmp_path: Path) -> None:
+    fake = FakeClock()
+    log: list[str] = []
+    opened = 0
+    away_for = 3  # probes that find no board
+
+    async def open_session(_config: ActuatorConfig) -> BoardSession:
+        nonlocal opened, away_for
+        opened += 1
+        if opened > 1 and away_for:
+            away_for -= 1
+            raise BoardLost("nobody answers")
+        return FakeSession(log)
+
+    ledger = Ledger(tmp_path / "l.db")
+    recorder = Recorder()
+    policy = RecoveryPolicy(Backoff(0.5, 2.0, 10.0), BOARD_FAULTS, fake.sleep, fake.clock)
+    axis = Axis(ActuatorConfig(name="x"), ledger, open_session, recorder, recovery=policy)
+    started = time.monotonic()
+    try:
+        await axis.load()
+        await axis.start()
+        await wait_state(axis, AxisState.PAUSED, timeout_s=5.0)
+        elapsed_s = time.monotonic() - started
+        assert axis.reason is not None
+        assert axis.reason.startswith("board back after board fault: BoardLost")
+        states = [s.state for s in recorder.statuses]
+        assert AxisState.FAULT in states
+        assert states.index(AxisState.FAULT) < len(states) - 1
+        assert fake.sleeps == [0.5, 1.0, 2.0, 4.0]  # three probes failed, the fourth found it
+        assert log.count("clear_fault") == 1
+        campaign = ledger.open_campaign("x")
+        assert campaign is not None and campaign.status is CampaignStatus.PAUSED
+        print(f"\nfault -> recover -> paused in {elapsed_s * 1e3:.1f} ms of wall time "
+              f"({sum(fake.sleeps):.1f} s of simulated backoff)")
+        assert elapsed_s < 5.0
+    finally:
+        await axis.shutdown()
+        ledger.close()
+
+

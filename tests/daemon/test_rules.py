@@ -1,0 +1,89 @@
+"""The command rules are one table: the axis's, the test double's and docs/daemon.md's."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.axis.rules import (
+    COMMAND_RULES,
+    TRANSITIONS,
+    AxisCommand,
+    AxisFacts,
+    TaskCondition,
+    check_command,
+    transition_allowed,
+)
+from piezo_ilc.service.errors import CommandRejected
+from tests.operator.fake_axis import FakeAxis
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "daemon.md"
+
+
+def _docs_table() -> dict[str, tuple[str, str, str]]:
+    lines = DOCS.read_text(encoding="utf-8").splitlines()
+    start = lines.index("| command | allowed in | campaign task | effect |")
+    rows = {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        command, states, task, effect = (cell.strip() for cell in line.strip("|").split("|"))
+        rows[command.strip("`")] = (states, task, effect)
+    return rows
+
+
+def _states_text(states: frozenset[AxisState]) -> str:
+    if states == frozenset(AxisState):
+        return "any"
+    return ", ".join(s.value for s in AxisState if s in states)
+
+
+def test_the_docs_table_is_the_rule_table() -> None:
+    documented = _docs_table()
+    assert set(documented) == {c.value for c in AxisCommand}
+    for command, rule in COMMAND_RULES.items():
+        states, task, effect = documented[command.value]
+        assert states == _states_text(rule.states), command
+        assert task == rule.task.value, command
+        assert effect == rule.effect, command
+
+
+@pytest.mark.parametrize("state", list(AxisState))
+@pytest.mark.parametrize("task_running", [False, True])
+@pytest.mark.parametrize("has_campaign", [False, True])
+def test_the_test_double_follows_the_rules(
+    state: AxisState, task_running: bool, has_campaign: bool
+) -> None:
+    facts = AxisFacts(state, task_running, has_campaign)
+    for command in AxisCommand:
+        fake = FakeAxis("x")
+        fake.force(facts)
+        allowed = COMMAND_RULES[command].allows(facts)
+        try:
+            check_command(command, facts, "x")
+        except CommandRejected:
+            assert not allowed
+        else:
+            assert allowed
+        assert fake.would_accept(command) is allowed
+
+
+def test_start_while_running_says_so() -> None:
+    facts = AxisFacts(AxisState.RUNNING, task_running=True, has_campaign=True)
+    with pytest.raises(CommandRejected, match="already running"):
+        check_command(AxisCommand.START, facts, "x")
+    with pytest.raises(CommandRejected, match="shut down"):
+        check_command(AxisCommand.START, AxisFacts(AxisState.IDLE, False, False, True), "x")
+    check_command(AxisCommand.ESTOP, AxisFacts(AxisState.IDLE, False, False, True), "x")
+
+
+def test_every_state_can_fault_stop_and_go_idle() -> None:
+    for state in AxisState:
+        for target in (AxisState.FAULT, AxisState.STOPPED, AxisState.IDLE, state):
+            assert transition_allowed(state, target)
+    assert not transition_allowed(AxisState.IDLE, AxisState.RUNNING)
+    assert not transition_allowed(AxisState.PAUSED, AxisState.LEARNING)
+    assert set(TRANSITIONS) == set(AxisState)
+    assert {r.task for r in COMMAND_RULES.values()} <= set(TaskCondition)
