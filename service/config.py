@@ -124,7 +124,7 @@ class CampaignSettings(_Strict):
 
 
 class DivergenceSettings(_Strict):
-    """Parameters of ``service.divergence.DivergenceGuard``."""
+    """Parameters of ``service.axis.divergence.DivergenceGuard``."""
 
     enabled: bool = True
     growth_tolerance: float = Field(0.5, gt=0.0, le=100.0)

@@ -10,7 +10,7 @@ from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.daemon import Daemon
 from piezo_ilc.service.errors import DaemonError
-from tests.daemon.rig import Recorder, actuator, boards, daemon_config, wait_state
+from tests.rig import Recorder, actuator, boards, daemon_config, wait_state
 
 
 def test_bad_configuration_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

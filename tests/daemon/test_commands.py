@@ -11,7 +11,7 @@ from piezo_ilc.drivers.protocol.constants import BoardState
 from piezo_ilc.service.api.models import AxisState, SetParams
 from piezo_ilc.service.daemon import Daemon
 from piezo_ilc.service.errors import CommandRejected, DaemonError
-from tests.daemon.rig import (
+from tests.rig import (
     Recorder,
     actuator,
     boards,

@@ -11,7 +11,7 @@ from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.learning import LearningState
 from piezo_ilc.service.ledger import StateSource, TrialVerdict
 from piezo_ilc.sim_bus.plant import load_actuator
-from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
+from tests.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
 @pytest.mark.timeout(120)

@@ -9,7 +9,7 @@ import pytest
 
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.sim_bus.plant import load_actuator, noise_floor
-from tests.daemon.rig import boards, daemon_config, running_daemon, wait_state
+from tests.rig import boards, daemon_config, running_daemon, wait_state
 
 FLOOR_FACTOR = 1.5
 

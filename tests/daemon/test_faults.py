@@ -10,7 +10,7 @@ import pytest
 
 from piezo_ilc.drivers.protocol.constants import UploadStatus
 from piezo_ilc.service.api.models import AxisState
-from tests.daemon.rig import (
+from tests.rig import (
     actuator,
     boards,
     daemon_config,

@@ -21,7 +21,7 @@ from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
 from piezo_ilc.service.ledger import Ledger, TrialVerdict
 from piezo_ilc.sim_bus.board import SimulatedBoard
-from tests.daemon.rig import Recorder
+from tests.rig import Recorder
 
 # the board halts when its set-point stream is silent this long
 WATCHDOG_PERIOD_S: float = inspect.signature(SimulatedBoard).parameters["watchdog_s"].default

@@ -20,7 +20,7 @@ from piezo_ilc.service.axis.board import BOARD_FAULTS, BoardSession
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.ledger import CampaignStatus, Ledger
-from tests.daemon.rig import Recorder, wait_state
+from tests.rig import Recorder, wait_state
 
 
 class FakeClock:

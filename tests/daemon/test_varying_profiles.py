@@ -9,7 +9,7 @@ import pytest
 
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.axis.window import TWO_PI
-from tests.daemon.rig import actuator, boards, daemon_config, running_daemon, wait_state
+from tests.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
 @pytest.mark.timeout(120)

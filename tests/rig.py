@@ -1,4 +1,5 @@
-"""Test rig: simulated boards on an in-process virtual bus and a daemon configured for them."""
+"""The one test rig: simulated boards on an in-process virtual bus and a daemon configured
+for them (the operator tests add the Zenoh surface on top, tests/operator/rig.py)."""
 
 from __future__ import annotations
 
