@@ -16,12 +16,17 @@ import logging
 import time
 from collections.abc import Awaitable, Callable
 
-from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
+from piezo_ilc.service.api.models import (
+    AxisState,
+    CommandName,
+    HistoryEntry,
+    SetParams,
+    StatusPayload,
+)
 from piezo_ilc.service.axis.board import AxisBoard, BoardSession
 from piezo_ilc.service.axis.live import LiveValues
 from piezo_ilc.service.axis.recovery import RecoveryPolicy
 from piezo_ilc.service.axis.rules import (
-    AxisCommand,
     AxisFacts,
     check_command,
     transition_allowed,
@@ -169,7 +174,7 @@ class Axis:
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
         async with self._command_lock:
-            check_command(AxisCommand.START, self._facts(), self.name)
+            check_command(CommandName.START, self._facts(), self.name)
             await self._runner.prepare_campaign(clear_fault=self._state is AxisState.FAULT)
             self._enter(AxisState.CONNECTING)
             self._task = asyncio.create_task(self._run(), name=f"axis-{self.name}")
@@ -207,13 +212,13 @@ class Axis:
     async def pause(self) -> None:
         """Pause after the current trial has been learned from and recorded."""
         async with self._command_lock:
-            check_command(AxisCommand.PAUSE, self._facts(), self.name)
+            check_command(CommandName.PAUSE, self._facts(), self.name)
             self._runner.request_pause("paused by operator")
 
     async def resume(self) -> None:
         """Continue a paused campaign."""
         async with self._command_lock:
-            check_command(AxisCommand.RESUME, self._facts(), self.name)
+            check_command(CommandName.RESUME, self._facts(), self.name)
             if not self._runner.resume():
                 raise CommandRejected(
                     f"{self.name} cannot resume yet: {self._reason or 'board not available'}"
@@ -222,7 +227,7 @@ class Axis:
     async def stop(self) -> None:
         """Stop now: discard the running trial, halt the board; start continues later."""
         async with self._command_lock:
-            check_command(AxisCommand.STOP, self._facts(), self.name)
+            check_command(CommandName.STOP, self._facts(), self.name)
             await self._cancel_task()
             await self.board.halt(HALT_TIMEOUT_S)
             await self._runner.mark_campaign(CampaignStatus.PAUSED, "stopped by operator")
@@ -231,7 +236,7 @@ class Axis:
     async def abort(self) -> None:
         """Abandon the campaign: discard the running trial, halt, mark it aborted."""
         async with self._command_lock:
-            check_command(AxisCommand.ABORT, self._facts(), self.name)
+            check_command(CommandName.ABORT, self._facts(), self.name)
             await self._cancel_task()
             await self.board.halt(HALT_TIMEOUT_S)
             await self._runner.mark_campaign(CampaignStatus.ABORTED, "aborted by operator")
@@ -241,7 +246,7 @@ class Axis:
     async def estop(self) -> None:
         """Emergency stop: the board first, then the task; always accepted."""
         async with self._command_lock:
-            check_command(AxisCommand.ESTOP, self._facts(), self.name)
+            check_command(CommandName.ESTOP, self._facts(), self.name)
             await self.board.estop(ESTOP_TIMEOUT_S)
             await self._cancel_task()
             self._enter(AxisState.FAULT, "emergency stop by operator")
@@ -249,7 +254,7 @@ class Axis:
     async def set_params(self, params: SetParams) -> None:
         """Change gain, trial length or frequencies; applies from the next trial."""
         async with self._command_lock:
-            check_command(AxisCommand.SET, self._facts(), self.name)
+            check_command(CommandName.SET, self._facts(), self.name)
             try:
                 await self._runner.apply_params(params)
             except ValueError as exc:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from types import MappingProxyType
 
-from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.api.models import AxisState, CommandName
 from piezo_ilc.service.errors import CommandRejected
 
 IDLE, CONNECTING, UPLOADING = AxisState.IDLE, AxisState.CONNECTING, AxisState.UPLOADING
@@ -21,18 +21,6 @@ FAULT, STOPPED = AxisState.FAULT, AxisState.STOPPED
 
 ALL_STATES = frozenset(AxisState)
 CAMPAIGN_ACTIVE = frozenset({CONNECTING, UPLOADING, RUNNING, LEARNING})
-
-
-class AxisCommand(StrEnum):
-    """The operator commands of an axis (``piezo/<actuator>/cmd/<command>``)."""
-
-    START = "start"
-    PAUSE = "pause"
-    RESUME = "resume"
-    STOP = "stop"
-    ABORT = "abort"
-    ESTOP = "estop"
-    SET = "set"
 
 
 class TaskCondition(StrEnum):
@@ -58,7 +46,7 @@ class AxisFacts:
 class CommandRule:
     """When ``command`` is allowed, what it does, and how a refusal says so."""
 
-    command: AxisCommand
+    command: CommandName
     states: frozenset[AxisState]
     task: TaskCondition
     effect: str
@@ -78,20 +66,20 @@ class CommandRule:
 
 
 def _rule(
-    command: AxisCommand,
+    command: CommandName,
     states: frozenset[AxisState],
     task: TaskCondition,
     effect: str,
     allowed_hint: str,
-) -> tuple[AxisCommand, CommandRule]:
+) -> tuple[CommandName, CommandRule]:
     return command, CommandRule(command, states, task, effect, allowed_hint)
 
 
-COMMAND_RULES: Mapping[AxisCommand, CommandRule] = MappingProxyType(
+COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
     dict(
         [
             _rule(
-                AxisCommand.START,
+                CommandName.START,
                 frozenset({IDLE, STOPPED, FAULT}),
                 TaskCondition.NOT_RUNNING,
                 "continue the unfinished campaign, or open a new one; in fault, clears the "
@@ -99,21 +87,21 @@ COMMAND_RULES: Mapping[AxisCommand, CommandRule] = MappingProxyType(
                 "allowed when idle, stopped or faulted",
             ),
             _rule(
-                AxisCommand.PAUSE,
+                CommandName.PAUSE,
                 CAMPAIGN_ACTIVE,
                 TaskCondition.RUNNING,
                 "pause after the current trial has been learned from and committed",
                 "allowed while a campaign is running",
             ),
             _rule(
-                AxisCommand.RESUME,
+                CommandName.RESUME,
                 frozenset({PAUSED}),
                 TaskCondition.RUNNING,
                 "continue the paused campaign",
                 "allowed when paused",
             ),
             _rule(
-                AxisCommand.STOP,
+                CommandName.STOP,
                 ALL_STATES,
                 TaskCondition.RUNNING,
                 "discard the running trial, halt the board (f_α 0, stop, disable); the "
@@ -121,21 +109,21 @@ COMMAND_RULES: Mapping[AxisCommand, CommandRule] = MappingProxyType(
                 "nothing is running",
             ),
             _rule(
-                AxisCommand.ABORT,
+                CommandName.ABORT,
                 ALL_STATES,
                 TaskCondition.RUNNING_OR_CAMPAIGN,
                 "as stop, and mark the campaign aborted → idle",
                 "there is no campaign to abort",
             ),
             _rule(
-                AxisCommand.ESTOP,
+                CommandName.ESTOP,
                 ALL_STATES,
                 TaskCondition.ANY,
                 "e-stop the board first, then cancel the task → fault",
                 "always allowed",
             ),
             _rule(
-                AxisCommand.SET,
+                CommandName.SET,
                 ALL_STATES,
                 TaskCondition.ANY,
                 "γ (checked against 0 < γĉ < 2), cycles per trial, frequencies; validated "
@@ -147,9 +135,9 @@ COMMAND_RULES: Mapping[AxisCommand, CommandRule] = MappingProxyType(
 )
 
 
-def check_command(command: AxisCommand, facts: AxisFacts, axis_name: str) -> None:
+def check_command(command: CommandName, facts: AxisFacts, axis_name: str) -> None:
     """Raise CommandRejected with the reason unless ``command`` is allowed now."""
-    if facts.shut_down and command is not AxisCommand.ESTOP:
+    if facts.shut_down and command is not CommandName.ESTOP:
         raise CommandRejected(f"{axis_name} is shut down")
     rule = COMMAND_RULES[command]
     if not rule.allows(facts):

@@ -6,11 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.api.models import AxisState, CommandName
 from piezo_ilc.service.axis.rules import (
     COMMAND_RULES,
     TRANSITIONS,
-    AxisCommand,
     AxisFacts,
     TaskCondition,
     check_command,
@@ -42,7 +41,7 @@ def _states_text(states: frozenset[AxisState]) -> str:
 
 def test_the_docs_table_is_the_rule_table() -> None:
     documented = _docs_table()
-    assert set(documented) == {c.value for c in AxisCommand}
+    assert set(documented) == {c.value for c in CommandName}
     for command, rule in COMMAND_RULES.items():
         states, task, effect = documented[command.value]
         assert states == _states_text(rule.states), command
@@ -57,7 +56,7 @@ def test_the_test_double_follows_the_rules(
     state: AxisState, task_running: bool, has_campaign: bool
 ) -> None:
     facts = AxisFacts(state, task_running, has_campaign)
-    for command in AxisCommand:
+    for command in CommandName:
         fake = FakeAxis("x")
         fake.force(facts)
         allowed = COMMAND_RULES[command].allows(facts)
@@ -73,10 +72,10 @@ def test_the_test_double_follows_the_rules(
 def test_start_while_running_says_so() -> None:
     facts = AxisFacts(AxisState.RUNNING, task_running=True, has_campaign=True)
     with pytest.raises(CommandRejected, match="already running"):
-        check_command(AxisCommand.START, facts, "x")
+        check_command(CommandName.START, facts, "x")
     with pytest.raises(CommandRejected, match="shut down"):
-        check_command(AxisCommand.START, AxisFacts(AxisState.IDLE, False, False, True), "x")
-    check_command(AxisCommand.ESTOP, AxisFacts(AxisState.IDLE, False, False, True), "x")
+        check_command(CommandName.START, AxisFacts(AxisState.IDLE, False, False, True), "x")
+    check_command(CommandName.ESTOP, AxisFacts(AxisState.IDLE, False, False, True), "x")
 
 
 def test_every_state_can_fault_stop_and_go_idle() -> None:

@@ -10,8 +10,14 @@ from __future__ import annotations
 import asyncio
 import time
 
-from piezo_ilc.service.api.models import AxisState, HistoryEntry, SetParams, StatusPayload
-from piezo_ilc.service.axis.rules import COMMAND_RULES, AxisCommand, AxisFacts, check_command
+from piezo_ilc.service.api.models import (
+    AxisState,
+    CommandName,
+    HistoryEntry,
+    SetParams,
+    StatusPayload,
+)
+from piezo_ilc.service.axis.rules import COMMAND_RULES, AxisFacts, check_command
 from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.learning import DEFAULT_SHEAR_GAIN
 
@@ -48,7 +54,7 @@ class FakeAxis:
         """Put the double in any lifecycle situation (tests of the rules)."""
         self._facts = facts
 
-    def would_accept(self, command: AxisCommand) -> bool:
+    def would_accept(self, command: CommandName) -> bool:
         return COMMAND_RULES[command].allows(self._facts)
 
     def status(self) -> StatusPayload:
@@ -59,7 +65,7 @@ class FakeAxis:
             raise CommandRejected(f"history limit must be >= 1, got {limit}")
         return self._history[-limit:]
 
-    def _command(self, command: AxisCommand) -> None:
+    def _command(self, command: CommandName) -> None:
         self.calls.append(command.value)
         check_command(command, self._facts, self.name)
 
@@ -67,33 +73,33 @@ class FakeAxis:
         self._facts = AxisFacts(state, task_running, has_campaign)
 
     async def start(self) -> None:
-        self._command(AxisCommand.START)
+        self._command(CommandName.START)
         if self.gate is not None:
             await self.gate.wait()
         self._become(AxisState.RUNNING, task_running=True, has_campaign=True)
 
     async def pause(self) -> None:
-        self._command(AxisCommand.PAUSE)
+        self._command(CommandName.PAUSE)
         self._become(AxisState.PAUSED, task_running=True, has_campaign=True)
 
     async def resume(self) -> None:
-        self._command(AxisCommand.RESUME)
+        self._command(CommandName.RESUME)
         self._become(AxisState.RUNNING, task_running=True, has_campaign=True)
 
     async def stop(self) -> None:
-        self._command(AxisCommand.STOP)
+        self._command(CommandName.STOP)
         self._become(AxisState.STOPPED, task_running=False, has_campaign=True)
 
     async def abort(self) -> None:
-        self._command(AxisCommand.ABORT)
+        self._command(CommandName.ABORT)
         self._become(AxisState.IDLE, task_running=False, has_campaign=False)
 
     async def estop(self) -> None:
-        self._command(AxisCommand.ESTOP)
+        self._command(CommandName.ESTOP)
         self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign)
 
     async def set_params(self, params: SetParams) -> None:
-        self._command(AxisCommand.SET)
+        self._command(CommandName.SET)
         if params.learning_gain is not None and params.learning_gain >= 2 / DEFAULT_SHEAR_GAIN:
             raise CommandRejected(
                 f"set refused: learning_gain {params.learning_gain:g} is outside the "
