@@ -31,6 +31,10 @@ class BoardUnresponsive(DaemonError, TimeoutError):
     """A board operation did not complete within the daemon's timeout for it."""
 
 
+class EStopLatched(DaemonError):
+    """The board reports its e-stop latched (from this daemon or any other node)."""
+
+
 class TrialTimeout(DaemonError, TimeoutError):
     """The trial's alpha range was not covered in time (board stalled or stream silent)."""
 

@@ -110,6 +110,7 @@ class CommandName(StrEnum):
     RESUME = "resume"
     ABORT = "abort"
     ESTOP = "estop"
+    CLEAR_FAULT = "clear_fault"
     SET = "set"
 
 

@@ -14,7 +14,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 
 from piezo_ilc.service.api.models import (
     AxisState,
@@ -23,7 +23,7 @@ from piezo_ilc.service.api.models import (
     SetParams,
     StatusPayload,
 )
-from piezo_ilc.service.axis.board import AxisBoard, BoardSession
+from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
 from piezo_ilc.service.axis.live import LiveValues
 from piezo_ilc.service.axis.recovery import RecoveryPolicy
 from piezo_ilc.service.axis.rules import (
@@ -42,6 +42,10 @@ from piezo_ilc.service.timeouts import ESTOP_TIMEOUT_S, HALT_TIMEOUT_S
 log = logging.getLogger(__name__)
 
 SessionOpener = Callable[[ActuatorConfig], Awaitable[BoardSession]]
+
+# Commands that may wait for the one before them to finish; more are refused at once, so
+# a flood of commands (any peer can send them) never builds a queue in front of anything.
+MAX_WAITING_COMMANDS = 8
 
 
 class _RunnerEvents:
@@ -100,6 +104,7 @@ class Axis:
         )
         self._task: asyncio.Task[None] | None = None
         self._command_lock = asyncio.Lock()
+        self._waiting_commands = 0
         self._closed = False
 
     # -- state ----------------------------------------------------------------------------
@@ -167,15 +172,38 @@ class Axis:
         return self._ledger.history(self.name, limit)
 
     # -- lifecycle ------------------------------------------------------------------------
+    @contextlib.asynccontextmanager
+    async def _turn(self, command: CommandName) -> AsyncIterator[None]:
+        """Run ``command`` when the one before it is done; refuse it when too many wait."""
+        if self._waiting_commands >= MAX_WAITING_COMMANDS:
+            raise CommandRejected(
+                f"{command.value} refused: {self._waiting_commands} commands for {self.name} "
+                "are already waiting; try again when they are done"
+            )
+        self._waiting_commands += 1
+        try:
+            await self._command_lock.acquire()
+        finally:
+            self._waiting_commands -= 1
+        try:
+            check_command(command, self._facts(), self.name)
+            yield
+        finally:
+            self._command_lock.release()
+
     async def load(self) -> None:
         """Read the last committed learned state and any unfinished campaign."""
         await self._runner.load()
 
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
-        async with self._command_lock:
-            check_command(CommandName.START, self._facts(), self.name)
-            await self._runner.prepare_campaign(clear_fault=self._state is AxisState.FAULT)
+        async with self._turn(CommandName.START):
+            if self.board.estop_latched():
+                raise CommandRejected(
+                    f"start refused: the e-stop of {self.name}'s board is latched; "
+                    "clear_fault first"
+                )
+            await self._runner.prepare_campaign()
             self._enter(AxisState.CONNECTING)
             self._task = asyncio.create_task(self._run(), name=f"axis-{self.name}")
 
@@ -211,14 +239,12 @@ class Axis:
 
     async def pause(self) -> None:
         """Pause after the current trial has been learned from and recorded."""
-        async with self._command_lock:
-            check_command(CommandName.PAUSE, self._facts(), self.name)
+        async with self._turn(CommandName.PAUSE):
             self._runner.request_pause("paused by operator")
 
     async def resume(self) -> None:
         """Continue a paused campaign."""
-        async with self._command_lock:
-            check_command(CommandName.RESUME, self._facts(), self.name)
+        async with self._turn(CommandName.RESUME):
             if not self._runner.resume():
                 raise CommandRejected(
                     f"{self.name} cannot resume yet: {self._reason or 'board not available'}"
@@ -226,8 +252,7 @@ class Axis:
 
     async def stop(self) -> None:
         """Stop now: discard the running trial, halt the board; start continues later."""
-        async with self._command_lock:
-            check_command(CommandName.STOP, self._facts(), self.name)
+        async with self._turn(CommandName.STOP):
             await self._cancel_task()
             await self.board.halt(HALT_TIMEOUT_S)
             await self._runner.mark_campaign(CampaignStatus.PAUSED, "stopped by operator")
@@ -235,8 +260,7 @@ class Axis:
 
     async def abort(self) -> None:
         """Abandon the campaign: discard the running trial, halt, mark it aborted."""
-        async with self._command_lock:
-            check_command(CommandName.ABORT, self._facts(), self.name)
+        async with self._turn(CommandName.ABORT):
             await self._cancel_task()
             await self.board.halt(HALT_TIMEOUT_S)
             await self._runner.mark_campaign(CampaignStatus.ABORTED, "aborted by operator")
@@ -244,17 +268,33 @@ class Axis:
             self._enter(AxisState.IDLE, "campaign aborted by operator")
 
     async def estop(self) -> None:
-        """Emergency stop: the board first, then the task; always accepted."""
-        async with self._command_lock:
-            check_command(CommandName.ESTOP, self._facts(), self.name)
-            await self.board.estop(ESTOP_TIMEOUT_S)
+        """Emergency stop, always accepted: the ESTOP frame goes out before anything else
+        (no lock, no queue of commands in front of it), the campaign task is cancelled at
+        once; then, in turn with other commands, the acknowledgement and the state."""
+        check_command(CommandName.ESTOP, self._facts(), self.name)
+        self.board.estop_now()
+        if self._task is not None:
+            self._task.cancel()
+        async with self._command_lock:  # not counted: an e-stop is never refused
             await self._cancel_task()
+            await self.board.estop(ESTOP_TIMEOUT_S)
             self._enter(AxisState.FAULT, "emergency stop by operator")
+
+    async def clear_fault(self) -> None:
+        """Clear the fault bits latched on the board, its e-stop included (the daemon never
+        does this on its own); the axis leaves FAULT for stopped (a campaign to continue)
+        or idle."""
+        async with self._turn(CommandName.CLEAR_FAULT):
+            try:
+                await self.board.clear_faults()
+            except BOARD_FAULTS as exc:
+                raise CommandRejected(f"clear_fault failed: {type(exc).__name__}: {exc}") from exc
+            after = AxisState.STOPPED if self._runner.has_campaign else AxisState.IDLE
+            self._enter(after, "board faults cleared by operator")
 
     async def set_params(self, params: SetParams) -> None:
         """Change gain, trial length or frequencies; applies from the next trial."""
-        async with self._command_lock:
-            check_command(CommandName.SET, self._facts(), self.name)
+        async with self._turn(CommandName.SET):
             try:
                 await self._runner.apply_params(params)
             except ValueError as exc:

@@ -24,12 +24,20 @@ from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, F
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig
-from piezo_ilc.service.errors import BoardUnresponsive, TrialDataError, TrialTimeout
+from piezo_ilc.service.errors import (
+    BoardUnresponsive,
+    EStopLatched,
+    TrialDataError,
+    TrialTimeout,
+)
 from piezo_ilc.service.timeouts import CONNECT_TIMEOUT_S, PROBE_TIMEOUT_S
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+ESTOP_FAULT = FaultFlag.ESTOP.name  # as board_faults() names it
+HEARTBEAT_POLL_S = 0.01  # the board heartbeats at 20 Hz; look at its latest this often
 
 # What "the board is away or misbehaving" means to an axis: the driver's errors and the
 # daemon's own verdicts on board behaviour. Builtins (OSError, TimeoutError) are not in it:
@@ -37,6 +45,7 @@ T = TypeVar("T")
 BOARD_FAULTS: tuple[type[BaseException], ...] = (
     BoardError,
     BoardUnresponsive,
+    EStopLatched,
     TrialTimeout,
     TrialDataError,
 )
@@ -86,6 +95,11 @@ class BoardSession(Protocol):
 
     async def estop(self) -> None: ...
 
+    def estop_now(self) -> None:
+        """Put the ESTOP frame on the bus at once (no await, no queue); the board's
+        acknowledgement is ``estop()``'s business."""
+        ...
+
     async def clear_fault(self) -> None: ...
 
     def set_step_frequency(self, frequency_hz: float) -> None: ...
@@ -128,6 +142,15 @@ class ClientSession:
     async def estop(self) -> None:
         await self.client.estop()
 
+    def estop_now(self) -> None:
+        # The driver sends a command's frame in the first step of the request, so a task
+        # started here puts ESTOP on the bus on the loop's next turn, behind nothing of
+        # the daemon's own queues; its acknowledgement is awaited by estop().
+        task = asyncio.ensure_future(self.client.estop())
+        task.add_done_callback(_log_failed_estop)
+        _ESTOPS_IN_FLIGHT.add(task)
+        task.add_done_callback(_ESTOPS_IN_FLIGHT.discard)
+
     async def clear_fault(self) -> None:
         await self.client.clear_fault()
 
@@ -157,6 +180,14 @@ async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
     return ClientSession(client)
 
 
+_ESTOPS_IN_FLIGHT: set[asyncio.Future[None]] = set()  # held until done (no lost task)
+
+
+def _log_failed_estop(task: asyncio.Future[None]) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.warning("e-stop frame failed", extra={"error": str(task.exception())})
+
+
 class AxisBoard:
     """One axis's board: the session (opened, lost, reopened), what the daemon last told
     it (step frequency, enabled, the tables it runs) and the commands that stop it."""
@@ -181,11 +212,13 @@ class AxisBoard:
         self.session, self.enabled, self.running_crc = session, False, None
 
     async def probe(self) -> BoardSession:
-        """Open a new session and have the board acknowledge clear_fault; a half-opened
-        session is closed on every failure (cancellation included)."""
+        """Open a new session and have the board acknowledge clear_fault, unless its
+        e-stop is latched (that only the operator clears); a half-opened session is closed
+        on every failure (cancellation included)."""
         session = await bounded(self._open(), CONNECT_TIMEOUT_S, "connect")
         try:
-            await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
+            if ESTOP_FAULT not in session.board_faults():
+                await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
         except BaseException:
             with contextlib.suppress(*BOARD_FAULTS):
                 await session.close()
@@ -202,14 +235,40 @@ class AxisBoard:
         """Fault bits latched on the board, as its latest heartbeat reports them."""
         return [] if self.session is None else self.session.board_faults()
 
+    def estop_latched(self) -> bool:
+        """The board's latest heartbeat reports its e-stop latched (from any node)."""
+        return ESTOP_FAULT in self.faults()
+
+    async def clear_faults(self) -> None:
+        """The operator's clear_fault: every latched bit, the e-stop included; returns once
+        a heartbeat no longer reports the e-stop (BoardUnresponsive if none does)."""
+        session = await self.connect()
+        await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
+        await bounded(self._estop_released(), PROBE_TIMEOUT_S, "e-stop release")
+
+    async def _estop_released(self) -> None:
+        while self.estop_latched():  # noqa: ASYNC110 - a session has no heartbeat event
+            await asyncio.sleep(HEARTBEAT_POLL_S)
+
     async def halt(self, timeout_s: float) -> None:
         """Best effort: f_alpha to 0, stop, disable. Errors are logged, not raised."""
         await self._bring_to_rest(
             timeout_s, "halt incomplete", lambda board: board.stop(), lambda board: board.disable()
         )
 
+    def estop_now(self) -> None:
+        """The ESTOP frame on the bus now: no lock, no queue, nothing awaited first."""
+        self.commanded_hz = 0.0
+        session = self.session
+        if session is None:
+            return
+        try:
+            session.estop_now()
+        except BOARD_FAULTS as exc:
+            log.warning("e-stop frame not sent", extra={"axis": self.name, "error": str(exc)})
+
     async def estop(self, timeout_s: float) -> None:
-        """Best effort: f_alpha to 0, then the board's emergency stop."""
+        """Best effort: f_alpha to 0, then the board's emergency stop (acknowledged)."""
         await self._bring_to_rest(timeout_s, "e-stop not acknowledged", lambda board: board.estop())
 
     async def _bring_to_rest(

@@ -93,12 +93,18 @@ class LearningLink:
         tables = self.learner.tables(state)
         self.state, self.state_id, self.tables = state, state_id, tables
 
-    def set_learning_gain(self, learning_gain: float) -> None:
-        """Swap in a learner with a new gamma (ValueError when outside the bound)."""
+    def with_learning_gain(self, learning_gain: float) -> tuple[LearningSettings, Learner]:
+        """Settings and a learner with a new gamma (ValueError when outside the bound).
+
+        Building a learner precomputes its waveform terms (milliseconds): call it through
+        ``asyncio.to_thread``, then ``use`` the result on the loop.
+        """
         data = self.settings.model_dump()
         data["learning_gain"] = learning_gain
         settings = LearningSettings.model_validate(data)
-        learner = Learner(settings.to_config())
+        return settings, Learner(settings.to_config())
+
+    def use(self, settings: LearningSettings, learner: Learner) -> None:
         self.settings, self.learner = settings, learner
 
     def metrics_only(

@@ -82,8 +82,8 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.START,
                 frozenset({IDLE, STOPPED, FAULT}),
                 TaskCondition.NOT_RUNNING,
-                "continue the unfinished campaign, or open a new one; in fault, clears the "
-                "board fault first",
+                "continue the unfinished campaign, or open a new one; refused while the "
+                "board's e-stop is latched (clear_fault first)",
                 "allowed when idle, stopped or faulted",
             ),
             _rule(
@@ -119,8 +119,17 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.ESTOP,
                 ALL_STATES,
                 TaskCondition.ANY,
-                "e-stop the board first, then cancel the task → fault",
+                "the ESTOP frame goes out at once, bypassing every queue and lock; then the "
+                "task is cancelled → fault",
                 "always allowed",
+            ),
+            _rule(
+                CommandName.CLEAR_FAULT,
+                frozenset({FAULT, STOPPED, IDLE}),
+                TaskCondition.NOT_RUNNING,
+                "clear the fault bits latched on the board (an e-stop among them): the daemon "
+                "never clears an e-stop on its own",
+                "allowed when faulted, stopped or idle with nothing running",
             ),
             _rule(
                 CommandName.SET,

@@ -26,7 +26,7 @@ from typing import Protocol
 
 from piezo_ilc.drivers.errors import UploadRejected
 from piezo_ilc.service.api.models import SetParams
-from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession, bounded
+from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
 from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
@@ -35,13 +35,18 @@ from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.axis.window import TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
-from piezo_ilc.service.errors import LedgerCorruptError, TrialTimeout
+from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
 from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TRIAL_SLACK_S
 
 log = logging.getLogger(__name__)
+
+ESTOP_LATCHED = (
+    "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
+    "not clear it: clear_fault, then start"
+)
 
 
 class Phase(StrEnum):
@@ -174,7 +179,7 @@ class CampaignRunner:
         self._trial_index = campaign.next_trial_index
         return True
 
-    async def prepare_campaign(self, clear_fault: bool) -> None:
+    async def prepare_campaign(self) -> None:
         """Before ``run``: open a new campaign unless an unfinished one continues.
 
         Memory is first re-read from the ledger: a task cancelled while its trial was being
@@ -182,10 +187,6 @@ class CampaignRunner:
         next run repeat a trial the ledger already holds.
         """
         await self.load()
-        session = self._board.session
-        if clear_fault and session is not None:
-            with contextlib.suppress(*BOARD_FAULTS):
-                await bounded(session.clear_fault(), PROBE_TIMEOUT_S, "clear fault")
         if self._campaign is None:
             record = await asyncio.to_thread(
                 self._ledger.start_campaign,
@@ -225,7 +226,10 @@ class CampaignRunner:
             update["step_frequencies_hz"] = params.step_frequencies_hz
         settings = CampaignSettings.model_validate(self._settings.model_dump() | update)
         if params.learning_gain is not None:
-            self.learning.set_learning_gain(params.learning_gain)
+            # off the loop: a flood of `set` must not delay the loop (an e-stop above all)
+            self.learning.use(
+                *await asyncio.to_thread(self.learning.with_learning_gain, params.learning_gain)
+            )
         if update:
             self._settings = settings
             self._plan = Campaign(settings)
@@ -288,12 +292,14 @@ class CampaignRunner:
         return True
 
     async def run(self) -> bool:
-        """Run the remaining trials; True when the campaign finished."""
+        """Run the remaining trials; True when the campaign finished, False when it ended
+        in a fault that needs the operator (the board's e-stop latched)."""
         while True:
             try:
                 await self._run_trials()
             except BOARD_FAULTS as exc:
-                await self._fault_and_recover(exc)
+                if not await self._fault_and_recover(exc):
+                    return False
                 continue
             await self._board.halt(HALT_TIMEOUT_S)
             self.forget_campaign()
@@ -349,6 +355,8 @@ class CampaignRunner:
         try:
             async with asyncio.timeout(deadline_s):
                 async for chunk in stream:
+                    if board.estop_latched():  # seen in the heartbeat, by whoever sent it
+                        raise EStopLatched(ESTOP_LATCHED)
                     done = recorder.feed(
                         chunk.time_s, chunk.alpha, chunk.counts, seq=chunk.seq, lost=chunk.lost
                     )
@@ -370,9 +378,15 @@ class CampaignRunner:
                 board.set_step_frequency(0.0)
         return recorder.result()
 
-    async def _fault_and_recover(self, exc: BaseException) -> None:
+    async def _fault_and_recover(self, exc: BaseException) -> bool:
+        """Report the fault, bring the board to rest and wait for it; then pause. False
+        (and no waiting) when the board's e-stop is latched: only the operator clears it."""
         reason = f"board fault: {type(exc).__name__}: {exc}"
         log.warning("board fault", extra={"axis": self.config.name, "reason": reason})
+        if self._board.estop_latched():
+            self._events.faulted(ESTOP_LATCHED)
+            await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            return False
         self._events.faulted(reason)
         await self._board.halt(PROBE_TIMEOUT_S)
         await self._board.close()
@@ -384,4 +398,9 @@ class CampaignRunner:
                    "waited_s": recovered.waited_s},
         )
         self._board.adopt(recovered.value)
+        if self._board.estop_latched():
+            self._events.faulted(ESTOP_LATCHED)
+            await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            return False
         await self._pause(f"board back after {reason}; resume to continue")
+        return True

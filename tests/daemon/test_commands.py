@@ -81,7 +81,14 @@ async def test_command_state_machine(tmp_path: Path) -> None:
             # the board's latched bits reach the status payload (POWER_ON is not a fault)
             await wait_for(lambda: "board: ESTOP" in axis.status().faults, "board e-stop bit")
             assert "board: POWER_ON" not in axis.status().faults
-            await axis.start()  # clears the fault and continues
+            # the daemon never clears an e-stop on its own: start is refused until the
+            # operator's clear_fault
+            with pytest.raises(CommandRejected, match=r"e-stop .* is latched; clear_fault first"):
+                await axis.start()
+            assert board.state is BoardState.FAULT
+            await axis.clear_fault()
+            assert axis.state is AxisState.STOPPED  # the campaign can continue
+            await axis.start()
             await wait_for(lambda: axis.state is AxisState.RUNNING, "running after e-stop")
             assert board.state is not BoardState.FAULT
             await wait_for(lambda: not any(f.startswith("board:") for f in axis.status().faults),

@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
+import asyncio
 import sqlite3
+import time
 from pathlib import Path
 
 import can
 import pytest
 
-from piezo_ilc.drivers.protocol.constants import UploadStatus
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import (
+    COMMAND_ID,
+    BoardState,
+    Command,
+    FaultFlag,
+    UploadStatus,
+    frame_id,
+)
 from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.axis.runner import ESTOP_LATCHED
+from piezo_ilc.service.errors import CommandRejected
 from tests.rig import (
     actuator,
     boards,
@@ -177,3 +189,38 @@ async def test_classic_can_at_10_hz_is_learned_from_with_exact_loss(tmp_path: Pa
     assert trial.samples_lost == 0
     assert 990 <= trial.samples_received <= 1010
     assert _ledger_trials(config.ledger.path, "x") == [(0, 0, 1)]
+
+
+@pytest.mark.timeout(120)
+async def test_a_rogue_estop_is_a_latched_fault_the_daemon_never_clears(tmp_path: Path) -> None:
+    # Another node e-stops the board mid-trial: the axis must report the latched e-stop
+    # and stay in FAULT, and no probe of the daemon's may send CLEAR_FAULT.
+    with boards(1) as (channel, (board,)):
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, autostart=True,
+            campaign={"trials": 3, "step_frequencies_hz": [5.0], "cycles_per_trial": 20})])
+        async with running_daemon(config) as (daemon, _):
+            axis = daemon.axes["x"]
+            await wait_state(axis, AxisState.RUNNING)
+            await wait_for(lambda: board.step_frequency_hz > 0.0, "walking")
+            rogue = can.Bus(interface="virtual", channel=channel)
+            try:
+                sent = time.monotonic()
+                rogue.send(can.Message(
+                    arbitration_id=frame_id(COMMAND_ID, 1), is_extended_id=False,
+                    data=codec.encode_command(codec.make_command(Command.ESTOP, 77, 0))))
+                await wait_state(axis, AxisState.FAULT, timeout_s=30.0)
+                seen_s = time.monotonic() - sent
+            finally:
+                rogue.shutdown()
+            assert axis.reason == ESTOP_LATCHED
+            assert "board: ESTOP" in axis.status().faults
+            assert not axis.task_running  # no recovery loop probing (and clearing) the board
+            await asyncio.sleep(1.0)
+            assert board.state is BoardState.FAULT and FaultFlag.ESTOP in board.fault_flags
+            with pytest.raises(CommandRejected, match="e-stop"):
+                await axis.start()
+    print(f"\nrogue e-stop seen by the axis after {seen_s * 1e3:.0f} ms (heartbeat 50 ms)")
+    # functional bound, not a benchmark: without the heartbeat check it is the trial's
+    # 13 s timeout
+    assert seen_s < 3.0

@@ -14,11 +14,13 @@ import pytest
 
 from piezo_ilc.drivers.errors import BoardLost
 from piezo_ilc.drivers.stream import TelemetryBatch
-from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.api.models import AxisState, SetParams
 from piezo_ilc.service.axis import Axis
+from piezo_ilc.service.axis.axis import MAX_WAITING_COMMANDS
 from piezo_ilc.service.axis.board import BOARD_FAULTS, BoardSession
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.ledger import CampaignStatus, Ledger
 from tests.rig import Recorder, wait_state
 
@@ -121,6 +123,9 @@ class FakeSession:
     async def estop(self) -> None:
         self.log.append("estop")
 
+    def estop_now(self) -> None:
+        self.log.append("estop_now")
+
     async def clear_fault(self) -> None:
         self.log.append("clear_fault")
 
@@ -178,3 +183,33 @@ async def test_fault_recover_pause_without_a_board(tmp_path: Path) -> None:
         ledger.close()
 
 
+
+
+async def test_estop_bypasses_the_command_queue_and_a_flood_is_refused(tmp_path: Path) -> None:
+    log: list[str] = []
+
+    async def open_session(_config: ActuatorConfig) -> BoardSession:
+        return FakeSession(log)
+
+    ledger = Ledger(tmp_path / "l.db")
+    axis = Axis(ActuatorConfig(name="x"), ledger, open_session, Recorder())
+    try:
+        await axis.load()
+        await axis.board.connect()
+        await axis._command_lock.acquire()  # a long command holds the axis
+        flood = [asyncio.create_task(axis.set_params(SetParams(cycles_per_trial=3)))
+                 for _ in range(3 * MAX_WAITING_COMMANDS)]
+        await asyncio.sleep(0)
+        refused = [t for t in flood if t.done() and isinstance(t.exception(), CommandRejected)]
+        assert len(refused) == 2 * MAX_WAITING_COMMANDS
+        assert "already waiting" in str(refused[0].exception())
+        estop = asyncio.create_task(axis.estop())
+        await asyncio.sleep(0)
+        assert log == ["estop_now"]  # on the bus while the lock is still held
+        axis._command_lock.release()
+        await estop
+        assert axis.state is AxisState.FAULT
+        await asyncio.gather(*flood, return_exceptions=True)
+    finally:
+        await axis.shutdown()
+        ledger.close()
