@@ -1,33 +1,58 @@
 """Daemon configuration: a TOML file plus ``PIEZO_ILC_...`` environment overrides.
 
 Every model forbids unknown keys, so a typo is an error that names the key rather than a
-setting silently ignored. ``load_config`` turns every failure (missing file, TOML syntax,
-validation) into one ``ConfigError`` whose message lists each offending key path.
+setting silently ignored. Values are taken as written: a number key refuses ``true`` and
+``"5"``, an integer key refuses ``1.5``, a yes/no key refuses ``1``, and no number may be
+``inf`` or ``nan`` (:func:`loose_values`). ``load_config`` turns every failure (missing
+file, TOML syntax, validation) into one ``ConfigError`` whose message lists each offending
+key path.
 
 Environment overrides use ``__`` between levels, e.g. ``PIEZO_ILC_LEDGER__PATH=/var/x.db``
 or ``PIEZO_ILC_ZENOH__LISTEN='["tcp/127.0.0.1:7448"]'`` (complex values as JSON); they
-take precedence over the file.
+take precedence over the file. An environment value is text; it is read as a TOML value
+where the key takes a number or a yes/no (``PIEZO_ILC_STATUS_PERIOD_S=0.5``,
+``PIEZO_ILC_ZENOH_ENABLED=false``) and then checked like a value from the file.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import tomllib
+import types
+from collections.abc import Iterator, Mapping
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Union, get_args, get_origin
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticCustomError
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    SettingsError,
+)
 
+from piezo_ilc.drivers.protocol.constants import (
+    DAC_CODE_MAX,
+    DAC_FULL_SCALE_V,
+    NODE_COUNT,
+    TABLE_MIN_LENGTH,
+)
 from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
 from piezo_ilc.service.config_files import (
     SettingsFileError,
     describe_validation_error,
+    key_path,
     read_toml,
 )
+from piezo_ilc.service.learning import WaveformTables
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
+from piezo_ilc.service.logs import LogFormat
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
 ENV_PREFIX = "PIEZO_ILC_"
@@ -38,6 +63,114 @@ DEFAULT_STEP_FREQUENCIES_HZ = (1.0, 10.0, 21.0, 17.0)  # the paper's Fig. 10 sch
 
 class ConfigError(ValueError):
     """The configuration is unreadable or invalid; the message names each bad key."""
+
+
+LOOSE_VALUE_ERROR = "loose_value"  # pydantic error type of the values loose_values refuses
+
+
+def _shown(value: object) -> str:
+    if isinstance(value, bool):
+        return f"a yes/no value ({str(value).lower()})"
+    if isinstance(value, str):
+        return f"the text {value!r}"
+    if isinstance(value, int | float):
+        return repr(value)
+    return f"a {type(value).__name__}"
+
+
+def _scalar_problem(value: object, annotation: object) -> str | None:
+    """Why ``value`` is not taken as written for a key of type ``annotation``, or None."""
+    if annotation is bool:
+        return None if isinstance(value, bool) else f"expected true or false, got {_shown(value)}"
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            return f"expected a whole number, got {_shown(value)}"
+    elif annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return f"expected a number, got {_shown(value)}"
+        if not math.isfinite(value):
+            return f"expected a finite number, got {value}"
+    return None
+
+
+def _value_problems(value: object, annotation: Any, where: tuple[int | str, ...]) -> Iterator[str]:
+    origin, args = get_origin(annotation), get_args(annotation)
+    if origin is Annotated:
+        yield from _value_problems(value, args[0], where)
+    elif isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        if isinstance(value, Mapping):
+            yield from _model_problems(value, annotation, where)
+    elif origin in (Union, types.UnionType):
+        # Optional[X], and float | tuple[float, ...]: judge by the shape of the value.
+        options = [a for a in args if a is not type(None)]
+        if value is None:
+            return
+        sequences = [a for a in options if get_origin(a) in (list, tuple)]
+        if isinstance(value, list | tuple) and sequences:
+            yield from _value_problems(value, sequences[0], where)
+            return
+        scalars = [a for a in options if get_origin(a) is None]
+        if len(scalars) == 1:  # a mixed scalar union (bus options) is pydantic's to judge
+            yield from _value_problems(value, scalars[0], where)
+    elif origin in (list, tuple):
+        if isinstance(value, list | tuple) and args:
+            for index, item in enumerate(value):
+                yield from _value_problems(item, args[0], (*where, index))
+    else:
+        problem = _scalar_problem(value, annotation)
+        if problem is not None:
+            yield f"{key_path(where)}: {problem}"
+
+
+def _model_problems(
+    data: Mapping[str, Any], model: type[BaseModel], where: tuple[int | str, ...]
+) -> Iterator[str]:
+    fields: dict[str, FieldInfo] = model.model_fields
+    for key, value in data.items():
+        if key in fields:  # an unknown key is pydantic's to name
+            yield from _value_problems(value, fields[key].annotation, (*where, key))
+
+
+def loose_values(data: Mapping[str, Any], model: type[BaseModel]) -> list[str]:
+    """``key: problem`` for every value that pydantic would otherwise coerce.
+
+    pydantic's lax mode turns ``true`` into 1, ``"5"`` into 5 and ``1.0`` into an integer,
+    and lets ``inf``/``nan`` through a ``gt=0`` bound; a configuration states what it
+    means, so each of these is refused with the key that holds it.
+    """
+    return list(_model_problems(data, model, ()))
+
+
+def _env_value(text: str) -> object:
+    """An environment value read as a TOML value (``0.5``, ``false``); text otherwise."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _typed_env(data: Mapping[str, Any], model: type[BaseModel]) -> dict[str, Any]:
+    """Environment overrides with number and yes/no leaves converted from text."""
+    typed: dict[str, Any] = {}
+    for key, value in data.items():
+        field = model.model_fields.get(key)
+        annotation = field.annotation if field is not None else None
+        if isinstance(value, Mapping) and isinstance(annotation, type) and issubclass(
+            annotation, BaseModel
+        ):
+            typed[key] = _typed_env(value, annotation)
+        elif isinstance(value, str) and _takes_scalar(annotation):
+            typed[key] = _env_value(value)
+        else:
+            typed[key] = value
+    return typed
+
+
+def _takes_scalar(annotation: Any) -> bool:
+    """Whether a key of this type takes a number or a yes/no (possibly optional)."""
+    if get_origin(annotation) in (Union, types.UnionType):
+        return any(_takes_scalar(a) for a in get_args(annotation))
+    return annotation in (bool, int, float)
 
 
 class _Strict(BaseModel):
@@ -54,10 +187,13 @@ class LedgerSettings(_Strict):
 
 
 class BusSettings(_Strict):
-    """python-can bus selection; mirrors ``drivers.bus.BusConfig``."""
+    """python-can bus selection; mirrors ``drivers.bus.BusConfig``.
 
-    interface: str = "virtual"
-    channel: str = "piezo0"
+    ``interface`` and ``channel`` have no defaults: a board is on a bus someone named.
+    """
+
+    interface: str = Field(description="python-can interface (socketcan, virtual, remote, ...)")
+    channel: str = Field(description="channel of that interface (can0, vcan0, host:port, ...)")
     bitrate: int = Field(1_000_000, gt=0)
     fd: bool = False
     data_bitrate: int | None = Field(None, gt=0)
@@ -137,8 +273,8 @@ class ActuatorConfig(_Strict):
     """One actuator axis: which board, how to learn and what to run."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$")
-    bus: BusSettings = Field(default_factory=BusSettings)
-    node_id: int = Field(1, ge=0, le=127)
+    bus: BusSettings = Field(description="the [actuators.bus] table: which CAN bus")
+    node_id: int = Field(1, description=f"CAN node id of the board, 0..{NODE_COUNT - 1}")
     fd: bool = Field(False, description="use CAN FD frames for this board")
     metres_per_count: float = Field(DEFAULT_METRES_PER_COUNT, gt=0.0)
     learning: LearningSettings = Field(default_factory=LearningSettings)
@@ -151,6 +287,43 @@ class ActuatorConfig(_Strict):
     max_loss_fraction: float = Field(
         0.5, ge=0.0, le=1.0, description="refuse to learn when more samples were lost"
     )
+
+    @field_validator("node_id")
+    @classmethod
+    def _node_in_protocol_range(cls, value: int) -> int:
+        if not 0 <= value < NODE_COUNT:
+            raise ValueError(
+                f"node_id {value} is outside the protocol's node range 0..{NODE_COUNT - 1} "
+                "(the low four bits of every CAN identifier)"
+            )
+        return value
+
+    @field_validator("learning")
+    @classmethod
+    def _voltages_the_board_can_output(cls, value: LearningSettings) -> LearningSettings:
+        if value.voltage_max > DAC_FULL_SCALE_V:
+            raise ValueError(
+                f"voltage_max = {value.voltage_max:g} V is above the board's DAC full scale "
+                f"(DAC_FULL_SCALE_V = {DAC_FULL_SCALE_V:g} V)"
+            )
+        # The tables reach the board as DAC codes; an entry at the top of the range must
+        # come out as that voltage, whatever scaling the learning core applies.
+        out = _board_output_volts(value.voltage_max, value.voltage_max)
+        if abs(out - value.voltage_max) > DAC_FULL_SCALE_V / DAC_CODE_MAX:
+            raise ValueError(
+                f"voltage_max = {value.voltage_max:g} V: a {value.voltage_max:g} V table entry "
+                f"would reach the board as {out:.4g} V (the learning core scales the DAC codes "
+                f"by voltage_max, the board by its full scale DAC_FULL_SCALE_V = "
+                f"{DAC_FULL_SCALE_V:g} V); set voltage_max = {DAC_FULL_SCALE_V:g}"
+            )
+        return value
+
+
+def _board_output_volts(volts: float, voltage_max: float) -> float:
+    """The voltage the board outputs for a table entry of ``volts`` (the upload's codes)."""
+    table = np.full((4, TABLE_MIN_LENGTH), volts)
+    code = int(WaveformTables(table, voltage_max=voltage_max).to_dac_codes()[0, 0])
+    return code / DAC_CODE_MAX * DAC_FULL_SCALE_V
 
 
 class DaemonConfig(BaseSettings):
@@ -169,6 +342,9 @@ class DaemonConfig(BaseSettings):
     status_period_s: float = Field(0.25, gt=0.0, le=60.0)
     telemetry_decimation: int = Field(100, ge=1, description="publish every Nth sample")
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
+    log_format: LogFormat = Field(
+        LogFormat.LOGFMT, description="logfmt (key=value) or json (one object per line)"
+    )
     learning_worker: WorkerKind = Field(
         WorkerKind.PROCESS, description="learn in worker processes (own GIL) or threads"
     )
@@ -185,7 +361,18 @@ class DaemonConfig(BaseSettings):
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         # Environment first: an override set by the operator beats the file.
-        return (env_settings, init_settings)
+        return (_TypedEnvSource(settings_cls, env_settings), init_settings)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _values_as_written(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            problems = loose_values(data, cls)
+            if problems:
+                raise PydanticCustomError(
+                    LOOSE_VALUE_ERROR, "{problems}", {"problems": "\n".join(problems)}
+                )
+        return data
 
     @model_validator(mode="after")
     def _unique_axes(self) -> DaemonConfig:
@@ -205,9 +392,32 @@ class DaemonConfig(BaseSettings):
         return self
 
 
+class _TypedEnvSource(PydanticBaseSettingsSource):
+    """pydantic-settings' environment source, numbers and yes/no read from their text."""
+
+    def __init__(self, settings_cls: type[BaseSettings], env: PydanticBaseSettingsSource):
+        super().__init__(settings_cls)
+        self._env = env
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        return self._env.get_field_value(field, field_name)
+
+    def __call__(self) -> dict[str, Any]:
+        return _typed_env(self._env(), self.settings_cls)
+
+
 def _format_validation_error(error: ValidationError, source: str) -> str:
     lines = [f"invalid configuration {source}:"]
-    lines += [f"  {line}" for line in describe_validation_error(error)]
+    for item in error.errors(include_url=False):
+        if item["type"] == LOOSE_VALUE_ERROR:
+            lines += [f"  {line}" for line in str(item["ctx"]["problems"]).splitlines()]
+    if len(lines) == 1:
+        # pydantic words a validator's own message as "Value error, ..."; the message is
+        # the plain sentence.
+        lines += [
+            "  " + line.replace(": Value error, ", ": ", 1)
+            for line in describe_validation_error(error)
+        ]
     return "\n".join(lines)
 
 
@@ -230,6 +440,11 @@ def config_from_mapping(data: dict[str, Any], source: str = "<mapping>") -> Daem
         return DaemonConfig(**data)
     except ValidationError as exc:
         raise ConfigError(_format_validation_error(exc, source)) from exc
+    except SettingsError as exc:  # an environment override that is not valid JSON
+        raise ConfigError(
+            f"invalid configuration {source}: {exc} (lists and tables are given as JSON, "
+            """e.g. PIEZO_ILC_ZENOH__LISTEN='["tcp/127.0.0.1:7448"]')"""
+        ) from exc
 
 
 def load_config(path: str | Path) -> DaemonConfig:
