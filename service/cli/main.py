@@ -3,17 +3,20 @@
 Each module in ``COMMAND_MODULES`` defines ``register(subparsers)``, which adds its
 sub-commands and sets ``handler`` (a callable taking the parsed namespace and returning
 an exit code). Modules import their heavy dependencies inside the handler so that
-``piezo-ilc --help`` stays fast.
+``piezo-ilc --help`` stays fast. A module that is missing or fails to import is a broken
+installation: every command refuses to run and says which module and why (exit 70),
+rather than the command vanishing from the help.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
+import importlib.metadata
 import sys
 from collections.abc import Callable, Sequence
 
+DISTRIBUTION = "piezo-ilc"
 COMMAND_MODULES = (
     "piezo_ilc.service.cli.tables_cmd",
     "piezo_ilc.service.cli.learn_cmd",
@@ -25,26 +28,58 @@ COMMAND_MODULES = (
     "piezo_ilc.service.cli.demo_cmd",
     "piezo_ilc.service.cli.experiment_cmd",
 )
+EXIT_BROKEN_INSTALL = 70  # sysexits EX_SOFTWARE: a command module cannot be loaded
 
 Handler = Callable[[argparse.Namespace], int]
 
 
-def build_parser() -> argparse.ArgumentParser:
+class BrokenCommandModule(RuntimeError):
+    """A command module is missing, fails to import, or has no ``register``."""
+
+
+def version() -> str:
+    """The installed distribution's version (``unknown`` when run from an uninstalled tree)."""
+    try:
+        return importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _register(name: str, subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    try:
+        module = importlib.import_module(name)
+    except Exception as exc:  # any failure at import time is the same broken install
+        raise BrokenCommandModule(
+            f"command module {name} cannot be imported: {type(exc).__name__}: {exc}"
+        ) from exc
+    register = getattr(module, "register", None)
+    if not callable(register):
+        raise BrokenCommandModule(f"command module {name} has no register(subparsers)")
+    register(subparsers)
+
+
+def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
+    """The full parser; raises BrokenCommandModule naming the first module that fails."""
     parser = argparse.ArgumentParser(
         prog="piezo-ilc",
         description="Piezo stepper controller: alpha-domain learning of walking waveforms.",
     )
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {version()}",
+        help="print the installed version and exit",
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue
-        module = importlib.import_module(name)
-        module.register(subparsers)
+    for name in modules:
+        _register(name, subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except BrokenCommandModule as exc:
+        print(f"piezo-ilc: broken installation: {exc}", file=sys.stderr)
+        return EXIT_BROKEN_INSTALL
     args = parser.parse_args(argv)
     handler: Handler = args.handler
     try:

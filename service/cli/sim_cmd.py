@@ -3,17 +3,29 @@
 Example (two terminals, one virtual bus shared through python-can-remote, or vcan0)::
 
     piezo-ilc sim --interface socketcan --channel vcan0 --node-id 1 --fd
+
+Prints one ready line on stdout once the board answers (``sim board ready: ...``) and a
+summary when it stops; log records (python-can's warnings, ...) go to stderr as logfmt
+or JSON lines. Exit status: 0 after a stop, 2 bad arguments or actuator, 3 bus unusable.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
 from types import FrameType
 
+from piezo_ilc.drivers.protocol.constants import NODE_COUNT
+
 READY_LINE = "sim board ready"
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_BUS_UNUSABLE = 3
+
+log = logging.getLogger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -22,33 +34,49 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description="Simulated piezo amplifier board (protocol of drivers/protocol) with "
         "the physics plant, real-time paced, until Ctrl-C / SIGTERM.",
     )
-    parser.add_argument("--interface", required=True,
-                        help="python-can interface name (virtual, socketcan, remote, ...)")
-    parser.add_argument("--channel", required=True, help="channel of that interface")
-    parser.add_argument("--node-id", type=int, default=1, help="board node id 0..15")
+    parser.add_argument("--interface", required=True, metavar="NAME",
+                        help="python-can interface (virtual, socketcan, remote, ...)")
+    parser.add_argument("--channel", required=True, metavar="CHANNEL",
+                        help="channel of that interface (vcan0, ws://127.0.0.1:PORT/, ...)")
+    parser.add_argument("--node-id", type=int, default=1, metavar="N",
+                        help=f"board node id, 0..{NODE_COUNT - 1} (default: %(default)s)")
     parser.add_argument("--fd", action="store_true", help="CAN FD framing (64-byte frames)")
-    parser.add_argument("--bitrate", type=int, default=1_000_000)
-    parser.add_argument("--data-bitrate", type=int, default=5_000_000)
-    parser.add_argument("--actuator", default="default",
-                        help='actuator name or TOML path for the plant, or "ideal" for the '
-                        "table-following plant")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--watchdog-ms", type=float, default=100.0,
-                        help="set-point watchdog [ms]")
-    parser.add_argument("--duration", type=float, default=None,
+    parser.add_argument("--bitrate", type=int, default=1_000_000, metavar="BIT_PER_S",
+                        help="nominal bit rate (default: %(default)s)")
+    parser.add_argument("--data-bitrate", type=int, default=5_000_000, metavar="BIT_PER_S",
+                        help="CAN FD data-phase bit rate (default: %(default)s)")
+    parser.add_argument("--actuator", default="default", metavar="NAME_OR_FILE",
+                        help='shipped actuator name or TOML path for the plant, or "ideal" '
+                        "for the table-following plant (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="random seed of the plant's noise (default: %(default)s)")
+    parser.add_argument("--watchdog-ms", type=float, default=100.0, metavar="MS",
+                        help="set-point watchdog (default: %(default)s ms)")
+    parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                         help="stop after this many seconds (default: run until interrupted)")
+    parser.add_argument("--log-level", default="WARNING", metavar="LEVEL",
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                        help="DEBUG, INFO, WARNING or ERROR (default: %(default)s)")
+    parser.add_argument("--log-format", default="logfmt", metavar="FORMAT",
+                        choices=("logfmt", "json"),
+                        help="logfmt or json log lines on stderr (default: %(default)s)")
     parser.set_defaults(handler=run_sim)
 
 
+def _fail(message: str, code: int) -> int:
+    print(f"piezo-ilc sim: {message}", file=sys.stderr)
+    return code
+
+
 def run_sim(args: argparse.Namespace) -> int:
-    from piezo_ilc.drivers.bus import BusConfig, open_bus
-    from piezo_ilc.drivers.errors import BoardError
-    from piezo_ilc.sim_bus.board import SimulatedBoard
+    from piezo_ilc.service.logs import configure_logging
     from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 
-    if not 0 <= args.node_id <= 15:
-        print(f"error: --node-id {args.node_id} outside 0..15", file=sys.stderr)
-        return 2
+    if not 0 <= args.node_id < NODE_COUNT:
+        return _fail(f"--node-id {args.node_id} is outside the protocol's node range "
+                     f"0..{NODE_COUNT - 1}", EXIT_USAGE)
+    if args.watchdog_ms <= 0 or (args.duration is not None and args.duration < 0):
+        return _fail("--watchdog-ms must be > 0 and --duration >= 0", EXIT_USAGE)
     plant: object
     if args.actuator == "ideal":
         plant = lambda _seed: TableFollowingPlant()  # noqa: E731
@@ -58,15 +86,25 @@ def run_sim(args: argparse.Namespace) -> int:
 
             plant = load_actuator(args.actuator)
         except (ImportError, ValueError, OSError) as exc:
-            print(f"error: actuator {args.actuator!r}: {exc}", file=sys.stderr)
-            return 2
+            return _fail(f"actuator {args.actuator!r}: {exc}", EXIT_USAGE)
+    handler = configure_logging(args.log_level, args.log_format)
+    try:
+        return _run_board(args, plant)
+    finally:
+        logging.getLogger().removeHandler(handler)
+
+
+def _run_board(args: argparse.Namespace, plant: object) -> int:
+    from piezo_ilc.drivers.bus import BusConfig, open_bus
+    from piezo_ilc.drivers.errors import BoardError
+    from piezo_ilc.sim_bus.board import SimulatedBoard
+
     try:
         config = BusConfig(interface=args.interface, channel=args.channel,
                            bitrate=args.bitrate, fd=args.fd, data_bitrate=args.data_bitrate)
         bus = open_bus(config)
     except BoardError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return _fail(f"cannot open the bus: {exc}", EXIT_BUS_UNUSABLE)
     done = threading.Event()
 
     def on_signal(_signum: int, _frame: FrameType | None) -> None:
@@ -79,6 +117,9 @@ def run_sim(args: argparse.Namespace) -> int:
         board.start()
         print(f"{READY_LINE}: node {args.node_id} on {args.interface}:{args.channel}"
               f"{' (FD)' if args.fd else ''}", flush=True)
+        log.info("sim board ready", extra={"node_id": args.node_id,
+                                           "bus": f"{args.interface}:{args.channel}",
+                                           "fd": args.fd})
         done.wait(args.duration)
     except KeyboardInterrupt:
         pass
@@ -88,4 +129,6 @@ def run_sim(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
     print(f"sim board stopped: {board.frames_sent} frames sent, "
           f"{board.malformed_frames} malformed received", flush=True)
-    return 0
+    log.info("sim board stopped", extra={"frames_sent": board.frames_sent,
+                                         "malformed_frames": board.malformed_frames})
+    return EXIT_OK
