@@ -4,12 +4,19 @@
 #   deploy/can-setup.sh classic [IFACE] [BITRATE]            # CAN 2.0, default can0 1 Mbit/s
 #   deploy/can-setup.sh fd [IFACE] [BITRATE] [DATA_BITRATE]  # CAN FD, default 1 / 5 Mbit/s
 #   deploy/can-setup.sh vcan [IFACE]                         # virtual vcan0 (FD-capable)
-#   deploy/can-setup.sh down [IFACE]
+#   deploy/can-setup.sh down IFACE                           # the interface is required
 #
 # The bit rates must match the board's; the [actuators.bus] table of the daemon
 # configuration then names the interface: interface = "socketcan", channel = "can0",
 # fd = true for CAN FD (SocketCAN takes its bit rates from here, not from the TOML).
+# At boot, systemd-networkd does the same from deploy/systemd-networkd/ (docs/deploy.md).
 set -euo pipefail
+
+usage() {
+    # The comment block at the top of this file, up to its first non-comment line.
+    awk 'NR > 1 && /^#/ { print; next } NR > 1 { exit }' "$0"
+    exit 2
+}
 
 mode=${1:-}
 iface=${2:-}
@@ -38,11 +45,12 @@ vcan)
     ip link set "$iface" up
     ;;
 down)
-    ip link set "${iface:-can0}" down
+    # No default here: taking down the wrong bus stops a board mid-walk.
+    [ -n "$iface" ] || usage
+    ip link set "$iface" down
     ;;
 *)
-    sed -n '2,12p' "$0"
-    exit 2
+    usage
     ;;
 esac
 ip -details link show "$iface"
