@@ -10,10 +10,12 @@ gives (logfmt, the default)::
     ts=2026-12-15T10:00:00.123Z level=info logger=piezo_ilc.service.axis.runner
     msg="trial recorded" axis=x trial=3 rms_td_m=1.2e-09
 
-Under systemd (``JOURNAL_STREAM`` set) the timestamp is left to the journal and each line
-starts with the syslog priority prefix (``<6>``), so ``journalctl -p warning`` filters by
-level. ``extra`` keys must not be LogRecord attributes (``name``, ``msg``, ``args``, ...):
-logging refuses those.
+Under systemd, when stderr is the journal (``JOURNAL_STREAM`` names its device and inode,
+sd-daemon(3)), the timestamp is left to the journal and each line starts with the syslog
+priority prefix (``<6>``), so ``journalctl -p warning`` filters by level. A process that
+merely inherited the variable (a shell started by a service) keeps plain lines.
+``extra`` keys must not be LogRecord attributes (``name``, ``msg``, ``args``, ...): logging
+refuses those.
 """
 
 from __future__ import annotations
@@ -111,6 +113,19 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(data, ensure_ascii=False, default=str)
 
 
+def stderr_is_journal(stream: TextIO | None = None) -> bool:
+    """Whether ``stream`` (default stderr) is the journal stream systemd connected."""
+    expected = os.environ.get("JOURNAL_STREAM", "")
+    device, _, inode = expected.partition(":")
+    if not (device.isdigit() and inode.isdigit()):
+        return False
+    try:
+        info = os.fstat((stream if stream is not None else sys.stderr).fileno())
+    except (OSError, ValueError, AttributeError):  # closed, or not a real file (a test's)
+        return False
+    return (info.st_dev, info.st_ino) == (int(device), int(inode))
+
+
 def configure_logging(
     level: str = "info",
     log_format: LogFormat | str = LogFormat.LOGFMT,
@@ -122,7 +137,7 @@ def configure_logging(
     """
     chosen = LogFormat(log_format)
     handler = logging.StreamHandler(stream if stream is not None else sys.stderr)
-    journald = "JOURNAL_STREAM" in os.environ and stream is None
+    journald = stderr_is_journal(stream)
     handler.setFormatter(
         JsonFormatter() if chosen is LogFormat.JSON else LogfmtFormatter(journald=journald)
     )

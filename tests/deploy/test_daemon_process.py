@@ -35,28 +35,39 @@ def daemon_config(tmp_path: Path, log_format: str, zenoh: bool = True) -> Path:
 
 
 def run_daemon_under_notify(
-    tmp_path: Path, log_format: str, extra_env: dict[str, str] | None = None
+    tmp_path: Path, log_format: str, journal: str = "none"
 ) -> tuple[dict[str, str], dict[str, str], int, list[str]]:
     """Start the daemon with a fake $NOTIFY_SOCKET, stop it with SIGTERM once READY.
 
-    Returns the READY message, the STOPPING message, the exit code and the stderr lines.
+    ``journal``: "none" (no JOURNAL_STREAM), "stderr" (JOURNAL_STREAM names the stderr
+    pipe, as systemd does), "inherited" (it names some other file). Returns the READY
+    message, the STOPPING message, the exit code and the stderr lines.
     """
-    with FakeNotifySocket(tmp_path / "notify") as notify:
-        env = {**os.environ, "NOTIFY_SOCKET": notify.address, **(extra_env or {})}
-        process = subprocess.Popen(
-            [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config",
-             str(daemon_config(tmp_path, log_format))],
-            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        )
+    read_end, write_end = os.pipe()
+    env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+    if journal != "none":
+        info = os.stat("/dev/null") if journal == "inherited" else os.fstat(write_end)
+        env["JOURNAL_STREAM"] = f"{info.st_dev}:{info.st_ino}"
+    with FakeNotifySocket(tmp_path / "notify") as notify, os.fdopen(read_end) as stderr:
+        env["NOTIFY_SOCKET"] = notify.address
+        try:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config",
+                 str(daemon_config(tmp_path, log_format))],
+                cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=write_end,
+            )
+        finally:
+            os.close(write_end)
         try:
             ready = notify.receive(START_TIMEOUT_S)
             process.send_signal(signal.SIGTERM)
             stopping = notify.receive(30.0)
-            _, err = process.communicate(timeout=60)
+            process.wait(timeout=60)
+            err = stderr.read()
         finally:
             if process.poll() is None:
                 process.kill()
-                process.communicate()
+                process.wait()
     return ready, stopping, process.returncode, err.splitlines()
 
 
@@ -86,13 +97,19 @@ def test_json_lines(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(240)
 def test_under_journald_lines_carry_the_priority_and_no_timestamp(tmp_path: Path) -> None:
-    _, _, code, lines = run_daemon_under_notify(
-        tmp_path, "logfmt", extra_env={"JOURNAL_STREAM": "8:12345"})
+    _, _, code, lines = run_daemon_under_notify(tmp_path, "logfmt", journal="stderr")
     assert code == 0, lines
     assert lines and all(line.startswith("<") for line in lines)
     info = [line for line in lines if "daemon ready" in line]
     assert len(info) == 1 and info[0].startswith("<6>level=info ")
     assert "ts" not in parse_logfmt(info[0][3:])
+
+
+@pytest.mark.timeout(240)
+def test_an_inherited_journal_variable_keeps_plain_lines(tmp_path: Path) -> None:
+    _, _, code, lines = run_daemon_under_notify(tmp_path, "logfmt", journal="inherited")
+    assert code == 0, lines
+    assert lines and all(parse_logfmt(line)["ts"] for line in lines)
 
 
 def test_sd_notify_without_systemd_sends_nothing() -> None:
