@@ -1,10 +1,14 @@
-"""A fake systemd notification socket and a logfmt reader for the deployment tests."""
+"""A fake systemd notification socket, a process run under it, and a logfmt reader."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import socket
+import subprocess
+import threading
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -58,3 +62,72 @@ class FakeNotifySocket:
         traceback: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class NotifiedProcess:
+    """A command (the daemon) run as systemd runs a Type=notify service: with a fake
+    ``$NOTIFY_SOCKET``, stderr on a pipe, optionally ``JOURNAL_STREAM`` naming that pipe.
+
+    ``with NotifiedProcess(...) as run:`` starts it and waits for READY (``run.ready``);
+    ``run.stop()`` sends SIGTERM, waits for STOPPING and the exit, and returns the
+    STOPPING message; then ``run.returncode`` and ``run.stderr``. Leaving the block kills
+    a process that is still running.
+    """
+
+    def __init__(self, command: list[str], notify_path: Path, *, cwd: Path,
+                 env: dict[str, str], ready_timeout_s: float, journal: bool = False) -> None:
+        self.command, self.notify_path, self.cwd = command, notify_path, cwd
+        self.env = dict(env)
+        self.ready_timeout_s, self.journal = ready_timeout_s, journal
+        self.ready: dict[str, str] = {}
+        self.returncode: int | None = None
+        self._chunks: list[str] = []
+
+    @property
+    def stderr(self) -> str:
+        self._reader.join(timeout=30)
+        return "".join(self._chunks)
+
+    def __enter__(self) -> Self:
+        self.notify = FakeNotifySocket(self.notify_path)
+        read_end, write_end = os.pipe()
+        if self.journal:
+            info = os.fstat(write_end)
+            self.env["JOURNAL_STREAM"] = f"{info.st_dev}:{info.st_ino}"
+        self.env["NOTIFY_SOCKET"] = self.notify.address
+        try:
+            self.process = subprocess.Popen(self.command, cwd=self.cwd, env=self.env,
+                                            stdout=subprocess.DEVNULL, stderr=write_end)
+        finally:
+            os.close(write_end)
+        stream = os.fdopen(read_end, encoding="utf-8", errors="replace")
+        self._reader = threading.Thread(target=lambda: self._chunks.append(stream.read()),
+                                        name="stderr-reader", daemon=True)
+        self._reader.start()
+        try:
+            self.ready = self.notify.receive(self.ready_timeout_s)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self, timeout_s: float = 60.0) -> dict[str, str]:
+        self.process.send_signal(signal.SIGTERM)
+        stopping = self.notify.receive(30.0)
+        self.returncode = self.process.wait(timeout=timeout_s)
+        return stopping
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        value: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.returncode = self.process.returncode
+        self.notify.close()

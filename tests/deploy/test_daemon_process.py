@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
-import subprocess
 import sys
 import uuid
 from pathlib import Path
@@ -15,7 +13,7 @@ import pytest
 
 from piezo_ilc.service.cli.daemon_cmd import sd_notify
 from tests.conftest import free_tcp_port
-from tests.deploy.notify import FakeNotifySocket, parse_logfmt
+from tests.deploy.notify import FakeNotifySocket, NotifiedProcess, parse_logfmt
 
 REPO = Path(__file__).resolve().parents[2]
 START_TIMEOUT_S = 90.0  # a cold start imports numpy, scipy, zenoh on a shared machine
@@ -36,39 +34,23 @@ def daemon_config(tmp_path: Path, log_format: str, zenoh: bool = True) -> Path:
 
 def run_daemon_under_notify(
     tmp_path: Path, log_format: str, journal: str = "none"
-) -> tuple[dict[str, str], dict[str, str], int, list[str]]:
+) -> tuple[dict[str, str], dict[str, str], int | None, list[str]]:
     """Start the daemon with a fake $NOTIFY_SOCKET, stop it with SIGTERM once READY.
 
     ``journal``: "none" (no JOURNAL_STREAM), "stderr" (JOURNAL_STREAM names the stderr
     pipe, as systemd does), "inherited" (it names some other file). Returns the READY
     message, the STOPPING message, the exit code and the stderr lines.
     """
-    read_end, write_end = os.pipe()
     env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
-    if journal != "none":
-        info = os.stat("/dev/null") if journal == "inherited" else os.fstat(write_end)
+    if journal == "inherited":
+        info = os.stat("/dev/null")
         env["JOURNAL_STREAM"] = f"{info.st_dev}:{info.st_ino}"
-    with FakeNotifySocket(tmp_path / "notify") as notify, os.fdopen(read_end) as stderr:
-        env["NOTIFY_SOCKET"] = notify.address
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config",
-                 str(daemon_config(tmp_path, log_format))],
-                cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=write_end,
-            )
-        finally:
-            os.close(write_end)
-        try:
-            ready = notify.receive(START_TIMEOUT_S)
-            process.send_signal(signal.SIGTERM)
-            stopping = notify.receive(30.0)
-            process.wait(timeout=60)
-            err = stderr.read()
-        finally:
-            if process.poll() is None:
-                process.kill()
-                process.wait()
-    return ready, stopping, process.returncode, err.splitlines()
+    command = [sys.executable, "-m", "piezo_ilc.service.cli.main", "daemon", "--config",
+               str(daemon_config(tmp_path, log_format))]
+    with NotifiedProcess(command, tmp_path / "notify", cwd=REPO, env=env,
+                         ready_timeout_s=START_TIMEOUT_S, journal=journal == "stderr") as run:
+        stopping = run.stop()
+    return run.ready, stopping, run.returncode, run.stderr.splitlines()
 
 
 @pytest.mark.timeout(240)

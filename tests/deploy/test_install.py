@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.deploy.notify import FakeNotifySocket
+from tests.deploy.notify import NotifiedProcess
 
 REPO = Path(__file__).resolve().parents[2]
 INSTALL = REPO / "deploy" / "install.sh"
@@ -132,22 +132,15 @@ def test_the_installed_daemon_and_simulator_run(installed: Path, tmp_path: Path)
         '[[actuators]]\nname = "x"\n[actuators.bus]\ninterface = "virtual"\n'
         'channel = "installed"\n', encoding="utf-8")
     assert run_installed(installed, "daemon", "--config", str(config), "--check").returncode == 0
-    with FakeNotifySocket(tmp_path / "notify") as notify:
-        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-        env["NOTIFY_SOCKET"] = notify.address
-        process = subprocess.Popen(
-            [str(installed / PREFIX.lstrip("/") / ".venv/bin/piezo-ilc"), "daemon", "--config",
-             str(config)], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE, text=True)
-        try:
-            assert notify.receive(120.0)["READY"] == "1"
-            process.terminate()
-            _, err = process.communicate(timeout=60)
-        finally:
-            if process.poll() is None:
-                process.kill()
-                process.communicate()
-    assert process.returncode == 0, err
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "JOURNAL_STREAM")}
+    command = [str(installed / PREFIX.lstrip("/") / ".venv/bin/piezo-ilc"), "daemon",
+               "--config", str(config)]
+    with NotifiedProcess(command, tmp_path / "notify", cwd=tmp_path, env=env,
+                         ready_timeout_s=120.0) as run:
+        assert run.ready["READY"] == "1"
+        run.stop()
+    err = run.stderr
+    assert run.returncode == 0, err
     assert "daemon ready" in err
 
 

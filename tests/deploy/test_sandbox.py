@@ -14,7 +14,6 @@ import ctypes.util
 import json
 import os
 import shutil
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -25,7 +24,7 @@ import pytest
 
 from tests.conftest import free_tcp_port
 from tests.daemon.test_sigkill import remote_board
-from tests.deploy.notify import FakeNotifySocket, parse_logfmt
+from tests.deploy.notify import NotifiedProcess, parse_logfmt
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT = REPO / "deploy" / "piezo-ilc.service"
@@ -126,29 +125,21 @@ def _applied_trials(ledger: Path) -> list[int]:
 @needs_mdwe
 @pytest.mark.timeout(300)
 def test_a_campaign_runs_in_the_units_sandbox(tmp_path: Path) -> None:
-    with remote_board() as (port, _channel, _board), \
-            FakeNotifySocket(tmp_path / "notify") as notify:
+    with remote_board() as (port, _channel, _board):
         command = [sys.executable, str(SANDBOX), str(UNIT), "--", sys.executable, "-m",
                    "piezo_ilc.service.cli.main", "daemon", "--config",
                    str(_config(tmp_path, port))]
-        process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
-                                   stderr=subprocess.PIPE, text=True,
-                                   env={**os.environ, "NOTIFY_SOCKET": notify.address})
-        try:
-            assert notify.receive(90.0)["READY"] == "1"
+        with NotifiedProcess(command, tmp_path / "notify", cwd=REPO, env=dict(os.environ),
+                             ready_timeout_s=90.0) as run:
+            assert run.ready["READY"] == "1"
             deadline = time.monotonic() + CAMPAIGN_TIMEOUT_S
             while len(_applied_trials(tmp_path / "ledger.sqlite3")) < TRIALS:
-                assert process.poll() is None, process.communicate()[1]
+                assert run.alive(), run.stderr
                 assert time.monotonic() < deadline, "the campaign did not finish"
                 time.sleep(0.2)
-            process.send_signal(signal.SIGTERM)
-            assert notify.receive(30.0)["STOPPING"] == "1"
-            _, err = process.communicate(timeout=60)
-        finally:
-            if process.poll() is None:
-                process.kill()
-                process.communicate()
-    assert process.returncode == 0, err
+            assert run.stop()["STOPPING"] == "1"
+    err = run.stderr
+    assert run.returncode == 0, err
     # Every trial was learned from (in a worker process, inside the same filter).
     assert _applied_trials(tmp_path / "ledger.sqlite3") == [1] * TRIALS
     records = [parse_logfmt(line) for line in err.splitlines()]
