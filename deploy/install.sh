@@ -97,11 +97,13 @@ done
 [ -f "$source_tree/LICENSE" ] && install_file "$source_tree/LICENSE" "$prefix/LICENSE" 644
 
 install_file "$here/piezo-ilc.sysusers.conf" /etc/sysusers.d/piezo-ilc.conf 644
-if [ "$root" = "" ] && command -v systemd-sysusers >/dev/null; then
+if [ "$root" != "" ]; then
+    say "not creating the user under $root (systemd-sysusers runs on the target at boot)"
+elif command -v systemd-sysusers >/dev/null; then
     systemd-sysusers /etc/sysusers.d/piezo-ilc.conf
     say "user piezo-ilc: $(id piezo-ilc)"
 else
-    say "not creating the user under $root (systemd-sysusers runs on the target at boot)"
+    die "no systemd-sysusers: create the system user piezo-ilc (home /var/lib/piezo-ilc)"
 fi
 
 mkdir -p "$root/etc/piezo-ilc"
