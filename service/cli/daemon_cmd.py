@@ -1,10 +1,10 @@
 """`piezo-ilc daemon --config FILE`: run the daemon in the foreground until SIGTERM/SIGINT.
 
-Exit codes: 0 after a clean stop (with ``--check``: the configuration is valid), 2 for a
-bad configuration (the daemon's TOML or the Zenoh configuration it names: restarting
-cannot fix either), 3 when the daemon cannot start (bus unreachable, ledger unusable,
-Zenoh endpoint in use). Logs go to stderr as logfmt or JSON lines (``log_format``,
-:mod:`piezo_ilc.service.logs`).
+Exit codes: 0 after a clean stop (with ``--check``: the configuration is valid), 1 when
+the daemon failed after it was ready, 2 for a bad configuration (the daemon's TOML or the
+Zenoh configuration it names: restarting cannot fix either), 3 when the daemon cannot
+start (bus unreachable, ledger unusable, Zenoh endpoint in use). Logs go to stderr as
+logfmt or JSON lines (``log_format``, :mod:`piezo_ilc.service.logs`).
 
 Under systemd (``Type=notify``) the daemon tells the service manager ``READY=1`` once its
 axes are loaded and the operator surface is up, and ``STOPPING=1`` when a stop begins
@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from piezo_ilc.service.daemon import Daemon
 
 EXIT_OK = 0
+EXIT_FAILED = 1
 EXIT_BAD_CONFIG = 2
 EXIT_CANNOT_START = 3
 
@@ -70,8 +71,8 @@ def register(subparsers: Any) -> None:
         "daemon",
         help="run the controller daemon in the foreground",
         description="Run every configured actuator's campaign; stop with SIGTERM or Ctrl-C. "
-        "Exit status: 0 clean stop, 2 bad configuration, 3 cannot start (bus, ledger, "
-        "Zenoh endpoint).",
+        "Exit status: 0 clean stop, 1 failed while running, 2 bad configuration, 3 cannot "
+        "start (bus, ledger, Zenoh endpoint).",
     )
     parser.add_argument(
         "--config",
@@ -98,6 +99,12 @@ class _BadZenohConfig(Exception):
     """The Zenoh configuration cannot be used (exit 2, not a restartable failure)."""
 
 
+class _Progress:
+    """How far the run got: an error before READY is 'cannot start', after it 'failed'."""
+
+    ready = False
+
+
 async def _attach_operator_surface(daemon: Daemon, config: DaemonConfig) -> Any:
     """The Zenoh publisher and queryables (service.zenoh_api)."""
     from piezo_ilc.service.daemon import DaemonError
@@ -112,7 +119,7 @@ async def _attach_operator_surface(daemon: Daemon, config: DaemonConfig) -> Any:
         raise DaemonError(f"cannot start the Zenoh operator surface: {exc}") from exc
 
 
-async def _serve(config: DaemonConfig, with_zenoh: bool) -> None:
+async def _serve(config: DaemonConfig, with_zenoh: bool, progress: _Progress) -> None:
     """Start, report ready, wait for SIGTERM/SIGINT, report stopping, stop."""
     from piezo_ilc.service.daemon import Daemon
 
@@ -130,6 +137,7 @@ async def _serve(config: DaemonConfig, with_zenoh: bool) -> None:
         if with_zenoh:
             surface = await _attach_operator_surface(daemon, config)
         names = ", ".join(daemon.axes)
+        progress.ready = True
         sd_notify(f"READY=1\nSTATUS=serving {len(daemon.axes)} actuator(s): {names}")
         log.info(
             "daemon ready",
@@ -145,8 +153,10 @@ async def _serve(config: DaemonConfig, with_zenoh: bool) -> None:
             await daemon.stop()
         finally:
             if surface is not None:
-                with contextlib.suppress(Exception):
+                try:
                     await surface.close()
+                except Exception as exc:  # the boards are halted already; say so, go on
+                    log.warning("closing the Zenoh surface failed", extra={"error": str(exc)})
             for sig in installed:
                 loop.remove_signal_handler(sig)
 
@@ -195,12 +205,16 @@ def run(args: argparse.Namespace) -> int:
         print(_summary(config, with_zenoh))
         return EXIT_OK
     handler = configure_logging(config.log_level, config.log_format)
+    progress = _Progress()
     try:
-        asyncio.run(_serve(config, with_zenoh))
+        asyncio.run(_serve(config, with_zenoh, progress))
     except _BadZenohConfig as exc:
         log.error("bad Zenoh configuration", extra={"reason": str(exc)})
         return EXIT_BAD_CONFIG
     except (BoardError, DaemonError, LedgerError, OSError) as exc:
+        if progress.ready:
+            log.error("daemon failed", extra={"reason": str(exc)})
+            return EXIT_FAILED
         log.error("cannot start", extra={"reason": str(exc)})
         return EXIT_CANNOT_START
     finally:
