@@ -82,7 +82,8 @@ def test_daemon_process_with_zenoh_stops_cleanly_on_sigterm(tmp_path: Path) -> N
     path.write_text(
         f'[ledger]\npath = "{tmp_path / "l.db"}"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
-        '[[actuators]]\nname = "x"\n', encoding="utf-8")  # virtual bus, no board, no autostart
+        '[[actuators]]\nname = "x"\n[actuators.bus]\ninterface = "virtual"\n'
+        'channel = "sigterm-test"\n', encoding="utf-8")  # virtual bus, no board, no autostart
     log = tmp_path / "daemon.log"
     with log.open("wb") as out:
         process = subprocess.Popen(

@@ -58,7 +58,7 @@ async def _max_lag(stop: asyncio.Event) -> float:
 async def test_learning_never_stalls_the_loop(
     tmp_path: Path, record_property: Callable[[str, object], None]
 ) -> None:
-    config = ActuatorConfig(name="x")
+    config = ActuatorConfig(name="x", bus={"interface": "virtual", "channel": "lag"})
     assert config.learning.harmonics == 100
     ledger = Ledger(tmp_path / "l.db")
     learning = LearningLink(config.learning)

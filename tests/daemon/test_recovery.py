@@ -24,6 +24,8 @@ from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.ledger import CampaignStatus, Ledger
 from tests.rig import Recorder, wait_state
 
+BUS = {"interface": "virtual", "channel": "no-board"}  # never opened: the sessions are fakes
+
 
 class FakeClock:
     """Sleep and clock that advance simulated time only."""
@@ -159,7 +161,7 @@ async def test_fault_recover_pause_without_a_board(tmp_path: Path) -> None:
     ledger = Ledger(tmp_path / "l.db")
     recorder = Recorder()
     policy = RecoveryPolicy(Backoff(0.5, 2.0, 10.0), BOARD_FAULTS, fake.sleep, fake.clock)
-    axis = Axis(ActuatorConfig(name="x"), ledger, open_session, recorder, recovery=policy)
+    axis = Axis(ActuatorConfig(name="x", bus=BUS), ledger, open_session, recorder, recovery=policy)
     started = time.monotonic()
     try:
         await axis.load()
@@ -192,7 +194,7 @@ async def test_estop_bypasses_the_command_queue_and_a_flood_is_refused(tmp_path:
         return FakeSession(log)
 
     ledger = Ledger(tmp_path / "l.db")
-    axis = Axis(ActuatorConfig(name="x"), ledger, open_session, Recorder())
+    axis = Axis(ActuatorConfig(name="x", bus=BUS), ledger, open_session, Recorder())
     try:
         await axis.load()
         await axis.board.connect()

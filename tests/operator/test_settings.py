@@ -113,7 +113,7 @@ def test_cli_connection_settings_from_a_daemon_config(tmp_path: Path) -> None:
     toml = tmp_path / "daemon.toml"
     toml.write_text(
         '[zenoh]\nlisten = ["tcp/127.0.0.1:7600"]\nprefix = "lab"\ncommands = "read-only"\n'
-        '[[actuators]]\nname = "x"\n'
+        '[[actuators]]\nname = "x"\n[actuators.bus]\ninterface = "virtual"\nchannel = "c"\n'
     )
     args = argparse.Namespace(config=toml, prefix=None, zenoh_config=None, connect=None)
     settings = settings_from_args(args)
