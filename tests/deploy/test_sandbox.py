@@ -117,7 +117,7 @@ settle_s = 0.05
 def _applied_trials(ledger: Path) -> list[int]:
     try:
         with sqlite3.connect(f"file:{ledger}?mode=ro", uri=True, timeout=1.0) as db:
-            return [row[0] for row in db.execute("SELECT update_applied FROM trials")]
+            return [row[0] for row in db.execute("SELECT verdict = 'learned' FROM trials")]
     except sqlite3.Error:  # not created yet, or locked for a moment
         return []
 
