@@ -159,30 +159,9 @@ class TrialEntry:
         return self.verdict is TrialVerdict.LEARNED
 
 
-@dataclass(frozen=True)
-class TrialRow:
-    """A committed trial as stored, decoded."""
+@dataclass(frozen=True, kw_only=True)
+class TrialRow(TrialEntry):
+    """A committed trial as stored, decoded: the entry plus its row ids."""
 
     id: int
-    campaign_id: int | None
-    actuator: str
-    kind: WindowKind
-    trial_index: int
-    iteration: int
-    ran_state_id: int | None
-    table_crc32: int | None
-    profile: str
-    profile_json: str
-    mean_step_frequency_hz: float
-    samples_received: int
-    samples_lost: int
-    metrics: TrialMetricsPayload | None
-    verdict: TrialVerdict
-    reason: str | None
     new_state_id: int | None
-    started_unix_s: float
-    finished_unix_s: float
-
-    @property
-    def update_applied(self) -> bool:
-        return self.verdict is TrialVerdict.LEARNED

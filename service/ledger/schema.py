@@ -9,7 +9,31 @@ SCHEMA_VERSION = 2
 # SQLite's header field for the application (PRAGMA application_id): "PILC".
 APPLICATION_ID = 0x50494C43
 
-TABLES_SQL = """
+# The columns of the trials table (version 2), shared by the schema and the migration.
+TRIALS_COLUMNS_SQL = """    id INTEGER PRIMARY KEY,
+    campaign_id INTEGER REFERENCES campaigns(id),
+    actuator TEXT NOT NULL,
+    kind TEXT NOT NULL DEFAULT 'campaign' CHECK (kind IN ('campaign', 'operation')),
+    trial_index INTEGER NOT NULL,
+    iteration INTEGER NOT NULL,
+    ran_state_id INTEGER REFERENCES learned_states(id),
+    table_crc32 INTEGER,
+    profile TEXT NOT NULL,
+    profile_json TEXT NOT NULL,
+    mean_step_frequency_hz REAL NOT NULL,
+    samples_received INTEGER NOT NULL,
+    samples_lost INTEGER NOT NULL,
+    metrics_json TEXT,
+    verdict TEXT NOT NULL CHECK (verdict IN ('learned', 'refused', 'reverted')),
+    reason TEXT,
+    new_state_id INTEGER REFERENCES learned_states(id),
+    started_unix_s REAL NOT NULL,
+    finished_unix_s REAL NOT NULL,
+    UNIQUE (campaign_id, trial_index),
+    CHECK ((kind = 'campaign') = (campaign_id IS NOT NULL))
+"""
+
+TABLES_SQL = f"""
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE campaigns (
     id INTEGER PRIMARY KEY,
@@ -43,28 +67,7 @@ CREATE TABLE table_sets (
     knot_step_frequency_hz REAL
 );
 CREATE TABLE trials (
-    id INTEGER PRIMARY KEY,
-    campaign_id INTEGER REFERENCES campaigns(id),
-    actuator TEXT NOT NULL,
-    kind TEXT NOT NULL DEFAULT 'campaign' CHECK (kind IN ('campaign', 'operation')),
-    trial_index INTEGER NOT NULL,
-    iteration INTEGER NOT NULL,
-    ran_state_id INTEGER REFERENCES learned_states(id),
-    table_crc32 INTEGER,
-    profile TEXT NOT NULL,
-    profile_json TEXT NOT NULL,
-    mean_step_frequency_hz REAL NOT NULL,
-    samples_received INTEGER NOT NULL,
-    samples_lost INTEGER NOT NULL,
-    metrics_json TEXT,
-    verdict TEXT NOT NULL CHECK (verdict IN ('learned', 'refused', 'reverted')),
-    reason TEXT,
-    new_state_id INTEGER REFERENCES learned_states(id),
-    started_unix_s REAL NOT NULL,
-    finished_unix_s REAL NOT NULL,
-    UNIQUE (campaign_id, trial_index),
-    CHECK ((kind = 'campaign') = (campaign_id IS NOT NULL))
-);
+{TRIALS_COLUMNS_SQL});
 CREATE TABLE raw_samples (
     trial_id INTEGER PRIMARY KEY REFERENCES trials(id) ON DELETE CASCADE,
     sample_count INTEGER NOT NULL,
@@ -121,28 +124,7 @@ V1_DIVERGENCE_PREFIX = "divergence guard: "
 MIGRATE_V1_SQL = f"""
 ALTER TABLE table_sets ADD COLUMN knot_step_frequency_hz REAL;
 CREATE TABLE trials_v2 (
-    id INTEGER PRIMARY KEY,
-    campaign_id INTEGER REFERENCES campaigns(id),
-    actuator TEXT NOT NULL,
-    kind TEXT NOT NULL DEFAULT 'campaign' CHECK (kind IN ('campaign', 'operation')),
-    trial_index INTEGER NOT NULL,
-    iteration INTEGER NOT NULL,
-    ran_state_id INTEGER REFERENCES learned_states(id),
-    table_crc32 INTEGER,
-    profile TEXT NOT NULL,
-    profile_json TEXT NOT NULL,
-    mean_step_frequency_hz REAL NOT NULL,
-    samples_received INTEGER NOT NULL,
-    samples_lost INTEGER NOT NULL,
-    metrics_json TEXT,
-    verdict TEXT NOT NULL CHECK (verdict IN ('learned', 'refused', 'reverted')),
-    reason TEXT,
-    new_state_id INTEGER REFERENCES learned_states(id),
-    started_unix_s REAL NOT NULL,
-    finished_unix_s REAL NOT NULL,
-    UNIQUE (campaign_id, trial_index),
-    CHECK ((kind = 'campaign') = (campaign_id IS NOT NULL))
-);
+{TRIALS_COLUMNS_SQL});
 INSERT INTO trials_v2 (id, campaign_id, actuator, kind, trial_index, iteration,
     ran_state_id, table_crc32, profile, profile_json, mean_step_frequency_hz,
     samples_received, samples_lost, metrics_json, verdict, reason, new_state_id,
