@@ -1,36 +1,101 @@
-"""Records the client hands out: the board's status, upload results, counters."""
+"""Records the client hands out: the board's status, upload and selection results, counters."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 from piezo_ilc.drivers.protocol.constants import BoardState, FaultFlag
+from piezo_ilc.drivers.protocol.selection import BankContent
+from piezo_ilc.drivers.protocol.tables import knot_hz
+
+
+@dataclass(frozen=True)
+class BankStatus:
+    """What one bank holds, from the heartbeat's BANK_STATUS frame."""
+
+    bank: int
+    valid: bool
+    table_length: int  # entries per channel, 0 when empty
+    knot_code: int  # knot in units of KNOT_SCALE_HZ, 0: no knot (any f)
+    crc32: int  # CRC32 of the bank's data bytes
+
+    @property
+    def knot_hz(self) -> float | None:
+        return knot_hz(self.knot_code)
+
+    @property
+    def content(self) -> BankContent | None:
+        """The bank as the selection CRC sees it (None when empty)."""
+        return BankContent(self.crc32, self.knot_code) if self.valid else None
+
+
+@dataclass(frozen=True)
+class SelectionStatus:
+    """The heartbeat's SELECTION_STATUS: the pending selection if any, else the running one.
+
+    ``alpha_rad``: pending: where it will take over; running: the α of its first sample.
+    ``token``: of the SELECT that asked for it; ``switch_count``: selections that took over
+    since power-up, modulo 256.
+    """
+
+    pending: bool
+    selection: tuple[int, int] | None
+    token: int
+    alpha_rad: float
+    switch_count: int
 
 
 @dataclass(frozen=True)
 class BoardStatus:
-    """The board's latest heartbeat (STATUS with its motion and position parts)."""
+    """The board's latest heartbeat (STATUS with its motion, position, bank and selection
+    parts)."""
 
     state: BoardState
     fault_flags: FaultFlag
-    active_bank: int
-    activation_pending: bool
-    banks_valid: tuple[bool, bool]
-    table_crc: int
+    selection: tuple[int, int] | None  # running (low, high) banks, None: no selection yet
+    selection_crc: int  # drivers.protocol.selection.selection_crc of it (0 without one)
+    selection_pending: bool
+    banks: tuple[BankStatus, ...]  # banks 0, 1, 2
+    selection_status: SelectionStatus
     alpha_rad: float
     step_frequency_hz: float
     position_counts: int
     time: float  # board clock [s]
     malformed_frames: int  # as counted by the board, modulo 256
 
+    @property
+    def banks_valid(self) -> tuple[bool, ...]:
+        return tuple(bank.valid for bank in self.banks)
+
+    @property
+    def estopped(self) -> bool:
+        """The board's e-stop latch is set (ESTOP bit or state FAULT)."""
+        return FaultFlag.ESTOP in self.fault_flags or self.state is BoardState.FAULT
+
 
 @dataclass(frozen=True)
 class UploadResult:
+    """A table upload the board accepted and a heartbeat then confirmed."""
+
     bank: int
     crc32: int
+    knot_hz: float | None
     frames_sent: int
-    duration_s: float
+    duration_s: float  # first frame sent .. confirmed by a heartbeat
+    confirm_s: float  # the board's ACCEPTED .. the confirming heartbeat
     table_length: int
+
+
+@dataclass(frozen=True)
+class SelectionResult:
+    """A selection running on the board, as a heartbeat showed it."""
+
+    selection: tuple[int, int]
+    crc32: int  # selection CRC the heartbeat reported (= the one the host computed)
+    token: int
+    switch_alpha_rad: float  # α of the first sample under the new selection
+    requested_alpha_rad: float | None  # the angle asked for (None: next cycle boundary)
+    duration_s: float  # SELECT sent .. the heartbeat showing it running
 
 
 @dataclass(frozen=True)
@@ -40,12 +105,17 @@ class ClientStats:
     telemetry_frames: int = 0
     malformed_frames: int = 0
     status_frames: int = 0
+    incomplete_heartbeats: int = 0  # a STATUS without all its parts since the previous one
     resyncs: int = 0
     board_resets: int = 0
     batches_dropped: int = 0
     setpoints_sent: int = 0
     bus_errors: int = 0
     isotp_errors: int = 0
+    foreign_upload_results: int = 0  # verdicts not matching the transfer in flight
+    uploads_unconfirmed: int = 0
+    table_mismatches: int = 0  # heartbeats starting a run of a selection CRC not activated
+    estops_seen: int = 0  # e-stop latches seen set (from any node)
 
 
 @dataclass

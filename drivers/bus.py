@@ -2,17 +2,21 @@
 transport that routes received frames by node id so several clients share one bus.
 
 python-can style: one abstract bus (``can.BusABC``), back-ends chosen by ``interface``
-name. The transport owns the bus, one ``can.Notifier`` (a reader thread), the optional
-traffic recorder and the ISO-TP stacks (can-isotp's ``NotifierBasedCanStack`` on the same
-notifier).
+name, extra back-end arguments in ``BusConfig.options``. :meth:`CanTransport.open` is the
+one place the host opens a bus. The transport owns the bus, one ``can.Notifier`` (a reader
+thread), the optional traffic recorder (:mod:`drivers.recording`) and the ISO-TP stacks
+(can-isotp's ``NotifierBasedCanStack`` on the same notifier).
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import socket
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,12 +26,19 @@ from piezo_ilc.drivers.errors import BusError, BusOff, ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
     ISOTP_BOARD_TO_HOST_ID,
+    ISOTP_FD_BOARD_TO_HOST_ID,
+    ISOTP_FD_HOST_TO_BOARD_ID,
     ISOTP_HOST_TO_BOARD_ID,
+    SELECT_ID,
     SETPOINT_ID,
     frame_id,
+    isotp_ids,
     split_id,
 )
 from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
+from piezo_ilc.drivers.recording import BusRecorder, check_rotation, recording_format
+
+log = logging.getLogger(__name__)
 
 # SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
 # hands error frames over with this class in the arbitration id.
@@ -38,7 +49,14 @@ NOTIFIER_POLL_S = 0.05
 # dead interface does not spin a core.
 RECV_ERROR_BACKOFF_S = 0.1
 # Frames the host sends; received copies of them (another host, an echo) are not routed.
-_HOST_BASES = frozenset({COMMAND_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID})
+_HOST_BASES = frozenset({COMMAND_ID, SELECT_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
+                         ISOTP_FD_HOST_TO_BOARD_ID})
+# The board's ISO-TP frames go to the ISO-TP stacks, which listen on the notifier directly.
+_ISOTP_BOARD_BASES = frozenset({ISOTP_BOARD_TO_HOST_ID, ISOTP_FD_BOARD_TO_HOST_ID})
+# can.Bus arguments BusConfig sets itself; options may not repeat them.
+_BUS_KEYWORDS = frozenset({"interface", "channel", "bitrate", "fd", "data_bitrate",
+                           "receive_own_messages"})
+OptionValue = str | int | float | bool
 
 FrameSink = Callable[[can.Message], None]
 ErrorSink = Callable[[BusError], None]
@@ -46,7 +64,16 @@ ErrorSink = Callable[[BusError], None]
 
 @dataclass(frozen=True)
 class BusConfig:
-    """Which CAN bus to open: python-can interface name and channel, rates, FD, recording."""
+    """Which CAN bus to open and how: python-can interface and channel, rates, FD, extra
+    back-end arguments, the socket receive buffer, recording.
+
+    - ``options``: further keyword arguments for ``can.Bus`` (e.g. python-can-remote's);
+      they may not repeat the fields above them.
+    - ``receive_buffer_bytes``: SO_RCVBUF of a SocketCAN socket (socketcan only): room
+      for the frames that arrive while the host is busy (FD telemetry is 1429 frames/s).
+    - ``log_path``: record all traffic, format by suffix (``drivers.recording``);
+      ``log_max_bytes``: rotate to a new file at this size (.asc .blf .csv .log).
+    """
 
     interface: str
     channel: str
@@ -54,21 +81,41 @@ class BusConfig:
     fd: bool = False
     data_bitrate: int = 5_000_000
     receive_own_messages: bool = False
-    log_path: Path | None = None  # .blf or .asc (python-can writers), replay with can.player
+    options: Mapping[str, OptionValue] = field(default_factory=dict)
+    receive_buffer_bytes: int | None = None
+    log_path: Path | None = None
+    log_max_bytes: int | None = None
 
     def __post_init__(self) -> None:
         if not self.interface or not self.channel:
             raise ProtocolError("BusConfig needs an interface and a channel")
         if self.bitrate <= 0 or self.data_bitrate <= 0:
             raise ProtocolError("bit rates must be positive")
-        if self.log_path is not None and Path(self.log_path).suffix.lower() not in (
-            ".blf", ".asc",
-        ):
-            raise ProtocolError(f"log_path must end in .blf or .asc, got {self.log_path}")
+        repeated = sorted(_BUS_KEYWORDS & set(self.options))
+        if repeated:
+            raise ProtocolError(f"bus options repeat BusConfig fields: {', '.join(repeated)}")
+        for key, value in self.options.items():
+            if not isinstance(key, str) or not isinstance(value, str | int | float | bool):
+                raise ProtocolError(f"bus option {key!r}: {value!r} is not a plain value")
+        if self.receive_buffer_bytes is not None:
+            size = self.receive_buffer_bytes
+            if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
+                raise ProtocolError(
+                    f"receive_buffer_bytes must be a positive integer, got {size!r}")
+            if self.interface != "socketcan":
+                raise ProtocolError("receive_buffer_bytes applies to the socketcan interface")
+        if self.log_path is not None:
+            recording_format(Path(self.log_path))
+            check_rotation(Path(self.log_path), self.log_max_bytes)
+        elif self.log_max_bytes is not None:
+            raise ProtocolError("log_max_bytes without a log_path")
 
 
 def open_bus(config: BusConfig) -> can.BusABC:
-    """Open the python-can bus named by ``config``; failures become :class:`BusError`."""
+    """Open the python-can bus named by ``config``; failures become :class:`BusError`.
+
+    (Hosts open buses through :meth:`CanTransport.open`; this is also the board side's.)
+    """
     kwargs: dict[str, Any] = {
         "interface": config.interface,
         "channel": config.channel,
@@ -81,10 +128,44 @@ def open_bus(config: BusConfig) -> can.BusABC:
         kwargs["fd"] = True
         if config.interface != "socketcan":
             kwargs["data_bitrate"] = config.data_bitrate
+    kwargs.update(config.options)
     try:
-        return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         raise BusError(f"cannot open {config.interface}:{config.channel}: {exc}") from exc
+    if config.receive_buffer_bytes is not None:
+        try:
+            set_receive_buffer(bus, config.receive_buffer_bytes)
+        except BaseException:
+            bus.shutdown()
+            raise
+    return bus
+
+
+def set_receive_buffer(bus: can.BusABC, size: int) -> int:
+    """Set SO_RCVBUF of a SocketCAN bus's socket; returns the size the kernel reports.
+
+    The kernel caps SO_RCVBUF at net.core.rmem_max; a privileged process (CAP_NET_ADMIN)
+    is allowed more through SO_RCVBUFFORCE, which is tried when the cap bites. The
+    kernel reports twice the size asked for (its bookkeeping overhead).
+    """
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        raise BusError(f"{type(bus).__name__} has no socket for a receive buffer")
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+        effective = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+        force = getattr(socket, "SO_RCVBUFFORCE", None)
+        if effective < 2 * size and force is not None:
+            with contextlib.suppress(PermissionError):  # unprivileged: rmem_max stays
+                sock.setsockopt(socket.SOL_SOCKET, force, size)
+            effective = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError as exc:
+        raise BusError(f"cannot set the receive buffer to {size} bytes: {exc}") from exc
+    if effective < 2 * size:
+        log.warning("receive buffer capped by net.core.rmem_max", extra={
+            "requested_bytes": size, "effective_bytes": effective})
+    return effective
 
 
 class IsoTpLink:
@@ -133,7 +214,7 @@ class _Router(can.Listener):
         if msg.is_extended_id or msg.is_remote_frame:
             return
         base, node_id = split_id(msg.arbitration_id)
-        if base in _HOST_BASES or base == ISOTP_BOARD_TO_HOST_ID:
+        if base in _HOST_BASES or base in _ISOTP_BOARD_BASES:
             return  # the ISO-TP stacks have their own listeners
         sink = transport._sinks.get(node_id)
         if sink is not None:
@@ -148,20 +229,16 @@ class CanTransport:
     """One bus + one notifier shared by the clients of the boards on it."""
 
     def __init__(self, bus: can.BusABC, *, log_path: Path | None = None,
-                 owns_bus: bool = False) -> None:
+                 log_max_bytes: int | None = None, owns_bus: bool = False) -> None:
         self.bus = bus
         self._owns_bus = owns_bus
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
-        self._record_lock = threading.Lock()
         self._sinks: dict[int, tuple[FrameSink, ErrorSink]] = {}
         self._links: list[IsoTpLink] = []
-        self.writer: can.Listener | None = None
+        self.recorder: BusRecorder | None = None
         if log_path is not None:
-            try:
-                self.writer = can.Logger(str(log_path))
-            except (OSError, ValueError) as exc:
-                raise BusError(f"cannot record to {log_path}: {exc}") from exc
+            self.recorder = BusRecorder(Path(log_path), max_bytes=log_max_bytes)
         self.frames_sent = 0
         self.frames_received = 0
         self.error_frames = 0
@@ -171,10 +248,12 @@ class CanTransport:
 
     @classmethod
     def open(cls, config: BusConfig) -> CanTransport:
-        """Open the configured bus and own it (closed with the transport)."""
+        """Open the configured bus and own it (closed with the transport): the one place
+        the host creates a ``can.Bus``. BusError when it cannot be opened or recorded."""
         bus = open_bus(config)
         try:
-            return cls(bus, log_path=config.log_path, owns_bus=True)
+            return cls(bus, log_path=config.log_path, log_max_bytes=config.log_max_bytes,
+                       owns_bus=True)
         except BaseException:
             bus.shutdown()
             raise
@@ -196,32 +275,40 @@ class CanTransport:
             self._sinks = {k: v for k, v in self._sinks.items() if k != node_id}
 
     def send(self, msg: can.Message) -> None:
-        """Send one frame (and record it); failures become :class:`BusError`."""
+        """Send one frame (and record it, stamped with its send time, as transmitted);
+        failures become :class:`BusError`."""
         if self._closed:
             raise BusError("transport is closed")
         try:
             # the event loop and the ISO-TP threads send; not every back-end is
-            # thread-safe (python-can-remote writes one websocket)
+            # thread-safe (python-can-remote writes one websocket). Held for one frame.
             with self._send_lock:
                 self.bus.send(msg)
+                sent_at = time.time()
         except (can.CanError, OSError, ValueError) as exc:
             raise BusError(f"CAN send failed: {exc}") from exc
         self.frames_sent += 1
-        self._record(msg)
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.record(can.Message(
+                timestamp=sent_at, arbitration_id=msg.arbitration_id, data=msg.data,
+                is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, is_rx=False,
+                channel=msg.channel))
 
     def _record(self, msg: can.Message) -> None:
-        if self.writer is not None:
-            with self._record_lock:  # the writers are not thread-safe
-                self.writer.on_message_received(msg)
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.record(msg)
 
     def isotp_link(self, node_id: int, *, fd: bool,
                    error_handler: Callable[[Exception], None] | None = None,
                    timeout_s: float = ISOTP_TIMEOUT_S) -> IsoTpLink:
-        """A host-side ISO-TP channel to board ``node_id``."""
+        """A host-side ISO-TP channel to board ``node_id`` (its classic or FD identifiers)."""
+        host_to_board, board_to_host = isotp_ids(fd=fd)
         link = IsoTpLink(
-            self, frame_id(ISOTP_HOST_TO_BOARD_ID, node_id),
-            frame_id(ISOTP_BOARD_TO_HOST_ID, node_id), fd=fd, error_handler=error_handler,
-            timeout_s=timeout_s,
+            self, frame_id(host_to_board, node_id), frame_id(board_to_host, node_id), fd=fd,
+            error_handler=error_handler, timeout_s=timeout_s,
         )
         self._links.append(link)
         return link
@@ -250,10 +337,9 @@ class CanTransport:
             link.close()
         self._links.clear()
         self.notifier.stop(timeout=2.0)
-        if self.writer is not None:
-            with self._record_lock:
-                self.writer.stop()
-                self.writer = None
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
         if self._owns_bus:
             self.bus.shutdown()
 

@@ -1,13 +1,22 @@
-"""Asyncio client of one board: connect, upload and activate tables, commands, the f_alpha
-set-point stream, status updates and telemetry batches.
+"""Asyncio client of one board: connect, upload tables into banks, select the banks the
+board blends, commands, the f_alpha set-point stream, status updates and telemetry.
 
 The client owns the lifecycle, the public API and the reactions to heartbeats (connected,
-lost, restarted); its parts: :mod:`drivers.receiver` decodes what the board sends (frames
-handed over by python-can's notifier thread, decoded on the loop), :mod:`drivers.control`
-sends commands and the set-point stream, :mod:`drivers.upload` transfers tables over
-ISO-TP, :mod:`drivers.timeouts` names every timeout. All state changes happen on the loop.
-Tasks owned by the client: the set-point stream and the silence supervisor, both cancelled
-and awaited by :meth:`BoardClient.close`.
+lost, restarted, e-stopped, running a selection it did not activate); its parts:
+:mod:`drivers.receiver` decodes what the board sends (frames handed over by python-can's
+notifier thread, decoded on the loop), :mod:`drivers.control` sends commands, selections
+and the set-point stream, :mod:`drivers.upload` transfers tables over ISO-TP,
+:mod:`drivers.heartbeat_watch` waits for the heartbeats that confirm uploads and
+selections, :mod:`drivers.timeouts` names every timeout. All state changes happen on the
+loop. Tasks owned by the client: the set-point stream and the silence supervisor, both
+cancelled and awaited by :meth:`BoardClient.close`.
+
+Integrity (PROTOCOL.md, "Integrity"): an upload counts once a heartbeat shows the bank
+holding it; a selection once a heartbeat shows it running with the selection CRC the
+client computed. From then on every heartbeat must report that CRC: another one raises
+:class:`TableMismatch` into the telemetry iterators and pending calls. A board e-stop latch
+raises :class:`BoardEStopped` the same way, within one heartbeat; the client never clears
+it on its own.
 """
 
 from __future__ import annotations
@@ -15,27 +24,57 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
-from typing import Any, Self
+import logging
+import math
+from typing import Self
 
 import can
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.drivers.board_status import BoardStatus, ClientStats, Counters, UploadResult
+from piezo_ilc.drivers.board_status import (
+    BoardStatus,
+    ClientStats,
+    Counters,
+    SelectionResult,
+    UploadResult,
+)
 from piezo_ilc.drivers.bus import CanTransport
 from piezo_ilc.drivers.control import CommandChannel, SetpointStream
 from piezo_ilc.drivers.errors import (
     BoardError,
+    BoardEStopped,
     BoardLost,
     BoardReset,
     BoardTimeout,
     BusError,
+    CommandNacked,
     NotConnected,
     ProtocolError,
+    TableMismatch,
 )
+from piezo_ilc.drivers.heartbeat_watch import HeartbeatWatch
 from piezo_ilc.drivers.protocol import codec
-from piezo_ilc.drivers.protocol.constants import TABLE_BANKS, Command, frame_id
-from piezo_ilc.drivers.protocol.tables import encode_transfer, table_crc32, validate_codes
+from piezo_ilc.drivers.protocol.constants import (
+    ALPHA_SCALE_RAD,
+    TABLE_BANKS,
+    Command,
+    CommandResult,
+    frame_id,
+)
+from piezo_ilc.drivers.protocol.selection import (
+    BankContent,
+    next_cycle_boundary,
+    selection_crc,
+)
+from piezo_ilc.drivers.protocol.tables import (
+    HEADER_SIZE,
+    encode_transfer,
+    knot_code,
+    peek_header,
+    table_crc32,
+    validate_codes,
+)
 from piezo_ilc.drivers.receiver import FrameReceiver, call_in_loop
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.drivers.subscription import END, Subscription
@@ -49,18 +88,23 @@ from piezo_ilc.drivers.timeouts import (
     SETPOINT_PERIOD_S,
     SUPERVISOR_PERIOD_S,
     UPLOAD_BASE_TIMEOUT_S,
+    UPLOAD_CONFIRM_TIMEOUT_S,
     UPLOAD_PER_FRAME_TIMEOUT_S,
     ClientTimeouts,
 )
-from piezo_ilc.drivers.upload import TableUploader
+from piezo_ilc.drivers.upload import PlannedUpload, TableUploader
 
 __all__ = [  # the named timeouts (drivers.timeouts) are re-exported, as before the split
     "ACTIVATION_TIMEOUT_S", "BOARD_SILENT_TIMEOUT_S", "COMMAND_ACK_TIMEOUT_S",
     "CONNECT_TIMEOUT_S", "ISOTP_IDLE_TIMEOUT_S", "RESET_DETECTION_S", "SETPOINT_PERIOD_S",
-    "SUPERVISOR_PERIOD_S", "UPLOAD_BASE_TIMEOUT_S", "UPLOAD_PER_FRAME_TIMEOUT_S",
+    "SUPERVISOR_PERIOD_S", "UPLOAD_BASE_TIMEOUT_S", "UPLOAD_CONFIRM_TIMEOUT_S",
+    "UPLOAD_PER_FRAME_TIMEOUT_S",
     "BoardClient", "BoardStatus", "ClientState", "ClientStats", "ClientTimeouts",
-    "Subscription", "UploadResult",
+    "SelectionResult", "Subscription", "UploadResult",
 ]
+
+log = logging.getLogger(__name__)
+TWO_PI = 2.0 * math.pi
 
 
 class ClientState(enum.Enum):
@@ -91,7 +135,7 @@ class BoardClient:
         self._uploader: TableUploader | None = None  # created by connect()
         self._telemetry_subs: set[Subscription[TelemetryBatch]] = set()
         self._status_subs: set[Subscription[BoardStatus]] = set()
-        self._activation_waiters: list[tuple[int, asyncio.Future[None]]] = []
+        self._watch = HeartbeatWatch()
         self._connected: asyncio.Future[None] | None = None
         self._commands = CommandChannel(self._send, ack_timeout_s=self.timeouts.command_ack_s)
         self._receiver = FrameReceiver(
@@ -103,6 +147,14 @@ class BoardClient:
         self._tasks: list[asyncio.Task[None]] = []
         self._last_heartbeat = 0.0
         self._bus_fault: BusError | None = None
+        # integrity: what this client put in each bank, the selection CRC it activated
+        # (None: it has not selected yet), the one it is selecting, and what it last saw
+        self._bank_records: list[BankContent | None] = [None] * TABLE_BANKS
+        self._expected_crc: int | None = None
+        self._selecting_crc: int | None = None
+        self._select_lock = asyncio.Lock()
+        self._table_mismatch: TableMismatch | None = None
+        self._estop_latched = False
 
     # ---------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> Self:
@@ -129,9 +181,12 @@ class BoardClient:
             timeout_s=self.timeouts.isotp_s,
         )
         self._uploader = TableUploader(
-            link, fd=self.fd, base_timeout_s=self.timeouts.upload_base_s,
+            link, self._watch, self._counters, fd=self.fd,
+            base_timeout_s=self.timeouts.upload_base_s,
             per_frame_timeout_s=self.timeouts.upload_per_frame_s,
-            isotp_timeout_s=self.timeouts.isotp_s, require_connected=self._require_connected,
+            isotp_timeout_s=self.timeouts.isotp_s,
+            confirm_timeout_s=self.timeouts.upload_confirm_s,
+            require_connected=self._require_connected,
         )
         self._tasks = [
             asyncio.create_task(self._setpoints.run(), name=f"board{self.node_id}-setpoint"),
@@ -202,15 +257,39 @@ class BoardClient:
     def step_frequency_hz(self) -> float:
         return self._setpoints.frequency_hz
 
+    @property
+    def expected_selection_crc(self) -> int | None:
+        """The selection CRC this client activated last (every heartbeat is checked
+        against it), None before its first selection or after a board restart."""
+        return self._expected_crc
+
+    @property
+    def table_mismatch(self) -> TableMismatch | None:
+        """The mismatch the latest heartbeat shows, None when it reports the CRC expected."""
+        return self._table_mismatch
+
+    @property
+    def estopped(self) -> bool:
+        """The latest heartbeat shows the board's e-stop latch set."""
+        return self._estop_latched
+
     def status_updates(self) -> Subscription[BoardStatus]:
-        """Async iterator of every heartbeat from now on."""
+        """Async iterator of every heartbeat from now on (ends with BoardLost, not with an
+        e-stop or a mismatch: the statuses show those)."""
         self._require_open()
         return Subscription(self._status_subs, self._counters)
 
     def telemetry(self) -> Subscription[TelemetryBatch]:
-        """Async iterator of telemetry batches from now on."""
+        """Async iterator of telemetry batches from now on.
+
+        Raises BoardLost / BoardReset / BusError, TableMismatch (also at once when the
+        latest heartbeat already shows one) and BoardEStopped, each ending the iteration.
+        """
         self._require_open()
-        return Subscription(self._telemetry_subs, self._counters)
+        sub: Subscription[TelemetryBatch] = Subscription(self._telemetry_subs, self._counters)
+        if self._table_mismatch is not None:
+            sub.put(self._table_mismatch)
+        return sub
 
     def set_step_frequency(self, hz: float) -> None:
         """Set f_alpha [Hz]; the client's stream sends it now and every period."""
@@ -230,69 +309,143 @@ class BoardClient:
         self.set_step_frequency(0.0)
         await self._command(Command.STOP)
 
-    async def estop(self) -> None:
-        """Emergency stop: the board goes to FAULT with outputs at 0 V."""
+    def estop_now(self) -> asyncio.Future[codec.CommandAck]:
+        """Emergency stop, sent before this returns: the ESTOP frame goes straight to the
+        bus (no queue, no lock of the client; only the transport's per-frame send lock).
+
+        Call it on the client's event loop; nothing is awaited. The set-point stream is
+        set to 0 as well. Returns the future of the board's COMMAND_ACK (BoardTimeout after
+        the acknowledgement timeout); awaiting it is optional. Works on a silent board too.
+        """
+        if self._loop is None or self.state is ClientState.CLOSED:
+            raise NotConnected(f"e-stop in client state {self.state.value}")
         self._setpoints.frequency_hz = 0.0
-        await self._command(Command.ESTOP, allow_lost=True)
+        return self._commands.send_now(Command.ESTOP)
+
+    async def estop(self) -> None:
+        """Emergency stop (:meth:`estop_now`) and wait for the board's acknowledgement."""
+        ack = await self.estop_now()
+        if ack.result is not CommandResult.OK:
+            raise CommandNacked(Command.ESTOP.name, ack.result)
 
     async def zero_position(self) -> None:
         await self._command(Command.ZERO_POSITION)
 
     async def clear_fault(self) -> None:
+        """Clear the board's latched faults (the e-stop included): an explicit call only."""
         await self._command(Command.CLEAR_FAULT)
 
-    async def activate_bank(self, bank: int) -> None:
-        """Switch the board to ``bank``; returns once the board reports it active.
+    def free_banks(self) -> list[int]:
+        """Banks neither in the running nor in the pending selection (latest heartbeat),
+        the one after the running low bank first: where the next upload may go."""
+        status = self._receiver.status
+        if status is None:
+            raise NotConnected("no heartbeat yet")
+        taken = set(status.selection or ())
+        if status.selection_pending and status.selection_status.selection is not None:
+            taken |= set(status.selection_status.selection)
+        low = status.selection[0] if status.selection else 0
+        order = [(low + step) % TABLE_BANKS for step in range(1, TABLE_BANKS + 1)]
+        return [bank for bank in order if bank not in taken]
 
-        A walking board switches at the next cycle boundary (alpha crossing a multiple of
-        2π), so this waits up to a cycle; a board standing still switches at once.
-        """
-        if bank not in range(TABLE_BANKS):
-            raise ProtocolError(f"bank {bank} outside 0..{TABLE_BANKS - 1}")
-        loop = self._running_loop()
-        waiter: asyncio.Future[None] = loop.create_future()
-        entry = (bank, waiter)
-        self._activation_waiters.append(entry)
-        try:
-            await self._command(Command.ACTIVATE_BANK, bank)
-            status = self._receiver.status
-            if status is not None and status.active_bank == bank and not (
-                status.activation_pending
-            ):
-                return
-            try:
-                async with asyncio.timeout(self.timeouts.activation_s):
-                    await waiter
-            except TimeoutError as exc:
-                if waiter.done() and waiter.exception() is not None:
-                    raise
-                raise BoardTimeout(f"bank {bank} not active after {self.timeouts.activation_s} s") \
-                    from exc
-        finally:
-            if entry in self._activation_waiters:
-                self._activation_waiters.remove(entry)
+    async def upload_table(self, codes: npt.NDArray[np.int16], *, bank: int,
+                           knot_hz: float | None = None) -> UploadResult:
+        """Upload (4, L) int16 DAC codes into ``bank`` with its knot frequency [Hz] (None:
+        no knot, a table for any f); return once a heartbeat shows the bank holding it.
 
-    async def upload_tables(self, codes: npt.NDArray[np.int16],
-                            bank: int | None = None) -> UploadResult:
-        """Upload (4, L) int16 DAC codes to ``bank`` (default: the inactive bank).
-
-        Raises UploadRejected with the board's status; BoardTimeout, BoardReset, BoardLost.
+        Raises UploadRejected (the board's status and CRC), UploadNotConfirmed (ACCEPTED,
+        but the heartbeat shows something else), BoardTimeout, BoardReset, BoardLost,
+        BoardEStopped, TableMismatch; ProtocolError for bad arguments (nothing sent).
         """
         checked = validate_codes(codes)
-        self._require_connected()
-        if bank is None:
-            status = self._receiver.status
-            assert status is not None  # connected implies a heartbeat
-            bank = 1 - status.active_bank
-        return await self.upload_transfer(encode_transfer(checked, bank),
-                                          expected_crc=table_crc32(checked))
+        if bank not in range(TABLE_BANKS):
+            raise ProtocolError(f"bank {bank} outside 0..{TABLE_BANKS - 1}")
+        payload = encode_transfer(checked, bank, knot_hz=knot_hz)
+        planned = PlannedUpload(bank, table_crc32(checked), knot_code(knot_hz),
+                                int(checked.shape[1]))
+        return await self._upload(payload, planned)
 
-    async def upload_transfer(self, payload: bytes, *,
-                              expected_crc: int | None = None) -> UploadResult:
-        """Send one raw transfer payload (``drivers.protocol.tables``) and await the verdict."""
-        if self._uploader is None:
-            raise NotConnected("upload before connect()")
-        return await self._uploader.transfer(payload, expected_crc=expected_crc)
+    async def upload_transfer(self, payload: bytes) -> UploadResult:
+        """Send one raw transfer payload (``drivers.protocol.tables``); the confirmation
+        expects what its header claims."""
+        header = peek_header(payload)
+        if header is None or len(payload) < HEADER_SIZE:
+            raise ProtocolError("payload without a transfer header")
+        bank, length = header
+        planned = PlannedUpload(bank, int.from_bytes(payload[12:16], "little"),
+                                int.from_bytes(payload[16:20], "little"), length)
+        return await self._upload(payload, planned)
+
+    async def select_banks(self, low: int, high: int, *, switch_alpha_rad: float | None = None,
+                           timeout_s: float | None = None) -> SelectionResult:
+        """Make the board run the blend of banks ``low`` and ``high`` (the same bank twice:
+        that bank alone), from ``switch_alpha_rad`` on (unwrapped α; None: the next
+        multiple of 2π in the direction of motion; a board not walking switches at once).
+
+        Returns once a heartbeat shows the selection running with the selection CRC this
+        client computed from what it uploaded (SelectionResult.switch_alpha_rad: where it
+        took over); from then on every heartbeat is checked against that CRC. Waits up
+        to ``timeout_s`` (default: the time f_alpha needs to reach the angle plus
+        ``timeouts.activation_s``). Raises CommandNacked (NO_TABLE, BAD_BANK,
+        BAD_SELECTION), TableMismatch, BoardTimeout, BoardLost, BoardEStopped.
+        """
+        codec.make_select(low, high, 0, switch_alpha_rad)  # validation before anything is sent
+        self._require_connected()
+        loop = self._running_loop()
+        selection = (low, high)
+        expected = selection_crc(self._content(low), self._content(high))
+        async with self._select_lock:
+            self._require_connected()
+            token, acknowledged = self._commands.open_select()
+            frame = codec.make_select(low, high, token, switch_alpha_rad)
+
+            def running(status: BoardStatus, _fresh: frozenset[int]) -> bool:
+                detail = status.selection_status
+                if status.selection != selection or detail.pending or detail.token != token:
+                    return False
+                if status.selection_crc != expected:
+                    raise TableMismatch(expected, status.selection_crc, status.selection)
+                return True
+
+            shown = self._watch.arm(running)
+            self._selecting_crc = expected
+            started = loop.time()
+            try:
+                await self._commands.select(frame, acknowledged)
+                limit = self._switch_timeout(switch_alpha_rad) if timeout_s is None else timeout_s
+                try:
+                    async with asyncio.timeout(limit):
+                        status = await shown
+                except TimeoutError as exc:
+                    if shown.done() and not shown.cancelled() and shown.exception() is not None:
+                        raise
+                    raise BoardTimeout(
+                        f"selection {selection} not running after {limit:.1f} s") from exc
+            finally:
+                self._watch.disarm(shown)
+                self._selecting_crc = None
+            self._expected_crc = expected
+            self._table_mismatch = None
+            return SelectionResult(
+                selection=selection, crc32=status.selection_crc, token=token,
+                switch_alpha_rad=status.selection_status.alpha_rad,
+                requested_alpha_rad=switch_alpha_rad, duration_s=loop.time() - started,
+            )
+
+    # ------------------------------------------------ compatibility (the daemon of today)
+    async def upload_tables(self, codes: npt.NDArray[np.int16],
+                            bank: int | None = None) -> UploadResult:
+        """Upload a table without a knot into ``bank`` (default: the first free bank).
+        Compatibility for callers of the one-table protocol; prefer upload_table()."""
+        self._require_connected()
+        return await self.upload_table(codes, bank=self.free_banks()[0] if bank is None else bank)
+
+    async def activate_bank(self, bank: int) -> None:
+        """Run ``bank`` alone from the next cycle boundary (at once when not walking).
+        Compatibility for callers of the one-table protocol; prefer select_banks()."""
+        if bank not in range(TABLE_BANKS):
+            raise ProtocolError(f"bank {bank} outside 0..{TABLE_BANKS - 1}")
+        await self.select_banks(bank, bank)
 
     # ---------------------------------------------------------------- internals
     def _running_loop(self) -> asyncio.AbstractEventLoop:
@@ -322,6 +475,37 @@ class BoardClient:
             self._require_connected()
         return await self._commands.request(command, argument)
 
+    async def _upload(self, payload: bytes, planned: PlannedUpload) -> UploadResult:
+        if self._uploader is None:
+            raise NotConnected("upload before connect()")
+        result = await self._uploader.transfer(payload, planned)
+        self._bank_records[planned.bank] = BankContent(planned.crc32, planned.knot_code)
+        return result
+
+    def _content(self, bank: int) -> BankContent:
+        """What ``bank`` holds for the expected selection CRC: this client's confirmed
+        upload, else the board's report (a bank this client never wrote)."""
+        record = self._bank_records[bank]
+        if record is not None:
+            return record
+        status = self._receiver.status
+        content = None if status is None else status.banks[bank].content
+        return content if content is not None else BankContent(0, 0)
+
+    def _switch_timeout(self, switch_alpha_rad: float | None) -> float:
+        """How long a selection may take to run: f_alpha's time to the angle + margin."""
+        status = self._receiver.status
+        margin = self.timeouts.activation_s
+        if status is None or status.step_frequency_hz == 0.0:
+            return margin
+        direction = 1 if status.step_frequency_hz > 0 else -1
+        target = switch_alpha_rad
+        if target is None:
+            alpha_raw = round(status.alpha_rad / ALPHA_SCALE_RAD)
+            target = next_cycle_boundary(alpha_raw, direction) * ALPHA_SCALE_RAD
+        travel = max(0.0, (target - status.alpha_rad) * direction)
+        return travel / (TWO_PI * abs(status.step_frequency_hz)) + margin
+
     async def _supervise(self) -> None:
         loop = self._running_loop()
         while True:
@@ -335,20 +519,24 @@ class BoardClient:
                 self._fail_pending(lost)
                 self._terminate_subscriptions(lost)
 
-    def _fail_pending(self, error: BoardError) -> None:
-        self._commands.fail(error)
-        futures: list[asyncio.Future[Any]] = [w for _, w in self._activation_waiters]
-        if self._connected is not None:
-            futures.append(self._connected)
-        for future in futures:
-            if not future.done():
-                future.set_exception(error)
-                future.exception()  # retrieved here: an abandoned waiter is no warning
+    def _fail_pending(self, error: BoardError, *, spare_rest_commands: bool = False) -> None:
+        """End every pending call with ``error`` (commands that bring the board to rest
+        are spared when ``spare_rest_commands``: their acknowledgement still counts)."""
+        self._commands.fail(error, spare_rest_commands=spare_rest_commands)
+        self._watch.fail(error)
+        if self._connected is not None and not self._connected.done():
+            self._connected.set_exception(error)
+            self._connected.exception()  # retrieved here: an abandoned waiter is no warning
         if self._uploader is not None:
             self._uploader.fail(error)
 
     def _terminate_subscriptions(self, error: BoardError) -> None:
         for sub in list(self._telemetry_subs) + list(self._status_subs):
+            sub.put(error)
+            sub.close()
+
+    def _terminate_telemetry(self, error: BoardError) -> None:
+        for sub in list(self._telemetry_subs):
             sub.put(error)
             sub.close()
 
@@ -386,20 +574,55 @@ class BoardClient:
         self._last_heartbeat = self._running_loop().time()
         self._bus_fault = None
         if restarted:
-            reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")
-            for _, waiter in self._activation_waiters:
-                if not waiter.done():
-                    waiter.set_exception(reset)
-            if self._uploader is not None:
-                self._uploader.fail(reset)
+            self._on_restart()
         if self.state in (ClientState.CONNECTING, ClientState.LOST):
             self.state = ClientState.CONNECTED
             if self._connected is not None and not self._connected.done():
                 self._connected.set_result(None)
-        for bank, waiter in self._activation_waiters:
-            if status.active_bank == bank and not status.activation_pending and (
-                not waiter.done()
-            ):
-                waiter.set_result(None)
+        self._check_estop(status)
+        self._check_selection(status)
+        self._watch.feed(status, self._receiver.fresh_banks)
         for sub in list(self._status_subs):
             sub.put(status)
+
+    def _on_restart(self) -> None:
+        """The board restarted: its tables, selection and state are gone."""
+        log.warning("board restarted", extra={"node_id": self.node_id})
+        reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")
+        self._bank_records = [None] * TABLE_BANKS
+        self._expected_crc, self._table_mismatch = None, None
+        self._fail_pending(reset, spare_rest_commands=True)
+        self._terminate_telemetry(reset)
+
+    def _check_estop(self, status: BoardStatus) -> None:
+        latched = status.estopped
+        if latched and not self._estop_latched:
+            self._counters.add("estops_seen")
+            log.warning("board e-stop latched", extra={
+                "node_id": self.node_id, "fault_flags": int(status.fault_flags),
+                "board_state": status.state.name})
+            error = BoardEStopped(
+                f"board {self.node_id} e-stopped (state {status.state.name}, faults "
+                f"{status.fault_flags!r}); outputs at 0 V until an explicit clear_fault()",
+                fault_flags=int(status.fault_flags))
+            self._fail_pending(error, spare_rest_commands=True)
+            self._terminate_telemetry(error)
+        self._estop_latched = latched
+
+    def _check_selection(self, status: BoardStatus) -> None:
+        expected = self._expected_crc
+        if expected is None or status.selection_crc in (expected, self._selecting_crc):
+            self._table_mismatch = None
+            return
+        previous = self._table_mismatch
+        mismatch = TableMismatch(expected, status.selection_crc, status.selection)
+        self._table_mismatch = mismatch
+        if previous is not None and previous.reported == mismatch.reported:
+            return  # already reported: the same wrong selection still runs
+        self._counters.add("table_mismatches")
+        log.warning("board runs a selection the host did not activate", extra={
+            "node_id": self.node_id, "expected_crc": f"{expected:#010x}",
+            "reported_crc": f"{status.selection_crc:#010x}",
+            "selection": str(status.selection)})
+        self._fail_pending(mismatch, spare_rest_commands=True)
+        self._terminate_telemetry(mismatch)

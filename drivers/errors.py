@@ -34,11 +34,55 @@ class NotConnected(BoardError, RuntimeError):
 
 
 class UploadRejected(BoardError):
-    """The board refused a table transfer; ``status`` says why."""
+    """The board refused a table transfer; ``status`` says why, ``board_crc`` is the CRC32
+    the board computed over the data it received (None when it reported none)."""
 
-    def __init__(self, status: UploadStatus, message: str | None = None) -> None:
+    def __init__(self, status: UploadStatus, message: str | None = None, *,
+                 board_crc: int | None = None) -> None:
         self.status = status
-        super().__init__(message or f"table upload rejected: {status.name}")
+        self.board_crc = board_crc
+        detail = "" if board_crc is None else f" (board computed CRC {board_crc:#010x})"
+        super().__init__(message or f"table upload rejected: {status.name}{detail}")
+
+
+class UploadNotConfirmed(BoardError):
+    """The board answered ACCEPTED, but no heartbeat after it showed the bank holding that
+    table (CRC and knot): the verdict is not believed (a forged or stale UPLOAD_RESULT)."""
+
+    def __init__(self, bank: int, expected_crc: int, expected_knot_code: int,
+                 reported: str) -> None:
+        self.bank = bank
+        self.expected_crc = expected_crc
+        self.expected_knot_code = expected_knot_code
+        super().__init__(
+            f"upload to bank {bank} not confirmed: expected CRC {expected_crc:#010x} knot code "
+            f"{expected_knot_code}, the board's heartbeat shows {reported}"
+        )
+
+
+class TableMismatch(BoardError):
+    """The board's heartbeat reports a running selection CRC other than the one this client
+    activated: the board runs tables the host did not choose (``reported`` 0: none)."""
+
+    def __init__(self, expected: int, reported: int,
+                 selection: tuple[int, int] | None) -> None:
+        self.expected = expected
+        self.reported = reported
+        self.selection = selection
+        banks = "no selection" if selection is None else f"banks {selection}"
+        super().__init__(
+            f"board runs selection CRC {reported:#010x} ({banks}), the host activated "
+            f"{expected:#010x}"
+        )
+
+
+class BoardEStopped(BoardError):
+    """The board latched an e-stop (ESTOP bit or state FAULT, sent by any node): outputs are
+    at 0 V until an explicit CLEAR_FAULT (which the client never sends on its own)."""
+
+    def __init__(self, message: str, *, fault_flags: int = 0) -> None:
+        self.fault_flags = fault_flags
+        super().__init__(message)
 
 
 class CommandNacked(BoardError):
@@ -59,6 +103,7 @@ class BusOff(BusError):
 
 
 __all__ = [
+    "BoardEStopped",
     "BoardError",
     "BoardLost",
     "BoardReset",
@@ -68,5 +113,7 @@ __all__ = [
     "CommandNacked",
     "NotConnected",
     "ProtocolError",
+    "TableMismatch",
+    "UploadNotConfirmed",
     "UploadRejected",
 ]

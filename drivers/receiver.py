@@ -3,7 +3,8 @@ decoded on the event loop.
 
 Threading: python-can's notifier thread calls :meth:`FrameReceiver.on_frame`, which only
 appends to a deque and schedules one drain on the loop. The drain decodes in bus order,
-assembles heartbeats (STATUS_POSITION + STATUS_MOTION + STATUS -> :class:`BoardStatus`),
+assembles heartbeats (STATUS_POSITION + STATUS_MOTION + BANK_STATUS x 3 +
+SELECTION_STATUS, completed by STATUS -> :class:`BoardStatus`),
 detects board restarts, unwraps telemetry, keeps the receive counters and hands the
 results to the client's callbacks, on the loop and in bus order. Malformed and unknown
 frames are counted, never raised.
@@ -20,15 +21,19 @@ from typing import Any
 
 import can
 
-from piezo_ilc.drivers.board_status import BoardStatus, Counters
+from piezo_ilc.drivers.board_status import BankStatus, BoardStatus, Counters, SelectionStatus
 from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol import telemetry as telemetry_codec
 from piezo_ilc.drivers.protocol.constants import (
+    ALPHA_SCALE_RAD,
+    BANK_STATUS_ID,
     COMMAND_ACK_ID,
+    SELECTION_STATUS_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
     STATUS_POSITION_ID,
+    TABLE_BANKS,
     TELEMETRY_FD_ID,
     TELEMETRY_ID,
     UPLOAD_RESULT_ID,
@@ -37,6 +42,13 @@ from piezo_ilc.drivers.protocol.constants import (
 )
 from piezo_ilc.drivers.stream import TelemetryBatch, TelemetryUnwrapper
 from piezo_ilc.drivers.timeouts import RESET_DETECTION_S
+
+_HEARTBEAT_IDS = frozenset(
+    {STATUS_POSITION_ID, STATUS_MOTION_ID, BANK_STATUS_ID, SELECTION_STATUS_ID, STATUS_ID})
+# what one heartbeat consists of besides STATUS (bank frames counted per bank)
+_HEARTBEAT_PARTS: frozenset[object] = frozenset(
+    {STATUS_POSITION_ID, STATUS_MOTION_ID, SELECTION_STATUS_ID}
+    | {("bank", bank) for bank in range(TABLE_BANKS)})
 
 
 def call_in_loop(loop: asyncio.AbstractEventLoop | None, callback: Any, *args: Any) -> None:
@@ -70,8 +82,14 @@ class FrameReceiver:
         self._closed = False
         self._motion: codec.StatusMotionFrame | None = None
         self._position: codec.StatusPositionFrame | None = None
+        self._banks: list[BankStatus | None] = [None] * TABLE_BANKS
+        self._selection: codec.SelectionStatusFrame | None = None
+        # parts of the heartbeat in progress received since the previous STATUS
+        self._fresh: set[object] = set()
         self.status: BoardStatus | None = None
         """Latest complete heartbeat, None before the first one."""
+        self.fresh_banks: frozenset[int] = frozenset()
+        """Banks whose BANK_STATUS arrived with the latest heartbeat."""
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Frames from now on are decoded on ``loop``."""
@@ -107,9 +125,7 @@ class FrameReceiver:
                     classic.append(msg.data)
                 elif base == TELEMETRY_FD_ID:
                     fd.append(msg.data)
-                elif base in (STATUS_POSITION_ID, STATUS_MOTION_ID, STATUS_ID) and (
-                    classic or fd
-                ):
+                elif base in _HEARTBEAT_IDS and (classic or fd):
                     # keep bus order: telemetry received before a heartbeat is unwrapped
                     # before that heartbeat may re-anchor the stream
                     self._inbox.appendleft(msg)
@@ -117,8 +133,18 @@ class FrameReceiver:
                     classic, fd = [], []
                 elif base == STATUS_POSITION_ID:
                     self._position = codec.decode_status_position(msg.data)
+                    self._fresh.add(STATUS_POSITION_ID)
                 elif base == STATUS_MOTION_ID:
                     self._motion = codec.decode_status_motion(msg.data)
+                    self._fresh.add(STATUS_MOTION_ID)
+                elif base == BANK_STATUS_ID:
+                    bank = codec.decode_bank_status(msg.data)
+                    self._banks[bank.bank] = BankStatus(bank.bank, bank.valid, bank.table_length,
+                                                        bank.knot_code, bank.crc32)
+                    self._fresh.add(("bank", bank.bank))
+                elif base == SELECTION_STATUS_ID:
+                    self._selection = codec.decode_selection_status(msg.data)
+                    self._fresh.add(SELECTION_STATUS_ID)
                 elif base == STATUS_ID:
                     self._on_status(codec.decode_status(msg.data))
                 elif base == COMMAND_ACK_ID:
@@ -150,14 +176,22 @@ class FrameReceiver:
         self._on_telemetry_cb(batch)
 
     def _on_status(self, frame: codec.StatusFrame) -> None:
-        motion, position = self._motion, self._position
-        if motion is None or position is None:
+        motion, position, selection = self._motion, self._position, self._selection
+        fresh, self._fresh = self._fresh, set()
+        banks = tuple(self._banks)
+        if motion is None or position is None or selection is None or None in banks:
             return  # the first heartbeat is complete only once its parts have arrived
+        if not fresh >= _HEARTBEAT_PARTS:
+            self._counters.add("incomplete_heartbeats")  # a part lost: its last report stays
+        self.fresh_banks = frozenset(b for b in range(TABLE_BANKS) if ("bank", b) in fresh)
         status = BoardStatus(
-            state=frame.state, fault_flags=frame.fault_flags, active_bank=frame.active_bank,
-            activation_pending=frame.activation_pending, banks_valid=frame.banks_valid,
-            table_crc=frame.table_crc, alpha_rad=motion.alpha_rad,
-            step_frequency_hz=motion.step_frequency_hz,
+            state=frame.state, fault_flags=frame.fault_flags, selection=frame.selection,
+            selection_crc=frame.selection_crc, selection_pending=frame.selection_pending,
+            banks=tuple(b for b in banks if b is not None),
+            selection_status=SelectionStatus(
+                selection.pending, selection.selection, selection.token,
+                selection.alpha_raw * ALPHA_SCALE_RAD, selection.switch_count),
+            alpha_rad=motion.alpha_rad, step_frequency_hz=motion.step_frequency_hz,
             position_counts=position.position_counts, time=position.board_time_s,
             malformed_frames=frame.malformed_frames,
         )

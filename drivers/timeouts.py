@@ -25,8 +25,11 @@ UPLOAD_PER_FRAME_TIMEOUT_S = 0.005
 # A transfer cut short ends when the ISO-TP flow-control timeout (1 s) fires; the stack
 # checks its timers between reads, late on a loaded machine: allow 5 s.
 ISOTP_IDLE_TIMEOUT_S = 5.0
-# A bank switch waits for the next cycle boundary: 10 s covers a whole cycle at 0.1 Hz.
+# A selection waits for its switch angle: the client allows the time f_alpha needs to get
+# there plus this margin (10 s: a whole cycle at 0.1 Hz).
 ACTIVATION_TIMEOUT_S = 10.0
+# After ACCEPTED, a heartbeat showing the bank must follow: 10 heartbeat periods.
+UPLOAD_CONFIRM_TIMEOUT_S = 0.5
 # Set-point period: five frames per 100 ms board watchdog, so one late frame never trips it.
 SETPOINT_PERIOD_S = 0.02
 # How often the supervisor looks for a silent board.
@@ -48,6 +51,7 @@ class ClientTimeouts:
     upload_base_s: float = UPLOAD_BASE_TIMEOUT_S
     upload_per_frame_s: float = UPLOAD_PER_FRAME_TIMEOUT_S
     activation_s: float = ACTIVATION_TIMEOUT_S
+    upload_confirm_s: float = UPLOAD_CONFIRM_TIMEOUT_S
     isotp_s: float = ISOTP_TIMEOUT_S  # flow-control / consecutive-frame timeout
 
     def __post_init__(self) -> None:

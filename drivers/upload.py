@@ -1,53 +1,97 @@
-"""Table upload path of the client: one ISO-TP transfer at a time and the board's verdict.
+"""Table upload path of the client: one ISO-TP transfer at a time, the board's verdict, and
+the heartbeat that confirms it.
 
 :class:`TableUploader` is owned by :class:`drivers.client.BoardClient` (created at
 ``connect()``, on the loop). The client hands it what arrives for the upload: the
 UPLOAD_RESULT verdicts it decodes, the ISO-TP stack's errors, and the errors that end
-every pending request (board silent, restarted, bus error, client closed).
+every pending request (board silent, restarted, bus error, client closed). An ACCEPTED
+verdict is believed only when a heartbeat after it shows the bank holding that table (its
+data CRC, knot and length); anything else is :class:`UploadNotConfirmed`.
 """
 
 from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import isotp
 
-from piezo_ilc.drivers.board_status import UploadResult
+from piezo_ilc.drivers.board_status import BankStatus, BoardStatus, Counters, UploadResult
 from piezo_ilc.drivers.bus import IsoTpLink
-from piezo_ilc.drivers.errors import BoardError, BoardTimeout, BusError, UploadRejected
+from piezo_ilc.drivers.errors import (
+    BoardError,
+    BoardTimeout,
+    BusError,
+    UploadNotConfirmed,
+    UploadRejected,
+)
+from piezo_ilc.drivers.heartbeat_watch import HeartbeatWatch
 from piezo_ilc.drivers.protocol import codec
-from piezo_ilc.drivers.protocol.constants import UploadStatus
+from piezo_ilc.drivers.protocol.constants import UPLOAD_BANK_UNKNOWN, UploadStatus
+from piezo_ilc.drivers.protocol.tables import knot_hz
 from piezo_ilc.drivers.timeouts import ISOTP_IDLE_TIMEOUT_S, SUPERVISOR_PERIOD_S
 
 # How often a new upload looks whether a cut-short transfer has ended (a fifth of the
 # supervisor period: short against the 1 s ISO-TP timeout it waits out).
 LINK_IDLE_POLL_S = SUPERVISOR_PERIOD_S / 5
+# Heartbeats with a fresh report of the bank that may still show the old content after
+# ACCEPTED (a board may assemble a heartbeat before storing): more means not confirmed.
+CONFIRM_HEARTBEATS = 3
+
+
+@dataclass(frozen=True)
+class PlannedUpload:
+    """What one transfer writes: the bank and the table as its BANK_STATUS must show it."""
+
+    bank: int
+    crc32: int
+    knot_code: int
+    table_length: int
+
+    def shown_by(self, report: BankStatus) -> bool:
+        return report.valid and (report.crc32, report.knot_code, report.table_length) == (
+            self.crc32, self.knot_code, self.table_length)
+
+
+def _describe(report: BankStatus) -> str:
+    if not report.valid:
+        return f"bank {report.bank} empty"
+    return (f"bank {report.bank} CRC {report.crc32:#010x} knot code {report.knot_code} "
+            f"length {report.table_length}")
 
 
 class TableUploader:
-    """Sends transfer payloads over ``link`` one at a time and awaits each verdict."""
+    """Sends transfer payloads over ``link`` one at a time and awaits each confirmed verdict."""
 
-    def __init__(self, link: IsoTpLink, *, fd: bool, base_timeout_s: float,
-                 per_frame_timeout_s: float, isotp_timeout_s: float,
-                 require_connected: Callable[[], None]) -> None:
+    def __init__(self, link: IsoTpLink, watch: HeartbeatWatch, counters: Counters, *, fd: bool,
+                 base_timeout_s: float, per_frame_timeout_s: float, isotp_timeout_s: float,
+                 confirm_timeout_s: float, require_connected: Callable[[], None]) -> None:
         self.link = link
+        self._watch = watch
+        self._counters = counters
         self._payload_per_frame = 63 if fd else 7
         self._base_timeout_s = base_timeout_s
         self._per_frame_timeout_s = per_frame_timeout_s
         self._isotp_timeout_s = isotp_timeout_s
+        self._confirm_timeout_s = confirm_timeout_s
         self._require_connected = require_connected
         self._lock = asyncio.Lock()
         self._pending: asyncio.Future[codec.UploadResultFrame] | None = None
+        self._planned: PlannedUpload | None = None
+        self._confirmation: asyncio.Future[BoardStatus] | None = None
+        self._accepted_at = 0.0
 
     @property
     def frames_sent(self) -> int:
         return self.link.frames_sent
 
-    async def transfer(self, payload: bytes, *, expected_crc: int | None = None) -> UploadResult:
-        """Send one raw transfer payload (``drivers.protocol.tables``) and await the verdict.
+    async def transfer(self, payload: bytes, planned: PlannedUpload) -> UploadResult:
+        """Send one transfer payload (``drivers.protocol.tables``); return once the board
+        accepted it and a heartbeat shows ``planned`` in its bank.
 
-        Raises UploadRejected with the board's status; BoardTimeout, BoardReset, BoardLost.
+        Raises UploadRejected with the board's status and CRC, UploadNotConfirmed,
+        BoardTimeout, BoardReset, BoardLost.
         """
         async with self._lock:
             self._require_connected()
@@ -55,7 +99,7 @@ class TableUploader:
             loop = asyncio.get_running_loop()
             await self._wait_link_idle()
             future: asyncio.Future[codec.UploadResultFrame] = loop.create_future()
-            self._pending = future
+            self._pending, self._planned, self._confirmation = future, planned, None
             frames_before = link.frames_sent
             started = loop.time()
             timeout = self._base_timeout_s + self._per_frame_timeout_s * (
@@ -66,33 +110,91 @@ class TableUploader:
                     link.send(payload)
                 except (RuntimeError, ValueError) as exc:
                     raise BusError(f"ISO-TP send failed: {exc}") from exc
-                async with asyncio.timeout(timeout):
-                    verdict = await future
-            except TimeoutError as exc:
-                if future.done() and not future.cancelled() and future.exception() is not None:
-                    raise
-                raise BoardTimeout(f"no upload verdict within {timeout:.1f} s") from exc
+                try:
+                    async with asyncio.timeout(timeout):
+                        verdict = await future
+                except TimeoutError as exc:
+                    if future.done() and not future.cancelled() and (
+                        future.exception() is not None
+                    ):
+                        raise
+                    raise BoardTimeout(f"no upload verdict within {timeout:.1f} s") from exc
+                if verdict.status is not UploadStatus.ACCEPTED:
+                    raise UploadRejected(verdict.status, board_crc=verdict.crc32)
+                confirmation = self._confirmation
+                assert confirmation is not None  # armed with the ACCEPTED verdict
+                await self._confirmed(confirmation, planned)
             finally:
-                self._pending = None
-            if verdict.status is not UploadStatus.ACCEPTED:
-                raise UploadRejected(verdict.status)
-            if expected_crc is not None and verdict.crc32 != expected_crc:
-                raise UploadRejected(
-                    UploadStatus.CRC_MISMATCH,
-                    f"board stored CRC {verdict.crc32:#010x}, sent {expected_crc:#010x}",
-                )
+                if self._confirmation is not None:
+                    self._watch.disarm(self._confirmation)
+                self._pending, self._planned, self._confirmation = None, None, None
+            now = loop.time()
             return UploadResult(
-                bank=verdict.bank, crc32=verdict.crc32,
-                frames_sent=link.frames_sent - frames_before,
-                duration_s=loop.time() - started, table_length=verdict.table_length,
+                bank=planned.bank, crc32=planned.crc32, knot_hz=knot_hz(planned.knot_code),
+                frames_sent=link.frames_sent - frames_before, duration_s=now - started,
+                confirm_s=now - self._accepted_at, table_length=planned.table_length,
             )
+
+    async def _confirmed(self, confirmation: asyncio.Future[BoardStatus],
+                         planned: PlannedUpload) -> None:
+        try:
+            async with asyncio.timeout(self._confirm_timeout_s):
+                await confirmation
+        except TimeoutError as exc:
+            if confirmation.done() and not confirmation.cancelled() and (
+                confirmation.exception() is not None
+            ):
+                raise
+            self._counters.add("uploads_unconfirmed")
+            raise UploadNotConfirmed(
+                planned.bank, planned.crc32, planned.knot_code,
+                f"nothing matching within {self._confirm_timeout_s} s",
+            ) from exc
 
     # ------------------------------------------------ loop side, called by the client
     def on_verdict(self, verdict: codec.UploadResultFrame) -> None:
-        """An UPLOAD_RESULT from the board: the answer to the transfer in flight, if any."""
-        future = self._pending
-        if future is not None and not future.done():
-            future.set_result(verdict)
+        """An UPLOAD_RESULT from the board: the answer to the transfer in flight when it
+        names its bank (or, cut off before the header, no bank)."""
+        future, planned = self._pending, self._planned
+        if future is None or future.done() or planned is None:
+            return
+        if verdict.bank != planned.bank and not (
+            verdict.status is UploadStatus.INCOMPLETE and verdict.bank == UPLOAD_BANK_UNKNOWN
+        ):
+            self._counters.add("foreign_upload_results")
+            return
+        if verdict.status is UploadStatus.ACCEPTED:
+            if (verdict.crc32, verdict.table_length) != (planned.crc32, planned.table_length):
+                future.set_exception(UploadRejected(
+                    UploadStatus.CRC_MISMATCH,
+                    f"board stored CRC {verdict.crc32:#010x} length {verdict.table_length}, "
+                    f"sent {planned.crc32:#010x} length {planned.table_length}",
+                    board_crc=verdict.crc32))
+                return
+            # armed now, synchronously: the heartbeat the board sends right after its
+            # verdict may be decoded in this very batch of frames
+            self._accepted_at = asyncio.get_running_loop().time()
+            self._confirmation = self._watch.arm(self._confirming(planned))
+        future.set_result(verdict)
+
+    def _confirming(self, planned: PlannedUpload) -> Callable[[BoardStatus, frozenset[int]], bool]:
+        seen = 0
+
+        def verdict(status: BoardStatus, fresh_banks: frozenset[int]) -> bool:
+            nonlocal seen
+            if planned.bank not in fresh_banks:
+                return False  # this heartbeat's report of the bank was lost
+            report = status.banks[planned.bank]
+            if planned.shown_by(report):
+                return True
+            seen += 1
+            if seen >= CONFIRM_HEARTBEATS:
+                self._counters.add("uploads_unconfirmed")
+                raise UploadNotConfirmed(planned.bank, planned.crc32, planned.knot_code,
+                                         _describe(report))
+            return False
+
+        return verdict
 
     def on_isotp_error(self, error: Exception) -> None:
         """The stack gave up waiting for flow control: the board stopped answering."""
@@ -104,10 +206,10 @@ class TableUploader:
 
     def fail(self, error: BoardError) -> None:
         """End the transfer in flight, if any, with ``error``."""
-        future = self._pending
-        if future is not None and not future.done():
-            future.set_exception(error)
-            future.exception()  # retrieved here: an abandoned waiter is no warning
+        for future in (self._pending, self._confirmation):
+            if future is not None and not future.done():
+                future.set_exception(error)
+                future.exception()  # retrieved here: an abandoned waiter is no warning
 
     # ---------------------------------------------------------------- internals
     async def _wait_link_idle(self) -> None:

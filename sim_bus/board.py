@@ -1,11 +1,12 @@
 """Simulated amplifier board on any python-can bus: the board's side of the protocol.
 
 Runs in its own thread, paced to real time in ticks of ``tick_s`` (default 10 ms = 100
-samples at 10 kHz). Each tick: apply received commands and set-points, enforce the
-watchdog, integrate alpha from f_alpha, interpolate the ACTIVE bank at alpha (switching
-banks only where alpha crosses a multiple of 2π), clamp to the voltage range, step the
-plant, stream telemetry, and heartbeat at 20 Hz. Uploads arrive over ISO-TP and are
-verified (header, length, CRC32) before they are stored.
+samples at 10 kHz). Each tick: apply received commands, selections and set-points, enforce
+the watchdog, integrate alpha from f_alpha, output the running selection's blend of two
+banks at alpha (a pending selection takes over, on all channels, at the first sample at or
+beyond its switch angle), clamp to the voltage range, step the plant, stream telemetry,
+and heartbeat at 20 Hz. Uploads arrive over ISO-TP into one of three banks and are verified
+(header, length, CRC32) before they are stored; a transfer cut off is answered INCOMPLETE.
 
 Uses only ``drivers.protocol`` from the driver package (never the host client).
 """
@@ -17,29 +18,37 @@ import math
 import queue
 import threading
 import time
+import zlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import can
+import isotp
 import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
+    BANK_STATUS_ID,
     COMMAND_ACK_ID,
     COMMAND_ID,
+    DAC_CODE_MAX,
     HEARTBEAT_RATE_HZ,
-    ISOTP_BOARD_TO_HOST_ID,
-    ISOTP_HOST_TO_BOARD_ID,
     SAMPLE_RATE_HZ,
+    SELECT_ID,
+    SELECTION_STATUS_ID,
     SETPOINT_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
     STATUS_POSITION_ID,
+    TABLE_BANKS,
     TELEMETRY_CLASSIC_DECIMATION,
     TELEMETRY_FD_ID,
     TELEMETRY_ID,
+    TRANSFER_HEADER_MAX_SIZE,
+    UPLOAD_BANK_UNKNOWN,
     UPLOAD_RESULT_ID,
     BoardState,
     Command,
@@ -47,15 +56,25 @@ from piezo_ilc.drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
     frame_id,
+    isotp_ids,
     split_id,
 )
 from piezo_ilc.drivers.protocol.errors import ProtocolError
 from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
+from piezo_ilc.drivers.protocol.selection import (
+    BankContent,
+    blend_output,
+    check_selection,
+    high_weight,
+    next_cycle_boundary,
+    selection_crc,
+    switch_index,
+)
 from piezo_ilc.drivers.protocol.tables import (
+    HEADER_SIZE,
     TransferRejected,
     decode_transfer,
-    peek_bank,
-    sample_tables,
+    peek_header,
 )
 from piezo_ilc.sim_bus.board_plant import physics_plant_factory
 
@@ -91,6 +110,56 @@ def dither_offsets(blocks: npt.NDArray[np.int64], seed: int) -> npt.NDArray[np.i
         np.int64)
     return offsets
 
+
+@dataclass(frozen=True)
+class StoredBank:
+    """A verified table in one bank: volts (4, L) and what the heartbeat reports of it."""
+
+    volts: npt.NDArray[np.float64]
+    content: BankContent
+
+    @property
+    def table_length(self) -> int:
+        return int(self.volts.shape[1])
+
+
+@dataclass(frozen=True)
+class PendingSelection:
+    """A selection waiting for its switch angle (α units of 2π/2^16)."""
+
+    banks: tuple[int, int]
+    token: int
+    switch_alpha_raw: int
+
+
+# ISO-TP reception errors after which the board has lost the transfer in progress: it
+# answers INCOMPLETE (a reception interrupted by a new first frame gets no answer: the new
+# transfer's verdict would be taken for it).
+_CUT_OFF_ERRORS = (isotp.errors.ConsecutiveFrameTimeoutError, isotp.errors.WrongSequenceNumberError)
+
+
+class BoardIsoTpStack(FilteredNotifierStack):
+    """The board's ISO-TP stack; remembers the header of the transfer being received, so a
+    transfer cut off is answered with the bank and length it claimed."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._header = bytearray()
+
+    def received_header(self) -> bytes:
+        """The first bytes of the payload of the current (or last) reception."""
+        return bytes(self._header[:TRANSFER_HEADER_MAX_SIZE])
+
+    def _on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self._rxid and not msg.is_extended_id and msg.data:
+            data = bytes(msg.data)
+            kind = data[0] >> 4
+            if kind == 1 and len(data) >= 2:  # first frame: 12-bit length, 0 = 32-bit escape
+                escaped = (data[0] & 0x0F) == 0 and data[1] == 0
+                self._header = bytearray(data[6 if escaped else 2:])
+            elif kind == 2 and len(self._header) < TRANSFER_HEADER_MAX_SIZE:
+                self._header += data[1:]
+        super()._on_message_received(msg)
 
 
 class SimulatedBoard:
@@ -143,20 +212,24 @@ class SimulatedBoard:
         self.telemetry_samples_dropped = 0
         self.watchdog_trips = 0
         self.last_watchdog_delay_s: float | None = None  # set-point age when it tripped
-        self.bank_switches: list[tuple[int, float]] = []  # (bank, alpha where it took over)
+        # (selection, alpha of its first sample, token) of every selection that took over
+        self.bank_switches: list[tuple[tuple[int, int], float, int]] = []
         self.send_errors = 0
         self.overruns = 0
         self.setpoint_gaps = 0
         self.uploads_accepted = 0
         self.uploads_rejected = 0
+        self.uploads_cut_off = 0
         self._inbox: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        # headers of transfers the ISO-TP thread saw cut off, answered by the tick thread
+        self._cut_off: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._send_lock = threading.Lock()
         self._rng = np.random.default_rng(seed)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reset_requested = threading.Event()
         self._listener_added = False
-        self._isotp: FilteredNotifierStack | None = None
+        self._isotp: BoardIsoTpStack | None = None
         self.truth: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64],
                                npt.NDArray[np.int64]]] = []
         self._power_on()
@@ -205,10 +278,14 @@ class SimulatedBoard:
     def _power_on(self) -> None:
         self.state = BoardState.IDLE
         self.fault_flags = FaultFlag.POWER_ON
-        self.tables: list[npt.NDArray[np.float64] | None] = [None, None]
-        self.table_crcs = [0, 0]
-        self.active_bank = 0
-        self.pending_bank: int | None = None
+        self.banks: list[StoredBank | None] = [None] * TABLE_BANKS
+        self.selection: tuple[int, int] | None = None  # running (low, high)
+        self.selection_token = 0
+        self.selection_alpha_raw = 0  # where the running selection took over
+        self.pending: PendingSelection | None = None
+        self.switch_count = 0
+        while not self._cut_off.empty():
+            self._cut_off.get_nowait()
         self.alpha_rad = 0.0
         self.step_frequency_hz = 0.0
         self.sample_index = 0
@@ -225,6 +302,32 @@ class SimulatedBoard:
         return self.state in (BoardState.READY, BoardState.WALKING)
 
     @property
+    def walking(self) -> bool:
+        return self.state is BoardState.WALKING and self.step_frequency_hz != 0.0
+
+    @property
+    def table_crcs(self) -> list[int]:
+        """Data CRC32 of each bank (0 when empty)."""
+        return [0 if bank is None else bank.content.crc32 for bank in self.banks]
+
+    @property
+    def active_bank(self) -> int:
+        """Low bank of the running selection (0 without one): the bank a one-bank
+        selection runs."""
+        return 0 if self.selection is None else self.selection[0]
+
+    def contents(self) -> tuple[BankContent | None, ...]:
+        return tuple(None if bank is None else bank.content for bank in self.banks)
+
+    def running_crc(self) -> int:
+        """STATUS.selection_crc: what identifies the running selection (0 without one)."""
+        if self.selection is None:
+            return 0
+        low, high = (self.banks[b] for b in self.selection)
+        assert low is not None and high is not None  # banks in a selection stay valid
+        return selection_crc(low.content, high.content)
+
+    @property
     def board_time_s(self) -> float:
         return self.sample_index / SAMPLE_RATE_HZ
 
@@ -234,7 +337,7 @@ class SimulatedBoard:
         if self.silent or msg.is_error_frame or msg.is_extended_id:
             return
         base, node = split_id(msg.arbitration_id)
-        if node == self.node_id and base in (COMMAND_ID, SETPOINT_ID):
+        if node == self.node_id and base in (COMMAND_ID, SELECT_ID, SETPOINT_ID):
             self._inbox.put(msg)
 
     def _send(self, base: int, data: bytes, *, fd: bool = False) -> None:
@@ -256,14 +359,20 @@ class SimulatedBoard:
             if not self.silent:
                 self._send_raw(msg)
 
-        stack = FilteredNotifierStack(
-            self.bus, self._notifier, txid=frame_id(ISOTP_BOARD_TO_HOST_ID, self.node_id),
-            rxid=frame_id(ISOTP_HOST_TO_BOARD_ID, self.node_id), fd=self.fd, send=send,
-            error_handler=lambda _error: None,  # a broken transfer simply never completes
-            timeout_s=self.isotp_timeout_s,
+        host_to_board, board_to_host = isotp_ids(fd=self.fd)
+        stack = BoardIsoTpStack(
+            self.bus, self._notifier, txid=frame_id(board_to_host, self.node_id),
+            rxid=frame_id(host_to_board, self.node_id), fd=self.fd, send=send,
+            error_handler=self._on_isotp_error, timeout_s=self.isotp_timeout_s,
         )
         stack.start()
         self._isotp = stack
+
+    def _on_isotp_error(self, error: Exception) -> None:
+        # ISO-TP thread: a transfer was cut off; the tick thread answers INCOMPLETE
+        stack = self._isotp
+        if isinstance(error, _CUT_OFF_ERRORS) and stack is not None:
+            self._cut_off.put(stack.received_header())
 
     def _stop_isotp(self) -> None:
         if self._isotp is not None:
@@ -313,6 +422,8 @@ class SimulatedBoard:
             try:
                 if base == SETPOINT_ID:
                     self._on_setpoint(codec.decode_setpoint(msg.data), now)
+                elif base == SELECT_ID:
+                    self._on_select(codec.decode_select(msg.data))
                 else:
                     self._on_command(codec.decode_command(msg.data))
             except ProtocolError:
@@ -347,8 +458,8 @@ class SimulatedBoard:
         if command is Command.ENABLE:
             if self.state is BoardState.FAULT:
                 result = CommandResult.FAULT_ACTIVE
-            elif self.tables[self.active_bank] is None:
-                result = CommandResult.NO_TABLE  # never enable without a verified table
+            elif self.selection is None:
+                result = CommandResult.NO_TABLE  # never enable without a verified selection
             elif not self.enabled:
                 self.state = BoardState.READY
         elif command is Command.DISABLE:
@@ -366,58 +477,95 @@ class SimulatedBoard:
         elif command is Command.ZERO_POSITION:
             self.zero_offset = self._raw_counts
             self.position_counts = 0
-        elif command is Command.ACTIVATE_BANK:
-            result = self._activate(frame.argument)
         elif command is Command.CLEAR_FAULT:
             self.fault_flags = FaultFlag.NONE
             if self.state is BoardState.FAULT:
                 self.state = BoardState.IDLE
-        self._send(COMMAND_ACK_ID, codec.encode_command_ack(
-            codec.CommandAck(command, frame.token, result, self.state)))
-        if command is Command.ACTIVATE_BANK and result is CommandResult.OK:
-            self._heartbeat()  # report a switch (or the pending one) without delay
+        else:  # SELECT_BANKS has its own frame
+            result = CommandResult.UNKNOWN_COMMAND
+        self._ack(command, frame.token, result)
 
-    def _activate(self, bank: int) -> CommandResult:
-        if bank not in (0, 1):
-            return CommandResult.BAD_BANK
-        if self.tables[bank] is None:
-            return CommandResult.NO_TABLE
-        if bank == self.active_bank:
-            self.pending_bank = None
-        elif self.state is BoardState.WALKING and self.step_frequency_hz != 0.0:
-            self.pending_bank = bank  # switched in at the next cycle boundary
-        else:
-            self.active_bank, self.pending_bank = bank, None
-            self.bank_switches.append((bank, self.alpha_rad))
-        return CommandResult.OK
+    def _ack(self, command: Command, token: int, result: CommandResult) -> None:
+        self._send(COMMAND_ACK_ID, codec.encode_command_ack(
+            codec.CommandAck(command, token, result, self.state)))
+
+    def _on_select(self, frame: codec.SelectFrame) -> None:
+        banks = (frame.low, frame.high)
+        result = check_selection(frame.low, frame.high, self.contents())
+        if result is CommandResult.OK:
+            alpha_raw = round(self.alpha_rad / ALPHA_SCALE_RAD)
+            if not self.walking:
+                self._take_over(banks, frame.token, alpha_raw)
+            else:
+                direction = 1 if self.step_frequency_hz > 0 else -1
+                target = frame.switch_alpha_raw
+                if target is None:
+                    target = next_cycle_boundary(alpha_raw, direction)
+                self.pending = PendingSelection(banks, frame.token, target)
+        self._ack(Command.SELECT_BANKS, frame.token, result)
+        if result is CommandResult.OK:
+            self._heartbeat()  # report the switch (or the pending one) without delay
+
+    def _take_over(self, banks: tuple[int, int], token: int, alpha_raw: int) -> None:
+        self.selection, self.selection_token = banks, token
+        self.selection_alpha_raw = alpha_raw
+        self.pending = None
+        self.switch_count += 1
+        self.bank_switches.append((banks, alpha_raw * ALPHA_SCALE_RAD, token))
 
     def _handle_uploads(self) -> None:
+        while not self._cut_off.empty():
+            header = peek_header(self._cut_off.get_nowait())
+            bank, length = header if header is not None else (UPLOAD_BANK_UNKNOWN, 0)
+            self.uploads_cut_off += 1
+            self._send(UPLOAD_RESULT_ID, codec.encode_upload_result(codec.UploadResultFrame(
+                UploadStatus.INCOMPLETE, bank if 0 <= bank < TABLE_BANKS else UPLOAD_BANK_UNKNOWN,
+                length, 0)))
         stack = self._isotp
         while stack is not None and stack.available():
             payload = stack.recv()
             if payload is None:
                 break
-            bank, length, crc = peek_bank(payload) or 0, 0, 0
-            try:
-                if self.reject_uploads is not None:
-                    raise TransferRejected(self.reject_uploads, "fault injection")
-                transfer = decode_transfer(payload)
-                bank, length, crc = transfer.bank, transfer.table_length, transfer.crc32
-                if bank == self.pending_bank:
-                    raise TransferRejected(UploadStatus.BUSY, "bank waits to be switched in")
-                if bank == self.active_bank and self.enabled:
-                    raise TransferRejected(UploadStatus.BANK_ACTIVE, "bank in use")
-            except TransferRejected as rejection:
-                self.uploads_rejected += 1
-                status = rejection.status
-            else:
-                v_full = max(abs(v) for v in self.voltage_range)
-                self.tables[bank] = transfer.codes.astype(np.float64) * (v_full / 32767.0)
-                self.table_crcs[bank] = crc
-                self.uploads_accepted += 1
-                status = UploadStatus.ACCEPTED
-            self._send(UPLOAD_RESULT_ID, codec.encode_upload_result(
-                codec.UploadResultFrame(status, bank if bank in (0, 1) else 0, length, crc)))
+            verdict = self._store(bytes(payload))
+            self._send(UPLOAD_RESULT_ID, codec.encode_upload_result(verdict))
+            if verdict.status is UploadStatus.ACCEPTED:
+                self._heartbeat()  # the host believes an upload once a heartbeat shows it
+
+    def _store(self, payload: bytes) -> codec.UploadResultFrame:
+        """Verify a received transfer and store it; the UPLOAD_RESULT to answer."""
+        try:
+            if self.reject_uploads is not None:
+                header = peek_header(payload) or (0, 0)
+                raise TransferRejected(
+                    self.reject_uploads, "fault injection", bank=header[0] % TABLE_BANKS,
+                    table_length=header[1], crc32=zlib.crc32(payload[HEADER_SIZE:]))
+            transfer = decode_transfer(payload)
+            claimed = {"bank": transfer.bank, "table_length": transfer.table_length,
+                       "crc32": transfer.crc32}
+            if self.pending is not None and transfer.bank in self.pending.banks:
+                raise TransferRejected(UploadStatus.BUSY, "bank in the pending selection",
+                                       **claimed)
+            if self.selection is not None and transfer.bank in self.selection:
+                raise TransferRejected(UploadStatus.BANK_ACTIVE, "bank in the running selection",
+                                       **claimed)
+        except TransferRejected as rejection:
+            self.uploads_rejected += 1
+            return codec.UploadResultFrame(rejection.status, rejection.bank,
+                                           rejection.table_length, rejection.crc32)
+        v_full = max(abs(v) for v in self.voltage_range)
+        self.banks[transfer.bank] = StoredBank(
+            transfer.codes.astype(np.float64) * (v_full / DAC_CODE_MAX),
+            BankContent(transfer.crc32, transfer.knot_code))
+        self.uploads_accepted += 1
+        return codec.UploadResultFrame(UploadStatus.ACCEPTED, transfer.bank,
+                                       transfer.table_length, transfer.crc32)
+
+    def _output(self, banks: tuple[int, int], alpha: npt.NDArray[np.float64]
+                ) -> npt.NDArray[np.float64]:
+        low, high = (self.banks[b] for b in banks)
+        assert low is not None and high is not None  # banks in a selection stay valid
+        weight = high_weight(self.step_frequency_hz, low.content, high.content)
+        return blend_output(low.volts, high.volts, weight, alpha)
 
     def _advance(self) -> None:
         n = self.samples_per_tick
@@ -425,25 +573,26 @@ class SimulatedBoard:
         alpha: npt.NDArray[np.float64] = self.alpha_rad + (
             TWO_PI * self.step_frequency_hz * dt
         ) * np.arange(1, n + 1, dtype=np.float64)
+        alpha_raw = np.rint(alpha / ALPHA_SCALE_RAD).astype(np.int64)
         switched = False
+        pending = self.pending
+        old: tuple[int, int] | None = None  # the selection before a switch in this tick
+        first = 0  # first sample of the (new) running selection
+        if pending is not None:
+            # all four channels switch at the first sample at or beyond the switch angle in
+            # the direction of motion; a board that stopped walking switches at once
+            direction = (1 if self.step_frequency_hz > 0 else -1) if self.walking else 0
+            index = switch_index(alpha_raw, pending.switch_alpha_raw, direction)
+            if index is not None:
+                old = self.selection
+                self._take_over(pending.banks, pending.token, int(alpha_raw[index]))
+                switched, first = True, index
         volts = np.zeros((4, n))
         if self.enabled:
-            active = self.tables[self.active_bank]
-            assert active is not None  # enabled implies a verified active table
-            volts = sample_tables(active, alpha)
-            pending = self.pending_bank
-            if pending is not None:
-                # switch all four channels where alpha crosses a multiple of 2π
-                cycles = np.floor(np.concatenate(([self.alpha_rad], alpha)) / TWO_PI)
-                crossing = np.flatnonzero(np.diff(cycles) != 0)
-                if crossing.size:
-                    first = int(crossing[0])
-                    new = self.tables[pending]
-                    assert new is not None
-                    volts[:, first:] = sample_tables(new, alpha[first:])
-                    self.active_bank, self.pending_bank = pending, None
-                    self.bank_switches.append((pending, float(alpha[first])))
-                    switched = True
+            assert self.selection is not None  # enabled implies a running selection
+            if old is not None and first > 0:
+                volts[:, :first] = self._output(old, alpha[:first])
+            volts[:, first:] = self._output(self.selection, alpha[first:])
             low, high = self.voltage_range
             if volts.min() < low or volts.max() > high:
                 self.fault_flags |= FaultFlag.VOLTAGE_CLAMPED
@@ -456,7 +605,7 @@ class SimulatedBoard:
         self.sample_index += n
         self._raw_counts = int(raw_counts[-1])
         self.position_counts = int(counts[-1])
-        self._stream(seq, np.rint(alpha / ALPHA_SCALE_RAD).astype(np.int64), counts)
+        self._stream(seq, alpha_raw, counts)
         if switched:
             self._heartbeat()
 
@@ -489,11 +638,22 @@ class SimulatedBoard:
             codec.StatusPositionFrame(position, self.board_time_s)))
         self._send(STATUS_MOTION_ID, codec.encode_status_motion(
             codec.StatusMotionFrame(self.alpha_rad, self.step_frequency_hz)))
+        for index, bank in enumerate(self.banks):
+            frame = (codec.BankStatusFrame(index, False, 0, 0, 0) if bank is None else
+                     codec.BankStatusFrame(index, True, bank.table_length,
+                                           bank.content.knot_code, bank.content.crc32))
+            self._send(BANK_STATUS_ID, codec.encode_bank_status(frame))
+        pending = self.pending
+        selection_frame = (
+            codec.SelectionStatusFrame(True, pending.banks, pending.token,
+                                       pending.switch_alpha_raw, self.switch_count)
+            if pending is not None else
+            codec.SelectionStatusFrame(False, self.selection, self.selection_token,
+                                       self.selection_alpha_raw, self.switch_count))
+        self._send(SELECTION_STATUS_ID, codec.encode_selection_status(selection_frame))
         self._send(STATUS_ID, codec.encode_status(codec.StatusFrame(
-            state=self.state, active_bank=self.active_bank,
-            activation_pending=self.pending_bank is not None,
-            banks_valid=(self.tables[0] is not None, self.tables[1] is not None),
-            fault_flags=self.fault_flags, table_crc=self.table_crcs[self.active_bank],
+            state=self.state, selection=self.selection, selection_pending=pending is not None,
+            fault_flags=self.fault_flags, selection_crc=self.running_crc(),
             status_counter=self._status_counter, malformed_frames=self.malformed_frames,
         )))
         self._status_counter = (self._status_counter + 1) & 0xFF

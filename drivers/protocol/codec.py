@@ -19,8 +19,13 @@ import cantools.database
 
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
+    BANK_NONE,
+    FAULT_FLAGS_DEFINED,
+    KNOT_CODE_MAX,
     MAX_STEP_FREQUENCY_HZ,
     TABLE_BANKS,
+    TABLE_MAX_LENGTH,
+    UPLOAD_BANK_UNKNOWN,
     BoardState,
     Command,
     CommandResult,
@@ -31,6 +36,16 @@ from piezo_ilc.drivers.protocol.errors import ProtocolError
 
 DBC_NAME = "piezo_board.dbc"
 _E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus)
+# STATUS carries the fault bits as one signal each (named for the tools), in bit order.
+FAULT_SIGNALS: tuple[tuple[str, FaultFlag], ...] = (
+    ("fault_estop", FaultFlag.ESTOP),
+    ("fault_watchdog", FaultFlag.WATCHDOG),
+    ("fault_voltage_clamped", FaultFlag.VOLTAGE_CLAMPED),
+    ("fault_malformed_frame", FaultFlag.MALFORMED_FRAME),
+    ("fault_setpoint_sequence", FaultFlag.SETPOINT_SEQUENCE),
+    ("fault_power_on", FaultFlag.POWER_ON),
+)
+assert sum(int(flag) for _, flag in FAULT_SIGNALS) == int(FAULT_FLAGS_DEFINED)
 
 
 @cache
@@ -91,6 +106,21 @@ class CommandAck:
 
 
 @dataclass(frozen=True)
+class SelectFrame:
+    """Host -> board: run banks (low, high) from the angle ``switch_alpha_raw`` on.
+
+    ``switch_alpha_raw``: unwrapped α in units of 2π/2^16 (STATUS_MOTION's scaling); None:
+    at the next multiple of 2π in the direction of motion. A board not walking switches at
+    once. The board acknowledges with COMMAND_ACK (command SELECT_BANKS, this token).
+    """
+
+    low: int
+    high: int
+    token: int
+    switch_alpha_raw: int | None = None
+
+
+@dataclass(frozen=True)
 class SetpointFrame:
     """Host -> board step frequency set-point with its rolling sequence counter."""
 
@@ -100,16 +130,47 @@ class SetpointFrame:
 
 @dataclass(frozen=True)
 class StatusFrame:
-    """Board heartbeat: state, faults, banks, active table CRC."""
+    """Board heartbeat: state, faults, the running selection and its CRC.
+
+    ``selection``: (low, high) banks of the running selection, None when there is none
+    (after power-up); ``selection_crc`` is :func:`drivers.protocol.selection.selection_crc`
+    of it (0 without one).
+    """
 
     state: BoardState
-    active_bank: int
-    activation_pending: bool
-    banks_valid: tuple[bool, bool]
+    selection: tuple[int, int] | None
+    selection_pending: bool
     fault_flags: FaultFlag
-    table_crc: int
+    selection_crc: int
     status_counter: int
     malformed_frames: int
+
+
+@dataclass(frozen=True)
+class BankStatusFrame:
+    """Board heartbeat, one per bank: what the bank holds (empty: valid False, rest 0)."""
+
+    bank: int
+    valid: bool
+    table_length: int  # entries per channel (0 when empty)
+    knot_code: int  # knot in units of KNOT_SCALE_HZ, 0: no knot
+    crc32: int  # CRC32 of the bank's data bytes
+
+
+@dataclass(frozen=True)
+class SelectionStatusFrame:
+    """Board heartbeat: the pending selection when there is one, else the running one.
+
+    ``alpha_raw``: pending: the angle where it takes over; running: the α of its first
+    sample (where it took over). ``token``: of the SELECT that asked for it.
+    ``switch_count``: selections that took over since power-up, modulo 256.
+    """
+
+    pending: bool
+    selection: tuple[int, int] | None
+    token: int
+    alpha_raw: int
+    switch_count: int
 
 
 @dataclass(frozen=True)
@@ -142,7 +203,26 @@ def make_command(command: Command, token: int, argument: int = 0) -> CommandFram
     """Build a validated command frame (token and argument are bytes)."""
     if not (0 <= token <= 0xFF and 0 <= argument <= 0xFF):
         raise ProtocolError(f"token {token} / argument {argument} outside 0..255")
+    if Command(command) is Command.SELECT_BANKS:
+        raise ProtocolError("SELECT_BANKS travels in its own SELECT frame (make_select)")
     return CommandFrame(Command(command), token, argument)
+
+
+def make_select(low: int, high: int, token: int,
+                switch_alpha_rad: float | None = None) -> SelectFrame:
+    """Build a validated SELECT frame (banks 0..2, token a byte, a finite 40-bit angle)."""
+    if not (0 <= low < TABLE_BANKS and 0 <= high < TABLE_BANKS):
+        raise ProtocolError(f"banks ({low}, {high}) outside 0..{TABLE_BANKS - 1}")
+    if not 0 <= token <= 0xFF:
+        raise ProtocolError(f"token {token} outside 0..255")
+    raw = None
+    if switch_alpha_rad is not None:
+        if not math.isfinite(switch_alpha_rad):
+            raise ProtocolError(f"switch angle {switch_alpha_rad!r} is not finite")
+        raw = round(switch_alpha_rad / ALPHA_SCALE_RAD)
+        if not -(1 << 39) <= raw < (1 << 39):
+            raise ProtocolError(f"switch angle {switch_alpha_rad} rad outside the 40-bit range")
+    return SelectFrame(low, high, token, raw)
 
 
 def make_setpoint(step_frequency_hz: float, sequence: int) -> SetpointFrame:
@@ -157,8 +237,7 @@ def make_setpoint(step_frequency_hz: float, sequence: int) -> SetpointFrame:
 def encode_command(frame: CommandFrame) -> bytes:
     return _encode(
         "COMMAND",
-        {"command": int(frame.command), "token": frame.token, "argument": frame.argument,
-         "reserved": 0},
+        {"command": int(frame.command), "token": frame.token, "argument": frame.argument},
     )
 
 
@@ -202,38 +281,120 @@ def decode_setpoint(data: bytes | bytearray) -> SetpointFrame:
     return SetpointFrame(frequency, int(raw["sequence"]))
 
 
+def _bank_pair(low: int, high: int, name: str) -> tuple[int, int] | None:
+    if low == BANK_NONE and high == BANK_NONE:
+        return None
+    if low == BANK_NONE or high == BANK_NONE:
+        raise ProtocolError(f"{name}: selection ({low}, {high}) names one bank only")
+    return low, high
+
+
+def _pair_fields(selection: tuple[int, int] | None) -> tuple[int, int]:
+    return (BANK_NONE, BANK_NONE) if selection is None else selection
+
+
 def encode_status(frame: StatusFrame) -> bytes:
-    return _encode(
-        "STATUS",
-        {
-            "state": int(frame.state),
-            "active_bank": frame.active_bank,
-            "activation_pending": int(frame.activation_pending),
-            "bank0_valid": int(frame.banks_valid[0]),
-            "bank1_valid": int(frame.banks_valid[1]),
-            "fault_flags": int(frame.fault_flags),
-            "table_crc": frame.table_crc,
-            "status_counter": frame.status_counter & 0xFF,
-            "malformed_frames": frame.malformed_frames & 0xFF,
-        },
-    )
+    low, high = _pair_fields(frame.selection)
+    values: dict[str, int | float] = {
+        "state": int(frame.state),
+        "selection_pending": int(frame.selection_pending),
+        "selection_low": low,
+        "selection_high": high,
+        "selection_crc": frame.selection_crc,
+        "status_counter": frame.status_counter & 0xFF,
+        "malformed_frames": frame.malformed_frames & 0xFF,
+    }
+    if frame.fault_flags & ~FAULT_FLAGS_DEFINED:
+        raise ProtocolError(f"cannot encode STATUS: unknown fault bits {int(frame.fault_flags):#x}")
+    for name, flag in FAULT_SIGNALS:
+        values[name] = int(flag in frame.fault_flags)
+    return _encode("STATUS", values)
 
 
 def decode_status(data: bytes | bytearray) -> StatusFrame:
     raw = _decode("STATUS", data)
-    flags = int(raw["fault_flags"])
-    if flags & ~int(FaultFlag(0b111111)):
-        raise ProtocolError(f"STATUS: unknown fault bits {flags:#x}")
+    if data[1] & ~int(FAULT_FLAGS_DEFINED):
+        raise ProtocolError(f"STATUS: unknown fault bits {data[1]:#x}")
+    flags = FaultFlag.NONE
+    for name, flag in FAULT_SIGNALS:
+        if raw[name]:
+            flags |= flag
     return StatusFrame(
         state=_enum(BoardState, raw["state"], "STATUS.state"),
-        active_bank=int(raw["active_bank"]),
-        activation_pending=bool(raw["activation_pending"]),
-        banks_valid=(bool(raw["bank0_valid"]), bool(raw["bank1_valid"])),
-        fault_flags=FaultFlag(flags),
-        table_crc=int(raw["table_crc"]),
+        selection=_bank_pair(int(raw["selection_low"]), int(raw["selection_high"]), "STATUS"),
+        selection_pending=bool(raw["selection_pending"]),
+        fault_flags=flags,
+        selection_crc=int(raw["selection_crc"]),
         status_counter=int(raw["status_counter"]),
         malformed_frames=int(raw["malformed_frames"]),
     )
+
+
+def encode_bank_status(frame: BankStatusFrame) -> bytes:
+    length = frame.table_length
+    if length and (length & (length - 1) or length > TABLE_MAX_LENGTH):
+        raise ProtocolError(f"cannot encode BANK_STATUS: table length {length}")
+    if not 0 <= frame.knot_code <= KNOT_CODE_MAX:
+        raise ProtocolError(f"cannot encode BANK_STATUS: knot code {frame.knot_code}")
+    raw = {"bank": frame.bank, "valid": int(frame.valid),
+           "table_length_log2": length.bit_length() - 1 if length else 0,
+           "knot": frame.knot_code, "data_crc": frame.crc32}
+    try:
+        return bytes(_message("BANK_STATUS").encode(raw, scaling=False, strict=True))
+    except (cantools.database.EncodeError, ValueError) as exc:
+        raise ProtocolError(f"cannot encode BANK_STATUS: {exc}") from exc
+
+
+def decode_bank_status(data: bytes | bytearray) -> BankStatusFrame:
+    raw = _decode("BANK_STATUS", data, scaling=False)
+    bank, valid, log2 = int(raw["bank"]), bool(raw["valid"]), int(raw["table_length_log2"])
+    if not 0 <= bank < TABLE_BANKS:
+        raise ProtocolError(f"BANK_STATUS: bank {bank}")
+    if log2 > TABLE_MAX_LENGTH.bit_length() - 1 or valid != (log2 > 0):
+        raise ProtocolError(f"BANK_STATUS: valid {valid} with length 2^{log2}")
+    return BankStatusFrame(bank, valid, 1 << log2 if log2 else 0, int(raw["knot"]),
+                           int(raw["data_crc"]))
+
+
+def encode_selection_status(frame: SelectionStatusFrame) -> bytes:
+    low, high = _pair_fields(frame.selection)
+    raw = {"pending": int(frame.pending), "low": low, "high": high, "token": frame.token,
+           "alpha": frame.alpha_raw, "switch_count": frame.switch_count & 0xFF}
+    try:
+        return bytes(_message("SELECTION_STATUS").encode(raw, scaling=False, strict=True))
+    except (cantools.database.EncodeError, ValueError) as exc:
+        raise ProtocolError(f"cannot encode SELECTION_STATUS: {exc}") from exc
+
+
+def decode_selection_status(data: bytes | bytearray) -> SelectionStatusFrame:
+    raw = _decode("SELECTION_STATUS", data, scaling=False)
+    selection = _bank_pair(int(raw["low"]), int(raw["high"]), "SELECTION_STATUS")
+    if raw["pending"] and selection is None:
+        raise ProtocolError("SELECTION_STATUS: a pending selection without banks")
+    return SelectionStatusFrame(bool(raw["pending"]), selection, int(raw["token"]),
+                                int(raw["alpha"]), int(raw["switch_count"]))
+
+
+def encode_select(frame: SelectFrame) -> bytes:
+    at_alpha = frame.switch_alpha_raw is not None
+    raw = {"low": frame.low, "high": frame.high, "at_alpha": int(at_alpha), "token": frame.token,
+           "switch_alpha": 0 if frame.switch_alpha_raw is None else frame.switch_alpha_raw}
+    try:
+        return bytes(_message("SELECT").encode(raw, scaling=False, strict=True))
+    except (cantools.database.EncodeError, ValueError) as exc:
+        raise ProtocolError(f"cannot encode SELECT: {exc}") from exc
+
+
+def decode_select(data: bytes | bytearray) -> SelectFrame:
+    raw = _decode("SELECT", data, scaling=False)
+    low, high = int(raw["low"]), int(raw["high"])
+    if not (0 <= low < TABLE_BANKS and 0 <= high < TABLE_BANKS):
+        raise ProtocolError(f"SELECT: banks ({low}, {high})")
+    at_alpha = bool(raw["at_alpha"])
+    if not at_alpha and raw["switch_alpha"] != 0:
+        raise ProtocolError("SELECT: an angle without at_alpha")
+    return SelectFrame(low, high, int(raw["token"]),
+                       int(raw["switch_alpha"]) if at_alpha else None)
 
 
 def encode_status_motion(frame: StatusMotionFrame) -> bytes:
@@ -281,9 +442,10 @@ def encode_upload_result(frame: UploadResultFrame) -> bytes:
 
 
 def decode_upload_result(data: bytes | bytearray) -> UploadResultFrame:
+    """``bank`` is 0..2, or UPLOAD_BANK_UNKNOWN for a transfer cut off before its header."""
     raw = _decode("UPLOAD_RESULT", data)
     bank = int(raw["bank"])
-    if not 0 <= bank < TABLE_BANKS:
+    if not (0 <= bank < TABLE_BANKS or bank == UPLOAD_BANK_UNKNOWN):
         raise ProtocolError(f"UPLOAD_RESULT: bank {bank}")
     return UploadResultFrame(
         _enum(UploadStatus, raw["status"], "UPLOAD_RESULT.status"), bank,

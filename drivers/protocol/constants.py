@@ -16,15 +16,23 @@ NODE_MASK = 0x00F
 # Base identifiers (node 0); node n uses base + n. Must match piezo_board.dbc.
 COMMAND_ID = 0x100
 COMMAND_ACK_ID = 0x110
+SELECT_ID = 0x120
 SETPOINT_ID = 0x200
 STATUS_ID = 0x300
 STATUS_MOTION_ID = 0x310
 STATUS_POSITION_ID = 0x320
+BANK_STATUS_ID = 0x330
+SELECTION_STATUS_ID = 0x340
 TELEMETRY_ID = 0x400
 TELEMETRY_FD_ID = 0x410
 UPLOAD_RESULT_ID = 0x500
+# Table transfer (ISO-TP). Like telemetry, each identifier has one frame format, so a DBC
+# (one length and format per identifier) describes every frame: 8-byte classic frames on
+# 0x600/0x610, 64-byte CAN FD frames on 0x620/0x630.
 ISOTP_HOST_TO_BOARD_ID = 0x600
 ISOTP_BOARD_TO_HOST_ID = 0x610
+ISOTP_FD_HOST_TO_BOARD_ID = 0x620
+ISOTP_FD_BOARD_TO_HOST_ID = 0x630
 
 # Board sample clock: the plant, the encoder and the telemetry sequence run at this rate.
 SAMPLE_RATE_HZ = 10_000
@@ -35,8 +43,10 @@ SAMPLE_RATE_HZ = 10_000
 TELEMETRY_CLASSIC_DECIMATION = 10
 # Samples in one 64-byte CAN FD telemetry frame (8-byte header + 7 x 8 bytes).
 TELEMETRY_FD_SAMPLES = 7
-# Heartbeat (STATUS_POSITION, STATUS_MOTION, STATUS) rate of the board.
+# Heartbeat rate of the board: STATUS_POSITION, STATUS_MOTION, one BANK_STATUS per bank,
+# SELECTION_STATUS, then STATUS (which completes it), every period.
 HEARTBEAT_RATE_HZ = 20.0
+HEARTBEAT_FRAMES = 7
 
 # Angle scaling shared by status and telemetry: 2^16 units per cycle.
 ALPHA_UNITS_PER_CYCLE = 65536
@@ -68,10 +78,19 @@ METRES_PER_COUNT = ENCODER_PERIOD_M / ENCODER_COUNTS_PER_PERIOD
 TABLE_CHANNELS = 4
 TABLE_MIN_LENGTH = 256
 TABLE_MAX_LENGTH = 4096
-TABLE_BANKS = 2
-# 4 x 4096 x 2 bytes + header: above ISO-TP's classic 4095-byte limit, so both sides
-# enable the 32-bit length escape (max_frame_size).
-ISOTP_MAX_FRAME_SIZE = 16 + TABLE_CHANNELS * TABLE_MAX_LENGTH * 2
+# Three banks: the board blends two of them (a selection) while the host writes the third.
+TABLE_BANKS = 3
+# The 2-bit bank fields of STATUS and SELECTION_STATUS say "no bank" with this value.
+BANK_NONE = 3
+# UPLOAD_RESULT.bank of a transfer cut off before its header arrived.
+UPLOAD_BANK_UNKNOWN = 0xFF
+# Knot frequencies (transfer header, BANK_STATUS) are integers of this many Hz; 0 = no knot.
+KNOT_SCALE_HZ = 1e-4
+KNOT_CODE_MAX = (1 << 24) - 1  # the 24-bit BANK_STATUS field; 1677 Hz > MAX_STEP_FREQUENCY_HZ
+# Largest transfer: header version 2 (20 bytes) + 4 x 4096 x 2 bytes, above ISO-TP's classic
+# 4095-byte limit, so both sides enable the 32-bit length escape (max_frame_size).
+TRANSFER_HEADER_MAX_SIZE = 20
+ISOTP_MAX_FRAME_SIZE = TRANSFER_HEADER_MAX_SIZE + TABLE_CHANNELS * TABLE_MAX_LENGTH * 2
 
 
 class BoardState(IntEnum):
@@ -95,23 +114,31 @@ class FaultFlag(IntFlag):
     POWER_ON = 32  # set at power-up: tells the host the board (re)started
 
 
+# Every fault bit the protocol defines (the STATUS bits above them are reserved, 0).
+FAULT_FLAGS_DEFINED = FaultFlag(0b111111)
+
+
 class Command(IntEnum):
+    """COMMAND.command; SELECT_BANKS is only ever echoed in COMMAND_ACK (the selection has
+    its own frame, SELECT). Value 6 (ACTIVATE_BANK of protocol version 1) is retired."""
+
     ENABLE = 1
     DISABLE = 2
     STOP = 3
     ESTOP = 4
     ZERO_POSITION = 5
-    ACTIVATE_BANK = 6
     CLEAR_FAULT = 7
+    SELECT_BANKS = 8
 
 
 class CommandResult(IntEnum):
     OK = 0
     UNKNOWN_COMMAND = 1
-    NO_TABLE = 2  # enable or activation without a verified table
+    NO_TABLE = 2  # enable without a running selection, or a selection of an empty bank
     FAULT_ACTIVE = 3
     BAD_BANK = 4
     BUSY = 5
+    BAD_SELECTION = 6  # two banks whose knots are missing or not low < high
 
 
 class UploadStatus(IntEnum):
@@ -119,9 +146,9 @@ class UploadStatus(IntEnum):
     CRC_MISMATCH = 1
     BAD_LENGTH = 2
     BAD_HEADER = 3
-    BANK_ACTIVE = 4  # uploads go to the inactive bank only
-    BUSY = 5  # the bank is waiting to be switched in at the next cycle boundary
-    INCOMPLETE = 6  # the transfer was cut short
+    BANK_ACTIVE = 4  # the bank is in the running selection
+    BUSY = 5  # the bank is in the pending selection (waiting to take over)
+    INCOMPLETE = 6  # the transfer was cut off (stalled or lost frames)
 
 
 def frame_id(base: int, node_id: int) -> int:
@@ -129,6 +156,13 @@ def frame_id(base: int, node_id: int) -> int:
     if not 0 <= node_id < NODE_COUNT:
         raise ValueError(f"node id {node_id} outside 0..{NODE_COUNT - 1}")
     return base | node_id
+
+
+def isotp_ids(*, fd: bool) -> tuple[int, int]:
+    """(host -> board, board -> host) base identifiers of the table transfer."""
+    if fd:
+        return ISOTP_FD_HOST_TO_BOARD_ID, ISOTP_FD_BOARD_TO_HOST_ID
+    return ISOTP_HOST_TO_BOARD_ID, ISOTP_BOARD_TO_HOST_ID
 
 
 def split_id(arbitration_id: int) -> tuple[int, int]:

@@ -3,8 +3,10 @@
 ``piezo_board.dbc`` lists node 0's identifiers (``id = base + node_id``), so standard
 tools given it decode node 0's frames and nothing else. ``piezo_board_nodes.dbc`` lists
 every message once per node 0..15, named ``<MESSAGE>_N<node>`` at ``base + node``, with
-the signals, comments, value tables and frame attributes of the base message (copied
-through cantools' database API, so they are the same objects written the same way).
+the signals, comments, value tables and frame attributes (cycle times, FD format) of the
+base message (copied through cantools' database API, so they are the same objects written
+the same way). The board of node n is the DBC node ``BOARD_N<n>``: sender of its frames
+and receiver of the host's frames to it.
 
 Regenerate after editing ``piezo_board.dbc``::
 
@@ -24,7 +26,7 @@ from typing import Any
 
 import cantools
 import cantools.database
-from cantools.database.can import Bus, Database, Message
+from cantools.database.can import Bus, Database, Message, Node
 
 from piezo_ilc.drivers.protocol.codec import DBC_NAME
 from piezo_ilc.drivers.protocol.constants import NODE_COUNT, frame_id
@@ -33,8 +35,8 @@ NODES_DBC_NAME = "piezo_board_nodes.dbc"
 _COMMENT = (
     "Piezo stepper amplifier board protocol (piezo-ilc), every node: message <NAME>_N<n> "
     "is <NAME> of piezo_board.dbc for node n (n = 0..15) at id base + n. GENERATED from "
-    "piezo_board.dbc by python -m piezo_ilc.drivers.protocol.dbc_nodes: do not edit. ISO-TP table "
-    "transfer: host 0x600 + n, board 0x610 + n. See PROTOCOL.md."
+    "piezo_board.dbc by python -m piezo_ilc.drivers.protocol.dbc_nodes: do not edit. Board of "
+    "node n: BOARD_N<n>. See PROTOCOL.md."
 )
 
 
@@ -44,15 +46,28 @@ def node_message_name(name: str, node_id: int) -> str:
     return f"{name}_N{node_id}"
 
 
+BOARD_NODE = "BOARD"
+
+
+def board_node_name(node_id: int) -> str:
+    """DBC node name of the board with ``node_id`` in the all-nodes DBC."""
+    frame_id(0, node_id)  # validates the node id
+    return f"{BOARD_NODE}_N{node_id}"
+
+
 def _node_message(message: Any, node_id: int) -> Message:
+    board = board_node_name(node_id)
+    signals = copy.deepcopy(message.signals)
+    for signal in signals:
+        signal.receivers = [board if r == BOARD_NODE else r for r in signal.receivers]
     return Message(
         frame_id=frame_id(message.frame_id, node_id),
         name=node_message_name(message.name, node_id),
         length=message.length,
-        signals=copy.deepcopy(message.signals),
+        signals=signals,
         unused_bit_pattern=message.unused_bit_pattern,
         comment=copy.deepcopy(message.comments),
-        senders=list(message.senders),
+        senders=[board if s == BOARD_NODE else s for s in message.senders],
         send_type=message.send_type,
         cycle_time=message.cycle_time,
         dbc_specifics=copy.deepcopy(message.dbc),
@@ -73,9 +88,13 @@ def all_nodes_database(base: Any) -> Database:
         for node_id in range(NODE_COUNT)
     ]
     messages.sort(key=lambda message: message.frame_id)
+    nodes = [copy.deepcopy(node) for node in base.nodes if node.name != BOARD_NODE]
+    board = next(node for node in base.nodes if node.name == BOARD_NODE)
+    nodes += [Node(board_node_name(n), comment=f"{board.comment} node {n}")
+              for n in range(NODE_COUNT)]
     return Database(
         messages=messages,
-        nodes=copy.deepcopy(base.nodes),
+        nodes=nodes,
         buses=[Bus("", comment=_COMMENT)],
         version=base.version,
         dbc_specifics=copy.deepcopy(base.dbc),

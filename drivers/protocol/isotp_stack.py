@@ -23,12 +23,18 @@ ISOTP_BLOCKSIZE = 32
 # Flow-control / consecutive-frame timeout of the stack (can-isotp's default): the peer
 # answers a block within milliseconds; a second means it is gone.
 ISOTP_TIMEOUT_S = 1.0
+# Every frame is padded to the full 8 (classic) or 64 (FD) bytes with the ISO 15765-2
+# default padding byte, so each ISO-TP identifier has one frame length and a DBC tool
+# (cantools decode, strict) decodes every frame, the last of a transfer included.
+ISOTP_PADDING = 0xCC
 
 
 def isotp_params(*, fd: bool, timeout_s: float = ISOTP_TIMEOUT_S) -> dict[str, Any]:
-    """Stack parameters: 8- or 64-byte frames, payloads above 4095 bytes enabled."""
+    """Stack parameters: 8- or 64-byte frames, padded, payloads above 4095 bytes enabled."""
     return {
         "tx_data_length": 64 if fd else 8,
+        "tx_data_min_length": 64 if fd else 8,
+        "tx_padding": ISOTP_PADDING,
         "can_fd": fd,
         "bitrate_switch": fd,
         "max_frame_size": ISOTP_MAX_FRAME_SIZE,

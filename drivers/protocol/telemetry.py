@@ -10,7 +10,9 @@ CAN FD (``TELEMETRY_FD``, 64 bytes, up to 7 consecutive board samples)::
 
     bytes 0..3   sequence of sample 0 (mod 2^32)
     byte  4      sample_count (1..7)
-    bytes 5..7   reserved
+    byte  5      slot_valid: bit i set when slot i carries a sample (the low sample_count
+                 bits), so a tool reading the DBC can tell an unused (zero) slot apart
+    bytes 6..7   reserved (0)
     bytes 8+8i   alpha_i (uint32, mod 65536 cycles), position_counts_i (int32)
 
 The fields wrap; the host unwraps them (``drivers.stream``), anchored by the heartbeat.
@@ -40,7 +42,8 @@ FD_DTYPE = np.dtype(
     [
         ("sequence", "<u4"),
         ("sample_count", "u1"),
-        ("reserved", "V3"),
+        ("slot_valid", "u1"),
+        ("reserved", "V2"),
         ("samples", [("alpha", "<u4"), ("counts", "<i4")], (TELEMETRY_FD_SAMPLES,)),
     ]
 )
@@ -88,14 +91,16 @@ def decode_classic(frames: Sequence[bytes | bytearray]) -> RawTelemetry:
 def decode_fd(frames: Sequence[bytes | bytearray]) -> RawTelemetry:
     """Decode CAN FD telemetry frames into one flat array of samples.
 
-    Frames of the wrong length or with a sample count outside 1..7 are counted and dropped.
+    Frames of the wrong length, with a sample count outside 1..7 or slot-valid bits that
+    disagree with it are counted and dropped.
     """
     data, malformed = _join(frames, FD_FRAME_BYTES)
     if not data:
         return RawTelemetry(_EMPTY, _EMPTY, _EMPTY, malformed)
     records = np.frombuffer(data, dtype=FD_DTYPE)
     count = records["sample_count"].astype(np.int64)
-    valid = (count >= 1) & (count <= TELEMETRY_FD_SAMPLES)
+    valid = (count >= 1) & (count <= TELEMETRY_FD_SAMPLES) & (
+        records["slot_valid"].astype(np.int64) == (1 << np.clip(count, 0, 8)) - 1)
     malformed += int(np.count_nonzero(~valid))
     records, count = records[valid], count[valid]
     index = np.arange(TELEMETRY_FD_SAMPLES, dtype=np.int64)
@@ -129,7 +134,9 @@ def encode_fd(
     records = np.zeros(frame_count, dtype=FD_DTYPE)
     starts = np.arange(frame_count, dtype=np.int64) * TELEMETRY_FD_SAMPLES
     records["sequence"] = ((first_sequence + starts) % FD_SEQUENCE_MODULUS).astype(np.uint32)
-    records["sample_count"] = np.minimum(TELEMETRY_FD_SAMPLES, n - starts).astype(np.uint8)
+    sample_count = np.minimum(TELEMETRY_FD_SAMPLES, n - starts)
+    records["sample_count"] = sample_count.astype(np.uint8)
+    records["slot_valid"] = ((1 << sample_count) - 1).astype(np.uint8)
     padded = frame_count * TELEMETRY_FD_SAMPLES
     alpha_padded = np.zeros(padded, dtype=np.int64)
     alpha_padded[:n] = alpha % FD_ALPHA_MODULUS

@@ -13,6 +13,8 @@ from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
+    FAULT_FLAGS_DEFINED,
+    UPLOAD_BANK_UNKNOWN,
     BoardState,
     Command,
     CommandResult,
@@ -23,6 +25,8 @@ from piezo_ilc.drivers.protocol.constants import (
 )
 from piezo_ilc.drivers.protocol.tables import (
     HEADER_SIZE,
+    HEADER_V1,
+    knot_code,
     TransferRejected,
     decode_transfer,
     encode_transfer,
@@ -34,13 +38,51 @@ def test_dbc_lists_every_message_with_node_zero_ids() -> None:
     db = codec.database()
     names = {m.name: m.frame_id for m in db.messages}
     assert names == {
-        "COMMAND": 0x100, "COMMAND_ACK": 0x110, "SETPOINT": 0x200, "STATUS": 0x300,
-        "STATUS_MOTION": 0x310, "STATUS_POSITION": 0x320, "TELEMETRY": 0x400,
-        "TELEMETRY_FD": 0x410, "UPLOAD_RESULT": 0x500,
+        "COMMAND": 0x100, "COMMAND_ACK": 0x110, "SELECT": 0x120, "SETPOINT": 0x200,
+        "STATUS": 0x300, "STATUS_MOTION": 0x310, "STATUS_POSITION": 0x320,
+        "BANK_STATUS": 0x330, "SELECTION_STATUS": 0x340, "TELEMETRY": 0x400,
+        "TELEMETRY_FD": 0x410, "UPLOAD_RESULT": 0x500, "ISOTP_HOST": 0x600,
+        "ISOTP_BOARD": 0x610, "ISOTP_HOST_FD": 0x620, "ISOTP_BOARD_FD": 0x630,
     }
-    assert db.get_message_by_name("TELEMETRY_FD").is_fd
-    assert db.get_message_by_name("TELEMETRY_FD").length == 64
-    assert all(m.length <= 8 for m in db.messages if m.name != "TELEMETRY_FD")
+    fd = {"TELEMETRY_FD", "ISOTP_HOST_FD", "ISOTP_BOARD_FD"}
+    assert all(db.get_message_by_name(name).is_fd for name in fd)
+    assert all(db.get_message_by_name(name).length == 64 for name in fd)
+    assert all(m.length <= 8 and not m.is_fd for m in db.messages if m.name not in fd)
+
+
+def test_dbc_is_complete_for_the_tools() -> None:
+    db = codec.database()
+    for message in db.messages:
+        # every signal has a physical range and a receiver, no Vector__XXX
+        for signal in message.signals:
+            assert signal.minimum is not None and signal.maximum is not None, signal.name
+            assert signal.minimum < signal.maximum, signal.name
+            assert signal.receivers and "Vector__XXX" not in signal.receivers, signal.name
+        assert message.senders in (["HOST"], ["BOARD"])
+    cycle = {m.name: m.cycle_time for m in db.messages}
+    assert cycle["SETPOINT"] == 20 and cycle["TELEMETRY"] == 1
+    assert all(cycle[name] == 50 for name in (
+        "STATUS", "STATUS_MOTION", "STATUS_POSITION", "BANK_STATUS", "SELECTION_STATUS"))
+    assert cycle["COMMAND"] is None  # on demand
+    status = db.get_message_by_name("STATUS")
+    bits = {s.name: s.start for s in status.signals if s.name.startswith("fault_")}
+    assert [bits[name] - 8 for name, _ in codec.FAULT_SIGNALS] == [
+        int(flag).bit_length() - 1 for _, flag in codec.FAULT_SIGNALS]
+
+
+def test_fault_flags_travel_as_bits() -> None:
+    for flags in (FaultFlag.NONE, FaultFlag.ESTOP, FaultFlag.POWER_ON | FaultFlag.WATCHDOG,
+                  FAULT_FLAGS_DEFINED):
+        frame = codec.StatusFrame(BoardState.FAULT, (0, 2), False, flags, 1, 0, 0)
+        data = codec.encode_status(frame)
+        assert data[1] == int(flags)  # bit i of byte 1 is fault bit i
+        decoded = codec.database().decode_message("STATUS", data)
+        assert decoded["fault_estop"] == int(FaultFlag.ESTOP in flags)
+        assert codec.decode_status(data) == frame
+    reserved = bytearray(codec.encode_status(frame))
+    reserved[1] |= 0x80
+    with pytest.raises(ProtocolError, match="fault bits"):
+        codec.decode_status(bytes(reserved))
 
 
 def test_identifiers_address_sixteen_nodes() -> None:
@@ -54,14 +96,31 @@ def test_identifiers_address_sixteen_nodes() -> None:
 def test_low_rate_messages_round_trip() -> None:
     frames = [
         (codec.encode_command, codec.decode_command,
-         codec.make_command(Command.ACTIVATE_BANK, 200, 1)),
+         codec.make_command(Command.ZERO_POSITION, 200, 1)),
         (codec.encode_command_ack, codec.decode_command_ack,
          codec.CommandAck(Command.ENABLE, 7, CommandResult.NO_TABLE, BoardState.IDLE)),
+        (codec.encode_command_ack, codec.decode_command_ack,
+         codec.CommandAck(Command.SELECT_BANKS, 9, CommandResult.BAD_SELECTION,
+                          BoardState.WALKING)),
         (codec.encode_status, codec.decode_status,
-         codec.StatusFrame(BoardState.WALKING, 1, True, (True, False),
+         codec.StatusFrame(BoardState.WALKING, (1, 2), True,
                            FaultFlag.WATCHDOG | FaultFlag.ESTOP, 0xDEADBEEF, 255, 3)),
+        (codec.encode_status, codec.decode_status,
+         codec.StatusFrame(BoardState.IDLE, None, False, FaultFlag.POWER_ON, 0, 0, 0)),
         (codec.encode_upload_result, codec.decode_upload_result,
-         codec.UploadResultFrame(UploadStatus.CRC_MISMATCH, 1, 4096, 0x12345678)),
+         codec.UploadResultFrame(UploadStatus.CRC_MISMATCH, 2, 4096, 0x12345678)),
+        (codec.encode_upload_result, codec.decode_upload_result,
+         codec.UploadResultFrame(UploadStatus.INCOMPLETE, UPLOAD_BANK_UNKNOWN, 0, 0)),
+        (codec.encode_select, codec.decode_select, codec.make_select(0, 2, 17, -1234.5)),
+        (codec.encode_select, codec.decode_select, codec.make_select(1, 1, 255)),
+        (codec.encode_bank_status, codec.decode_bank_status,
+         codec.BankStatusFrame(2, True, 4096, knot_code(21.0), 0xCAFEF00D)),
+        (codec.encode_bank_status, codec.decode_bank_status,
+         codec.BankStatusFrame(0, False, 0, 0, 0)),
+        (codec.encode_selection_status, codec.decode_selection_status,
+         codec.SelectionStatusFrame(True, (0, 1), 42, -(2**39), 300 % 256)),
+        (codec.encode_selection_status, codec.decode_selection_status,
+         codec.SelectionStatusFrame(False, None, 0, 0, 0)),
     ]
     for encode, decode, frame in frames:
         assert decode(encode(frame)) == frame  # type: ignore[operator]
@@ -82,7 +141,21 @@ def test_decoders_reject_wrong_length_and_unknown_enums() -> None:
     with pytest.raises(ProtocolError):
         codec.decode_command(bytes([99, 0, 0, 0]))  # no command 99
     with pytest.raises(ProtocolError):
-        codec.decode_status(bytes([9, 0, 0, 0, 0, 0, 0, 0]))  # state 9
+        codec.decode_command(bytes([6, 0, 1, 0]))  # ACTIVATE_BANK of version 1 is retired
+    with pytest.raises(ProtocolError):
+        codec.decode_status(bytes([5, 0, 0, 0, 0, 0, 0, 0]))  # state 5
+    with pytest.raises(ProtocolError):
+        codec.decode_status(bytes([0x30, 0, 0, 0, 0, 0, 0, 0]))  # low bank NONE, high 0
+    with pytest.raises(ProtocolError):
+        codec.decode_select(bytes([0x03, 0, 0, 0, 0, 0, 0, 0]))  # bank 3
+    with pytest.raises(ProtocolError):
+        codec.decode_bank_status(bytes([0x04, 0, 0, 0, 0, 0, 0, 0]))  # valid, no length
+    with pytest.raises(ProtocolError):
+        codec.make_command(Command.SELECT_BANKS, 1)  # has its own frame
+    with pytest.raises(ProtocolError):
+        codec.make_select(0, 3, 1)
+    with pytest.raises(ProtocolError):
+        codec.make_select(0, 1, 1, float("nan"))
     with pytest.raises(ProtocolError):
         codec.make_setpoint(float("nan"), 0)
     with pytest.raises(ProtocolError):
@@ -134,8 +207,10 @@ def test_batch_decoders_count_and_drop_malformed_frames() -> None:
     good = telemetry.encode_fd(5, np.arange(3, dtype=np.int64), np.arange(3, dtype=np.int64))
     bad_count = bytearray(good[0])
     bad_count[4] = 0  # zero samples
-    raw = telemetry.decode_fd([good[0], b"\x01\x02", bytes(bad_count)])
-    assert raw.malformed == 2 and raw.sequence.tolist() == [5, 6, 7]
+    bad_slots = bytearray(good[0])
+    bad_slots[5] = 0b1111  # four slots marked valid, three samples counted
+    raw = telemetry.decode_fd([good[0], b"\x01\x02", bytes(bad_count), bytes(bad_slots)])
+    assert raw.malformed == 3 and raw.sequence.tolist() == [5, 6, 7]
     raw = telemetry.decode_classic([b"\x00" * 8, b"\x00" * 3])
     assert raw.malformed == 1 and len(raw) == 1
 
@@ -143,18 +218,51 @@ def test_batch_decoders_count_and_drop_malformed_frames() -> None:
 def test_table_transfer_round_trip_and_crc_definition() -> None:
     rng = np.random.default_rng(1)
     codes = rng.integers(-32768, 32767, size=(4, 256), dtype=np.int16)
-    payload = encode_transfer(codes, 1)
-    assert len(payload) == HEADER_SIZE + 4 * 256 * 2
+    payload = encode_transfer(codes, 2, knot_hz=10.5)
+    assert len(payload) == HEADER_SIZE + 4 * 256 * 2 and payload[4] == 2  # version 2
     transfer = decode_transfer(payload)
-    assert transfer.bank == 1 and np.array_equal(transfer.codes, codes)
+    assert transfer.bank == 2 and np.array_equal(transfer.codes, codes)
     assert transfer.crc32 == table_crc32(codes) == zlib.crc32(codes.astype("<i2").tobytes())
+    assert transfer.knot_code == 105_000 and transfer.knot_hz == pytest.approx(10.5)
+    assert decode_transfer(encode_transfer(codes, 0)).knot_hz is None  # no knot: any f
+
+
+def test_version_1_transfers_are_tables_without_a_knot() -> None:
+    codes = np.arange(4 * 256, dtype=np.int16).reshape(4, 256)
+    data = codes.astype("<i2").tobytes()
+    v1 = HEADER_V1.pack(b"PZTB", 1, 4, 1, 0, 256, 0, zlib.crc32(data)) + data
+    transfer = decode_transfer(v1)
+    assert (transfer.bank, transfer.knot_code) == (1, 0)
+    assert np.array_equal(transfer.codes, codes)
+
+
+def test_rejections_carry_the_crc_the_board_computed() -> None:
+    payload = bytearray(encode_transfer(np.ones((4, 256), dtype=np.int16), 1, knot_hz=3.0))
+    payload[HEADER_SIZE + 7] ^= 0x01
+    with pytest.raises(TransferRejected) as info:
+        decode_transfer(bytes(payload))
+    assert info.value.status is UploadStatus.CRC_MISMATCH
+    assert info.value.crc32 == zlib.crc32(bytes(payload[HEADER_SIZE:]))
+    assert (info.value.bank, info.value.table_length) == (1, 256)
+
+
+def test_knots_are_validated() -> None:
+    assert knot_code(None) == 0 and knot_code(1.0) == 10_000
+    for bad in (0.0, -1.0, float("nan"), float("inf"), 201.0, 1e-5):
+        with pytest.raises(ProtocolError):
+            knot_code(bad)
+    payload = bytearray(encode_transfer(np.zeros((4, 256), dtype=np.int16), 0))
+    payload[16:20] = (10**8).to_bytes(4, "little")  # a knot of 10 kHz
+    with pytest.raises(TransferRejected) as info:
+        decode_transfer(bytes(payload))
+    assert info.value.status is UploadStatus.BAD_HEADER
 
 
 @pytest.mark.parametrize(
     ("mutate", "status"),
     [
         (lambda p: p[:-2], UploadStatus.BAD_LENGTH),
-        (lambda p: p[:20] + bytes([p[20] ^ 0xFF]) + p[21:], UploadStatus.CRC_MISMATCH),
+        (lambda p: p[:24] + bytes([p[24] ^ 0xFF]) + p[25:], UploadStatus.CRC_MISMATCH),
         (lambda p: b"XXXX" + p[4:], UploadStatus.BAD_HEADER),
         (lambda p: p[:8] + (300).to_bytes(2, "little") + p[10:], UploadStatus.BAD_LENGTH),
         (lambda p: p[:6], UploadStatus.BAD_HEADER),
@@ -174,7 +282,7 @@ def test_table_codes_are_validated_before_sending() -> None:
         with pytest.raises(ProtocolError):
             encode_transfer(bad, 0)  # type: ignore[arg-type]
     with pytest.raises(ProtocolError):
-        encode_transfer(np.zeros((4, 256), np.int16), 2)
+        encode_transfer(np.zeros((4, 256), np.int16), 3)
 
 
 def test_blend_weight_is_linear_in_log_frequency_and_clipped() -> None:

@@ -12,9 +12,12 @@ import pytest
 
 from piezo_ilc.drivers.protocol import codec, telemetry
 from piezo_ilc.drivers.protocol.constants import (
+    BANK_STATUS_ID,
     COMMAND_ACK_ID,
     COMMAND_ID,
     NODE_COUNT,
+    SELECT_ID,
+    SELECTION_STATUS_ID,
     SETPOINT_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
@@ -32,6 +35,7 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.dbc_nodes import (
     NODES_DBC_NAME,
     all_nodes_dbc_text,
+    board_node_name,
     node_message_name,
 )
 
@@ -44,13 +48,18 @@ def _nodes_database() -> Any:
 def _frames() -> list[tuple[int, bytes]]:
     """(base id, payload) of every message, encoded by the codec."""
     return [
-        (COMMAND_ID, codec.encode_command(codec.make_command(Command.ACTIVATE_BANK, 200, 1))),
+        (COMMAND_ID, codec.encode_command(codec.make_command(Command.ZERO_POSITION, 200, 1))),
         (COMMAND_ACK_ID, codec.encode_command_ack(
             codec.CommandAck(Command.ENABLE, 7, CommandResult.NO_TABLE, BoardState.IDLE))),
+        (SELECT_ID, codec.encode_select(codec.make_select(0, 2, 9, 1e5))),
         (SETPOINT_ID, codec.encode_setpoint(codec.make_setpoint(-12.345678, 42))),
         (STATUS_ID, codec.encode_status(codec.StatusFrame(
-            BoardState.WALKING, 1, True, (True, False), FaultFlag.WATCHDOG | FaultFlag.ESTOP,
+            BoardState.WALKING, (1, 2), True, FaultFlag.WATCHDOG | FaultFlag.ESTOP,
             0xDEADBEEF, 255, 3))),
+        (BANK_STATUS_ID, codec.encode_bank_status(
+            codec.BankStatusFrame(1, True, 1024, 12_345, 0xABCDEF01))),
+        (SELECTION_STATUS_ID, codec.encode_selection_status(
+            codec.SelectionStatusFrame(True, (0, 1), 3, -5, 7))),
         (STATUS_MOTION_ID, codec.encode_status_motion(codec.StatusMotionFrame(-1234.5, 21.0))),
         (STATUS_POSITION_ID, codec.encode_status_position(
             codec.StatusPositionFrame(-123456789, 3600.25))),
@@ -79,17 +88,21 @@ def test_every_message_of_every_node_with_the_base_signals() -> None:
         for node_id in range(NODE_COUNT):
             copy = nodes.get_message_by_frame_id(frame_id(message.frame_id, node_id))
             assert copy.name == node_message_name(message.name, node_id)
-            assert (copy.length, copy.is_fd, copy.senders, copy.comments) == (
-                message.length, message.is_fd, message.senders, message.comments)
-            assert [
+            board = board_node_name(node_id)
+            senders = [board if s == "BOARD" else s for s in message.senders]
+            assert (copy.length, copy.is_fd, copy.senders, copy.comments, copy.cycle_time) == (
+                message.length, message.is_fd, senders, message.comments, message.cycle_time)
+            for signal in copy.signals:
+                assert signal.receivers == ([board] if senders == ["HOST"] else ["HOST"])
+            assert sorted(
                 (s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset,
-                 s.unit, s.choices, s.comments)
+                 s.minimum, s.maximum, s.unit, str(s.choices), s.comments, s.multiplexer_ids)
                 for s in copy.signals
-            ] == [
+            ) == sorted(
                 (s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset,
-                 s.unit, s.choices, s.comments)
+                 s.minimum, s.maximum, s.unit, str(s.choices), s.comments, s.multiplexer_ids)
                 for s in message.signals
-            ]
+            )
 
 
 @pytest.mark.parametrize("node_id", [0, 1, 9, 15])
@@ -105,14 +118,30 @@ def test_codec_frames_of_node_n_decode_from_the_all_nodes_dbc(node_id: int) -> N
             assert nodes.decode_message(arbitration_id, data, scaling=scaling) == (
                 base.decode_message(base_id, data, scaling=scaling))
     # spot checks against the codec's own reading of the values
-    data = codec.encode_command(codec.make_command(Command.ACTIVATE_BANK, 200, 1))
+    data = codec.encode_command(codec.make_command(Command.ZERO_POSITION, 200, 1))
     decoded = nodes.decode_message(frame_id(COMMAND_ID, node_id), data, decode_choices=False)
     assert (decoded["command"], decoded["token"], decoded["argument"]) == (
-        int(Command.ACTIVATE_BANK), 200, 1)
+        int(Command.ZERO_POSITION), 200, 1)
     data = codec.encode_status_position(codec.StatusPositionFrame(-123456789, 3600.25))
     decoded = nodes.decode_message(frame_id(STATUS_POSITION_ID, node_id), data)
     assert decoded["position_counts"] == -123456789
     assert decoded["board_time"] == pytest.approx(3600.25)
+
+
+def test_isotp_frames_decode_with_their_protocol_control_information() -> None:
+    nodes = _nodes_database()
+    # a first frame with the 32-bit length escape, a consecutive frame, a flow control
+    first = bytes([0x10, 0x00, 0x00, 0x00, 0x80, 0x14]) + b"PZ"
+    decoded = nodes.decode_message(0x605, first)
+    assert (decoded["frame_type"], decoded["ff_length"], decoded["ff_length_escaped"]) == (
+        "FIRST", 0, 0x8014)
+    assert nodes.decode_message(0x605, bytes([0x2A]) + b"\xcc" * 7)["cf_sequence"] == 10
+    flow = nodes.decode_message(0x615, bytes([0x30, 32, 0]) + b"\xcc" * 5)
+    assert (flow["fc_flow_status"], flow["fc_block_size"], flow["fc_st_min"]) == (
+        "CONTINUE", 32, 0)
+    fd_first = bytes([0x17, 0xF4]) + bytes(62)
+    assert nodes.decode_message(0x62F, fd_first)["ff_length"] == 0x7F4
+    assert nodes.get_message_by_frame_id(0x63F).is_fd
 
 
 def test_node_message_name_refuses_a_node_outside_the_bus() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import zlib
 
 import can
 import numpy as np
@@ -28,7 +29,7 @@ from piezo_ilc.drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
 )
-from piezo_ilc.drivers.protocol.tables import encode_transfer
+from piezo_ilc.drivers.protocol.tables import HEADER_SIZE, encode_transfer
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
@@ -101,16 +102,19 @@ async def test_corrupted_transfer_is_rejected_and_old_bank_stays_active() -> Non
         async with BoardClient(rig.transport, rig.node_id) as board:
             bank = await _walking(board)
             assert board.status is not None
-            crc_before = board.status.table_crc
-            payload = bytearray(encode_transfer(reference_codes(256) // 2, 1 - bank))
+            crc_before = board.status.selection_crc
+            other = board.free_banks()[0]
+            payload = bytearray(encode_transfer(reference_codes(256) // 2, other))
             payload[100] ^= 0x40  # a bit error in the data, after the CRC was computed
             with pytest.raises(UploadRejected) as info:
                 await board.upload_transfer(bytes(payload))
             assert info.value.status is UploadStatus.CRC_MISMATCH
+            # the verdict carries the CRC the board computed over what it received
+            assert info.value.board_crc == zlib.crc32(bytes(payload[HEADER_SIZE:]))
             await asyncio.sleep(0.1)
             status = board.status
-            assert status.active_bank == bank and status.table_crc == crc_before
-            assert status.banks_valid[1 - bank] is False
+            assert status.selection == (bank, bank) and status.selection_crc == crc_before
+            assert status.banks_valid[other] is False
             assert status.state is BoardState.WALKING
 
 
@@ -129,7 +133,7 @@ async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds()
                 await upload
             await _until(lambda: board.status is not None
                          and FaultFlag.POWER_ON in board.status.fault_flags)
-            assert board.status.banks_valid == (False, False)
+            assert board.status.banks_valid == (False, False, False)
             assert board.status.state is BoardState.IDLE
             result = await board.upload_tables(codes)
             assert result.bank == 1 and sim.uploads_accepted == 1
@@ -237,6 +241,7 @@ async def test_board_refusals_surface_as_specific_errors() -> None:
                 await board.enable()
             assert fault.value.reason is CommandResult.FAULT_ACTIVE
             await board.clear_fault()
+            await _until(lambda: not board.estopped)
             await board.enable()
 
 
@@ -267,11 +272,12 @@ async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
         assert sim is not None
         async with BoardClient(rig.transport, rig.node_id, fd=True) as board:
             bank = await _walking(board, hz=5.0)
-            await board.upload_tables(reference_codes(256))  # into the inactive bank
-            await board.activate_bank(1 - bank)
-            assert board.status is not None and board.status.active_bank == 1 - bank
-            switched_bank, alpha = sim.bank_switches[-1]
-            assert switched_bank == 1 - bank
+            new = (await board.upload_tables(reference_codes(256))).bank  # a free bank
+            assert new != bank
+            await board.activate_bank(new)
+            assert board.status is not None and board.status.selection == (new, new)
+            switched, alpha, _token = sim.bank_switches[-1]
+            assert switched == (new, new)
             # the new tables took over at the first sample past a multiple of 2π
             step = 2 * math.pi * 5.0 / 10_000
             assert math.fmod(alpha, 2 * math.pi) <= step + 1e-9
@@ -288,7 +294,7 @@ async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
             with pytest.raises(ValueError):
                 await board.upload_tables(np.zeros((4, 1000), dtype=np.int16))
             with pytest.raises(ValueError):
-                await board.activate_bank(2)
+                await board.activate_bank(3)
             assert board.isotp_frames_sent == 0
             assert board.stats.setpoints_sent >= sent  # the stream itself carries on
 

@@ -17,7 +17,8 @@ from piezo_ilc.drivers.stream import TelemetryUnwrapper
 _DECODERS = (
     codec.decode_command, codec.decode_command_ack, codec.decode_setpoint,
     codec.decode_status, codec.decode_status_motion, codec.decode_status_position,
-    codec.decode_upload_result,
+    codec.decode_upload_result, codec.decode_select, codec.decode_bank_status,
+    codec.decode_selection_status,
 )
 
 frames = st.binary(min_size=0, max_size=64)

@@ -42,12 +42,12 @@ async def test_walk_on_bus(rig: Rig) -> None:
     codes = reference_codes(256 if slow_vm else 1024)
     async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
                            timeouts=rig.timeouts) as board:
-        assert board.status is not None and board.status.banks_valid == (False, False)
+        assert board.status is not None and board.status.banks_valid == (False, False, False)
         result = await board.upload_tables(codes)
         assert (result.bank, result.crc32) == (1, table_crc32(codes))
         assert result.frames_sent > codes.nbytes // 64
         await board.activate_bank(result.bank)
-        assert board.status.active_bank == 1 and board.status.table_crc == result.crc32
+        assert board.status.selection == (1, 1) and board.status.selection_crc == result.crc32
         await board.zero_position()
         await board.enable()
         board.set_step_frequency(STEP_FREQUENCY_HZ)
@@ -97,8 +97,8 @@ async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None
                 BoardClient(transport, node_ids[1]) as second:
             await first.upload_tables(reference_codes(256))
             await first.activate_bank(1)
-            assert first.status is not None and first.status.banks_valid == (False, True)
-            assert second.status is not None and second.status.banks_valid == (False, False)
+            assert first.status is not None and first.status.banks_valid == (False, True, False)
+            assert second.status is not None and second.status.banks_valid == (False,) * 3
             assert boards[1].uploads_accepted == 0 and boards[0].uploads_accepted == 1
     finally:
         transport.close()
