@@ -2,8 +2,11 @@
 
 1. Telemetry decode throughput: numpy batch decoder vs per-frame cantools, samples/s.
 2. A full table upload (4 x 4096 int16) at 1 Mbit/s classic and 1/5 Mbit/s FD: frames
-   on the bus (both directions, as sniffed) and the bus time they take.
+   on the bus (both directions, as sniffed), the bus time they take, and how long the
+   heartbeat that confirms the board's ACCEPTED takes.
 3. Sustained telemetry in real time on the virtual bus: FD at 10 kHz, classic at 1 kHz.
+4. E-stop latency: BoardClient.estop_now() while the client streams FD telemetry and
+   uploads a table: call -> ESTOP frame on the bus (sniffed), call -> acknowledgement.
 
 Run: .venv/bin/python benchmarks/bench_bus.py [--seconds 10]
 """
@@ -12,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import logging
 import sys
 import time
 from pathlib import Path
@@ -77,18 +82,20 @@ async def _upload(fd: bool) -> None:
     try:
         async with BoardClient(transport, 1, fd=fd) as client:
             sniffer.frames.clear()
-            result = await client.upload_tables(codes)
+            result = await client.upload_table(codes, bank=1)
             await asyncio.sleep(0.05)
-        isotp = [m for m in sniffer.frames if (m.arbitration_id & 0x7E0) == 0x600]
-        host = [m for m in isotp if m.arbitration_id & 0x7F0 == 0x600]
-        board_fc = [m for m in isotp if m.arbitration_id & 0x7F0 == 0x610]
+        isotp = [m for m in sniffer.frames if (m.arbitration_id & 0x7C0) == 0x600]
+        host = [m for m in isotp if m.arbitration_id & 0x7F0 in (0x600, 0x620)]
+        board_fc = [m for m in isotp if m.arbitration_id & 0x7F0 in (0x610, 0x630)]
         nominal = sum(frame_time_s(len(m.data), fd=m.is_fd) for m in isotp)
         worst = sum(frame_time_s(len(m.data), fd=m.is_fd, worst_case=True) for m in isotp)
         label = "FD 1/5 Mbit/s" if fd else "classic 1 Mbit/s"
         print(f"{label:17s}: {len(host)} frames host->board (client counted "
               f"{result.frames_sent}), {len(board_fc)} flow-control frames back, payload "
-              f"{8 * 4096 + 16} B; bus time {nominal * 1e3:.1f} ms nominal, "
-              f"{worst * 1e3:.1f} ms worst-case stuffing; wall {result.duration_s * 1e3:.0f} ms")
+              f"{8 * 4096 + 20} B; bus time {nominal * 1e3:.1f} ms nominal, "
+              f"{worst * 1e3:.1f} ms worst-case stuffing; wall {result.duration_s * 1e3:.0f} ms "
+              f"to the confirming heartbeat, of which ACCEPTED -> heartbeat "
+              f"{result.confirm_s * 1e3:.1f} ms")
     finally:
         transport.close()
         notifier.stop()
@@ -107,8 +114,8 @@ async def _sustained(fd: bool, seconds: float) -> None:
 
     try:
         async with BoardClient(transport, 1, fd=fd) as client:
-            result = await client.upload_tables(reference_codes())
-            await client.activate_bank(result.bank)
+            result = await client.upload_table(reference_codes(), bank=0)
+            await client.select_banks(result.bank, result.bank)
             await client.enable()
             client.set_step_frequency(10.0)
             received = 0
@@ -139,11 +146,69 @@ async def _sustained(fd: bool, seconds: float) -> None:
         board_bus.shutdown()
 
 
+async def _estop_latency(rounds: int) -> None:
+    channel = "bench-estop"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    board = SimulatedBoard(board_bus, 1, lambda _s: TableFollowingPlant(), fd=True)
+    board.start()
+    sniffer_bus = can.Bus(interface="virtual", channel=channel)
+    sniffer = _Sniffer()
+    notifier = can.Notifier(sniffer_bus, [sniffer])
+    transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
+    codes = np.random.default_rng(2).integers(-30000, 30000, (4, 4096)).astype(np.int16)
+    to_bus: list[float] = []
+    to_ack: list[float] = []
+    try:
+        async with BoardClient(transport, 1, fd=True) as client:
+            await client.upload_table(codes, bank=0)
+            await client.select_banks(0, 0)
+
+            async def stream() -> None:
+                with contextlib.suppress(Exception):
+                    async for _ in client.telemetry():
+                        pass
+
+            for _ in range(rounds):
+                await client.enable()
+                client.set_step_frequency(10.0)
+                streaming = asyncio.create_task(stream())
+                uploading = asyncio.create_task(client.upload_table(codes, bank=1))
+                await asyncio.sleep(0.02 + 0.08 * np.random.default_rng(len(to_bus)).random())
+                sniffer.frames.clear()
+                called = time.time()
+                ack = client.estop_now()
+                await ack
+                acked = time.time()
+                for task in (uploading, streaming):
+                    task.cancel()
+                    with contextlib.suppress(BaseException):
+                        await task
+                estop = [m for m in list(sniffer.frames) if m.arbitration_id == 0x101]
+                to_bus.append(estop[0].timestamp - called)
+                to_ack.append(acked - called)
+                await client.clear_fault()
+                await asyncio.sleep(0.1)  # the latch cleared in a heartbeat
+    finally:
+        transport.close()
+        notifier.stop()
+        sniffer_bus.shutdown()
+        board.stop()
+        board_bus.shutdown()
+    bus_ms, ack_ms = np.array(to_bus) * 1e3, np.array(to_ack) * 1e3
+    print(f"{rounds} e-stops while uploading 4 x 4096 and streaming FD telemetry: call -> "
+          f"ESTOP on the bus median {np.median(bus_ms):.3f} ms, p95 "
+          f"{np.percentile(bus_ms, 95):.3f} ms, max {bus_ms.max():.3f} ms; call -> ack "
+          f"median {np.median(ack_ms):.1f} ms, max {ack_ms.max():.1f} ms (board tick 10 ms)")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0,
                         help="duration of each sustained-telemetry run")
+    parser.add_argument("--estops", type=int, default=30,
+                        help="e-stops measured in the latency run")
     args = parser.parse_args()
+    logging.basicConfig(level=logging.ERROR)  # the client's e-stop warnings are expected here
     bench_decode()
     print("== full table upload (4 x 4096 int16) ==")
     asyncio.run(_upload(False))
@@ -151,6 +216,8 @@ def main() -> int:
     print("== sustained telemetry, real time, virtual bus ==")
     asyncio.run(_sustained(True, args.seconds))
     asyncio.run(_sustained(False, args.seconds))
+    print("== e-stop latency (estop_now) ==")
+    asyncio.run(_estop_latency(args.estops))
     return 0
 
 

@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 # SocketCAN error class bit for "bus off" (linux/can/error.h CAN_ERR_BUSOFF); python-can
 # hands error frames over with this class in the arbitration id.
 CAN_ERR_BUSOFF = 0x00000040
+# Linux's SO_RCVBUFFORCE (asm-generic/socket.h), which Python's socket module does not name:
+# SO_RCVBUF beyond net.core.rmem_max for a process with CAP_NET_ADMIN.
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 # How long the notifier's reader thread blocks in recv(): bounds how fast close() returns.
 NOTIFIER_POLL_S = 0.05
 # After a failing recv() the reader thread pauses this long before trying again, so a
@@ -155,10 +158,9 @@ def set_receive_buffer(bus: can.BusABC, size: int) -> int:
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
         effective = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-        force = getattr(socket, "SO_RCVBUFFORCE", None)
-        if effective < 2 * size and force is not None:
+        if effective < 2 * size:
             with contextlib.suppress(PermissionError):  # unprivileged: rmem_max stays
-                sock.setsockopt(socket.SOL_SOCKET, force, size)
+                sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
             effective = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
     except OSError as exc:
         raise BusError(f"cannot set the receive buffer to {size} bytes: {exc}") from exc

@@ -8,8 +8,9 @@ in time even when the notifier thread runs behind the senders; file I/O never ru
 notifier thread. A frame older than the last one written (a receive path later than the
 window) is written at that last time and counted in :attr:`BusRecorder.late_frames`.
 
-Formats by suffix, as python-can's ``can.Logger``: .asc .blf .csv .db .log .mf4 .trc, and
-.asc/.csv/.log/.trc compressed as .gz. Size-based rotation (``max_bytes``, python-can's
+Formats by suffix, as python-can's ``can.Logger``: .asc .blf .csv .log .mf4 (needs asammdf)
+.trc, and .asc/.csv/.log/.trc compressed as .gz. (Not .db: python-can 4.6's SqliteWriter
+drops the frames still buffered when it stops.) Size-based rotation (``max_bytes``, python-can's
 ``can.SizedRotatingLogger``) for .asc .blf .csv .log. Replay with ``python -m can.player``.
 """
 
@@ -34,9 +35,9 @@ log = logging.getLogger(__name__)
 REORDER_WINDOW_S = 0.5
 # How often the writer thread writes what has left the window.
 WRITE_PERIOD_S = 0.1
-# Formats python-can both writes and reads back (can.io MESSAGE_WRITERS / MESSAGE_READERS;
-# .txt is its printer, which cannot be read back).
-RECORDING_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
+# Formats python-can both writes and reads back completely (can.io MESSAGE_WRITERS and
+# MESSAGE_READERS, without .txt, its printer, and .db, whose writer drops its last batch).
+RECORDING_SUFFIXES = (".asc", ".blf", ".csv", ".log", ".mf4", ".trc")
 # Those python-can's gzip support handles (not .blf, .db, .mf4).
 COMPRESSIBLE_SUFFIXES = (".asc", ".csv", ".log", ".trc")
 # Those can.SizedRotatingLogger rotates.

@@ -214,8 +214,9 @@ def _header_size(version: int) -> int | None:
 
 
 def peek_header(payload: bytes | bytearray) -> tuple[int, int] | None:
-    """(bank, table length) a payload's header claims, or None when it is unreadable."""
-    if len(payload) < HEADER_V1_SIZE or payload[:4] != MAGIC:
+    """(bank, table length) a payload's header claims, or None when it is unreadable (its
+    first 10 bytes, magic to length, are enough: a transfer cut off early has no more)."""
+    if len(payload) < 10 or payload[:4] != MAGIC:
         return None
     return int(payload[6]), int.from_bytes(payload[8:10], "little")
 

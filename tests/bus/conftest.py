@@ -5,6 +5,7 @@ subprocess), and real SocketCAN vcan0 (marked ``vcan``)."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import itertools
 import queue
 import subprocess
@@ -45,6 +46,25 @@ class Rig:
     timeouts: ClientTimeouts | None = None  # generous ones for the slow vcan VM
 
 
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep full garbage collections short while a real-time board runs.
+
+    A full (generation 2) collection holds the GIL while it scans every object of the
+    process: with the whole test session's objects that measured 140-190 ms on a loaded
+    2-core machine, so the host's 20 ms set-point stream fell silent for longer than the
+    board's 100 ms watchdog, the board halted and α stood still (the "α not increasing"
+    failures of test_walk_on_bus). gc.freeze() moves what exists now out of the
+    collector's reach; later collections scan only the objects the test makes.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def reference_codes(length: int = 1024) -> npt.NDArray[np.int16]:
     """Walking tables as DAC codes: the plant issue's reference tables when available,
     else a hand-made walk (clamp square waves, shear ramps)."""
@@ -69,7 +89,8 @@ def virtual_rig(fd: bool, *, plant: object = None, node_id: int = 1,
     board.start()
     transport = CanTransport.open(BusConfig(interface="virtual", channel=channel, fd=fd))
     try:
-        yield Rig(f"virtual-{'fd' if fd else 'classic'}", transport, node_id, fd, board)
+        with frozen_heap():
+            yield Rig(f"virtual-{'fd' if fd else 'classic'}", transport, node_id, fd, board)
     finally:
         transport.close()
         board.stop()
@@ -114,7 +135,8 @@ def remote_rig(fd: bool) -> Iterator[Rig]:
             if process.poll() is not None:
                 pytest.fail(f"sim subprocess exited: {seen}")
         transport = CanTransport.open(BusConfig(interface="remote", channel=url, fd=fd))
-        yield Rig(f"remote-{'fd' if fd else 'classic'}", transport, 3, fd, None)
+        with frozen_heap():
+            yield Rig(f"remote-{'fd' if fd else 'classic'}", transport, 3, fd, None)
     finally:
         if transport is not None:
             transport.close()
@@ -135,9 +157,12 @@ def vcan_rig(fd: bool) -> Iterator[Rig]:
     board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd,
                            tick_s=0.05, watchdog_s=2.0, isotp_timeout_s=10.0)
     board.start()
-    transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd))
+    # room for the frames that arrive while the slow VM is busy (FD: 1429 frames/s)
+    transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd,
+                                            receive_buffer_bytes=4 << 20))
     try:
-        yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board, VM_TIMEOUTS)
+        with frozen_heap():
+            yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board, VM_TIMEOUTS)
     finally:
         transport.close()
         board.stop()

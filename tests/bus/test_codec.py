@@ -26,10 +26,10 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import (
     HEADER_SIZE,
     HEADER_V1,
-    knot_code,
     TransferRejected,
     decode_transfer,
     encode_transfer,
+    knot_code,
     table_crc32,
 )
 

@@ -60,6 +60,9 @@ async def test_walk_on_bus(rig: Rig) -> None:
         await board.stop()
         await board.disable()
         stats = board.stats
+    if rig.board is not None:  # a host pause longer than the watchdog halts the walk
+        assert rig.board.watchdog_trips == 0, (
+            f"watchdog tripped: set-points {rig.board.last_watchdog_delay_s} s apart")
     seq = np.concatenate([b.seq for b in batches])
     time_s = np.concatenate([b.time_s for b in batches])
     alpha = np.concatenate([b.alpha_rad for b in batches])
