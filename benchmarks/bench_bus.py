@@ -19,7 +19,9 @@ import contextlib
 import logging
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -69,17 +71,34 @@ class _Sniffer(can.Listener):
         self.frames.append(msg)
 
 
-async def _upload(fd: bool) -> None:
-    channel = f"bench-upload-{fd}"
+@contextlib.contextmanager
+def _bench_bus(channel: str, fd: bool, plant: Any) -> Iterator[tuple[SimulatedBoard,
+                                                                       CanTransport, _Sniffer]]:
+    """A simulated board, the host's transport and a sniffer on one virtual bus."""
     board_bus = can.Bus(interface="virtual", channel=channel)
-    board = SimulatedBoard(board_bus, 1, lambda _s: TableFollowingPlant(), fd=fd)
+    board = SimulatedBoard(board_bus, 1, plant, fd=fd)
     board.start()
     sniffer_bus = can.Bus(interface="virtual", channel=channel)
     sniffer = _Sniffer()
     notifier = can.Notifier(sniffer_bus, [sniffer])
     transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
-    codes = np.random.default_rng(1).integers(-30000, 30000, (4, 4096)).astype(np.int16)
     try:
+        yield board, transport, sniffer
+    finally:
+        transport.close()
+        notifier.stop()
+        sniffer_bus.shutdown()
+        board.stop()
+        board_bus.shutdown()
+
+
+def _ideal(_seed: int) -> TableFollowingPlant:
+    return TableFollowingPlant()
+
+
+async def _upload(fd: bool) -> None:
+    codes = np.random.default_rng(1).integers(-30000, 30000, (4, 4096)).astype(np.int16)
+    with _bench_bus(f"bench-upload-{fd}", fd, _ideal) as (_board, transport, sniffer):
         async with BoardClient(transport, 1, fd=fd) as client:
             sniffer.frames.clear()
             result = await client.upload_table(codes, bank=1)
@@ -96,23 +115,13 @@ async def _upload(fd: bool) -> None:
               f"{worst * 1e3:.1f} ms worst-case stuffing; wall {result.duration_s * 1e3:.0f} ms "
               f"to the confirming heartbeat, of which ACCEPTED -> heartbeat "
               f"{result.confirm_s * 1e3:.1f} ms")
-    finally:
-        transport.close()
-        notifier.stop()
-        sniffer_bus.shutdown()
-        board.stop()
-        board_bus.shutdown()
 
 
 async def _sustained(fd: bool, seconds: float) -> None:
-    channel = f"bench-sustained-{fd}"
-    board_bus = can.Bus(interface="virtual", channel=channel)
-    board = SimulatedBoard(board_bus, 1, None, fd=fd)  # the physics plant when available
-    board.start()
-    transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
     from tests.bus.conftest import reference_codes
 
-    try:
+    # the physics plant (plant None: the default actuator)
+    with _bench_bus(f"bench-sustained-{fd}", fd, None) as (board, transport, _sniffer):
         async with BoardClient(transport, 1, fd=fd) as client:
             result = await client.upload_table(reference_codes(), bank=0)
             await client.select_banks(result.bank, result.bank)
@@ -140,25 +149,13 @@ async def _sustained(fd: bool, seconds: float) -> None:
               f"{board_span:.2f} s (real-time factor {board_span / wall:.3f}), lost "
               f"{stats.samples_lost}, malformed {stats.malformed_frames}, board overruns "
               f"{board.overruns}, board send errors {board.send_errors}")
-    finally:
-        transport.close()
-        board.stop()
-        board_bus.shutdown()
 
 
 async def _estop_latency(rounds: int) -> None:
-    channel = "bench-estop"
-    board_bus = can.Bus(interface="virtual", channel=channel)
-    board = SimulatedBoard(board_bus, 1, lambda _s: TableFollowingPlant(), fd=True)
-    board.start()
-    sniffer_bus = can.Bus(interface="virtual", channel=channel)
-    sniffer = _Sniffer()
-    notifier = can.Notifier(sniffer_bus, [sniffer])
-    transport = CanTransport(can.Bus(interface="virtual", channel=channel), owns_bus=True)
     codes = np.random.default_rng(2).integers(-30000, 30000, (4, 4096)).astype(np.int16)
     to_bus: list[float] = []
     to_ack: list[float] = []
-    try:
+    with _bench_bus("bench-estop", True, _ideal) as (_board, transport, sniffer):
         async with BoardClient(transport, 1, fd=True) as client:
             await client.upload_table(codes, bank=0)
             await client.select_banks(0, 0)
@@ -188,12 +185,6 @@ async def _estop_latency(rounds: int) -> None:
                 to_ack.append(acked - called)
                 await client.clear_fault()
                 await asyncio.sleep(0.1)  # the latch cleared in a heartbeat
-    finally:
-        transport.close()
-        notifier.stop()
-        sniffer_bus.shutdown()
-        board.stop()
-        board_bus.shutdown()
     bus_ms, ack_ms = np.array(to_bus) * 1e3, np.array(to_ack) * 1e3
     print(f"{rounds} e-stops while uploading 4 x 4096 and streaming FD telemetry: call -> "
           f"ESTOP on the bus median {np.median(bus_ms):.3f} ms, p95 "

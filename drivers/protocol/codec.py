@@ -66,6 +66,14 @@ def _encode(name: str, values: dict[str, int | float]) -> bytes:
         raise ProtocolError(f"cannot encode {name}: {exc}") from exc
 
 
+def _encode_raw(name: str, raw: dict[str, int]) -> bytes:
+    """Encode raw (unscaled) integers: wide fields (40-bit α, CRCs) keep every bit."""
+    try:
+        return bytes(_message(name).encode(raw, scaling=False, strict=True))
+    except (cantools.database.EncodeError, ValueError, KeyError) as exc:
+        raise ProtocolError(f"cannot encode {name}: {exc}") from exc
+
+
 def _decode(name: str, data: bytes | bytearray, *, scaling: bool = True) -> dict[str, Any]:
     message = _message(name)
     if len(data) != message.length:
@@ -339,10 +347,7 @@ def encode_bank_status(frame: BankStatusFrame) -> bytes:
     raw = {"bank": frame.bank, "valid": int(frame.valid),
            "table_length_log2": length.bit_length() - 1 if length else 0,
            "knot": frame.knot_code, "data_crc": frame.crc32}
-    try:
-        return bytes(_message("BANK_STATUS").encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError) as exc:
-        raise ProtocolError(f"cannot encode BANK_STATUS: {exc}") from exc
+    return _encode_raw("BANK_STATUS", raw)
 
 
 def decode_bank_status(data: bytes | bytearray) -> BankStatusFrame:
@@ -360,10 +365,7 @@ def encode_selection_status(frame: SelectionStatusFrame) -> bytes:
     low, high = _pair_fields(frame.selection)
     raw = {"pending": int(frame.pending), "low": low, "high": high, "token": frame.token,
            "alpha": frame.alpha_raw, "switch_count": frame.switch_count & 0xFF}
-    try:
-        return bytes(_message("SELECTION_STATUS").encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError) as exc:
-        raise ProtocolError(f"cannot encode SELECTION_STATUS: {exc}") from exc
+    return _encode_raw("SELECTION_STATUS", raw)
 
 
 def decode_selection_status(data: bytes | bytearray) -> SelectionStatusFrame:
@@ -379,10 +381,7 @@ def encode_select(frame: SelectFrame) -> bytes:
     at_alpha = frame.switch_alpha_raw is not None
     raw = {"low": frame.low, "high": frame.high, "at_alpha": int(at_alpha), "token": frame.token,
            "switch_alpha": 0 if frame.switch_alpha_raw is None else frame.switch_alpha_raw}
-    try:
-        return bytes(_message("SELECT").encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError) as exc:
-        raise ProtocolError(f"cannot encode SELECT: {exc}") from exc
+    return _encode_raw("SELECT", raw)
 
 
 def decode_select(data: bytes | bytearray) -> SelectFrame:
@@ -403,10 +402,7 @@ def encode_status_motion(frame: StatusMotionFrame) -> bytes:
         "alpha": round(frame.alpha_rad / ALPHA_SCALE_RAD),
         "step_frequency": round(frame.step_frequency_hz * 1000.0),
     }
-    try:
-        return bytes(_message("STATUS_MOTION").encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError) as exc:
-        raise ProtocolError(f"cannot encode STATUS_MOTION: {exc}") from exc
+    return _encode_raw("STATUS_MOTION", raw)
 
 
 def decode_status_motion(data: bytes | bytearray) -> StatusMotionFrame:
@@ -422,10 +418,7 @@ def encode_status_position(frame: StatusPositionFrame) -> bytes:
         "position_counts": frame.position_counts,
         "board_time": round(frame.board_time_s * 1000.0) & 0xFFFFFFFF,
     }
-    try:
-        return bytes(_message("STATUS_POSITION").encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError) as exc:
-        raise ProtocolError(f"cannot encode STATUS_POSITION: {exc}") from exc
+    return _encode_raw("STATUS_POSITION", raw)
 
 
 def decode_status_position(data: bytes | bytearray) -> StatusPositionFrame:

@@ -4,6 +4,7 @@ subprocess), and real SocketCAN vcan0 (marked ``vcan``)."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import gc
 import itertools
@@ -11,7 +12,7 @@ import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,8 @@ import numpy.typing as npt
 import pytest
 
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
-from piezo_ilc.drivers.client import ClientTimeouts
+from piezo_ilc.drivers.client import BoardClient, ClientTimeouts
+from piezo_ilc.drivers.protocol.constants import BoardState
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 from tests.conftest import free_tcp_port
@@ -44,6 +46,40 @@ class Rig:
     fd: bool
     board: SimulatedBoard | None  # None when the board runs in another process
     timeouts: ClientTimeouts | None = None  # generous ones for the slow vcan VM
+
+
+# Generous bounds for a loaded 2-core machine: behaviour is asserted, not speed.
+SETTLE_TIMEOUT_S = 5.0
+
+
+async def wait_until(predicate: Callable[[], bool], limit_s: float = SETTLE_TIMEOUT_S) -> None:
+    """Poll a condition on board or client state (set from other threads)."""
+    async with asyncio.timeout(limit_s):
+        while not predicate():  # noqa: ASYNC110 (the state lives in other threads)
+            await asyncio.sleep(0.01)
+
+
+async def until_walking(board: BoardClient) -> None:
+    """Wait for a heartbeat that shows the board walking."""
+    updates = board.status_updates()
+    try:
+        async for status in updates:
+            if status.state is BoardState.WALKING:
+                return
+    finally:
+        updates.close()
+
+
+async def start_walking(board: BoardClient, hz: float = 10.0,
+                        codes: npt.NDArray[np.int16] | None = None) -> int:
+    """Upload tables (the reference walk by default) into a free bank, run that bank alone,
+    enable and walk at ``hz`` until a heartbeat shows it; returns the bank."""
+    result = await board.upload_tables(reference_codes(256) if codes is None else codes)
+    await board.activate_bank(result.bank)
+    await board.enable()
+    board.set_step_frequency(hz)
+    await until_walking(board)
+    return result.bank
 
 
 @contextlib.contextmanager

@@ -7,7 +7,6 @@ import asyncio
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 import can
 import numpy as np
@@ -29,9 +28,8 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import sample_tables
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import PlantOutput, TableFollowingPlant
-from tests.bus.conftest import reference_codes
+from tests.bus.conftest import reference_codes, wait_until
 
-SETTLE_TIMEOUT_S = 5.0
 TWO_PI = 2.0 * math.pi
 
 
@@ -103,15 +101,9 @@ def _variant(seed: int, length: int = 256) -> npt.NDArray[np.int16]:
     return np.clip(base + ripple, -32000, 32000).astype(np.int16)
 
 
-async def _until(predicate: Any, limit_s: float = SETTLE_TIMEOUT_S) -> None:
-    async with asyncio.timeout(limit_s):
-        while not predicate():  # noqa: ASYNC110 (board state lives in its thread)
-            await asyncio.sleep(0.01)
-
-
 async def _walk_at(board: BoardClient, hz: float) -> None:
     board.set_step_frequency(hz)
-    await _until(lambda: board.status is not None and board.status.state is BoardState.WALKING
+    await wait_until(lambda: board.status is not None and board.status.state is BoardState.WALKING
                  and board.status.step_frequency_hz == pytest.approx(hz, abs=1e-3))
 
 
@@ -158,7 +150,7 @@ async def test_switch_at_a_named_angle_takes_all_channels_at_one_sample(bank_rig
         assert board.status is not None
         target = board.status.alpha_rad + 2.3  # not a cycle boundary
         selecting = asyncio.create_task(board.select_banks(2, 2, switch_alpha_rad=target))
-        await _until(lambda: board.status is not None and board.status.selection_pending)
+        await wait_until(lambda: board.status is not None and board.status.selection_pending)
         pending = board.status.selection_status
         assert pending.pending and pending.selection == (2, 2)
         assert pending.alpha_rad == pytest.approx(target, abs=ALPHA_SCALE_RAD)
@@ -194,7 +186,7 @@ async def test_three_banks_let_the_host_walk_the_knots(bank_rig: BankRig) -> Non
         assert board.status is not None
         target = board.status.alpha_rad + 20.0
         selecting = asyncio.create_task(board.select_banks(1, 2, switch_alpha_rad=target))
-        await _until(lambda: board.status is not None and board.status.selection_pending)
+        await wait_until(lambda: board.status is not None and board.status.selection_pending)
         with pytest.raises(UploadRejected) as pending:
             await board.upload_table(_variant(8), bank=2)  # waits to take over
         assert pending.value.status is UploadStatus.BUSY

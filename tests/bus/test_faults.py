@@ -32,30 +32,18 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import HEADER_SIZE, encode_transfer
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+from tests.bus.conftest import (
+    SETTLE_TIMEOUT_S,
+    Rig,
+    open_virtual_rig,
+    reference_codes,
+    start_walking,
+    wait_until,
+)
 
 
 def IDEAL(_seed: int) -> TableFollowingPlant:
     return TableFollowingPlant()
-
-# Generous bounds for a loaded 2-core machine: behaviour is asserted, not speed.
-SETTLE_TIMEOUT_S = 5.0
-
-
-async def _until(predicate: object, limit_s: float = SETTLE_TIMEOUT_S) -> None:
-    """Poll a condition on board or client state (set from other threads)."""
-    async with asyncio.timeout(limit_s):
-        while not predicate():  # type: ignore[operator]  # noqa: ASYNC110
-            await asyncio.sleep(0.01)
-
-
-async def _walking(board: BoardClient, hz: float = 10.0) -> int:
-    result = await board.upload_tables(reference_codes(256))
-    await board.activate_bank(result.bank)
-    await board.enable()
-    board.set_step_frequency(hz)
-    await _until(lambda: board.status is not None and board.status.state is BoardState.WALKING)
-    return result.bank
 
 
 async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBatch]:
@@ -78,7 +66,7 @@ async def test_dropped_telemetry_is_counted_and_nothing_is_misassigned(
     sim = virtual.board
     assert sim is not None
     async with BoardClient(virtual.transport, virtual.node_id, fd=virtual.fd) as board:
-        await _walking(board)
+        await start_walking(board)
         await _collect(board, 0.05)  # the host has seen telemetry before losses start
         sim.telemetry_drop_fraction = drop_fraction
         batches = await _collect(board, 1.0)
@@ -100,7 +88,7 @@ async def test_dropped_telemetry_is_counted_and_nothing_is_misassigned(
 async def test_corrupted_transfer_is_rejected_and_old_bank_stays_active() -> None:
     with open_virtual_rig(False, plant=IDEAL) as rig:
         async with BoardClient(rig.transport, rig.node_id) as board:
-            bank = await _walking(board)
+            bank = await start_walking(board)
             assert board.status is not None
             crc_before = board.status.selection_crc
             other = board.free_banks()[0]
@@ -127,11 +115,11 @@ async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds()
             codes = reference_codes(4096)  # 4685 classic frames
             start = board.isotp_frames_sent
             upload = asyncio.create_task(board.upload_tables(codes))
-            await _until(lambda: board.isotp_frames_sent - start > 200)
+            await wait_until(lambda: board.isotp_frames_sent - start > 200)
             sim.reset()
             with pytest.raises((BoardReset, BoardTimeout)):
                 await upload
-            await _until(lambda: board.status is not None
+            await wait_until(lambda: board.status is not None
                          and FaultFlag.POWER_ON in board.status.fault_flags)
             assert board.status.banks_valid == (False, False, False)
             assert board.status.state is BoardState.IDLE
@@ -149,12 +137,12 @@ async def test_silent_setpoint_stream_halts_the_board_within_the_watchdog() -> N
             await board.activate_bank(1)
             await board.enable()
             board.set_step_frequency(10.0)
-            await _until(lambda: sim.watchdog_trips > 0)
+            await wait_until(lambda: sim.watchdog_trips > 0)
             assert sim.step_frequency_hz == 0.0 and sim.state is BoardState.READY
             assert sim.last_watchdog_delay_s is not None
             # halted at the first 10 ms tick after the 100 ms watchdog (loaded-machine slack)
             assert sim.watchdog_s < sim.last_watchdog_delay_s < sim.watchdog_s + 0.15
-            await _until(lambda: board.status is not None
+            await wait_until(lambda: board.status is not None
                          and FaultFlag.WATCHDOG in board.status.fault_flags
                          and board.status.step_frequency_hz == 0.0)
             alpha = sim.alpha_rad
@@ -210,7 +198,7 @@ async def test_silent_board_raises_board_lost_and_recovers() -> None:
             with pytest.raises(BoardLost):
                 await board.enable()
             sim.silent = False
-            await _until(lambda: board.state is ClientState.CONNECTED)
+            await wait_until(lambda: board.state is ClientState.CONNECTED)
             await board.zero_position()
 
 
@@ -241,7 +229,7 @@ async def test_board_refusals_surface_as_specific_errors() -> None:
                 await board.enable()
             assert fault.value.reason is CommandResult.FAULT_ACTIVE
             await board.clear_fault()
-            await _until(lambda: not board.estopped)
+            await wait_until(lambda: not board.estopped)
             await board.enable()
 
 
@@ -256,9 +244,9 @@ async def test_malformed_frames_are_counted_and_ignored_on_both_sides() -> None:
                                           data=b"\x01", is_extended_id=False))
                 injector.send(can.Message(arbitration_id=STATUS_ID | rig.node_id,
                                           data=b"\xff\xff\xff", is_extended_id=False))
-                await _until(lambda: sim.malformed_frames == 1
+                await wait_until(lambda: sim.malformed_frames == 1
                              and board.stats.malformed_frames >= 1)
-                await _until(lambda: board.status is not None
+                await wait_until(lambda: board.status is not None
                              and board.status.malformed_frames == 1
                              and FaultFlag.MALFORMED_FRAME in board.status.fault_flags)
                 await board.zero_position()  # still talking
@@ -271,7 +259,7 @@ async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
         sim = rig.board
         assert sim is not None
         async with BoardClient(rig.transport, rig.node_id, fd=True) as board:
-            bank = await _walking(board, hz=5.0)
+            bank = await start_walking(board, hz=5.0)
             new = (await board.upload_tables(reference_codes(256))).bank  # a free bank
             assert new != bank
             await board.activate_bank(new)

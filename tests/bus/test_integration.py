@@ -10,12 +10,11 @@ from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     ALPHA_UNITS_PER_CYCLE,
     TELEMETRY_CLASSIC_DECIMATION,
-    BoardState,
 )
 from piezo_ilc.drivers.protocol.tables import table_crc32
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+from tests.bus.conftest import Rig, open_virtual_rig, reference_codes, until_walking
 
 KAPPA_M_PER_RAD = 3e-7
 METRES_PER_COUNT = 0.5e-6 / 4096
@@ -51,11 +50,7 @@ async def test_walk_on_bus(rig: Rig) -> None:
         await board.zero_position()
         await board.enable()
         board.set_step_frequency(STEP_FREQUENCY_HZ)
-        updates = board.status_updates()
-        async for status in updates:
-            if status.state is BoardState.WALKING:
-                break
-        updates.close()
+        await until_walking(board)
         batches = await _collect(board, 0.2 if slow_vm else 1.0)
         await board.stop()
         await board.disable()
@@ -146,11 +141,7 @@ async def test_classic_telemetry_is_dithered_at_a_frequency_dividing_1khz() -> N
             await board.activate_bank(result.bank)
             await board.enable()
             board.set_step_frequency(STEP_FREQUENCY_HZ)
-            updates = board.status_updates()
-            async for status in updates:
-                if status.state is BoardState.WALKING:
-                    break
-            updates.close()
+            await until_walking(board)
             batches = await _collect(board, 2.0)
             await board.stop()
             await board.disable()

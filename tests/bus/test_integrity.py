@@ -34,10 +34,16 @@ from piezo_ilc.drivers.protocol.constants import (
 from piezo_ilc.drivers.protocol.tables import encode_transfer
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+from tests.bus.conftest import (
+    SETTLE_TIMEOUT_S,
+    Rig,
+    open_virtual_rig,
+    reference_codes,
+    start_walking,
+    wait_until,
+)
 
 NODE = 1
-SETTLE_TIMEOUT_S = 5.0
 
 
 def IDEAL(_seed: int) -> TableFollowingPlant:
@@ -80,21 +86,6 @@ def injector(rig: Rig) -> Iterator[Injector]:
     attacker.close()
 
 
-async def _until(predicate: object, limit_s: float = SETTLE_TIMEOUT_S) -> None:
-    async with asyncio.timeout(limit_s):
-        while not predicate():  # type: ignore[operator]  # noqa: ASYNC110
-            await asyncio.sleep(0.01)
-
-
-async def _walking(board: BoardClient, hz: float = 10.0) -> int:
-    result = await board.upload_tables(reference_codes(256))
-    await board.activate_bank(result.bank)
-    await board.enable()
-    board.set_step_frequency(hz)
-    await _until(lambda: board.status is not None and board.status.state is BoardState.WALKING)
-    return result.bank
-
-
 async def test_a_forged_accepted_verdict_is_not_believed(rig: Rig, injector: Injector) -> None:
     sim = rig.board
     assert sim is not None
@@ -125,7 +116,7 @@ async def test_a_rogue_selection_is_reported_as_a_table_mismatch(
     rig: Rig, injector: Injector
 ) -> None:
     async with BoardClient(rig.transport, NODE) as board:
-        bank = await _walking(board)
+        bank = await start_walking(board)
         expected = board.expected_selection_crc
         other = (await board.upload_tables(reference_codes(256) // 2)).bank
         telemetry = board.telemetry()
@@ -154,11 +145,11 @@ async def test_a_rogue_estop_is_seen_within_a_heartbeat_and_never_cleared(
     sim = rig.board
     assert sim is not None
     async with BoardClient(rig.transport, NODE) as board:
-        await _walking(board)
+        await start_walking(board)
         telemetry = board.telemetry()
         await telemetry.__anext__()
         upload = asyncio.create_task(board.upload_tables(reference_codes(4096)))
-        await _until(lambda: board.isotp_frames_sent > 100)
+        await wait_until(lambda: board.isotp_frames_sent > 100)
         sent = time.monotonic()
         injector.send(COMMAND_ID, codec.encode_command(codec.make_command(Command.ESTOP, 77)))
         with pytest.raises(BoardEStopped):
@@ -176,7 +167,7 @@ async def test_a_rogue_estop_is_seen_within_a_heartbeat_and_never_cleared(
         assert clears == []  # the client never clears the latch on its own
         assert sim.state is BoardState.FAULT and FaultFlag.ESTOP in sim.fault_flags
         await board.clear_fault()  # an explicit call does
-        await _until(lambda: not board.estopped)
+        await wait_until(lambda: not board.estopped)
     print(f"rogue e-stop seen by the client after {seen_after * 1e3:.0f} ms")
     assert seen_after < 1.0  # one heartbeat is 50 ms; far from the 7 s of a timeout
 
@@ -185,9 +176,9 @@ async def test_estop_now_goes_out_at_once_while_uploading_and_streaming(
     rig: Rig, injector: Injector
 ) -> None:
     async with BoardClient(rig.transport, NODE) as board:
-        await _walking(board)
+        await start_walking(board)
         upload = asyncio.create_task(board.upload_tables(reference_codes(4096)))
-        await _until(lambda: board.isotp_frames_sent > 200)
+        await wait_until(lambda: board.isotp_frames_sent > 200)
         called = time.time()
         acknowledged = board.estop_now()  # synchronous: the frame is on the bus on return
         returned = time.time()
@@ -219,7 +210,7 @@ async def test_a_transfer_cut_off_is_answered_incomplete(injector: Injector) -> 
             injector.send(ISOTP_HOST_TO_BOARD_ID, first)
             await asyncio.sleep(0.05)  # the board's flow control
             injector.send(ISOTP_HOST_TO_BOARD_ID, bytes([0x21]) + payload[6:13])
-            await _until(lambda: sim.uploads_cut_off == 1)
+            await wait_until(lambda: sim.uploads_cut_off == 1)
             await asyncio.sleep(0.05)
             results = [codec.decode_upload_result(m.data) for m in injector.frames
                        if split_id(m.arbitration_id) == (UPLOAD_RESULT_ID, NODE)]

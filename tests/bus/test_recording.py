@@ -28,14 +28,13 @@ from piezo_ilc.drivers.protocol.constants import (
     SELECT_ID,
     SETPOINT_ID,
     STATUS_ID,
-    BoardState,
     split_id,
 )
 from piezo_ilc.drivers.protocol.dbc_nodes import NODES_DBC_NAME
 from piezo_ilc.drivers.recording import BusRecorder
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import REPO, reference_codes
+from tests.bus.conftest import REPO, reference_codes, until_walking
 from tests.conftest import free_tcp_port
 
 HOST_BASES = {COMMAND_ID, SELECT_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
@@ -66,11 +65,7 @@ async def _recorded_walk(path: Path, *, fd: bool, channel: str,
             await client.activate_bank(result.bank)
             await client.enable()
             client.set_step_frequency(10.0)
-            updates = client.status_updates()
-            async for status in updates:
-                if status.state is BoardState.WALKING:
-                    break
-            updates.close()
+            await until_walking(client)
             await asyncio.sleep(0.3)
             await client.stop()
     finally:

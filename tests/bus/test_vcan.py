@@ -18,12 +18,12 @@ import pytest
 
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
 from piezo_ilc.drivers.client import BoardClient
-from piezo_ilc.drivers.protocol.constants import BoardState, frame_id, isotp_ids
+from piezo_ilc.drivers.protocol.constants import frame_id, isotp_ids
 from piezo_ilc.drivers.protocol.dbc_nodes import NODES_DBC_NAME
 from piezo_ilc.drivers.protocol.tables import encode_transfer, table_crc32
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import VM_TIMEOUTS, reference_codes
+from tests.bus.conftest import VM_TIMEOUTS, reference_codes, until_walking
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 NODE = 6
@@ -61,11 +61,7 @@ async def test_candump_of_a_walk_decodes_every_line_with_cantools(fd: bool) -> N
                 await board.select_banks(result.bank, result.bank)
                 await board.enable()
                 board.set_step_frequency(10.0)
-                updates = board.status_updates()
-                async for status in updates:
-                    if status.state is BoardState.WALKING:
-                        break
-                updates.close()
+                await until_walking(board)
                 await asyncio.sleep(1.0)
                 await board.stop()
     finally:
