@@ -34,7 +34,7 @@ from piezo_ilc.drivers.protocol.dbc_nodes import NODES_DBC_NAME
 from piezo_ilc.drivers.recording import BusRecorder
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import REPO, reference_codes, until_walking
+from tests.bus.conftest import REPO, start_walking
 from tests.conftest import free_tcp_port
 
 HOST_BASES = {COMMAND_ID, SELECT_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
@@ -61,11 +61,7 @@ async def _recorded_walk(path: Path, *, fd: bool, channel: str,
     assert recorder is not None
     try:
         async with BoardClient(transport, 4, fd=fd) as client:
-            result = await client.upload_tables(reference_codes(256))
-            await client.activate_bank(result.bank)
-            await client.enable()
-            client.set_step_frequency(10.0)
-            await until_walking(client)
+            await start_walking(client)  # a table upload, a selection, a walk at 10 Hz
             await asyncio.sleep(0.3)
             await client.stop()
     finally:
