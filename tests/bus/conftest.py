@@ -4,13 +4,15 @@ subprocess), and real SocketCAN vcan0 (marked ``vcan``)."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import gc
 import itertools
 import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +22,8 @@ import numpy.typing as npt
 import pytest
 
 from piezo_ilc.drivers.bus import BusConfig, CanTransport
-from piezo_ilc.drivers.client import ClientTimeouts
+from piezo_ilc.drivers.client import BoardClient, ClientTimeouts
+from piezo_ilc.drivers.protocol.constants import BoardState
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 from tests.conftest import free_tcp_port
@@ -43,6 +46,59 @@ class Rig:
     fd: bool
     board: SimulatedBoard | None  # None when the board runs in another process
     timeouts: ClientTimeouts | None = None  # generous ones for the slow vcan VM
+
+
+# Generous bounds for a loaded 2-core machine: behaviour is asserted, not speed.
+SETTLE_TIMEOUT_S = 5.0
+
+
+async def wait_until(predicate: Callable[[], bool], limit_s: float = SETTLE_TIMEOUT_S) -> None:
+    """Poll a condition on board or client state (set from other threads)."""
+    async with asyncio.timeout(limit_s):
+        while not predicate():  # noqa: ASYNC110 (the state lives in other threads)
+            await asyncio.sleep(0.01)
+
+
+async def until_walking(board: BoardClient) -> None:
+    """Wait for a heartbeat that shows the board walking."""
+    updates = board.status_updates()
+    try:
+        async for status in updates:
+            if status.state is BoardState.WALKING:
+                return
+    finally:
+        updates.close()
+
+
+async def start_walking(board: BoardClient, hz: float = 10.0,
+                        codes: npt.NDArray[np.int16] | None = None) -> int:
+    """Upload tables (the reference walk by default) into a free bank, run that bank alone,
+    enable and walk at ``hz`` until a heartbeat shows it; returns the bank."""
+    result = await board.upload_tables(reference_codes(256) if codes is None else codes)
+    await board.activate_bank(result.bank)
+    await board.enable()
+    board.set_step_frequency(hz)
+    await until_walking(board)
+    return result.bank
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep full garbage collections short while a real-time board runs.
+
+    A full (generation 2) collection holds the GIL while it scans every object of the
+    process: with the whole test session's objects that measured 140-190 ms on a loaded
+    2-core machine, so the host's 20 ms set-point stream fell silent for longer than the
+    board's 100 ms watchdog, the board halted and α stood still (the "α not increasing"
+    failures of test_walk_on_bus). gc.freeze() moves what exists now out of the
+    collector's reach; later collections scan only the objects the test makes.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def reference_codes(length: int = 1024) -> npt.NDArray[np.int16]:
@@ -69,7 +125,8 @@ def virtual_rig(fd: bool, *, plant: object = None, node_id: int = 1,
     board.start()
     transport = CanTransport.open(BusConfig(interface="virtual", channel=channel, fd=fd))
     try:
-        yield Rig(f"virtual-{'fd' if fd else 'classic'}", transport, node_id, fd, board)
+        with frozen_heap():
+            yield Rig(f"virtual-{'fd' if fd else 'classic'}", transport, node_id, fd, board)
     finally:
         transport.close()
         board.stop()
@@ -114,7 +171,8 @@ def remote_rig(fd: bool) -> Iterator[Rig]:
             if process.poll() is not None:
                 pytest.fail(f"sim subprocess exited: {seen}")
         transport = CanTransport.open(BusConfig(interface="remote", channel=url, fd=fd))
-        yield Rig(f"remote-{'fd' if fd else 'classic'}", transport, 3, fd, None)
+        with frozen_heap():
+            yield Rig(f"remote-{'fd' if fd else 'classic'}", transport, 3, fd, None)
     finally:
         if transport is not None:
             transport.close()
@@ -135,9 +193,12 @@ def vcan_rig(fd: bool) -> Iterator[Rig]:
     board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd,
                            tick_s=0.05, watchdog_s=2.0, isotp_timeout_s=10.0)
     board.start()
-    transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd))
+    # room for the frames that arrive while the slow VM is busy (FD: 1429 frames/s)
+    transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd,
+                                            receive_buffer_bytes=4 << 20))
     try:
-        yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board, VM_TIMEOUTS)
+        with frozen_heap():
+            yield Rig(f"vcan-{'fd' if fd else 'classic'}", transport, 5, fd, board, VM_TIMEOUTS)
     finally:
         transport.close()
         board.stop()

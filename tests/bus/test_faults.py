@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import zlib
 
 import can
 import numpy as np
@@ -28,33 +29,21 @@ from piezo_ilc.drivers.protocol.constants import (
     FaultFlag,
     UploadStatus,
 )
-from piezo_ilc.drivers.protocol.tables import encode_transfer
+from piezo_ilc.drivers.protocol.tables import HEADER_SIZE, encode_transfer
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+from tests.bus.conftest import (
+    SETTLE_TIMEOUT_S,
+    Rig,
+    open_virtual_rig,
+    reference_codes,
+    start_walking,
+    wait_until,
+)
 
 
 def IDEAL(_seed: int) -> TableFollowingPlant:
     return TableFollowingPlant()
-
-# Generous bounds for a loaded 2-core machine: behaviour is asserted, not speed.
-SETTLE_TIMEOUT_S = 5.0
-
-
-async def _until(predicate: object, limit_s: float = SETTLE_TIMEOUT_S) -> None:
-    """Poll a condition on board or client state (set from other threads)."""
-    async with asyncio.timeout(limit_s):
-        while not predicate():  # type: ignore[operator]  # noqa: ASYNC110
-            await asyncio.sleep(0.01)
-
-
-async def _walking(board: BoardClient, hz: float = 10.0) -> int:
-    result = await board.upload_tables(reference_codes(256))
-    await board.activate_bank(result.bank)
-    await board.enable()
-    board.set_step_frequency(hz)
-    await _until(lambda: board.status is not None and board.status.state is BoardState.WALKING)
-    return result.bank
 
 
 async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBatch]:
@@ -77,7 +66,7 @@ async def test_dropped_telemetry_is_counted_and_nothing_is_misassigned(
     sim = virtual.board
     assert sim is not None
     async with BoardClient(virtual.transport, virtual.node_id, fd=virtual.fd) as board:
-        await _walking(board)
+        await start_walking(board)
         await _collect(board, 0.05)  # the host has seen telemetry before losses start
         sim.telemetry_drop_fraction = drop_fraction
         batches = await _collect(board, 1.0)
@@ -99,18 +88,21 @@ async def test_dropped_telemetry_is_counted_and_nothing_is_misassigned(
 async def test_corrupted_transfer_is_rejected_and_old_bank_stays_active() -> None:
     with open_virtual_rig(False, plant=IDEAL) as rig:
         async with BoardClient(rig.transport, rig.node_id) as board:
-            bank = await _walking(board)
+            bank = await start_walking(board)
             assert board.status is not None
-            crc_before = board.status.table_crc
-            payload = bytearray(encode_transfer(reference_codes(256) // 2, 1 - bank))
+            crc_before = board.status.selection_crc
+            other = board.free_banks()[0]
+            payload = bytearray(encode_transfer(reference_codes(256) // 2, other))
             payload[100] ^= 0x40  # a bit error in the data, after the CRC was computed
             with pytest.raises(UploadRejected) as info:
                 await board.upload_transfer(bytes(payload))
             assert info.value.status is UploadStatus.CRC_MISMATCH
+            # the verdict carries the CRC the board computed over what it received
+            assert info.value.board_crc == zlib.crc32(bytes(payload[HEADER_SIZE:]))
             await asyncio.sleep(0.1)
             status = board.status
-            assert status.active_bank == bank and status.table_crc == crc_before
-            assert status.banks_valid[1 - bank] is False
+            assert status.selection == (bank, bank) and status.selection_crc == crc_before
+            assert status.banks_valid[other] is False
             assert status.state is BoardState.WALKING
 
 
@@ -123,13 +115,13 @@ async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds()
             codes = reference_codes(4096)  # 4685 classic frames
             start = board.isotp_frames_sent
             upload = asyncio.create_task(board.upload_tables(codes))
-            await _until(lambda: board.isotp_frames_sent - start > 200)
+            await wait_until(lambda: board.isotp_frames_sent - start > 200)
             sim.reset()
             with pytest.raises((BoardReset, BoardTimeout)):
                 await upload
-            await _until(lambda: board.status is not None
+            await wait_until(lambda: board.status is not None
                          and FaultFlag.POWER_ON in board.status.fault_flags)
-            assert board.status.banks_valid == (False, False)
+            assert board.status.banks_valid == (False, False, False)
             assert board.status.state is BoardState.IDLE
             result = await board.upload_tables(codes)
             assert result.bank == 1 and sim.uploads_accepted == 1
@@ -145,12 +137,12 @@ async def test_silent_setpoint_stream_halts_the_board_within_the_watchdog() -> N
             await board.activate_bank(1)
             await board.enable()
             board.set_step_frequency(10.0)
-            await _until(lambda: sim.watchdog_trips > 0)
+            await wait_until(lambda: sim.watchdog_trips > 0)
             assert sim.step_frequency_hz == 0.0 and sim.state is BoardState.READY
             assert sim.last_watchdog_delay_s is not None
             # halted at the first 10 ms tick after the 100 ms watchdog (loaded-machine slack)
             assert sim.watchdog_s < sim.last_watchdog_delay_s < sim.watchdog_s + 0.15
-            await _until(lambda: board.status is not None
+            await wait_until(lambda: board.status is not None
                          and FaultFlag.WATCHDOG in board.status.fault_flags
                          and board.status.step_frequency_hz == 0.0)
             alpha = sim.alpha_rad
@@ -206,7 +198,7 @@ async def test_silent_board_raises_board_lost_and_recovers() -> None:
             with pytest.raises(BoardLost):
                 await board.enable()
             sim.silent = False
-            await _until(lambda: board.state is ClientState.CONNECTED)
+            await wait_until(lambda: board.state is ClientState.CONNECTED)
             await board.zero_position()
 
 
@@ -237,6 +229,7 @@ async def test_board_refusals_surface_as_specific_errors() -> None:
                 await board.enable()
             assert fault.value.reason is CommandResult.FAULT_ACTIVE
             await board.clear_fault()
+            await wait_until(lambda: not board.estopped)
             await board.enable()
 
 
@@ -251,9 +244,9 @@ async def test_malformed_frames_are_counted_and_ignored_on_both_sides() -> None:
                                           data=b"\x01", is_extended_id=False))
                 injector.send(can.Message(arbitration_id=STATUS_ID | rig.node_id,
                                           data=b"\xff\xff\xff", is_extended_id=False))
-                await _until(lambda: sim.malformed_frames == 1
+                await wait_until(lambda: sim.malformed_frames == 1
                              and board.stats.malformed_frames >= 1)
-                await _until(lambda: board.status is not None
+                await wait_until(lambda: board.status is not None
                              and board.status.malformed_frames == 1
                              and FaultFlag.MALFORMED_FRAME in board.status.fault_flags)
                 await board.zero_position()  # still talking
@@ -266,12 +259,13 @@ async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
         sim = rig.board
         assert sim is not None
         async with BoardClient(rig.transport, rig.node_id, fd=True) as board:
-            bank = await _walking(board, hz=5.0)
-            await board.upload_tables(reference_codes(256))  # into the inactive bank
-            await board.activate_bank(1 - bank)
-            assert board.status is not None and board.status.active_bank == 1 - bank
-            switched_bank, alpha = sim.bank_switches[-1]
-            assert switched_bank == 1 - bank
+            bank = await start_walking(board, hz=5.0)
+            new = (await board.upload_tables(reference_codes(256))).bank  # a free bank
+            assert new != bank
+            await board.activate_bank(new)
+            assert board.status is not None and board.status.selection == (new, new)
+            switched, alpha, _token = sim.bank_switches[-1]
+            assert switched == (new, new)
             # the new tables took over at the first sample past a multiple of 2π
             step = 2 * math.pi * 5.0 / 10_000
             assert math.fmod(alpha, 2 * math.pi) <= step + 1e-9
@@ -288,7 +282,7 @@ async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
             with pytest.raises(ValueError):
                 await board.upload_tables(np.zeros((4, 1000), dtype=np.int16))
             with pytest.raises(ValueError):
-                await board.activate_bank(2)
+                await board.activate_bank(3)
             assert board.isotp_frames_sent == 0
             assert board.stats.setpoints_sent >= sent  # the stream itself carries on
 

@@ -10,12 +10,11 @@ from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     ALPHA_UNITS_PER_CYCLE,
     TELEMETRY_CLASSIC_DECIMATION,
-    BoardState,
 )
 from piezo_ilc.drivers.protocol.tables import table_crc32
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import Rig, open_virtual_rig, reference_codes
+from tests.bus.conftest import Rig, open_virtual_rig, reference_codes, until_walking
 
 KAPPA_M_PER_RAD = 3e-7
 METRES_PER_COUNT = 0.5e-6 / 4096
@@ -42,24 +41,23 @@ async def test_walk_on_bus(rig: Rig) -> None:
     codes = reference_codes(256 if slow_vm else 1024)
     async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
                            timeouts=rig.timeouts) as board:
-        assert board.status is not None and board.status.banks_valid == (False, False)
+        assert board.status is not None and board.status.banks_valid == (False, False, False)
         result = await board.upload_tables(codes)
         assert (result.bank, result.crc32) == (1, table_crc32(codes))
         assert result.frames_sent > codes.nbytes // 64
         await board.activate_bank(result.bank)
-        assert board.status.active_bank == 1 and board.status.table_crc == result.crc32
+        assert board.status.selection == (1, 1) and board.status.selection_crc == result.crc32
         await board.zero_position()
         await board.enable()
         board.set_step_frequency(STEP_FREQUENCY_HZ)
-        updates = board.status_updates()
-        async for status in updates:
-            if status.state is BoardState.WALKING:
-                break
-        updates.close()
+        await until_walking(board)
         batches = await _collect(board, 0.2 if slow_vm else 1.0)
         await board.stop()
         await board.disable()
         stats = board.stats
+    if rig.board is not None:  # a host pause longer than the watchdog halts the walk
+        assert rig.board.watchdog_trips == 0, (
+            f"watchdog tripped: set-points {rig.board.last_watchdog_delay_s} s apart")
     seq = np.concatenate([b.seq for b in batches])
     time_s = np.concatenate([b.time_s for b in batches])
     alpha = np.concatenate([b.alpha_rad for b in batches])
@@ -97,8 +95,8 @@ async def test_two_boards_share_one_transport(node_ids: tuple[int, int]) -> None
                 BoardClient(transport, node_ids[1]) as second:
             await first.upload_tables(reference_codes(256))
             await first.activate_bank(1)
-            assert first.status is not None and first.status.banks_valid == (False, True)
-            assert second.status is not None and second.status.banks_valid == (False, False)
+            assert first.status is not None and first.status.banks_valid == (False, True, False)
+            assert second.status is not None and second.status.banks_valid == (False,) * 3
             assert boards[1].uploads_accepted == 0 and boards[0].uploads_accepted == 1
     finally:
         transport.close()
@@ -143,11 +141,7 @@ async def test_classic_telemetry_is_dithered_at_a_frequency_dividing_1khz() -> N
             await board.activate_bank(result.bank)
             await board.enable()
             board.set_step_frequency(STEP_FREQUENCY_HZ)
-            updates = board.status_updates()
-            async for status in updates:
-                if status.state is BoardState.WALKING:
-                    break
-            updates.close()
+            await until_walking(board)
             batches = await _collect(board, 2.0)
             await board.stop()
             await board.disable()
