@@ -23,7 +23,7 @@ import types
 from collections.abc import Iterator, Mapping
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any, Union, get_args, get_origin
+from typing import Annotated, Any, Self, Union, get_args, get_origin
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -36,12 +36,14 @@ from pydantic_settings import (
     SettingsError,
 )
 
+from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     DAC_CODE_MAX,
     DAC_FULL_SCALE_V,
     NODE_COUNT,
     TABLE_MIN_LENGTH,
 )
+from piezo_ilc.drivers.recording import check_rotation, recording_format
 from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
 from piezo_ilc.service.config_files import (
     SettingsFileError,
@@ -201,15 +203,38 @@ class BusSettings(_Strict):
         default_factory=dict, description="extra keyword arguments for can.Bus (e.g. host)"
     )
     log_path: Path | None = Field(
-        None, description="record all traffic (.blf or .asc), replayable with can.player"
+        None,
+        description="record all traffic (format by suffix: .asc .blf .csv .log .trc .mf4, "
+        ".asc.gz ...), replayable with python -m can.player",
+    )
+    log_max_bytes: int | None = Field(
+        None, gt=0, description="start a new recording file at this size (.asc .blf .csv .log)"
+    )
+    receive_buffer_bytes: int | None = Field(
+        None, gt=0, description="SO_RCVBUF of the SocketCAN socket (socketcan only)"
     )
 
     @field_validator("log_path")
     @classmethod
     def _log_format(cls, value: Path | None) -> Path | None:
-        if value is not None and value.suffix.lower() not in (".blf", ".asc"):
-            raise ValueError(f"log_path must end in .blf or .asc, got {value}")
+        if value is not None:
+            try:
+                recording_format(value)
+            except ProtocolError as exc:
+                raise ValueError(str(exc)) from None
         return value
+
+    @model_validator(mode="after")
+    def _rotation(self) -> Self:
+        if self.log_path is None:
+            if self.log_max_bytes is not None:
+                raise ValueError("log_max_bytes needs a log_path")
+            return self
+        try:
+            check_rotation(self.log_path, self.log_max_bytes)
+        except ProtocolError as exc:
+            raise ValueError(str(exc)) from None
+        return self
 
     @field_validator("interface")
     @classmethod

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import signal
 from collections.abc import Mapping
@@ -109,6 +110,10 @@ class Daemon:
             self._stopped.set()
             raise
         self.state = DaemonState.RUNNING
+        # What start-up allocated (modules, learners, configuration) is kept for good: out
+        # of the collector's sight, a full collection pauses the loop for milliseconds, not
+        # the hundreds that starve a board's 100 ms set-point watchdog (measured in tests/bus).
+        gc.freeze()
         self._status_task = asyncio.create_task(self._publish_status(), name="daemon-status")
         for actuator in self.config.actuators:
             if actuator.autostart:

@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BoardError
+from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.buses import BusPool
@@ -100,6 +101,10 @@ class BoardSession(Protocol):
         acknowledgement is ``estop()``'s business."""
         ...
 
+    def reported_crc(self) -> int | None:
+        """The CRC of the tables the board's latest heartbeat says it runs (None: none yet)."""
+        ...
+
     async def clear_fault(self) -> None: ...
 
     def set_step_frequency(self, frequency_hz: float) -> None: ...
@@ -143,13 +148,13 @@ class ClientSession:
         await self.client.estop()
 
     def estop_now(self) -> None:
-        # The driver sends a command's frame in the first step of the request, so a task
-        # started here puts ESTOP on the bus on the loop's next turn, behind nothing of
-        # the daemon's own queues; its acknowledgement is awaited by estop().
-        task = asyncio.ensure_future(self.client.estop())
-        task.add_done_callback(_log_failed_estop)
-        _ESTOPS_IN_FLIGHT.add(task)
-        task.add_done_callback(_ESTOPS_IN_FLIGHT.discard)
+        # The driver puts the frame on the bus before it returns; its acknowledgement (or
+        # failure) arrives later and is only logged here: estop() awaits it.
+        self.client.estop_now().add_done_callback(_log_failed_estop)
+
+    def reported_crc(self) -> int | None:
+        status = self.client.status
+        return None if status is None else status.selection_crc
 
     async def clear_fault(self) -> None:
         await self.client.clear_fault()
@@ -180,12 +185,9 @@ async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
     return ClientSession(client)
 
 
-_ESTOPS_IN_FLIGHT: set[asyncio.Future[None]] = set()  # held until done (no lost task)
-
-
-def _log_failed_estop(task: asyncio.Future[None]) -> None:
-    if not task.cancelled() and task.exception() is not None:
-        log.warning("e-stop frame failed", extra={"error": str(task.exception())})
+def _log_failed_estop(future: asyncio.Future[codec.CommandAck]) -> None:
+    if not future.cancelled() and future.exception() is not None:
+        log.warning("e-stop not acknowledged", extra={"error": str(future.exception())})
 
 
 class AxisBoard:
@@ -234,6 +236,12 @@ class AxisBoard:
     def faults(self) -> list[str]:
         """Fault bits latched on the board, as its latest heartbeat reports them."""
         return [] if self.session is None else self.session.board_faults()
+
+    def check_tables(self) -> None:
+        """Forget what the daemon believes the board runs unless its heartbeat says so too
+        (a session kept across campaigns, another host's upload): the next trial uploads."""
+        if self.session is None or self.session.reported_crc() != self.running_crc:
+            self.running_crc = None
 
     def estop_latched(self) -> bool:
         """The board's latest heartbeat reports its e-stop latched (from any node)."""

@@ -166,7 +166,7 @@ TRANSITIONS: Mapping[AxisState, frozenset[AxisState]] = MappingProxyType(
     {
         IDLE: _ALWAYS | {CONNECTING},
         STOPPED: _ALWAYS | {CONNECTING},
-        FAULT: _ALWAYS | {CONNECTING, PAUSED},
+        FAULT: _ALWAYS | {CONNECTING, UPLOADING, PAUSED},  # upload: after a table mismatch
         CONNECTING: _ALWAYS | {CONNECTING, UPLOADING, RUNNING, PAUSED},
         UPLOADING: _ALWAYS | {CONNECTING, RUNNING, PAUSED},
         RUNNING: _ALWAYS | {CONNECTING, LEARNING, PAUSED},

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
-from piezo_ilc.drivers.errors import UploadRejected
+from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
@@ -43,6 +43,7 @@ from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TRIAL_SL
 
 log = logging.getLogger(__name__)
 
+MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
     "not clear it: clear_fault, then start"
@@ -111,6 +112,7 @@ class CampaignRunner:
         self._pause_reason: str | None = None
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
+        self._mismatches = 0  # table mismatches in a row
         self.guard = self._new_guard()
         self._books = TrialBooks(config, ledger, observer, self.learning, worker)
 
@@ -294,6 +296,7 @@ class CampaignRunner:
     async def run(self) -> bool:
         """Run the remaining trials; True when the campaign finished, False when it ended
         in a fault that needs the operator (the board's e-stop latched)."""
+        self._board.check_tables()  # every campaign starts from what the board reports
         while True:
             try:
                 await self._run_trials()
@@ -317,7 +320,12 @@ class CampaignRunner:
                 continue
             plan = self._plan.plan(self._trial_index)
             started = time.time()
-            data = await self._run_trial(session, plan)
+            try:
+                data = await self._run_trial(session, plan)
+            except TableMismatch as exc:
+                await self._table_mismatch(plan, exc)
+                continue
+            self._mismatches = 0
             self._events.phase(Phase.LEARNING)
             closed = await self._books.close_trial(campaign, plan, data, self.guard, started)
             self._trial_index += 1
@@ -377,6 +385,27 @@ class CampaignRunner:
             with contextlib.suppress(*BOARD_FAULTS):
                 board.set_step_frequency(0.0)
         return recorder.result()
+
+    async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
+        """The board ran other tables than the ones activated: the window is discarded
+        (never learned from, never recorded with a CRC the board did not run), the tables
+        are uploaded again; a board that keeps being switched behind our back pauses."""
+        self._mismatches += 1
+        reason = (
+            f"table mismatch in trial {plan.index}: the board reported CRC "
+            f"{exc.reported:#010x}, the daemon activated {exc.expected:#010x}; the window is "
+            "discarded and the tables uploaded again"
+        )
+        log.warning("table mismatch", extra={"axis": self.config.name, "reason": reason})
+        self._events.faulted(reason)
+        self._board.running_crc = None
+        self._board.set_step_frequency(0.0)
+        if self._mismatches >= MAX_TABLE_MISMATCHES:
+            self._mismatches = 0
+            self.request_pause(
+                f"{MAX_TABLE_MISMATCHES} table mismatches in a row (another node keeps "
+                f"changing the board's tables?); last: {reason}"
+            )
 
     async def _fault_and_recover(self, exc: BaseException) -> bool:
         """Report the fault, bring the board to rest and wait for it; then pause. False

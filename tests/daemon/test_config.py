@@ -124,7 +124,7 @@ def test_bad_environment_value_named(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_bus_log_path_format(tmp_path: Path) -> None:
     text = with_bus("log_path = 'traffic.txt'\n")
-    with pytest.raises(ConfigError, match=r"actuators\[0\]\.bus\.log_path.*\.blf or \.asc"):
+    with pytest.raises(ConfigError, match=r"actuators\[0\]\.bus\.log_path: recording path traffic.txt must end in one of \.asc"):
         load_config(_write(tmp_path, text))
 
 

@@ -128,6 +128,9 @@ class FakeSession:
     def estop_now(self) -> None:
         self.log.append("estop_now")
 
+    def reported_crc(self) -> int | None:
+        return None
+
     async def clear_fault(self) -> None:
         self.log.append("clear_fault")
 

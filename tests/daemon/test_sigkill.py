@@ -23,7 +23,7 @@ import can
 import pytest
 from can_remote.server import RemoteServer
 
-from piezo_ilc.drivers.protocol.constants import ISOTP_HOST_TO_BOARD_ID, BoardState, frame_id
+from piezo_ilc.drivers.protocol.constants import BoardState, frame_id, isotp_ids
 from piezo_ilc.service.learning import LearningState
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from tests.conftest import free_tcp_port
@@ -227,7 +227,7 @@ def test_sigkill_mid_trial_and_mid_upload(tmp_path: Path) -> None:
 
         def kill_on_upload(msg: can.Message) -> None:
             if (second is not None and not killed.is_set()
-                    and msg.arbitration_id == frame_id(ISOTP_HOST_TO_BOARD_ID, 1)):
+                    and msg.arbitration_id == frame_id(isotp_ids(fd=True)[0], 1)):
                 killed.set()
                 os.kill(second.process.pid, signal.SIGKILL)
 

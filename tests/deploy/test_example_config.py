@@ -116,7 +116,7 @@ def test_example_values_are_valid(commented: bool, tmp_path: Path) -> None:
     text = EXAMPLE.read_text(encoding="utf-8")
     if commented:
         switched_off = re.compile(r"^# ([a-z_]+ = .*# example)$", flags=re.MULTILINE)
-        assert len(switched_off.findall(text)) == 7
+        assert len(switched_off.findall(text)) == 9
         text = switched_off.sub(r"\1", text)
         path = tmp_path / "all-examples.toml"
         zenoh = tmp_path / "zenoh.json5"
@@ -125,6 +125,7 @@ def test_example_values_are_valid(commented: bool, tmp_path: Path) -> None:
         config = load_config(path)
         assert config.actuators[0].campaign.cycles_per_trial == 10
         assert config.actuators[0].bus.log_path == Path("/var/log/piezo-ilc/can0.blf")
+        assert config.actuators[0].bus.log_max_bytes == 100_000_000
     else:
         config = load_config(EXAMPLE)
         assert config.actuators[0].bus.interface == "socketcan"
