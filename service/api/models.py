@@ -1,18 +1,64 @@
 """Pydantic payload models shared by the daemon, the Zenoh layer and the CLI.
 
-Every payload travels as JSON. The JSON Schemas are exported to ``docs/schemas/``
-(``piezo-ilc schemas``) and checked against these models in the tests.
+Every payload travels as JSON (Zenoh encoding ``application/json``, puts and replies
+alike) and carries ``schema_version``. The JSON Schemas are exported to
+``docs/schemas/`` (``piezo-ilc schemas``) with a description of every field, and are
+checked against these models in the tests.
+
+Schema versions: one integer for the whole set of payloads, :data:`SCHEMA_VERSION`.
+It is raised on every change a reader could misread: a field added, removed or renamed,
+a unit or a reference point changed. A reader refuses a payload of another version with
+a message naming both (:func:`check_schema_version`), rather than guessing.
 """
 
 from __future__ import annotations
 
+import json
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+SCHEMA_VERSION = 2
+"""Version of the payload schemas (1: the unversioned payloads before it was added)."""
+
 MAX_STEP_FREQUENCY_HZ = 100.0
 """Upper bound of a commanded f_alpha [Hz]; the paper's experiments stay within 1…21 Hz."""
+
+SchemaVersion = Annotated[
+    Literal[2],
+    Field(
+        description="version of the piezo-ilc payload schemas; a reader refuses another "
+        "version instead of guessing (docs/operator.md, 'Payloads')"
+    ),
+]
+
+
+class SchemaVersionMismatch(ValueError):
+    """A payload of another schema version than this piezo-ilc reads."""
+
+    def __init__(self, found: object, model: str) -> None:
+        super().__init__(
+            f"{model} has schema_version {found!r}, this piezo-ilc reads version "
+            f"{SCHEMA_VERSION} (daemon and tools must be the same piezo-ilc release)"
+        )
+        self.found = found
+
+
+def check_schema_version(data: bytes | str, model: str) -> None:
+    """Raise SchemaVersionMismatch when JSON ``data`` names another schema version.
+
+    Only a well-formed JSON object with a ``schema_version`` other than ours is refused
+    here; anything else is left to the model's own validation and its wording.
+    """
+    try:
+        document: Any = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return
+    if isinstance(document, dict) and "schema_version" in document:
+        found = document["schema_version"]
+        if found != SCHEMA_VERSION or isinstance(found, bool):
+            raise SchemaVersionMismatch(found, model)
 
 
 class _Payload(BaseModel):
@@ -32,73 +78,116 @@ class AxisState(StrEnum):
     STOPPED = "stopped"
 
 
-class StatusPayload(_Payload):
-    """`piezo/<actuator>/status`, a few times a second."""
+ActuatorName = Annotated[
+    str,
+    Field(
+        description="actuator name, the same as the key chunk the payload is published "
+        "under (readers take the actuator from the key and refuse a payload naming another)"
+    ),
+]
+UnixTime = Annotated[
+    float,
+    Field(description="the daemon's wall clock when the payload was made [s since 1970 UTC]"),
+]
 
-    actuator: str
-    state: AxisState
-    campaign_id: int | None = None
+
+class StatusPayload(_Payload):
+    """`piezo/<actuator>/status`: a few times a second and on each state change."""
+
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
+    state: AxisState = Field(description="lifecycle state of the axis")
+    campaign_id: int | None = Field(
+        None, description="ledger id of the current (or last unfinished) campaign"
+    )
     trial_index: int | None = Field(None, description="trial within the campaign, from 0")
-    trial_count: int | None = None
-    trial_progress: float = Field(0.0, ge=0.0, le=1.0, description="fraction of the trial done")
-    iteration: int = Field(0, description="learned-state iteration j")
-    step_frequency_hz: float = 0.0
-    alpha_rad: float = 0.0
-    position_m: float = 0.0
-    faults: list[str] = Field(default_factory=list)
+    trial_count: int | None = Field(None, description="trials in the campaign")
+    trial_progress: float = Field(
+        0.0, ge=0.0, le=1.0, description="fraction of the current trial recorded"
+    )
+    iteration: int = Field(0, description="learned-state iteration j (updates applied so far)")
+    step_frequency_hz: float = Field(0.0, description="current commanded f_alpha [Hz]")
+    alpha_rad: float = Field(
+        0.0, description="latest commutation angle alpha, unwrapped [rad]"
+    )
+    position_m: float = Field(0.0, description="latest encoder position [m]")
+    faults: list[str] = Field(
+        default_factory=list, description="active faults, axis and board (empty when none)"
+    )
     reason: str | None = Field(None, description="why the axis is paused, faulted or stopped")
-    time_unix_s: float
+    time_unix_s: UnixTime
 
 
 class TrialMetricsPayload(_Payload):
-    """Metrics of one trial, computed on the error before the update."""
+    """Metrics of one trial, computed on the error before the update (docs/learning.md)."""
 
-    rms_error_m: float
-    rms_trend_deviation_m: float
+    rms_error_m: float = Field(
+        description="RMS of the error e between kappa*alpha and the position y over the trial "
+        "(its reference point: docs/learning.md) [m]"
+    )
+    rms_trend_deviation_m: float = Field(
+        description="RMS of e_td, the error minus its best straight line in alpha [m]"
+    )
     slope: float = Field(description="best straight line of the error in alpha [m/rad]")
-    max_abs_error_m: float
-    sample_count: int
-    alpha_coverage_rad: float
+    max_abs_error_m: float = Field(description="largest |e| in the trial [m]")
+    sample_count: int = Field(description="samples the metrics were computed on")
+    alpha_coverage_rad: float = Field(description="alpha travelled during the trial [rad]")
 
 
 class TrialPayload(_Payload):
-    """`piezo/<actuator>/trial`, one per finished trial."""
+    """`piezo/<actuator>/trial`: one per finished trial."""
 
-    actuator: str
-    campaign_id: int
-    trial_index: int
-    iteration: int
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
+    campaign_id: int = Field(description="ledger id of the campaign")
+    trial_index: int = Field(description="trial within the campaign, from 0")
+    iteration: int = Field(description="learned-state iteration the trial ran with")
     profile: str = Field(description="human-readable f_alpha profile")
-    mean_step_frequency_hz: float
-    samples_received: int
-    samples_lost: int
-    metrics: TrialMetricsPayload | None
-    update_applied: bool
+    mean_step_frequency_hz: float = Field(
+        description="mean f_alpha over the trial [Hz] (displays group trials by it)"
+    )
+    samples_received: int = Field(description="telemetry samples received in the trial")
+    samples_lost: int = Field(description="telemetry samples detected missing")
+    metrics: TrialMetricsPayload | None = Field(
+        description="null when the trial had too few samples to compute them"
+    )
+    update_applied: bool = Field(description="whether the learning update was applied")
     reason: str | None = Field(None, description="why the update was not applied")
-    time_unix_s: float
+    time_unix_s: UnixTime
 
 
 class WaveformPayload(_Payload):
     """`piezo/<actuator>/waveform`: the learned parameters behind the active tables."""
 
-    actuator: str
-    iteration: int
-    table_crc32: int
-    table_length: int
-    bank: int
-    theta: list[float]
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
+    iteration: int = Field(description="learned-state iteration of these tables")
+    table_crc32: int = Field(description="CRC-32 of the table the board holds (bank below)")
+    table_length: int = Field(description="samples per channel over one commutation cycle")
+    bank: int = Field(description="table bank of the board the tables are active in")
+    theta: list[float] = Field(description="learned parameters, in basis order [V]")
     basis: list[str] = Field(description="basis families, in theta order")
     limited: bool = Field(False, description="a correction was limited to the voltage range")
 
 
 class TelemetryPayload(_Payload):
-    """`piezo/<actuator>/telemetry`: decimated live samples."""
+    """`piezo/<actuator>/telemetry`: decimated live samples, several per message.
 
-    actuator: str
-    time_s: list[float]
-    alpha_rad: list[float]
-    position_m: list[float]
-    error_m: list[float]
+    The four lists have one entry per sample, oldest first.
+    """
+
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
+    time_s: list[float] = Field(
+        description="board time of each sample: the board's sample counter over its sample "
+        "rate [s], counted from the board's start (not wall-clock; differences are exact)"
+    )
+    alpha_rad: list[float] = Field(description="commutation angle alpha, unwrapped [rad]")
+    position_m: list[float] = Field(description="encoder position [m]")
+    error_m: list[float] = Field(
+        description="error kappa*(alpha - alpha0) - (y - y0) relative to the trial's first "
+        "sample [m]"
+    )
 
 
 class CommandName(StrEnum):
@@ -120,11 +209,14 @@ MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - {CommandName.
 class CommandReply(_Payload):
     """Answer to every operator command: ok, or why not."""
 
-    ok: bool
-    command: str
-    actuator: str
-    reason: str | None = None
-    state: AxisState | None = None
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    ok: bool = Field(description="true when the axis accepted the command")
+    command: str = Field(description="the command name as received")
+    actuator: ActuatorName
+    reason: str | None = Field(None, description="why the command was refused")
+    state: AxisState | None = Field(
+        None, description="the axis state after the command (null when it was not consulted)"
+    )
 
 
 StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
@@ -133,22 +225,27 @@ StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
 class ErrorReply(_Payload):
     """Error reply (Zenoh ``reply_err``) of a read query that cannot be answered."""
 
-    query: str
-    reason: str
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    query: str = Field(description="the query's key expression")
+    reason: str = Field(description="why it cannot be answered")
 
 
 class SetParams(_Payload):
     """Arguments of the `set` command; each field optional, each bounded, at least one given.
 
-    NaN and infinity are refused outright: an operator typo must not reach the learner.
+    Strict types (a boolean or a string is not a number) and finite values only: an
+    operator typo must not reach the learner. ``schema_version`` may be left out.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
+    schema_version: SchemaVersion = SCHEMA_VERSION
     learning_gain: float | None = Field(
         None, gt=0.0, description="gamma [V/m], checked against 2/c_hat by the axis"
     )
-    cycles_per_trial: int | None = Field(None, ge=1, le=10_000)
+    cycles_per_trial: int | None = Field(
+        None, ge=1, le=10_000, description="commutation cycles per trial"
+    )
     step_frequencies_hz: list[StepFrequency] | None = Field(
         None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
     )
@@ -169,24 +266,27 @@ class SetParams(_Payload):
 class HistoryEntry(_Payload):
     """One finished trial as the ledger recorded it."""
 
-    campaign_id: int
-    trial_index: int
-    iteration: int
-    profile: str
-    mean_step_frequency_hz: float
-    samples_received: int
-    samples_lost: int
-    metrics: TrialMetricsPayload | None
-    update_applied: bool
-    reason: str | None
-    time_unix_s: float
+    campaign_id: int = Field(description="ledger id of the campaign")
+    trial_index: int = Field(description="trial within the campaign, from 0")
+    iteration: int = Field(description="learned-state iteration the trial ran with")
+    profile: str = Field(description="human-readable f_alpha profile")
+    mean_step_frequency_hz: float = Field(description="mean f_alpha over the trial [Hz]")
+    samples_received: int = Field(description="telemetry samples received in the trial")
+    samples_lost: int = Field(description="telemetry samples detected missing")
+    metrics: TrialMetricsPayload | None = Field(
+        description="null when the trial had too few samples to compute them"
+    )
+    update_applied: bool = Field(description="whether the learning update was applied")
+    reason: str | None = Field(description="why the update was not applied")
+    time_unix_s: float = Field(description="when the trial finished [s since 1970 UTC]")
 
 
 class HistoryReply(_Payload):
     """`piezo/<actuator>/history?limit=N`: the latest trials from the ledger, oldest first."""
 
-    actuator: str
-    trials: list[HistoryEntry]
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
+    trials: list[HistoryEntry] = Field(description="oldest first")
 
 
 ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
@@ -203,8 +303,6 @@ ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
 
 def schema_documents() -> dict[str, str]:
     """File name → JSON Schema text of every payload, exactly as `piezo-ilc schemas` writes."""
-    import json
-
     return {
         f"{model.__name__}.json": json.dumps(model.model_json_schema(), indent=2, sort_keys=True)
         + "\n"

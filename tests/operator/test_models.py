@@ -12,11 +12,16 @@ from pydantic import ValidationError
 
 from piezo_ilc.service.api.models import (
     ALL_PAYLOADS,
+    SCHEMA_VERSION,
     AxisState,
+    SchemaVersionMismatch,
     SetParams,
     StatusPayload,
+    check_schema_version,
     schema_documents,
 )
+from piezo_ilc.service.zenoh_api.client import parse_payload
+from piezo_ilc.service.zenoh_api.errors import MalformedReply
 from tests.operator.rig import REPO
 from tests.operator.schema_check import SCHEMA_DIR, errors, load_schema
 
@@ -52,6 +57,12 @@ def test_schemas_check_command_detects_drift(tmp_path: object) -> None:
         ({"step_frequencies_hz": [10.0, -1.0]}, "greater than 0"),
         ({"step_frequencies_hz": [math.nan]}, "finite number"),
         ({"gamma": 1.0}, "Extra inputs"),
+        ({"learning_gain": True}, "valid number"),  # no bool -> number coercion
+        ({"cycles_per_trial": True}, "valid integer"),
+        ({"cycles_per_trial": 2.0}, "valid integer"),
+        ({"learning_gain": "1e8"}, "valid number"),
+        ({"step_frequencies_hz": [False]}, "valid number"),
+        ({"schema_version": 1, "learning_gain": 1.0}, "Input should be 2"),
     ],
 )
 def test_set_params_refuses_out_of_bounds(fields: dict[str, object], message: str) -> None:
@@ -76,3 +87,40 @@ def test_payloads_validate_against_their_exported_schema() -> None:
     document["trial_progress"] = 1.5
     found = errors(document, load_schema("StatusPayload"))
     assert any("dancing" in e for e in found) and any("maximum" in e for e in found)
+
+
+def test_set_params_from_json_refuses_infinity_and_overflow() -> None:
+    for text in (
+        '{"learning_gain": Infinity}',
+        '{"learning_gain": 1e400}',
+        '{"cycles_per_trial": 1e3}',
+    ):
+        with pytest.raises(ValidationError):
+            SetParams.model_validate_json(text)
+    assert SetParams.model_validate_json('{"learning_gain": 100}').learning_gain == 100.0
+
+
+def test_every_payload_carries_the_schema_version_and_documents_its_fields() -> None:
+    for model in ALL_PAYLOADS:
+        schema = model.model_json_schema()
+        assert schema["properties"]["schema_version"]["const"] == SCHEMA_VERSION, model
+        undocumented = [
+            name for name, field in schema["properties"].items() if "description" not in field
+        ]
+        assert undocumented == [], (model.__name__, undocumented)
+    telemetry = json.loads(schema_documents()["TelemetryPayload.json"])
+    assert "board" in telemetry["properties"]["time_s"]["description"]
+
+
+def test_a_payload_of_another_schema_version_is_refused_by_name() -> None:
+    status = StatusPayload(actuator="x", state=AxisState.IDLE, time_unix_s=1.0)
+    document = json.loads(status.model_dump_json())
+    assert document["schema_version"] == SCHEMA_VERSION
+    document["schema_version"] = SCHEMA_VERSION + 1
+    document["new_field"] = 1
+    with pytest.raises(SchemaVersionMismatch, match="schema_version 3, this piezo-ilc reads"):
+        check_schema_version(json.dumps(document), "StatusPayload")
+    with pytest.raises(MalformedReply, match=r"piezo/x/status: StatusPayload has schema_version 3"):
+        parse_payload(StatusPayload, json.dumps(document).encode(), "piezo/x/status")
+    with pytest.raises(MalformedReply, match="not a valid StatusPayload: state"):
+        parse_payload(StatusPayload, b'{"actuator": "x", "state": 1, "time_unix_s": 0}', "k")
