@@ -1,9 +1,15 @@
 """A small synchronous Zenoh client for operator tools (the CLI, scripts, tests).
 
 Every call returns a payload model or raises a :class:`ZenohApiError` subclass that
-says why (unreachable daemon, unknown actuator, no reply, malformed reply). A command
-the daemon refuses is *not* an exception: it is a ``CommandReply`` with ``ok=False``
-and the daemon's reason.
+says why (unreachable daemon, unknown actuator, no reply, malformed reply, replies from
+more than one node). A command the daemon refuses is *not* an exception: it is a
+``CommandReply`` with ``ok=False`` and the daemon's reason.
+
+What arrives is not trusted beyond what the access-control configuration guarantees:
+every query collects all replies and refuses them when more than one Zenoh node
+answered; a payload must name the actuator of the key it came under (the key decides,
+and a payload that disagrees is dropped as malformed); text meant for a terminal goes
+through :func:`piezo_ilc.service.zenoh_api.untrusted.printable`.
 """
 
 from __future__ import annotations
@@ -19,13 +25,17 @@ from piezo_ilc.service.api.models import (
     CommandReply,
     ErrorReply,
     HistoryReply,
+    SchemaVersionMismatch,
     SetParams,
     StatusPayload,
     TelemetryPayload,
     TrialPayload,
     WaveformPayload,
+    check_schema_version,
 )
+from piezo_ilc.service.config_files import describe_validation_error
 from piezo_ilc.service.zenoh_api.errors import (
+    ConflictingReplies,
     MalformedReply,
     NoReply,
     QueryRefused,
@@ -53,12 +63,19 @@ TOPIC_MODELS: dict[str, type[BaseModel]] = {
 def parse_payload(model: type[Model], data: bytes, where: str) -> Model:
     """Validate JSON ``data`` as ``model`` or raise MalformedReply naming ``where``."""
     try:
+        check_schema_version(data, model.__name__)
         return model.model_validate_json(data)
+    except SchemaVersionMismatch as exc:
+        raise MalformedReply(f"{where}: {exc}") from exc
     except ValidationError as exc:
-        raise MalformedReply(
-            f"{where}: not a valid {model.__name__}: {exc.error_count()} error(s), "
-            f"first: {exc.errors()[0]['msg']}"
-        ) from exc
+        problems = describe_validation_error(exc, model.__name__)
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise MalformedReply(f"{where}: not a valid {model.__name__}: {problems[0]}{more}") from exc
+
+
+def _responder(reply: zenoh.Reply) -> str:
+    replier = reply.replier_id
+    return "unknown" if replier is None else str(replier.zid)
 
 
 class OperatorClient:
@@ -116,7 +133,13 @@ class OperatorClient:
 
     def actuators(self) -> list[str]:
         """Names of the actuators some running daemon announces."""
-        return [self.keys.actuator_of(k) for k in self._alive_keys(self.keys.all_of("alive"))]
+        names = []
+        for key in self._alive_keys(self.keys.all_of("alive")):
+            try:
+                names.append(self.keys.actuator_of(key))
+            except ValueError:  # a token outside the layout: not an actuator
+                continue
+        return names
 
     def daemons(self) -> list[str]:
         """Zenoh ids of the running daemons."""
@@ -129,49 +152,100 @@ class OperatorClient:
         if actuator not in known:
             raise UnknownActuator(actuator, known)
 
+    def watch_liveliness(self, on_change: Callable[[str, bool], None]) -> None:
+        """Call ``on_change(actuator, alive)`` (on a Zenoh thread) for every actuator token
+        already declared and each one that appears or goes later."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                actuator = self.keys.actuator_of(str(sample.key_expr))
+            except ValueError:
+                return
+            on_change(actuator, sample.kind == zenoh.SampleKind.PUT)
+
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.all_of("alive"), on_sample, history=True
+            )
+        )
+
     # -- queries ------------------------------------------------------------------------
 
     def _get_one(
-        self, selector: str, model: type[Model], timeout_s: float, payload: bytes | None = None
+        self,
+        selector: str,
+        expected_key: str,
+        model: type[Model],
+        timeout_s: float,
+        payload: bytes | None = None,
     ) -> Model:
-        replies = self.session.get(selector, payload=payload, timeout=timeout_s)
+        """The one reply to ``selector``; every reply is collected before one is trusted."""
+        replies = list(
+            self.session.get(
+                selector,
+                payload=payload,
+                encoding=zenoh.Encoding.APPLICATION_JSON if payload is not None else None,
+                timeout=timeout_s,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        )
+        responders = sorted({_responder(r) for r in replies})
+        if len(responders) > 1:
+            raise ConflictingReplies(selector, responders)
         for reply in replies:
             if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                if key != expected_key:
+                    raise MalformedReply(f"{selector}: a reply came on {key}, not {expected_key}")
                 return parse_payload(model, reply.ok.payload.to_bytes(), selector)
             if reply.err is not None:
                 error = parse_payload(ErrorReply, reply.err.payload.to_bytes(), selector)
                 raise QueryRefused(error.reason)
         raise NoReply(f"no reply to {selector} within {timeout_s:g} s")
 
+    @staticmethod
+    def _same_actuator(payload: Model, actuator: str, where: str) -> Model:
+        named = getattr(payload, "actuator", actuator)
+        if named != actuator:
+            raise MalformedReply(f"{where}: the reply names actuator {named!r}, not {actuator!r}")
+        return payload
+
     def command(self, actuator: str, name: str, params: SetParams | None = None) -> CommandReply:
         """Send one operator command; the reply says ok or the daemon's reason."""
-        self.require_actuator(actuator)
         payload = params.model_dump_json(exclude_none=True).encode() if params else None
-        return self._get_one(
-            self.keys.command(actuator, name), CommandReply, self.command_timeout_s, payload
-        )
+        return self._command(actuator, name, payload)
 
     def command_raw(self, actuator: str, name: str, payload: bytes) -> CommandReply:
         """Send a command with an arbitrary payload (the daemon validates it)."""
+        return self._command(actuator, name, payload)
+
+    def _command(self, actuator: str, name: str, payload: bytes | None) -> CommandReply:
         self.require_actuator(actuator)
-        return self._get_one(
-            self.keys.command(actuator, name), CommandReply, self.command_timeout_s, payload
-        )
+        key = self.keys.command(actuator, name)
+        reply = self._get_one(key, key, CommandReply, self.command_timeout_s, payload)
+        return self._same_actuator(reply, actuator, key)
 
     def status(self, actuator: str) -> StatusPayload:
         self.require_actuator(actuator)
-        return self._get_one(self.keys.status(actuator), StatusPayload, READ_TIMEOUT_S)
+        key = self.keys.status(actuator)
+        return self._same_actuator(
+            self._get_one(key, key, StatusPayload, READ_TIMEOUT_S), actuator, key
+        )
 
     def waveform(self, actuator: str) -> WaveformPayload:
         self.require_actuator(actuator)
-        return self._get_one(self.keys.waveform(actuator), WaveformPayload, READ_TIMEOUT_S)
+        key = self.keys.waveform(actuator)
+        return self._same_actuator(
+            self._get_one(key, key, WaveformPayload, READ_TIMEOUT_S), actuator, key
+        )
 
     def history(self, actuator: str, limit: int | None = None) -> HistoryReply:
         self.require_actuator(actuator)
-        selector = self.keys.history(actuator)
-        if limit is not None:
-            selector += f"?limit={limit}"
-        return self._get_one(selector, HistoryReply, READ_TIMEOUT_S)
+        key = self.keys.history(actuator)
+        selector = key if limit is None else f"{key}?limit={limit}"
+        return self._same_actuator(
+            self._get_one(selector, key, HistoryReply, READ_TIMEOUT_S), actuator, key
+        )
 
     # -- subscriptions ------------------------------------------------------------------
 
@@ -185,7 +259,8 @@ class OperatorClient:
         """Call ``on_payload`` (on a Zenoh thread) with each ``topic`` payload.
 
         ``topic`` is status, trial, waveform or telemetry. A sample that does not
-        validate goes to ``on_malformed`` (key, error) and is otherwise dropped.
+        validate, or whose payload names another actuator than its key, goes to
+        ``on_malformed`` (key, error) and is otherwise dropped.
         """
         if topic not in TOPIC_MODELS:
             raise ValueError(f"unknown topic {topic!r} (known: {', '.join(TOPIC_MODELS)})")
@@ -195,10 +270,12 @@ class OperatorClient:
         def on_sample(sample: zenoh.Sample) -> None:
             where = str(sample.key_expr)
             try:
+                from_key = self.keys.actuator_of(where)
                 payload = parse_payload(model, sample.payload.to_bytes(), where)
-            except MalformedReply as exc:
+                self._same_actuator(payload, from_key, where)
+            except (MalformedReply, ValueError) as exc:
                 if on_malformed is not None:
-                    on_malformed(where, exc)
+                    on_malformed(where, MalformedReply(str(exc)))
                 return
             on_payload(payload)
 

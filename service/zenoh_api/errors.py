@@ -37,6 +37,24 @@ class MalformedReply(ZenohApiError, ValueError):
     """A reply or a sample did not parse as the payload model it should carry."""
 
 
+class ConflictingReplies(ZenohApiError, LookupError):
+    """More than one Zenoh node answered a query meant for one daemon.
+
+    Either two daemons serve the same actuator name, or another process impersonates the
+    daemon; no reply is trusted (docs/operator.md, "Access control").
+    """
+
+    def __init__(self, selector: str, responders: list[str]) -> None:
+        self.selector = selector
+        self.responders = responders
+        super().__init__(
+            f"{len(responders)} different Zenoh nodes answered {selector} "
+            f"({', '.join(responders)}): refusing every reply. Two daemons serve that "
+            "actuator, or a process impersonates the daemon; use the access-control "
+            "configuration of deploy/zenoh"
+        )
+
+
 class QueryRefused(ZenohApiError, ValueError):
     """The daemon answered a read query with an error reply (bad parameter, no data)."""
 

@@ -4,6 +4,12 @@ Zenoh calls the queryable callbacks on its own threads. A callback only copies w
 needs out of the query and hands it to the event loop (``call_soon_threadsafe``); the
 answer is computed there by a task the surface owns, which replies and then finalises
 the query. An axis is only ever touched from the event loop.
+
+Commands of one axis run one at a time, in arrival order, from a bounded lane: when
+``COMMAND_QUEUE_CAPACITY`` commands are already waiting, the next is refused at once on
+the Zenoh thread with the reason. ``cmd/estop`` bypasses the lane and every other queue
+of the surface: it is handed to the loop directly and calls ``OperatedAxis.estop`` in a
+task of its own, whatever else is queued (``estop_dispatches`` keeps the measured delay).
 """
 
 from __future__ import annotations
@@ -11,8 +17,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Mapping
-from typing import Protocol
+import threading
+import time
+from collections import deque
+from collections.abc import Coroutine, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -36,15 +46,28 @@ from piezo_ilc.service.zenoh_api.publisher import ZenohPublisher
 from piezo_ilc.service.zenoh_api.session import SessionRole, open_session
 from piezo_ilc.service.zenoh_api.settings import CommandAccess, ZenohSettings
 
-log = logging.getLogger("piezo_ilc.zenoh")
+log = logging.getLogger(__name__)
 
 DEFAULT_HISTORY_LIMIT = 50  # trials a `history` query returns without ?limit=
 MAX_HISTORY_LIMIT = 10_000  # a bound so one query cannot ask for the whole ledger at once
 IN_FLIGHT_GRACE_S = 2.0  # at close, a command already running gets this long to finish
+# Commands waiting per axis. An operator never needs more than a few in flight; a flood
+# (a script gone wrong, a hostile peer) is refused instead of delaying the next real
+# command by minutes.
+COMMAND_QUEUE_CAPACITY = 32
+# Read queries (status, waveform, history) answered at once; more are refused as busy.
+READS_IN_FLIGHT_MAX = 64
+ESTOP_DISPATCHES_KEPT = 64  # the newest e-stop dispatch delays kept for tests and status
+JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class OperatedAxis(Protocol):
-    """What the surface needs of an axis (``service.axis.Axis`` implements it)."""
+    """What the surface needs of an axis (``service.axis.Axis`` implements it).
+
+    Every member is called on the daemon's event loop. The surface runs the commands of
+    one axis one at a time except ``estop``, which it may call while another command
+    of the same axis is still running.
+    """
 
     name: str
 
@@ -65,7 +88,16 @@ class OperatedAxis(Protocol):
 
     async def abort(self) -> None: ...
 
-    async def estop(self) -> None: ...
+    async def estop(self) -> None:
+        """Emergency stop, lock-free and immediate; always accepted.
+
+        Called at any time, also while another command of this axis is running. It must
+        not wait on the axis's command lock, a command queue, the learner or the ledger:
+        its first step, before any other ``await``, sends the board's ESTOP. Cancelling
+        the campaign task and the state change to ``fault`` may follow. It does not
+        raise ``CommandRejected``.
+        """
+        ...
 
     async def set_params(self, params: SetParams) -> None: ...
 
@@ -81,9 +113,63 @@ class ObservedDaemon(Protocol):
     def remove_observer(self, observer: DaemonObserver) -> None: ...
 
 
+@dataclass(frozen=True)
+class EstopDispatch:
+    """How long one e-stop took from the query's arrival to the call of ``axis.estop``."""
+
+    actuator: str
+    arrived_s: float  # time.perf_counter() in the Zenoh callback
+    called_s: float  # time.perf_counter() right before ``axis.estop()`` was awaited
+
+    @property
+    def delay_s(self) -> float:
+        return self.called_s - self.arrived_s
+
+
 def _is_concrete(chunk: str) -> bool:
     """A key chunk without Zenoh wildcards (``*``, ``**``, ``$*``)."""
     return "*" not in chunk and "$" not in chunk
+
+
+class _Admission:
+    """A thread-safe counter with a bound: admitted on Zenoh threads, released on the loop."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._count = 0
+
+    def admit(self) -> bool:
+        with self._lock:
+            if self._count >= self.capacity:
+                return False
+            self._count += 1
+            return True
+
+    def release(self) -> None:
+        with self._lock:
+            self._count = max(0, self._count - 1)
+
+    @property
+    def count(self) -> int:
+        with self._lock:
+            return self._count
+
+
+@dataclass(frozen=True)
+class _Pending:
+    query: zenoh.Query
+    name: str  # the last key chunk: the command name as received
+
+
+class _CommandLane:
+    """The commands of one axis, waiting to run one at a time in arrival order."""
+
+    def __init__(self, actuator: str, capacity: int) -> None:
+        self.actuator = actuator
+        self.admission = _Admission(capacity)
+        self.queue: asyncio.Queue[_Pending | None] = asyncio.Queue()
+        self.worker: asyncio.Task[None] | None = None
 
 
 class OperatorSurface:
@@ -94,9 +180,12 @@ class OperatorSurface:
         axes: Mapping[str, OperatedAxis],
         settings: ZenohSettings,
         session: zenoh.Session | None = None,
+        command_queue_capacity: int = COMMAND_QUEUE_CAPACITY,
     ) -> None:
         for name in axes:
             check_actuator_name(name)
+        if command_queue_capacity < 1:
+            raise ValueError(f"command_queue_capacity must be >= 1, got {command_queue_capacity}")
         self._axes = axes
         self._settings = settings
         self._keys = KeySpace(settings.prefix)
@@ -105,9 +194,13 @@ class OperatorSurface:
         self._publisher: ZenohPublisher | None = None
         self._declared: list[zenoh.Queryable[None] | zenoh.LivelinessToken] = []
         self._tasks: set[asyncio.Task[None]] = set()
+        self._lanes: dict[str, _CommandLane] = {}
+        self._queue_capacity = command_queue_capacity
+        self._reads = _Admission(READS_IN_FLIGHT_MAX)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
         self.daemon_id = ""
+        self.estop_dispatches: deque[EstopDispatch] = deque(maxlen=ESTOP_DISPATCHES_KEPT)
 
     @property
     def publisher(self) -> ZenohPublisher:
@@ -118,6 +211,11 @@ class OperatorSurface:
     @property
     def keys(self) -> KeySpace:
         return self._keys
+
+    def commands_waiting(self, actuator: str) -> int:
+        """Commands of ``actuator`` admitted and not finished (the running one included)."""
+        lane = self._lanes.get(actuator)
+        return 0 if lane is None else lane.admission.count
 
     async def start(self) -> None:
         """Open the session (unless given), declare queryables, then liveliness tokens."""
@@ -133,6 +231,11 @@ class OperatorSurface:
         self._publisher = ZenohPublisher(session, self._keys)
         self._publisher.start()
         for name in self._axes:
+            lane = _CommandLane(name, self._queue_capacity)
+            lane.worker = self._loop.create_task(
+                self._run_lane(name, lane), name=f"zenoh-commands-{name}"
+            )
+            self._lanes[name] = lane
             if self._settings.commands is not CommandAccess.DISABLED:
                 self._declare(self._keys.commands(name), name, "command")
             self._declare(self._keys.history(name), name, "history")
@@ -146,11 +249,13 @@ class OperatorSurface:
         for axis in self._axes.values():
             self._publisher.on_status(axis.status())
         log.info(
-            "zenoh surface up daemon=%s listen=%s prefix=%s commands=%s",
-            self.daemon_id,
-            self._settings.listen,
-            self._settings.prefix,
-            self._settings.commands.value,
+            "zenoh surface up",
+            extra={
+                "daemon": self.daemon_id,
+                "listen": ",".join(self._settings.listen),
+                "prefix": self._settings.prefix,
+                "commands": self._settings.commands.value,
+            },
         )
 
     async def close(self) -> None:
@@ -162,13 +267,23 @@ class OperatorSurface:
         for entity in declared:
             with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()  # type: ignore[no-untyped-call]
-        tasks = list(self._tasks)
-        if tasks:
+        workers = []
+        for actuator, lane in self._lanes.items():
+            while not lane.queue.empty():  # waiting commands: answered, never run
+                pending = lane.queue.get_nowait()
+                if pending is not None:
+                    self._refuse_command(pending, actuator, "the daemon is shutting down")
+                    lane.admission.release()
+            lane.queue.put_nowait(None)  # the worker ends after the command it is running
+            if lane.worker is not None:
+                workers.append(lane.worker)
+        running = [*workers, *self._tasks]
+        if running:
             # Cancelling an axis command half-way is a last resort: give it a moment first.
-            _, pending = await asyncio.wait(tasks, timeout=IN_FLIGHT_GRACE_S)
-            for task in pending:
+            _, pending_tasks = await asyncio.wait(running, timeout=IN_FLIGHT_GRACE_S)
+            for task in pending_tasks:
                 task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            await asyncio.gather(*running, return_exceptions=True)
         if self._publisher is not None:
             await asyncio.to_thread(self._publisher.close)
         if self._owns_session and self._session is not None:
@@ -187,41 +302,95 @@ class OperatorSurface:
 
     def _on_query(self, query: zenoh.Query, actuator: str, kind: str) -> None:
         """Runs on a Zenoh thread: hand the query to the event loop, never touch an axis."""
+        arrived = time.perf_counter()
         loop = self._loop
         if loop is None or self._closing:
             self._reply_now(query, actuator, kind, "the daemon is shutting down")
             return
         try:
-            loop.call_soon_threadsafe(self._spawn, query, actuator, kind)
+            if kind != "command":
+                if not self._reads.admit():
+                    self._reply_now(query, actuator, kind, "the daemon is busy; try again")
+                    return
+                loop.call_soon_threadsafe(self._spawn_read, query, actuator, kind)
+                return
+            key = str(query.key_expr)
+            name = key.rsplit("/", 1)[-1]
+            if key == self._keys.command(actuator, CommandName.ESTOP.value):
+                # E-stop first: no lane, no admission bound, straight to the loop.
+                loop.call_soon_threadsafe(self._spawn_estop, query, actuator, arrived)
+                return
+            lane = self._lanes[actuator]
+            if not lane.admission.admit():
+                self._refuse_command(
+                    _Pending(query, name),
+                    actuator,
+                    f"{name} refused: {lane.admission.capacity} commands of {actuator} are "
+                    "already waiting; try again when they are done (estop is never queued)",
+                )
+                return
+            try:
+                loop.call_soon_threadsafe(self._enqueue_command, lane, _Pending(query, name))
+            except RuntimeError:
+                lane.admission.release()
+                raise
         except RuntimeError:  # the loop is closed: the daemon is gone
             self._reply_now(query, actuator, kind, "the daemon is shutting down")
 
-    def _reply_now(self, query: zenoh.Query, actuator: str, kind: str, reason: str) -> None:
+    def _refuse_command(self, pending: _Pending, actuator: str, reason: str) -> None:
+        """Reply a refusal without consulting the axis (any thread)."""
+        reply = CommandReply(ok=False, command=pending.name, actuator=actuator, reason=reason)
         with contextlib.suppress(zenoh.ZError):
-            if kind == "command":
-                reply: BaseModel = CommandReply(
-                    ok=False,
-                    command=str(query.key_expr).rsplit("/", 1)[-1],
-                    actuator=actuator,
-                    reason=reason,
-                )
-                query.reply(self._reply_key(query, actuator, kind), reply.model_dump_json())
-            else:
-                error = ErrorReply(query=str(query.selector), reason=reason)
-                query.reply_err(error.model_dump_json())
+            pending.query.reply(
+                self._reply_key(pending.query, actuator, "command"),
+                reply.model_dump_json(),
+                encoding=JSON,
+            )
+            pending.query.drop()  # type: ignore[no-untyped-call]
+
+    def _reply_now(self, query: zenoh.Query, actuator: str, kind: str, reason: str) -> None:
+        if kind == "command":
+            name = str(query.key_expr).rsplit("/", 1)[-1]
+            self._refuse_command(_Pending(query, name), actuator, reason)
+            return
+        with contextlib.suppress(zenoh.ZError):
+            error = ErrorReply(query=str(query.selector), reason=reason)
+            query.reply_err(error.model_dump_json(), encoding=JSON)
             query.drop()  # type: ignore[no-untyped-call]
 
     # -- queries: event loop side -----------------------------------------------------
 
-    def _spawn(self, query: zenoh.Query, actuator: str, kind: str) -> None:
-        if self._closing:
-            self._reply_now(query, actuator, kind, "the daemon is shutting down")
-            return
-        task = asyncio.get_running_loop().create_task(
-            self._answer(query, actuator, kind), name=f"zenoh-{kind}-{actuator}"
-        )
+    def _own(self, coroutine: Coroutine[Any, Any, None], name: str) -> None:
+        task = asyncio.get_running_loop().create_task(coroutine, name=name)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+    def _spawn_read(self, query: zenoh.Query, actuator: str, kind: str) -> None:
+        if self._closing:
+            self._reads.release()
+            self._reply_now(query, actuator, kind, "the daemon is shutting down")
+            return
+        self._own(self._answer_read(query, actuator, kind), f"zenoh-{kind}-{actuator}")
+
+    def _spawn_estop(self, query: zenoh.Query, actuator: str, arrived: float) -> None:
+        if self._closing:
+            self._reply_now(query, actuator, "command", "the daemon is shutting down")
+            return
+        self._own(self._answer_estop(query, actuator, arrived), f"zenoh-estop-{actuator}")
+
+    def _enqueue_command(self, lane: _CommandLane, pending: _Pending) -> None:
+        if self._closing:
+            lane.admission.release()
+            self._refuse_command(pending, lane.actuator, "the daemon is shutting down")
+            return
+        lane.queue.put_nowait(pending)
+
+    async def _run_lane(self, actuator: str, lane: _CommandLane) -> None:
+        while (pending := await lane.queue.get()) is not None:
+            try:
+                await self._answer_command(pending.query, actuator)
+            finally:
+                lane.admission.release()
 
     def _reply_key(self, query: zenoh.Query, actuator: str, kind: str) -> str:
         """A concrete key inside the query's: replies name the actuator they come from."""
@@ -230,38 +399,96 @@ class OperatorSurface:
         name = str(query.key_expr).rsplit("/", 1)[-1]
         return self._keys.command(actuator, name if _is_concrete(name) else "invalid")
 
-    async def _answer(self, query: zenoh.Query, actuator: str, kind: str) -> None:
-        key = str(query.key_expr)
-        reply_key = self._reply_key(query, actuator, kind)
+    async def _answer_estop(self, query: zenoh.Query, actuator: str, arrived: float) -> None:
+        axis = self._axes[actuator]
         try:
-            if kind == "command":
-                data = query.payload.to_bytes() if query.payload is not None else b""
-                name = key.rsplit("/", 1)[-1]
-                if key != self._keys.command(actuator, name):
-                    # `piezo/*/cmd/start` would start every actuator at once: refuse.
+            if self._settings.commands is CommandAccess.READ_ONLY:
+                reply = CommandReply(
+                    ok=False,
+                    command="estop",
+                    actuator=actuator,
+                    state=axis.state,
+                    reason="estop refused: this daemon is a read-only deployment",
+                )
+            else:
+                called = time.perf_counter()
+                self.estop_dispatches.append(EstopDispatch(actuator, arrived, called))
+                try:
+                    await axis.estop()
+                except Exception as exc:  # still answered: the operator must know
+                    log.exception("estop failed", extra={"axis": actuator})
                     reply = CommandReply(
                         ok=False,
-                        command=name,
+                        command="estop",
                         actuator=actuator,
-                        state=self._axes[actuator].state,
-                        reason="commands need an explicit key "
-                        f"{self._keys.command(actuator, '<name>')} without wildcards, got {key}",
+                        state=axis.state,
+                        reason=f"internal error: {type(exc).__name__}: {exc}",
                     )
                 else:
-                    reply = await self._command(actuator, name, data)
-                query.reply(reply_key, reply.model_dump_json())
+                    log.warning(
+                        "estop dispatched",
+                        extra={"axis": actuator, "dispatch_ms": (called - arrived) * 1e3},
+                    )
+                    reply = CommandReply(
+                        ok=True, command="estop", actuator=actuator, state=axis.state
+                    )
+            query.reply(
+                self._reply_key(query, actuator, "command"), reply.model_dump_json(), encoding=JSON
+            )
+        except asyncio.CancelledError:
+            self._reply_now(query, actuator, "command", "the daemon is shutting down")
+            raise
+        except zenoh.ZError as exc:  # the querier went away or the session closed
+            log.warning("zenoh reply failed", extra={"key": str(query.key_expr), "error": str(exc)})
+        finally:
+            with contextlib.suppress(zenoh.ZError):
+                query.drop()  # type: ignore[no-untyped-call]
+
+    async def _answer_command(self, query: zenoh.Query, actuator: str) -> None:
+        key = str(query.key_expr)
+        reply_key = self._reply_key(query, actuator, "command")
+        try:
+            data = query.payload.to_bytes() if query.payload is not None else b""
+            name = key.rsplit("/", 1)[-1]
+            if key != self._keys.command(actuator, name):
+                # `piezo/*/cmd/start` would start every actuator at once: refuse.
+                reply = CommandReply(
+                    ok=False,
+                    command=name,
+                    actuator=actuator,
+                    state=self._axes[actuator].state,
+                    reason="commands need an explicit key "
+                    f"{self._keys.command(actuator, '<name>')} without wildcards, got {key}",
+                )
             else:
-                answer = await self._read(actuator, kind, query.parameters)
-                if isinstance(answer, ErrorReply):
-                    query.reply_err(answer.model_dump_json())
-                else:
-                    query.reply(reply_key, answer.model_dump_json())
+                reply = await self._command(actuator, name, data)
+            query.reply(reply_key, reply.model_dump_json(), encoding=JSON)
+        except asyncio.CancelledError:
+            self._reply_now(query, actuator, "command", "the daemon is shutting down")
+            raise
+        except zenoh.ZError as exc:  # the querier went away or the session closed
+            log.warning("zenoh reply failed", extra={"key": key, "error": str(exc)})
+        finally:
+            with contextlib.suppress(zenoh.ZError):
+                query.drop()  # type: ignore[no-untyped-call]
+
+    async def _answer_read(self, query: zenoh.Query, actuator: str, kind: str) -> None:
+        key = str(query.key_expr)
+        try:
+            answer = await self._read(actuator, kind, query.parameters)
+            if isinstance(answer, ErrorReply):
+                query.reply_err(answer.model_dump_json(), encoding=JSON)
+            else:
+                query.reply(
+                    self._reply_key(query, actuator, kind), answer.model_dump_json(), encoding=JSON
+                )
         except asyncio.CancelledError:
             self._reply_now(query, actuator, kind, "the daemon is shutting down")
             raise
-        except zenoh.ZError as exc:  # the querier went away or the session closed
-            log.warning("zenoh reply on %s failed: %s", key, exc)
+        except zenoh.ZError as exc:
+            log.warning("zenoh reply failed", extra={"key": key, "error": str(exc)})
         finally:
+            self._reads.release()
             with contextlib.suppress(zenoh.ZError):
                 query.drop()  # type: ignore[no-untyped-call]
 
@@ -297,9 +524,12 @@ class OperatorSurface:
         except CommandRejected as exc:
             return refused(exc.reason)
         except Exception as exc:  # an axis bug must not take the surface down
-            log.exception("axis=%s command %s failed", actuator, name)
+            log.exception("command failed", extra={"axis": actuator, "command": name})
             return refused(f"internal error: {type(exc).__name__}: {exc}")
-        log.info("axis=%s command %s accepted (state %s)", actuator, name, axis.state.value)
+        log.info(
+            "command accepted",
+            extra={"axis": actuator, "command": name, "state": axis.state.value},
+        )
         return CommandReply(ok=True, command=name, actuator=actuator, state=axis.state)
 
     async def _read(self, actuator: str, kind: str, parameters: zenoh.Parameters) -> BaseModel:
@@ -354,4 +584,4 @@ class _AttachedSurface(OperatorSurface):
         await super().close()
 
 
-__all__ = ["OperatedAxis", "OperatorSurface", "attach"]
+__all__ = ["EstopDispatch", "ObservedDaemon", "OperatedAxis", "OperatorSurface", "attach"]
