@@ -22,6 +22,7 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from piezo_ilc.service.api.models import (
+    CommandName,
     CommandReply,
     ErrorReply,
     HistoryReply,
@@ -49,6 +50,7 @@ from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 COMMAND_TIMEOUT_S = 30.0
 READ_TIMEOUT_S = 10.0  # status/history: the ledger may be busy with a trial commit
 LIVELINESS_TIMEOUT_S = 3.0  # tokens are local routing state; this only covers a slow peer
+URGENT_PRIORITY = zenoh.Priority.REAL_TIME  # the e-stop's query and reply: ahead of all else
 
 Model = TypeVar("Model", bound=BaseModel)
 
@@ -178,8 +180,13 @@ class OperatorClient:
         model: type[Model],
         timeout_s: float,
         payload: bytes | None = None,
+        urgent: bool = False,
     ) -> Model:
-        """The one reply to ``selector``; every reply is collected before one is trusted."""
+        """The one reply to ``selector``; every reply is collected before one is trusted.
+
+        ``urgent`` sends the query at Zenoh's real-time priority, unbatched, so it
+        overtakes what this session has queued (the e-stop).
+        """
         replies = list(
             self.session.get(
                 selector,
@@ -187,6 +194,8 @@ class OperatorClient:
                 encoding=zenoh.Encoding.APPLICATION_JSON if payload is not None else None,
                 timeout=timeout_s,
                 consolidation=zenoh.ConsolidationMode.NONE,
+                priority=URGENT_PRIORITY if urgent else None,
+                express=urgent,
             )
         )
         responders = sorted({_responder(r) for r in replies})
@@ -220,9 +229,20 @@ class OperatorClient:
         return self._command(actuator, name, payload)
 
     def _command(self, actuator: str, name: str, payload: bytes | None) -> CommandReply:
-        self.require_actuator(actuator)
         key = self.keys.command(actuator, name)
-        reply = self._get_one(key, key, CommandReply, self.command_timeout_s, payload)
+        if name != CommandName.ESTOP.value:
+            self.require_actuator(actuator)
+            reply = self._get_one(key, key, CommandReply, self.command_timeout_s, payload)
+            return self._same_actuator(reply, actuator, key)
+        # E-stop: sent first, ahead of everything else this session has queued, and only
+        # explained by the liveliness look-up when nobody answered.
+        try:
+            reply = self._get_one(
+                key, key, CommandReply, self.command_timeout_s, payload, urgent=True
+            )
+        except NoReply:
+            self.require_actuator(actuator)
+            raise
         return self._same_actuator(reply, actuator, key)
 
     def status(self, actuator: str) -> StatusPayload:

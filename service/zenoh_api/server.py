@@ -17,10 +17,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Coroutine, Mapping
+from collections.abc import Callable, Coroutine, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -57,6 +58,8 @@ IN_FLIGHT_GRACE_S = 2.0  # at close, a command already running gets this long to
 COMMAND_QUEUE_CAPACITY = 32
 # Read queries (status, waveform, history) answered at once; more are refused as busy.
 READS_IN_FLIGHT_MAX = 64
+REFUSALS_QUEUED_MAX = 4096  # 'lane full' replies waiting for the refusal thread
+REFUSALS_JOIN_TIMEOUT_S = 5.0  # close() waits this long for the last refusals to leave
 ESTOP_DISPATCHES_KEPT = 64  # the newest e-stop dispatch delays kept for tests and status
 JSON = zenoh.Encoding.APPLICATION_JSON
 
@@ -172,6 +175,49 @@ class _CommandLane:
         self.worker: asyncio.Task[None] | None = None
 
 
+class _Refusals:
+    """Replies 'lane full' refusals from a thread of its own.
+
+    A reply costs tens of microseconds on the Zenoh thread that received the query; a
+    flood of refused commands answered there would delay every query behind it, the
+    e-stop included. When even this queue is full the query is finalised without a
+    reply (the querier sees no reply): a flood that large gets no answers.
+    """
+
+    def __init__(self, reply: Callable[[_Pending, str, str], None]) -> None:
+        self._reply = reply
+        self._queue: queue.Queue[tuple[_Pending, str, str] | None] = queue.Queue(
+            REFUSALS_QUEUED_MAX
+        )
+        self._thread: threading.Thread | None = None
+        self.dropped = 0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="zenoh-refusals", daemon=True)
+        self._thread.start()
+
+    def refuse(self, pending: _Pending, actuator: str, reason: str) -> None:
+        try:
+            self._queue.put_nowait((pending, actuator, reason))
+        except queue.Full:
+            self.dropped += 1
+            with contextlib.suppress(zenoh.ZError):
+                pending.query.drop()  # type: ignore[no-untyped-call]
+
+    def close(self) -> None:
+        """Answer what is queued, stop the thread (blocking, at most a few seconds)."""
+        thread, self._thread = self._thread, None
+        if thread is None:
+            return
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=REFUSALS_JOIN_TIMEOUT_S)
+        thread.join(REFUSALS_JOIN_TIMEOUT_S)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            self._reply(*item)
+
+
 class OperatorSurface:
     """Everything the daemon shows on Zenoh; ``start()`` then ``close()`` (idempotent)."""
 
@@ -197,6 +243,7 @@ class OperatorSurface:
         self._lanes: dict[str, _CommandLane] = {}
         self._queue_capacity = command_queue_capacity
         self._reads = _Admission(READS_IN_FLIGHT_MAX)
+        self._refusals = _Refusals(self._refuse_command)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
         self.daemon_id = ""
@@ -230,6 +277,7 @@ class OperatorSurface:
         self.daemon_id = str(session.zid())
         self._publisher = ZenohPublisher(session, self._keys)
         self._publisher.start()
+        self._refusals.start()
         for name in self._axes:
             lane = _CommandLane(name, self._queue_capacity)
             lane.worker = self._loop.create_task(
@@ -284,6 +332,7 @@ class OperatorSurface:
             for task in pending_tasks:
                 task.cancel()
             await asyncio.gather(*running, return_exceptions=True)
+        await asyncio.to_thread(self._refusals.close)
         if self._publisher is not None:
             await asyncio.to_thread(self._publisher.close)
         if self._owns_session and self._session is not None:
@@ -322,7 +371,7 @@ class OperatorSurface:
                 return
             lane = self._lanes[actuator]
             if not lane.admission.admit():
-                self._refuse_command(
+                self._refusals.refuse(
                     _Pending(query, name),
                     actuator,
                     f"{name} refused: {lane.admission.capacity} commands of {actuator} are "
@@ -391,6 +440,13 @@ class OperatorSurface:
                 await self._answer_command(pending.query, actuator)
             finally:
                 lane.admission.release()
+            # Neither Queue.get on a non-empty queue nor a command that never suspends
+            # yields to the loop: without this, an e-stop waits for the whole lane. The
+            # first yield runs the callbacks that arrived meanwhile (an e-stop creates
+            # its task there), the second lets that task take its first step before the
+            # next command holds the loop again.
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
 
     def _reply_key(self, query: zenoh.Query, actuator: str, kind: str) -> str:
         """A concrete key inside the query's: replies name the actuator they come from."""
@@ -433,7 +489,10 @@ class OperatorSurface:
                         ok=True, command="estop", actuator=actuator, state=axis.state
                     )
             query.reply(
-                self._reply_key(query, actuator, "command"), reply.model_dump_json(), encoding=JSON
+                self._reply_key(query, actuator, "command"),
+                reply.model_dump_json(),
+                encoding=JSON,
+                express=True,  # unbatched; the priority is the query's (set by the client)
             )
         except asyncio.CancelledError:
             self._reply_now(query, actuator, "command", "the daemon is shutting down")
