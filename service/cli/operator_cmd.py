@@ -2,30 +2,54 @@
 
 Each command talks to a running daemon over Zenoh (``--connect``, default
 tcp/127.0.0.1:7447) and exits 0 when the daemon accepted it, or non-zero with the
-daemon's reason on stderr. `schemas` exports the payload JSON Schemas.
+daemon's reason on stderr. `schemas` exports the payload JSON Schemas. Every text that
+came over the network is printed through ``untrusted.printable`` (no terminal escapes).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from piezo_ilc.service.api.models import CommandReply, StatusPayload
     from piezo_ilc.service.zenoh_api.client import OperatorClient
     from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
 EXIT_OK = 0
 EXIT_REFUSED = 1  # the daemon answered: not allowed now, or invalid arguments
-EXIT_USAGE = 2  # argparse's own code for bad command lines
+EXIT_USAGE = 2  # argparse's own code for bad command lines; also bad settings files
 EXIT_UNREACHABLE = 3  # no daemon, unknown actuator, no reply in time
 EXIT_MALFORMED = 4  # a reply that does not match the payload schema
 EXIT_STALE_SCHEMAS = 5  # `schemas --check`: committed files differ from the models
+EXIT_CONFLICT = 6  # replies from more than one Zenoh node: an impostor or a duplicate name
 
-MOTION = ("start", "stop", "pause", "resume", "abort", "estop")
+MOTION = {
+    "start": "start a campaign on an actuator, or continue its unfinished one",
+    "stop": "stop now: the running trial is discarded, the board halted (start continues)",
+    "pause": "pause after the current trial has been learned from and recorded",
+    "resume": "continue a paused campaign",
+    "abort": "abandon the campaign",
+    "estop": "emergency stop: the board first; always accepted, ahead of queued commands",
+}
 DEFAULT_SCHEMA_DIR = Path("docs/schemas")
+LINE_WIDTH = 80  # status and history fit an 80-column terminal
+
+
+def positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
+    return value
 
 
 def add_connection_options(parser: argparse.ArgumentParser) -> None:
@@ -35,53 +59,97 @@ def add_connection_options(parser: argparse.ArgumentParser) -> None:
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help="Zenoh endpoint of the daemon or router (repeatable; default tcp/127.0.0.1:7447)",
-    )
-    group.add_argument("--prefix", help="key-expression prefix (default piezo)")
-    group.add_argument("--config", type=Path, help="daemon TOML: take the [zenoh] table from it")
-    group.add_argument(
-        "--zenoh-config", type=Path, help="Zenoh JSON5 base configuration (TLS, user/password)"
+        help="Zenoh endpoint of the daemon or router, e.g. tcp/127.0.0.1:7447 "
+        "(repeatable; default: the [zenoh] listen endpoints, tcp/127.0.0.1:7447)",
     )
     group.add_argument(
-        "--timeout", type=float, default=None, help="seconds to wait for a command reply"
+        "--prefix", metavar="PREFIX", help="first key chunk(s) of every key (default piezo)"
+    )
+    group.add_argument(
+        "--config",
+        type=Path,
+        metavar="DAEMON_TOML",
+        help="the daemon's configuration file: connect as its [zenoh] table says",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE_JSON5",
+        help="Zenoh JSON5 base configuration: TLS, user and password "
+        "(deploy/zenoh/operator-client.json5)",
+    )
+    group.add_argument(
+        "--timeout",
+        type=positive_seconds,
+        default=None,
+        metavar="SECONDS",
+        help="how long to wait for a command's reply (default 30: start may upload tables)",
     )
 
 
 def register(subparsers: Any) -> None:
-    for name in MOTION:
-        parser = subparsers.add_parser(name, help=f"{name} an actuator's campaign")
-        parser.add_argument("actuator")
+    for name, text in MOTION.items():
+        parser = subparsers.add_parser(name, help=text, description=text)
+        parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
         add_connection_options(parser)
         parser.set_defaults(handler=run_motion, command_name=name)
 
-    parser = subparsers.add_parser("set", help="change bounded learning/campaign parameters")
-    parser.add_argument("actuator")
-    parser.add_argument("--gain", type=float, help="learning gain gamma [V/m] (0 < gamma < 2/c)")
-    parser.add_argument("--cycles", type=int, help="commutation cycles per trial")
+    text = "change bounded learning and campaign parameters from the next trial"
+    parser = subparsers.add_parser("set", help=text, description=text)
+    parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
     parser.add_argument(
-        "--frequencies", help="comma-separated f_alpha of successive trials [Hz], e.g. 1,10,21"
+        "--gain",
+        type=float,
+        metavar="GAMMA",
+        help="learning gain gamma [V/m]; the axis checks 0 < gamma < 2/c",
     )
-    parser.add_argument("--json", dest="raw_json", help="the SetParams JSON object, verbatim")
+    parser.add_argument(
+        "--cycles", type=int, metavar="N", help="commutation cycles per trial (1…10000)"
+    )
+    parser.add_argument(
+        "--frequencies",
+        metavar="HZ,HZ,...",
+        help="f_alpha of successive trials [Hz], comma-separated, e.g. 1,10,21 (each ≤ 100)",
+    )
+    parser.add_argument(
+        "--json",
+        dest="raw_json",
+        metavar="OBJECT",
+        help="a SetParams JSON object sent verbatim, e.g. '{\"cycles_per_trial\": 20}'",
+    )
     add_connection_options(parser)
     parser.set_defaults(handler=run_set, command_name="set")
 
-    parser = subparsers.add_parser("status", help="state of every (or one) actuator")
-    parser.add_argument("actuator", nargs="?")
-    parser.add_argument("--json", action="store_true", help="print the payloads as JSON")
+    text = "state of every live actuator, or of one"
+    parser = subparsers.add_parser("status", help=text, description=text)
+    parser.add_argument(
+        "actuator", nargs="?", metavar="ACTUATOR", help="only this actuator (default: all)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the payloads as JSON lines")
     add_connection_options(parser)
     parser.set_defaults(handler=run_status)
 
-    parser = subparsers.add_parser("history", help="latest trials of an actuator (ledger)")
-    parser.add_argument("actuator")
-    parser.add_argument("--limit", type=int, default=20)
+    text = "the latest trials of an actuator, from the daemon's ledger"
+    parser = subparsers.add_parser("history", help=text, description=text)
+    parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
+    parser.add_argument(
+        "--limit", type=int, default=20, metavar="N", help="trials to show (1…10000, default 20)"
+    )
     parser.add_argument("--json", action="store_true", help="print the reply as JSON")
     add_connection_options(parser)
     parser.set_defaults(handler=run_history)
 
-    parser = subparsers.add_parser("schemas", help="export the payload JSON Schemas")
-    parser.add_argument("--out", type=Path, default=DEFAULT_SCHEMA_DIR)
+    text = "export the payload JSON Schemas (or check the committed ones)"
+    parser = subparsers.add_parser("schemas", help=text, description=text)
     parser.add_argument(
-        "--check", action="store_true", help="exit non-zero if the files differ from the models"
+        "--out",
+        type=Path,
+        default=DEFAULT_SCHEMA_DIR,
+        metavar="DIR",
+        help=f"folder of the schema files (default {DEFAULT_SCHEMA_DIR})",
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="exit 5 if the files differ from the models"
     )
     parser.set_defaults(handler=run_schemas)
 
@@ -107,42 +175,75 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     return ZenohSettings.model_validate({**settings.model_dump(), **updates})
 
 
-def _fail(message: str, code: int) -> int:
+def fail(message: str, code: int) -> int:
     print(f"piezo-ilc: {message}", file=sys.stderr)
     return code
 
 
 def with_client(args: argparse.Namespace, action: Any) -> int:
     """Open a client, run ``action(client)``, map every failure to an exit code."""
-    from pydantic import ValidationError
-
-    from piezo_ilc.service.config import ConfigError
-    from piezo_ilc.service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
-    from piezo_ilc.service.zenoh_api.errors import MalformedReply, QueryRefused, ZenohApiError
-
     try:
-        settings = settings_from_args(args)
-    except (ValidationError, ConfigError) as exc:
-        return _fail(f"bad connection settings: {exc}", EXIT_USAGE)
-    timeout = args.timeout if args.timeout is not None else COMMAND_TIMEOUT_S
-    try:
+        from piezo_ilc.service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
+
+        settings = connection_settings(args)
+        timeout = args.timeout if args.timeout is not None else COMMAND_TIMEOUT_S
         with OperatorClient(settings, command_timeout_s=timeout) as client:
             code: int = action(client)
             return code
-    except QueryRefused as exc:
-        return _fail(exc.reason, EXIT_REFUSED)
-    except MalformedReply as exc:
-        return _fail(str(exc), EXIT_MALFORMED)
-    except ZenohApiError as exc:
-        return _fail(str(exc), EXIT_UNREACHABLE)
+    except Exception as exc:
+        return exit_for(exc)
 
 
-def _report_reply(reply: Any) -> int:
+def connection_settings(args: argparse.Namespace) -> ZenohSettings:
+    """Settings from the command line; SettingsFileError in plain words when they are bad."""
+    from pydantic import ValidationError
+
+    from piezo_ilc.service.config_files import SettingsFileError, describe_validation_error
+
+    try:
+        return settings_from_args(args)
+    except ValidationError as exc:
+        problems = "; ".join(describe_validation_error(exc, "connection"))
+        raise SettingsFileError(f"bad connection settings: {problems}") from exc
+
+
+def exit_for(exc: Exception) -> int:
+    """Print ``exc`` in plain words and return its exit code; re-raise what is not ours."""
+    from piezo_ilc.service.config import ConfigError
+    from piezo_ilc.service.config_files import SettingsFileError
+    from piezo_ilc.service.zenoh_api.errors import (
+        ConflictingReplies,
+        MalformedReply,
+        QueryRefused,
+        ZenohApiError,
+        ZenohConfigError,
+    )
+    from piezo_ilc.service.zenoh_api.untrusted import printable
+
+    if isinstance(exc, SettingsFileError | ConfigError | ZenohConfigError):
+        return fail(str(exc), EXIT_USAGE)
+    if isinstance(exc, QueryRefused):
+        return fail(printable(exc.reason), EXIT_REFUSED)
+    if isinstance(exc, MalformedReply):
+        return fail(printable(str(exc)), EXIT_MALFORMED)
+    if isinstance(exc, ConflictingReplies):
+        return fail(f"warning: {printable(str(exc))}", EXIT_CONFLICT)
+    if isinstance(exc, ZenohApiError):
+        return fail(printable(str(exc)), EXIT_UNREACHABLE)
+    raise exc
+
+
+def _report_reply(reply: CommandReply) -> int:
+    from piezo_ilc.service.zenoh_api.untrusted import printable
+
     state = f" (state {reply.state.value})" if reply.state is not None else ""
     if reply.ok:
         print(f"{reply.actuator}: {reply.command} accepted{state}")
         return EXIT_OK
-    return _fail(f"{reply.actuator}: {reply.command} refused: {reply.reason}{state}", EXIT_REFUSED)
+    reason = printable(reply.reason or "no reason given")
+    return fail(
+        f"{reply.actuator}: {printable(reply.command)} refused: {reason}{state}", EXIT_REFUSED
+    )
 
 
 def run_motion(args: argparse.Namespace) -> int:
@@ -167,7 +268,9 @@ def run_set(args: argparse.Namespace) -> int:
                     float(f) for f in args.frequencies.split(",") if f.strip()
                 ]
             except ValueError:
-                return _fail(f"--frequencies: not numbers: {args.frequencies!r}", EXIT_USAGE)
+                return fail(f"--frequencies: not numbers: {args.frequencies!r}", EXIT_USAGE)
+        if not fields:
+            return fail("set needs --gain, --cycles, --frequencies or --json", EXIT_USAGE)
         # Sent as given: the daemon validates and its reason is what the operator sees.
         payload = json.dumps(fields, allow_nan=True).encode()
 
@@ -177,53 +280,71 @@ def run_set(args: argparse.Namespace) -> int:
     return with_client(args, action)
 
 
+def status_lines(status: StatusPayload, width: int = LINE_WIDTH) -> list[str]:
+    """One actuator's status for a terminal: a first line of figures, then reason and
+    faults wrapped and indented, every line within ``width`` columns."""
+    from piezo_ilc.service.zenoh_api.untrusted import printable
+
+    trial = (
+        "-"
+        if status.trial_index is None
+        else f"{status.trial_index + 1}/{status.trial_count} ({status.trial_progress:.0%})"
+    )
+    head = (
+        f"{status.actuator}: {status.state.value}  trial {trial}  "
+        f"iter {status.iteration}  f_α {status.step_frequency_hz:g} Hz"
+    )
+    lines = textwrap.wrap(head, width, subsequent_indent="    ")
+    notes = []
+    if status.reason:
+        notes.append(f"reason: {printable(status.reason)}")
+    if status.faults:
+        notes.append(f"faults: {printable(', '.join(status.faults))}")
+    for note in notes:
+        lines += textwrap.wrap(
+            note, width, initial_indent="  ", subsequent_indent="    ", break_on_hyphens=False
+        )
+    return lines
+
+
 def run_status(args: argparse.Namespace) -> int:
     def action(client: OperatorClient) -> int:
         names = [args.actuator] if args.actuator else client.actuators()
         if not names:
-            return _fail("no actuator is alive on this Zenoh network", EXIT_UNREACHABLE)
+            return fail("no actuator is alive on this Zenoh network", EXIT_UNREACHABLE)
         for name in names:
             status = client.status(name)
             if args.json:
-                print(status.model_dump_json())
+                # ASCII-only JSON: no control character of a text field reaches the terminal.
+                print(json.dumps(status.model_dump(mode="json"), ensure_ascii=True))
                 continue
-            trial = (
-                "-"
-                if status.trial_index is None
-                else f"{status.trial_index + 1}/{status.trial_count} ({status.trial_progress:.0%})"
-            )
-            line = (
-                f"{status.actuator}: {status.state.value}  trial {trial}  "
-                f"iteration {status.iteration}  f_alpha {status.step_frequency_hz:g} Hz"
-            )
-            if status.reason:
-                line += f"  reason: {status.reason}"
-            if status.faults:
-                line += f"  faults: {', '.join(status.faults)}"
-            print(line)
+            print("\n".join(status_lines(status)))
         return EXIT_OK
 
     return with_client(args, action)
 
 
 def run_history(args: argparse.Namespace) -> int:
+    from piezo_ilc.service.zenoh_api.untrusted import printable
+
     def action(client: OperatorClient) -> int:
         reply = client.history(args.actuator, args.limit)
         if args.json:
-            print(reply.model_dump_json())
+            print(json.dumps(reply.model_dump(mode="json"), ensure_ascii=True))
             return EXIT_OK
         print(
-            f"{'campaign':>8} {'trial':>5} {'iter':>4} {'f_alpha':>8} "
-            f"{'rms(e) nm':>10} {'rms(e_td) nm':>12} applied  reason"
+            f"{'campaign':>8} {'trial':>5} {'iter':>4} {'f_α [Hz]':>8} "
+            f"{'RMS(e) nm':>10} {'RMS(e_td) nm':>12} upd  reason"
         )
         for t in reply.trials:
             rms = f"{t.metrics.rms_error_m * 1e9:10.2f}" if t.metrics else f"{'-':>10}"
             td = f"{t.metrics.rms_trend_deviation_m * 1e9:12.2f}" if t.metrics else f"{'-':>12}"
-            print(
+            line = (
                 f"{t.campaign_id:>8} {t.trial_index:>5} {t.iteration:>4} "
                 f"{t.mean_step_frequency_hz:>8.2f} {rms} {td} "
-                f"{'yes' if t.update_applied else 'no ':>7}  {t.reason or ''}"
+                f"{'yes' if t.update_applied else 'no':<4} {printable(t.reason or '')}"
             )
+            print(line if len(line) <= LINE_WIDTH else line[: LINE_WIDTH - 1] + "…")
         return EXIT_OK
 
     return with_client(args, action)
@@ -246,7 +367,7 @@ def run_schemas(args: argparse.Namespace) -> int:
             else []
         )
         if stale or extra:
-            return _fail(
+            return fail(
                 f"schemas in {out} are out of date: {', '.join(stale + extra)} "
                 "(run: piezo-ilc schemas)",
                 EXIT_STALE_SCHEMAS,

@@ -2,6 +2,37 @@
 
 from __future__ import annotations
 
+import re
+
+# Zenoh's messages end in the Rust source location (" at /root/.cargo/...rs:388.") and
+# wrap details in debug notation; neither means anything to an operator.
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+_SERDE_MESSAGE = re.compile(
+    r'Message \{ msg: "(?P<msg>.*)", location: Some\(Location \{ line: (?P<line>\d+), '
+    r"column: (?P<column>\d+) \}\) \}"
+)
+_PEST_MESSAGE = re.compile(r"-->\s*(?P<line>\d+):(?P<column>\d+).*?=\s*(?P<msg>[^\n]+)", re.S)
+
+
+def plain_zenoh_error(exc: BaseException) -> str:
+    """Zenoh's error text on one line, without Rust source locations and debug notation."""
+    text = _RUST_LOCATION.sub("", str(exc))
+    for pattern in (_SERDE_MESSAGE, _PEST_MESSAGE):
+        found = pattern.search(text)
+        if found:
+            where = f"line {found['line']}, column {found['column']}"
+            text = f"{text[: found.start()]}{found['msg']} ({where})"
+    text = re.sub(r"\[?Single\(([^)]*)\)\]?", r"\1", text)
+    text = " ".join(text.replace("`", "'").split())
+    return text.replace("[", "").replace("]", "").strip().rstrip(".")
+
+
+def address_in_use(exc: BaseException) -> bool:
+    """Whether Zenoh could not listen because another process holds the endpoint."""
+    return "Address already in use" in str(exc)
+
 
 class ZenohApiError(Exception):
     """Base of every error raised by :mod:`service.zenoh_api`."""

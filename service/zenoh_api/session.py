@@ -12,6 +12,8 @@ from piezo_ilc.service.zenoh_api.errors import (
     DaemonUnreachable,
     SessionOpenFailed,
     ZenohConfigError,
+    address_in_use,
+    plain_zenoh_error,
 )
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
@@ -44,7 +46,7 @@ def zenoh_config(
         )
     except (zenoh.ZError, OSError, ValueError) as exc:
         raise ZenohConfigError(
-            f"cannot read Zenoh configuration {settings.config_file}: {exc}"
+            f"cannot read Zenoh configuration {settings.config_file}: {plain_zenoh_error(exc)}"
         ) from exc
     if role is SessionRole.DAEMON:
         mode = settings.mode
@@ -72,7 +74,9 @@ def zenoh_config(
         try:
             config.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
-            raise ZenohConfigError(f"Zenoh refused {key} = {value!r}: {exc}") from exc
+            raise ZenohConfigError(
+                f"Zenoh refused {key} = {value!r}: {plain_zenoh_error(exc)}"
+            ) from exc
     return config
 
 
@@ -89,8 +93,16 @@ def open_session(
         if role is SessionRole.OPERATOR:
             targets = ", ".join(connect or settings.connect or settings.listen)
             raise DaemonUnreachable(
-                f"cannot reach a daemon at {targets} within {settings.connect_timeout_s:g} s: {exc}"
+                f"cannot reach a daemon at {targets} within {settings.connect_timeout_s:g} s: "
+                "nothing listens there, or it refused the login (check --connect, and the "
+                "user and password of --zenoh-config)"
+            ) from exc
+        listen = ", ".join(settings.listen) or "no endpoint"
+        if address_in_use(exc):
+            raise SessionOpenFailed(
+                f"cannot listen on {listen}: the address is already in use "
+                "(another piezo-ilc daemon or demo?)"
             ) from exc
         raise SessionOpenFailed(
-            f"cannot open the Zenoh session (listen {settings.listen}): {exc}"
+            f"cannot open the Zenoh session (listen {listen}): {plain_zenoh_error(exc)}"
         ) from exc
