@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -293,3 +294,62 @@ def build_report(
 ) -> Path:
     """Load from the ledger and render; returns the PNG path."""
     return render_report(load_report_data(ledger_path, actuator, trials), out_png)
+
+
+@dataclass(frozen=True)
+class FrequencyGroup:
+    """The trials of one step frequency (their mean f_alpha to 3 significant digits)."""
+
+    frequency_hz: float
+    rms_error_m: list[float]  # per trial, in trial order (NaN where a trial has no metrics)
+    rms_trend_deviation_m: list[float]
+
+    @property
+    def trials(self) -> int:
+        return len(self.rms_error_m)
+
+    @property
+    def last_rms_error_m(self) -> float:
+        return _last_finite(self.rms_error_m)
+
+    @property
+    def last_rms_trend_deviation_m(self) -> float:
+        return _last_finite(self.rms_trend_deviation_m)
+
+    @property
+    def first_rms_trend_deviation_m(self) -> float:
+        finite = [v for v in self.rms_trend_deviation_m if math.isfinite(v)]
+        return finite[0] if finite else math.nan
+
+
+def _last_finite(values: list[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return finite[-1] if finite else math.nan
+
+
+def frequency_key(frequency_hz: float) -> str:
+    """Trials whose mean f_alpha agree to 3 significant digits are one group."""
+    return f"{frequency_hz:.3g}"
+
+
+def group_by_frequency(
+    frequency_hz: Sequence[float],
+    rms_error_m: Sequence[float],
+    rms_trend_deviation_m: Sequence[float],
+) -> list[FrequencyGroup]:
+    """Trials grouped by their mean step frequency, lowest frequency first.
+
+    RMS(e) depends on f_alpha (the effective step size does), so a calibration shows it
+    per frequency next to RMS(e_td); the latest trial of a group says where it stands.
+    """
+    groups: dict[str, tuple[list[float], list[float], list[float]]] = {}
+    for f, e, td in zip(frequency_hz, rms_error_m, rms_trend_deviation_m, strict=True):
+        freqs, errors, deviations = groups.setdefault(frequency_key(f), ([], [], []))
+        freqs.append(f)
+        errors.append(e)
+        deviations.append(td)
+    made = [
+        FrequencyGroup(float(np.mean(freqs)), errors, deviations)
+        for freqs, errors, deviations in groups.values()
+    ]
+    return sorted(made, key=lambda g: g.frequency_hz)

@@ -1,14 +1,17 @@
 """`piezo-ilc watch`: a live terminal view (rich) of every actuator on the Zenoh network.
 
-Per actuator: state, campaign and trial progress bars, f_alpha, iteration, the last
-RMS(e_td) and its trend over the trials as a small sparkline, faults and reason.
-``LiveView`` is also what `demo` shows while its campaign runs.
+Per actuator: state, campaign and trial progress bars, f_alpha, iteration; per step
+frequency: the latest RMS(e) and RMS(e_td) with the trend of RMS(e_td) over its trials;
+faults and reason. An actuator whose liveliness token goes (daemon stopped, link lost)
+is shown as gone, with the time since. ``watch`` waits for a daemon when none is up yet.
+Everything fits an 80-column terminal. ``LiveView`` is also what `demo` shows.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -18,11 +21,15 @@ if TYPE_CHECKING:
     from rich.console import RenderableType
 
     from piezo_ilc.service.api.models import HistoryEntry, StatusPayload, TrialPayload
+    from piezo_ilc.service.zenoh_api.client import OperatorClient
 
 SPARK = "▁▂▃▄▅▆▇█"
-TREND_LENGTH = 30  # trials shown in the sparkline
+TREND_LENGTH = 12  # trials per frequency shown in the sparkline
+HISTORY_SEED = 200  # trials fetched from the ledger when an actuator appears
 REFRESH_PER_S = 4.0
-BAR_WIDTH = 16
+BAR_WIDTH = 10
+RECONNECT_PERIOD_S = 1.0  # how often `watch` retries while no daemon is reachable
+LINE_WIDTH = 80
 
 
 def sparkline(values: list[float]) -> str:
@@ -48,13 +55,25 @@ def bar(fraction: float, width: int = BAR_WIDTH) -> str:
     return "█" * filled + "░" * (width - filled)
 
 
-class LiveView:
-    """What the watcher knows; fed from Zenoh threads, rendered on the main thread."""
+def _nm(value_m: float) -> str:
+    return f"{value_m * 1e9:.2f}" if math.isfinite(value_m) else "-"
 
-    def __init__(self) -> None:
+
+class LiveView:
+    """What the watcher knows; fed from Zenoh threads, rendered on the main thread.
+
+    Payloads arrive already checked by the client: each names the actuator of the key
+    it was published under.
+    """
+
+    def __init__(self, clock: Any = time.monotonic) -> None:
         self._lock = threading.Lock()
+        self._clock = clock
         self.statuses: dict[str, StatusPayload] = {}
         self.trials: dict[str, list[TrialPayload | HistoryEntry]] = {}
+        self.alive: dict[str, bool] = {}
+        self.gone_at: dict[str, float] = {}
+        self.seeded: set[str] = set()
         self.malformed = 0
         self.last_malformed: str | None = None
 
@@ -67,115 +86,239 @@ class LiveView:
             elif isinstance(payload, TrialPayload):
                 self.trials.setdefault(payload.actuator, []).append(payload)
 
+    def on_alive(self, actuator: str, alive: bool) -> None:
+        with self._lock:
+            self.alive[actuator] = alive
+            if alive:
+                self.gone_at.pop(actuator, None)
+            else:
+                self.gone_at[actuator] = self._clock()
+
     def on_malformed(self, key: str, error: Exception) -> None:
         with self._lock:
             self.malformed += 1
             self.last_malformed = f"{key}: {error}"
 
     def seed_history(self, actuator: str, entries: list[HistoryEntry]) -> None:
-        """Trials finished before the watcher started, so the trend is complete."""
+        """Trials finished before the watcher saw the actuator, so the trend is complete."""
         with self._lock:
-            self.trials.setdefault(actuator, [])[:0] = entries
+            known = self.trials.setdefault(actuator, [])
+            # A trial may have arrived live while the history query was under way.
+            live = {(t.campaign_id, t.trial_index) for t in known}
+            earlier = [e for e in entries if (e.campaign_id, e.trial_index) not in live]
+            known[:0] = earlier
+            self.seeded.add(actuator)
+
+    def unseeded(self) -> list[str]:
+        """Live actuators whose history has not been fetched yet."""
+        with self._lock:
+            return sorted(a for a, up in self.alive.items() if up and a not in self.seeded)
 
     def trial_list(self, actuator: str) -> list[TrialPayload | HistoryEntry]:
         with self._lock:
             return list(self.trials.get(actuator, []))
 
     def render(self) -> RenderableType:
+        from rich import box
         from rich.console import Group
         from rich.table import Table
         from rich.text import Text
 
-        table = Table(title="piezo-ilc actuators", expand=False)
-        for column in (
-            "actuator",
-            "state",
-            "campaign",
-            "trial",
-            "f_α [Hz]",
-            "iter",
-            "RMS(e_td) [nm]",
-            "trend",
-            "faults / reason",
-        ):
-            table.add_column(column)
+        from piezo_ilc.service.report import group_by_frequency
+        from piezo_ilc.service.zenoh_api.untrusted import printable
+
         with self._lock:
             statuses = dict(self.statuses)
             trials = {k: list(v) for k, v in self.trials.items()}
+            alive = dict(self.alive)
+            gone_at = dict(self.gone_at)
             malformed = self.malformed
-        for name in sorted(set(statuses) | set(trials)):
-            status = statuses.get(name)
-            done = trials.get(name, [])
-            rms = [t.metrics.rms_trend_deviation_m * 1e9 if t.metrics else math.nan for t in done][
-                -TREND_LENGTH:
-            ]
-            last = f"{rms[-1]:.2f}" if rms and math.isfinite(rms[-1]) else "-"
-            if status is None:
-                table.add_row(name, "?", "", "", "", "", last, sparkline(rms), "")
-                continue
-            campaign = ""
-            if status.trial_index is not None and status.trial_count:
-                campaign = (  # the bar shows trials done, the label the current trial
-                    f"{bar(status.trial_index / status.trial_count)} "
-                    f"{status.trial_index + 1}/{status.trial_count}"
-                )
-            trial = bar(status.trial_progress) if status.trial_index is not None else ""
-            notes = ", ".join(status.faults) or (status.reason or "")
-            style = {
-                "fault": "bold red",
-                "paused": "yellow",
-                "running": "green",
-                "learning": "cyan",
-            }.get(status.state.value, "")
-            table.add_row(
-                name,
-                Text(status.state.value, style=style),
-                campaign,
-                trial,
-                f"{status.step_frequency_hz:.3g}",
-                str(status.iteration),
-                last,
-                sparkline(rms),
-                notes,
+        now = self._clock()
+        names = sorted(set(statuses) | set(trials) | set(alive))
+
+        def table(title: str) -> Table:
+            return Table(
+                title=title,
+                title_justify="left",
+                box=box.SIMPLE_HEAD,
+                padding=(0, 1),
+                collapse_padding=True,
+                pad_edge=False,
+                show_edge=False,
             )
-        footer = Text(f"{malformed} malformed payloads dropped", style="red") if malformed else ""
-        return Group(table, footer)
+
+        state_table = table("piezo-ilc actuators")
+        for column, justify in (
+            ("actuator", "left"),
+            ("state", "left"),
+            ("campaign", "left"),
+            ("trial", "left"),
+            ("f_α [Hz]", "right"),
+            ("iter", "right"),
+        ):
+            state_table.add_column(
+                Text(column),  # a Text: "[nm]" would be read as rich markup
+                justify=justify,  # type: ignore[arg-type]
+                no_wrap=True,
+                min_width=len(column),
+            )
+        result_table = table("RMS per step frequency (latest trial)")
+        for column, justify in (
+            ("actuator", "left"),
+            ("f_α [Hz]", "right"),
+            ("trials", "right"),
+            ("RMS(e) [nm]", "right"),
+            ("RMS(e_td) [nm]", "right"),
+            ("e_td trend", "left"),
+        ):
+            result_table.add_column(
+                Text(column),  # a Text: "[nm]" would be read as rich markup
+                justify=justify,  # type: ignore[arg-type]
+                no_wrap=True,
+                min_width=len(column),
+            )
+        notes: list[Text] = []
+        for name in names:
+            shown = Text(printable(name)[:16])
+            status = statuses.get(name)
+            if name in gone_at:
+                state = Text("gone", style="dim")
+                notes.append(
+                    Text(
+                        f"{printable(name)}: liveliness lost "
+                        f"{now - gone_at[name]:.0f} s ago (daemon stopped or "
+                        "unreachable); last values shown",
+                        style="dim",
+                    )
+                )
+            elif status is None:
+                state = Text("?")
+            else:
+                state = Text(
+                    status.state.value,
+                    style={
+                        "fault": "bold red",
+                        "paused": "yellow",
+                        "running": "green",
+                        "learning": "cyan",
+                    }.get(status.state.value, ""),
+                )
+            campaign = trial = frequency = iteration = ""
+            if status is not None:
+                if status.trial_index is not None and status.trial_count:
+                    campaign = (  # the bar shows trials done, the label the current trial
+                        f"{bar(status.trial_index / status.trial_count)} "
+                        f"{status.trial_index + 1}/{status.trial_count}"
+                    )
+                    trial = bar(status.trial_progress, 8)
+                frequency = f"{status.step_frequency_hz:.3g}"
+                iteration = str(status.iteration)
+                text = ", ".join(status.faults) or (status.reason or "")
+                if text:
+                    notes.append(
+                        Text(
+                            f"{printable(name)}: {printable(text)}",
+                            style="red" if status.faults else "",
+                        )
+                    )
+            state_table.add_row(shown, state, campaign, trial, frequency, iteration)
+            done = trials.get(name, [])
+            groups = group_by_frequency(
+                [t.mean_step_frequency_hz for t in done],
+                [t.metrics.rms_error_m if t.metrics else math.nan for t in done],
+                [t.metrics.rms_trend_deviation_m if t.metrics else math.nan for t in done],
+            )
+            for group in groups:
+                result_table.add_row(
+                    Text(printable(name)[:16]),
+                    f"{group.frequency_hz:.3g}",
+                    str(group.trials),
+                    _nm(group.last_rms_error_m),
+                    _nm(group.last_rms_trend_deviation_m),
+                    sparkline(group.rms_trend_deviation_m[-TREND_LENGTH:]),
+                )
+        parts: list[RenderableType] = [state_table]
+        if result_table.row_count:
+            parts.append(result_table)
+        parts += notes
+        if not names:
+            parts.append(Text("waiting for an actuator to be announced…", style="dim"))
+        if malformed:
+            parts.append(Text(f"{malformed} malformed payloads dropped", style="red"))
+        return Group(*parts)
 
 
 def register(subparsers: Any) -> None:
-    from piezo_ilc.service.cli.operator_cmd import add_connection_options
+    from piezo_ilc.service.cli.operator_cmd import add_connection_options, positive_seconds
 
-    parser = subparsers.add_parser("watch", help="live view of every actuator (Ctrl-C ends)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    text = "live view of every actuator; waits for daemons (Ctrl-C ends)"
+    parser = subparsers.add_parser("watch", help=text, description=text)
+    parser.add_argument(
+        "--duration",
+        type=positive_seconds,
+        default=None,
+        metavar="SECONDS",
+        help="end after this long (default: until Ctrl-C); exit 3 if no daemon came by then",
+    )
     add_connection_options(parser)
     parser.set_defaults(handler=run)
+
+
+def connect_when_up(args: argparse.Namespace, deadline: float | None) -> OperatorClient | None:
+    """An open client as soon as a daemon (or router) answers; None at the deadline."""
+    from piezo_ilc.service.cli.operator_cmd import connection_settings
+    from piezo_ilc.service.zenoh_api.client import COMMAND_TIMEOUT_S, OperatorClient
+    from piezo_ilc.service.zenoh_api.errors import DaemonUnreachable
+
+    settings = connection_settings(args)
+    timeout = args.timeout if args.timeout is not None else COMMAND_TIMEOUT_S
+    told = False
+    while True:
+        try:
+            return OperatorClient(settings, command_timeout_s=timeout)
+        except DaemonUnreachable as exc:
+            if not told:
+                print(f"piezo-ilc watch: {exc}; waiting (Ctrl-C ends)", file=sys.stderr)
+                told = True
+        if deadline is not None and time.monotonic() >= deadline:
+            return None
+        time.sleep(RECONNECT_PERIOD_S)
 
 
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.live import Live
 
-    from piezo_ilc.service.cli.operator_cmd import with_client
-    from piezo_ilc.service.zenoh_api.client import OperatorClient
+    from piezo_ilc.service.cli.operator_cmd import EXIT_UNREACHABLE, exit_for, fail
     from piezo_ilc.service.zenoh_api.errors import ZenohApiError
 
-    console = Console()
-
-    def action(client: OperatorClient) -> int:
-        view = LiveView()
-        client.subscribe("status", view.on_payload, view.on_malformed)
-        client.subscribe("trial", view.on_payload, view.on_malformed)
-        for name in client.actuators():
-            try:
-                view.seed_history(name, client.history(name, TREND_LENGTH).trials)
-                view.on_payload(client.status(name))
-            except ZenohApiError as exc:  # shown, not fatal: the live feed may still come
-                view.on_malformed(name, exc)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        with Live(view.render(), console=console, refresh_per_second=REFRESH_PER_S) as live:
-            while deadline is None or time.monotonic() < deadline:
-                time.sleep(1.0 / REFRESH_PER_S)
-                live.update(view.render())
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    console = Console(width=min(LINE_WIDTH, Console().width))
+    try:
+        client = connect_when_up(args, deadline)
+    except Exception as exc:
+        return exit_for(exc)
+    if client is None:
+        return fail("no daemon came up within --duration", EXIT_UNREACHABLE)
+    view = LiveView()
+    try:
+        with client:
+            client.subscribe("status", view.on_payload, view.on_malformed)
+            client.subscribe("trial", view.on_payload, view.on_malformed)
+            client.watch_liveliness(view.on_alive)
+            with Live(view.render(), console=console, refresh_per_second=REFRESH_PER_S) as live:
+                while deadline is None or time.monotonic() < deadline:
+                    for name in view.unseeded():
+                        try:
+                            view.seed_history(name, client.history(name, HISTORY_SEED).trials)
+                            view.on_payload(client.status(name))
+                        except ZenohApiError as exc:  # shown, not fatal: the feed may come
+                            view.on_malformed(name, exc)
+                            view.seed_history(name, [])
+                    time.sleep(1.0 / REFRESH_PER_S)
+                    live.update(view.render())
+    except KeyboardInterrupt:  # Ctrl-C is how a watch ends
         return 0
-
-    return with_client(args, action)
+    except Exception as exc:
+        return exit_for(exc)
+    return 0
