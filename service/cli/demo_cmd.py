@@ -1,25 +1,33 @@
 """`piezo-ilc demo`: the whole system on one machine, no hardware, no network but loopback.
 
 A simulated board on an in-process python-can virtual bus, the daemon with an embedded
-default configuration (ledger in a fresh ``runs/demo-<time>/``), its Zenoh surface on a
-free loopback port, and an operator session that starts the default campaign over Zenoh
-and follows it live. At the end: a summary table and the path of the report PNG.
+default configuration (ledger in a fresh ``runs/demo-<time>/``), its Zenoh surface on
+the documented default endpoint tcp/127.0.0.1:7447 (``--listen`` to change it), and an
+operator session that starts the default campaign over Zenoh and follows it live, so
+``piezo-ilc watch`` in a second terminal shows the same. At the end: a summary (RMS(e)
+and RMS(e_td) per trial and per step frequency) and the path of the report PNG.
+SIGINT and SIGTERM stop it cleanly: the daemon shuts down, the report is still written.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import json
 import math
+import signal
 import socket
 import time
 import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rich.console import Console
 
+    from piezo_ilc.service.api.models import HistoryEntry
     from piezo_ilc.service.cli.watch_cmd import LiveView
     from piezo_ilc.service.config import DaemonConfig
 
@@ -29,35 +37,80 @@ REFRESH_S = 0.25
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # the campaign did not finish, or RMS(e_td) did not fall
-EXIT_USAGE = 2  # an option the embedded configuration refuses
+EXIT_USAGE = 2  # an option the embedded configuration refuses, or the endpoint is taken
 
 
 def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser(
-        "demo", help="simulated board + daemon + Zenoh on loopback + default campaign + report"
-    )
-    parser.add_argument("--out", type=Path, help="run directory (default runs/demo-<time>)")
+    from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+
+    text = "simulated board + daemon + Zenoh on loopback + default campaign + report"
+    parser = subparsers.add_parser("demo", help=text, description=text)
     parser.add_argument(
-        "--trials", type=int, default=None, help="trials in the campaign (default: 20)"
+        "--out", type=Path, metavar="DIR", help="run directory (default runs/demo-<time>)"
+    )
+    parser.add_argument(
+        "--trials", type=int, default=None, metavar="N", help="trials in the campaign (default 20)"
     )
     parser.add_argument(
         "--frequencies",
         default=None,
-        help="comma-separated f_alpha schedule [Hz] (default: the paper's 1,10,21,17)",
+        metavar="HZ,HZ,...",
+        help="f_alpha schedule [Hz], comma-separated (default: the paper's 1,10,21,17)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="simulated board noise seed")
-    parser.add_argument("--no-live", action="store_true", help="plain progress lines only")
+    parser.add_argument(
+        "--seed", type=int, default=0, metavar="N", help="simulated board noise seed (default 0)"
+    )
+    parser.add_argument(
+        "--listen",
+        default=DEFAULT_ENDPOINT,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint the daemon serves (default {DEFAULT_ENDPOINT}, where "
+        "`piezo-ilc watch` looks without flags)",
+    )
+    parser.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="record the daemon's CAN traffic to this file (format by suffix, e.g. .blf, "
+        ".asc); replay with python -m can.player",
+    )
+    parser.add_argument(
+        "--no-live",
+        action="store_true",
+        help="plain progress lines instead of the live table (always so without a terminal)",
+    )
     parser.set_defaults(handler=run)
 
 
-def free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
+def endpoint_in_use(endpoint: str) -> bool:
+    """Whether a TCP endpoint on this machine already has a listener (other kinds: no)."""
+    protocol, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if protocol != "tcp" or not port.isdigit():
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        # SO_REUSEADDR: a closed demo's TIME_WAIT sockets do not count, a listener does.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host.strip("[]"), int(port)))
+        except OSError:
+            return True
+    return False
 
 
-def demo_config(run_dir: Path, channel: str, port: int, args: argparse.Namespace) -> DaemonConfig:
+def watch_command(endpoint: str) -> str:
+    """The line to paste in another terminal to watch this demo."""
+    from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+
+    return (
+        "piezo-ilc watch"
+        if endpoint == DEFAULT_ENDPOINT
+        else f"piezo-ilc watch --connect {endpoint}"
+    )
+
+
+def demo_config(run_dir: Path, channel: str, args: argparse.Namespace) -> DaemonConfig:
     """The embedded configuration: one FD board, defaults everywhere else."""
     from piezo_ilc.service.config import config_from_mapping
 
@@ -66,29 +119,64 @@ def demo_config(run_dir: Path, channel: str, port: int, args: argparse.Namespace
         campaign["trials"] = args.trials
     if args.frequencies:
         campaign["step_frequencies_hz"] = [float(f) for f in args.frequencies.split(",")]
+    bus: dict[str, Any] = {"interface": "virtual", "channel": channel, "fd": True}
+    if args.record is not None:
+        bus["log_path"] = str(args.record)
     data = {
         "ledger": {"path": str(run_dir / "ledger.sqlite3")},
         "status_period_s": 0.25,
         "log_level": "WARNING",
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
+        "zenoh": {"listen": [args.listen]},
         "actuators": [
             {
                 "name": DEMO_ACTUATOR,
                 "node_id": 1,
                 "fd": True,
-                "bus": {"interface": "virtual", "channel": channel, "fd": True},
+                "bus": bus,
                 "campaign": campaign,
             }
         ],
     }
+    config = config_from_mapping(data, source="piezo-ilc demo (embedded)")
     (run_dir / "demo-config.json").write_text(json.dumps(data, indent=2) + "\n")
-    return config_from_mapping(data, source="piezo-ilc demo (embedded)")
+    return config
 
 
-async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bool:
+def _nm(value_m: float) -> str:
+    return f"{value_m * 1e9:.2f} nm" if math.isfinite(value_m) else "-"
+
+
+def trial_line(t: Any, total: int | None) -> str:
+    """One finished trial as a progress line (units on every figure)."""
+    rms = t.metrics.rms_error_m if t.metrics else math.nan
+    td = t.metrics.rms_trend_deviation_m if t.metrics else math.nan
+    of = f"/{total}" if total else ""
+    return (
+        f"trial {t.trial_index + 1}{of}  f_α {t.mean_step_frequency_hz:.3g} Hz  "
+        f"RMS(e) {_nm(rms)}  RMS(e_td) {_nm(td)}  "
+        f"update {'applied' if t.update_applied else 'refused'}"
+    )
+
+
+@dataclass
+class DemoResult:
+    finished: bool = False
+    reason: str | None = None
+    trials: list[HistoryEntry] = field(default_factory=list)
+    malformed: int = 0
+    zenoh_trials: int = 0
+    signal: signal.Signals | None = None  # the signal that ended the demo early
+
+
+async def _follow(
+    view: LiveView,
+    axis: Any,
+    console: Console,
+    live: bool,
+    interrupted: asyncio.Event,
+    trial_count: int,
+) -> bool:
     """Show progress until the campaign ends; True when it finished normally."""
-    import asyncio
-
     from rich.live import Live
 
     from piezo_ilc.service.api.models import AxisState
@@ -98,46 +186,46 @@ async def _follow(view: LiveView, axis: Any, console: Console, live: bool) -> bo
 
     def finished() -> bool | None:
         nonlocal seen_active
-        state = axis.state
-        if state is AxisState.FAULT:
+        if interrupted.is_set():
             return False
-        if state is AxisState.STOPPED:  # someone stopped it (e.g. `piezo-ilc stop x`)
+        state = axis.state
+        if state in (AxisState.FAULT, AxisState.STOPPED):  # e.g. `piezo-ilc stop x`
             return False
         if state is not AxisState.IDLE:
             seen_active = True
             return None
         return True if seen_active else None
 
+    async def tick() -> bool:
+        """Wait one refresh (less when interrupted); False once the demo timed out."""
+        if time.monotonic() - started > DEMO_TIMEOUT_S:
+            return False
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(interrupted.wait(), REFRESH_S)
+        return True
+
     if live:
         with Live(view.render(), console=console, refresh_per_second=4) as display:
             while (done := finished()) is None:
-                if time.monotonic() - started > DEMO_TIMEOUT_S:
+                if not await tick():
                     return False
-                await asyncio.sleep(REFRESH_S)
                 display.update(view.render())
             display.update(view.render())
         return done
     reported = 0
     while (done := finished()) is None:
-        if time.monotonic() - started > DEMO_TIMEOUT_S:
+        if not await tick():
             return False
-        await asyncio.sleep(REFRESH_S)
         trials = view.trial_list(DEMO_ACTUATOR)
         for t in trials[reported:]:
-            td = t.metrics.rms_trend_deviation_m * 1e9 if t.metrics else math.nan
-            console.print(
-                f"trial {t.trial_index:3d}  f_alpha {t.mean_step_frequency_hz:6.2f} Hz"
-                f"  RMS(e_td) {td:8.2f} nm  applied {t.update_applied}"
-            )
+            console.print(trial_line(t, trial_count), markup=False, highlight=False)
         reported = len(trials)
     return done
 
 
 async def _run_demo(
-    args: argparse.Namespace, config: DaemonConfig, run_dir: Path, console: Console
-) -> dict[str, Any]:
-    import asyncio
-
+    args: argparse.Namespace, config: DaemonConfig, run_dir: Path, console: Console, live: bool
+) -> DemoResult:
     import can
 
     from piezo_ilc.service.cli.watch_cmd import LiveView
@@ -147,10 +235,36 @@ async def _run_demo(
     from piezo_ilc.service.zenoh_api.settings import ZenohSettings
     from piezo_ilc.sim_bus.board import SimulatedBoard
 
+    result = DemoResult()
+    interrupted = asyncio.Event()
+    loop = asyncio.get_running_loop()
+
+    def on_signal(sig: signal.Signals) -> None:
+        if result.signal is None:
+            result.signal = sig
+            console.print(f"{sig.name}: stopping the demo cleanly…", markup=False)
+        interrupted.set()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, on_signal, sig)
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
+            continue
+
     channel = config.actuators[0].bus.channel
     endpoint = config.zenoh.listen[0]
-    console.print(f"[bold]piezo-ilc demo[/bold]  run directory {run_dir}", soft_wrap=True)
-    console.print(f"  simulated board on virtual CAN channel {channel}, Zenoh on {endpoint}")
+
+    def print_line(text: str) -> None:
+        console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+    print_line(f"piezo-ilc demo, run directory {run_dir}")
+    print_line(f"  simulated board: virtual CAN channel {channel}")
+    print_line(f"  Zenoh: {endpoint}")
+    print_line(f"  watch it from another terminal: {watch_command(endpoint)}")
+    if args.record is not None:
+        print_line(f"  recording the bus to {args.record}")
     board_bus = can.Bus(interface="virtual", channel=channel)
     board = SimulatedBoard(board_bus, node_id=1, fd=True, seed=args.seed)
     board.start()
@@ -165,18 +279,21 @@ async def _run_demo(
         client = await asyncio.to_thread(OperatorClient, operator)
         client.subscribe("status", view.on_payload, view.on_malformed)
         client.subscribe("trial", view.on_payload, view.on_malformed)
+        client.watch_liveliness(view.on_alive)
         campaign = config.actuators[0].campaign
-        console.print(
-            f"  campaign: {campaign.trials} trials, f_alpha {campaign.step_frequencies_hz} Hz "
+        frequencies = ", ".join(f"{f:g}" for f in campaign.step_frequencies_hz)
+        print_line(
+            f"  campaign: {campaign.trials} trials, f_α {frequencies} Hz "
             f"({campaign.profile.value}); starting it over Zenoh"
         )
-        reply = await asyncio.to_thread(client.command, DEMO_ACTUATOR, "start")
-        if not reply.ok:
-            raise RuntimeError(f"the daemon refused start: {reply.reason}")
-        axis = daemon.axes[DEMO_ACTUATOR]
-        finished = await _follow(view, axis, console, live=not args.no_live)
-        reason = axis.reason
-        history = await asyncio.to_thread(client.history, DEMO_ACTUATOR, 1000)
+        if not interrupted.is_set():
+            reply = await asyncio.to_thread(client.command, DEMO_ACTUATOR, "start")
+            if not reply.ok:
+                raise RuntimeError(f"the daemon refused start: {reply.reason}")
+            axis = daemon.axes[DEMO_ACTUATOR]
+            result.finished = await _follow(view, axis, console, live, interrupted, campaign.trials)
+            result.reason = axis.reason
+        result.trials = (await asyncio.to_thread(client.history, DEMO_ACTUATOR, 1000)).trials
     finally:
         if client is not None:
             await asyncio.to_thread(client.close)
@@ -185,86 +302,114 @@ async def _run_demo(
         await daemon.stop()
         board.stop()
         board_bus.shutdown()
-    return {
-        "finished": finished,
-        "reason": reason,
-        "trials": history.trials,
-        "ledger": Path(config.ledger.path),
-        "malformed": view.malformed,
-        "zenoh_trials": len(view.trial_list(DEMO_ACTUATOR)),
-    }
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+    result.malformed = view.malformed
+    result.zenoh_trials = len(view.trial_list(DEMO_ACTUATOR))
+    return result
 
 
-def _summary(console: Console, result: dict[str, Any]) -> tuple[float, float]:
+def _summary(console: Console, trials: list[HistoryEntry]) -> tuple[float, float]:
     from rich.table import Table
+    from rich.text import Text
 
-    table = Table(title=f"campaign summary, actuator {DEMO_ACTUATOR!r}")
+    from piezo_ilc.service.report import group_by_frequency
+
+    table = Table(title=f"campaign summary, actuator {DEMO_ACTUATOR!r}", title_justify="left")
     for column in ("trial", "f_α [Hz]", "RMS(e) [nm]", "RMS(e_td) [nm]", "update", "reason"):
-        table.add_column(column, justify="right" if column != "reason" else "left")
+        table.add_column(Text(column), justify="left" if column == "reason" else "right")
     values = []
-    for t in result["trials"]:
+    for t in trials:
         rms = t.metrics.rms_error_m * 1e9 if t.metrics else math.nan
         td = t.metrics.rms_trend_deviation_m * 1e9 if t.metrics else math.nan
         if math.isfinite(td):
             values.append(td)
         table.add_row(
-            str(t.trial_index),
+            str(t.trial_index + 1),  # as the progress lines and `status` count
             f"{t.mean_step_frequency_hz:.3g}",
             f"{rms:.2f}",
             f"{td:.2f}",
             "applied" if t.update_applied else "refused",
-            t.reason or "",
+            Text(t.reason or ""),
         )
     console.print(table)
+    groups = group_by_frequency(
+        [t.mean_step_frequency_hz for t in trials],
+        [t.metrics.rms_error_m if t.metrics else math.nan for t in trials],
+        [t.metrics.rms_trend_deviation_m if t.metrics else math.nan for t in trials],
+    )
+    per_frequency = Table(title="per step frequency (first → latest trial)", title_justify="left")
+    for column in ("f_α [Hz]", "trials", "RMS(e) [nm]", "RMS(e_td) [nm]"):
+        per_frequency.add_column(Text(column), justify="right")
+    for group in groups:
+        first_e = next((v for v in group.rms_error_m if math.isfinite(v)), math.nan)
+        per_frequency.add_row(
+            f"{group.frequency_hz:.3g}",
+            str(group.trials),
+            f"{first_e * 1e9:.2f} → {group.last_rms_error_m * 1e9:.2f}",
+            f"{group.first_rms_trend_deviation_m * 1e9:.2f} → "
+            f"{group.last_rms_trend_deviation_m * 1e9:.2f}",
+        )
+    console.print(per_frequency)
     if not values:
         return math.nan, math.nan
     return values[0], values[-1]
 
 
 def run(args: argparse.Namespace) -> int:
-    import asyncio
-
     from rich.console import Console
 
+    from piezo_ilc.service.config import ConfigError
     from piezo_ilc.service.report import ReportError, build_report
+    from piezo_ilc.service.zenoh_api.errors import ZenohApiError
 
     console = Console()
+    live = console.is_terminal and not args.no_live
     run_dir: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    began = time.monotonic()
-    from piezo_ilc.service.config import ConfigError
-
     try:
-        config = demo_config(
-            run_dir, f"piezo-demo-{uuid.uuid4().hex[:8]}", free_loopback_port(), args
-        )
-    except (ConfigError, ValueError) as exc:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        config = demo_config(run_dir, f"piezo-demo-{uuid.uuid4().hex[:8]}", args)
+    except (ConfigError, ValueError, OSError) as exc:
         console.print(f"piezo-ilc demo: bad option: {exc}", markup=False)
         return EXIT_USAGE
-    result = asyncio.run(_run_demo(args, config, run_dir, console))
-    first, last = _summary(console, result)
-    report_path = run_dir / "report.png"
+    if endpoint_in_use(args.listen):
+        console.print(
+            f"piezo-ilc demo: {args.listen} is already in use (another demo or daemon?). "
+            "Stop it, or serve elsewhere: piezo-ilc demo --listen tcp/127.0.0.1:7448",
+            markup=False,
+        )
+        return EXIT_USAGE
+    began = time.monotonic()
     try:
-        build_report(result["ledger"], report_path, actuator=DEMO_ACTUATOR)
+        result = asyncio.run(_run_demo(args, config, run_dir, console, live))
+    except ZenohApiError as exc:  # e.g. the endpoint was taken in the meantime
+        console.print(f"piezo-ilc demo: {exc}", markup=False)
+        return EXIT_USAGE
+    first, last = _summary(console, result.trials)
+    report_path: Path | None = run_dir / "report.png"
+    try:
+        build_report(Path(config.ledger.path), report_path, actuator=DEMO_ACTUATOR)
     except ReportError as exc:
-        console.print(f"[red]no report: {exc}[/red]")
-        report_path = None  # type: ignore[assignment]
+        console.print(f"no report: {exc}", markup=False)
+        report_path = None
     elapsed = time.monotonic() - began
+    if math.isfinite(last) and last > 0:
+        console.print(
+            f"RMS(e_td): first trial {first:.2f} nm → last trial {last:.2f} nm "
+            f"({first / last:.1f}x lower)"
+        )
+    else:
+        console.print("RMS(e_td): no metrics")
     console.print(
-        f"RMS(e_td): first trial {first:.2f} nm → last trial {last:.2f} nm "
-        f"({first / last:.1f}x lower)"
-        if last > 0
-        else "RMS(e_td): no metrics"
+        f"trial messages received over Zenoh: {result.zenoh_trials} (malformed: {result.malformed})"
     )
-    console.print(
-        f"trial messages received over Zenoh: {result['zenoh_trials']}"
-        f" (malformed: {result['malformed']})"
-    )
-    console.print(f"ledger: {result['ledger']}", soft_wrap=True)
+    console.print(f"ledger: {config.ledger.path}", soft_wrap=True, markup=False)
     if report_path is not None:
-        console.print(f"[bold]report: {report_path}[/bold]", soft_wrap=True)
+        console.print(f"report: {report_path}", soft_wrap=True, markup=False, style="bold")
     console.print(f"demo took {elapsed:.1f} s")
-    ok = result["finished"] and math.isfinite(last) and last < first and report_path is not None
-    if not result["finished"]:
-        console.print(f"[red]the campaign did not finish: {result['reason']}[/red]")
+    if result.signal is not None:
+        return 128 + int(result.signal)
+    ok = result.finished and math.isfinite(last) and last < first and report_path is not None
+    if not result.finished:
+        console.print(f"the campaign did not finish: {result.reason}", markup=False, style="red")
     return EXIT_OK if ok else EXIT_FAILED

@@ -2,35 +2,139 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
+import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from piezo_ilc.service.cli.main import main
+from piezo_ilc.service.cli.demo_cmd import demo_config, watch_command
+from piezo_ilc.service.cli.main import build_parser, main
 from piezo_ilc.service.report import load_report_data
+from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+from tests.conftest import free_tcp_port
 from tests.operator.rig import REPO
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.timeout(180)
-def test_short_demo_learns_and_writes_a_report(
+def _cli(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "piezo_ilc.service.cli.main", *argv]
+
+
+def test_the_demo_serves_the_documented_default_endpoint(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["demo"])
+    assert args.listen == DEFAULT_ENDPOINT == "tcp/127.0.0.1:7447"
+    config = demo_config(tmp_path, "piezo-demo-test", args)
+    assert config.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert watch_command(args.listen) == "piezo-ilc watch"  # what watch uses without flags
+    assert build_parser().parse_args(["watch"]).connect is None  # -> the default endpoint
+    other = "tcp/127.0.0.1:7500"
+    assert watch_command(other) == f"piezo-ilc watch --connect {other}"
+
+
+def test_a_taken_endpoint_is_a_clear_message(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    out = tmp_path / "run"
-    code = main(["demo", "--out", str(out), "--trials", "3", "--frequencies", "10", "--no-live"])
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        endpoint = f"tcp/127.0.0.1:{holder.getsockname()[1]}"
+        code = main(["demo", "--out", str(tmp_path), "--listen", endpoint])
     printed = capsys.readouterr().out
-    assert code == 0, printed
+    assert code == 2
+    assert f"{endpoint} is already in use" in printed and "--listen" in printed
+
+
+@pytest.mark.timeout(240)
+async def test_short_demo_learns_records_and_is_watched_from_another_process(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    recording = tmp_path / "bus.asc"
+    # Started first: watch waits for the demo's daemon, with the same flag as the demo.
+    watch = await asyncio.create_subprocess_exec(
+        *_cli("watch", "--duration", "25", "--connect", endpoint),
+        cwd=REPO,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, "COLUMNS": "80"},
+    )
+    try:
+        demo = await asyncio.to_thread(
+            subprocess.run,
+            _cli(
+                "demo",
+                "--out",
+                str(out),
+                "--trials",
+                "3",
+                "--frequencies",
+                "10,21",
+                "--listen",
+                endpoint,
+                "--record",
+                str(recording),
+            ),
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=200,
+        )
+        watched, watch_errors = await asyncio.wait_for(watch.communicate(), 60)
+    finally:
+        if watch.returncode is None:
+            watch.kill()
+            await watch.wait()
+    printed = demo.stdout
+    assert demo.returncode == 0, printed + demo.stderr
+    lines = printed.splitlines()
+    # Without a terminal and without --no-live: one progress line per trial, with units.
+    progress = [line for line in lines if line.startswith("trial ") and "/3" in line]
+    assert len(progress) == 3 and all(" nm" in line and " Hz" in line for line in progress)
+    assert f"  Zenoh: {endpoint}" in lines  # one line, not wrapped
+    assert f"  watch it from another terminal: piezo-ilc watch --connect {endpoint}" in lines
     assert f"report: {out / 'report.png'}" in printed
     assert "trial messages received over Zenoh: 3 (malformed: 0)" in printed
+    assert "per step frequency" in printed and "RMS(e) [nm]" in printed
     assert (out / "report.png").read_bytes()[:8] == PNG_MAGIC
-    assert (out / "demo-config.json").is_file()
     data = load_report_data(out / "ledger.sqlite3")
     assert data.trial_numbers == [0, 1, 2]
-    assert data.rms_trend_deviation[-1] < data.rms_trend_deviation[0]
+    assert recording.stat().st_size > 10_000, "the bus was not recorded"
+    assert watch.returncode == 0, watch_errors.decode()
+    assert "waiting" in watch_errors.decode()  # it was up before the demo
+    assert " x " in watched.decode() or "\nx " in watched.decode(), watched.decode()
+
+
+@pytest.mark.timeout(240)
+def test_sigterm_stops_the_demo_cleanly(tmp_path: Path) -> None:
+    demo = subprocess.Popen(
+        _cli("demo", "--out", str(tmp_path), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert demo.stdout is not None
+        for line in demo.stdout:  # progress lines arrive without a terminal
+            if line.startswith("trial 1/"):
+                break
+        demo.send_signal(signal.SIGTERM)
+        rest, errors = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode == 128 + signal.SIGTERM, errors
+    assert "SIGTERM: stopping the demo cleanly" in rest
+    assert "report:" in rest  # the trials so far are still reported
+    assert "leaked semaphore" not in errors and "Traceback" not in errors, errors
 
 
 @pytest.mark.slow
@@ -38,7 +142,7 @@ def test_short_demo_learns_and_writes_a_report(
 def test_full_demo_from_the_command_line(tmp_path: Path) -> None:
     """The README's first command: the default campaign, report in runs/demo-<time>/."""
     result = subprocess.run(
-        [sys.executable, "-m", "piezo_ilc.service.cli.main", "demo", "--no-live"],
+        _cli("demo", "--no-live", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"),
         cwd=tmp_path,
         capture_output=True,
         text=True,
