@@ -1,6 +1,9 @@
 """PNG report of one actuator's learning from the ledger (analogues of the paper's figures).
 
-Panels: (a) RMS(e) and RMS(e_td) per trial with each trial's f_alpha marked; (b) e_td
+On top, the result in words (RMS(e_td) first -> last against the noise floor, the latest
+RMS(e) per step frequency, campaigns and refused updates). Panels: (a) RMS(e) and
+RMS(e_td) per trial with each trial's f_alpha, refused updates and campaign starts
+marked; (b) e_td
 versus alpha and (c) versus time for chosen trials (it lines up in alpha, not in time);
 (d) alpha versus time of those trials; (e, f) the learned shear waveforms s1, s2 against
 the nominal ones, with each group's contact region shaded.
@@ -12,7 +15,7 @@ import json
 import math
 import sqlite3
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +61,7 @@ class ReportData:
     learned_volts: FloatArray | None
     contact: npt.NDArray[np.bool_] | None
     learned_iteration: int | None
+    campaign_ids: list[int] = field(default_factory=list)  # per trial, in trial order
 
 
 def ledger_actuators(path: Path) -> list[str]:
@@ -134,8 +138,9 @@ def load_report_data(
         )
         learner = Learner(settings.to_config())
         step_size = float(learner.config.design.step_size)
-        rms, rms_td, freq, applied = [], [], [], []
+        rms, rms_td, freq, applied, campaigns = [], [], [], [], []
         for row in rows:
+            campaigns.append(int(row["campaign_id"]))
             metrics: dict[str, Any] = json.loads(row["metrics_json"]) if row["metrics_json"] else {}
             rms.append(metrics.get("rms_error_m", math.nan))
             rms_td.append(metrics.get("rms_trend_deviation_m", math.nan))
@@ -171,7 +176,53 @@ def load_report_data(
         learned_volts=None if learned is None else np.asarray(learned.volts, dtype=np.float64),
         contact=np.asarray(nominal.contact, dtype=np.bool_),
         learned_iteration=None if stored is None else stored.iteration,
+        campaign_ids=campaigns,
     )
+
+
+def noise_floor_m(series: TrialSeries) -> float:
+    """The measurement noise of one trial, from sample-to-sample differences of e_td.
+
+    For white noise of deviation sigma, consecutive differences have deviation
+    sqrt(2)*sigma, while the alpha-periodic part changes little between two samples;
+    RMS(e_td) cannot fall below sigma, so this is its floor.
+    """
+    steps = np.diff(series.trend_deviation)
+    return math.sqrt(float(np.mean(steps**2)) / 2.0) if steps.size else math.nan
+
+
+def summary_lines(data: ReportData) -> list[str]:
+    """The result in words, as the report states it on the picture."""
+    nm = 1e9
+    lines = []
+    finite = [
+        (i, v)
+        for i, v in zip(data.trial_numbers, data.rms_trend_deviation, strict=True)
+        if math.isfinite(v)
+    ]
+    floor = noise_floor_m(data.series[-1]) if data.series else math.nan
+    floor_text = f"; noise floor ≈ {floor * nm:.2f} nm" if math.isfinite(floor) else ""
+    if finite:
+        (i0, first), (i1, last) = finite[0], finite[-1]
+        ratio = f" ({first / last:.1f}× lower)" if last > 0 else ""
+        lines.append(
+            f"RMS(e_td): trial {i0} {first * nm:.2f} nm → trial {i1} {last * nm:.2f} nm"
+            f"{ratio}{floor_text}"
+        )
+    groups = group_by_frequency(
+        data.frequency_hz.tolist(), data.rms_error.tolist(), data.rms_trend_deviation.tolist()
+    )
+    if groups:
+        lines.append(
+            "latest RMS(e) per f_α: "
+            + ", ".join(f"{g.frequency_hz:.3g} Hz {g.last_rms_error_m * nm:.2f} nm" for g in groups)
+        )
+    refused = sum(not ok for ok in data.update_applied)
+    campaigns = len(set(data.campaign_ids))
+    lines.append(
+        f"{len(data.trial_numbers)} trials in {campaigns} campaign(s), {refused} update(s) refused"
+    )
+    return lines
 
 
 def _shade_contact(
@@ -191,40 +242,85 @@ def _shade_contact(
         )
 
 
+SERIES_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:red")
+"""Strong, distinct colours for the chosen trials (no pale end of a colour map)."""
+
+
+def _legend_below(ax: Any, columns: int = 3) -> None:
+    """The legend under the axes, outside the data."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(
+            handles,
+            labels,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.16),
+            ncol=columns,
+            fontsize="small",
+            frameon=False,
+        )
+
+
 def render_report(data: ReportData, out_png: str | Path) -> Path:
-    """Draw the six panels to ``out_png`` (Agg backend: no display needed)."""
+    """Draw the summary and the six panels to ``out_png`` (Agg backend: no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(3, 2, figsize=(13, 12), constrained_layout=True)
-    fig.suptitle(f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}")
+    fig, axes = plt.subplots(3, 2, figsize=(13, 13.5), constrained_layout=True)
+    title = f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}"
+    fig.suptitle("\n".join([title, *summary_lines(data)]), x=0.02, ha="left", fontsize=11)
     nm = 1e9
     trials = np.asarray(data.trial_numbers)
 
     ax = axes[0, 0]
-    ax.semilogy(trials, data.rms_error * nm, "o-", label="RMS(e)")
-    ax.semilogy(trials, data.rms_trend_deviation * nm, "s-", label="RMS(e_td)")
+    ax.semilogy(trials, data.rms_error * nm, "o-", color="tab:blue", label="RMS(e)")
+    ax.semilogy(trials, data.rms_trend_deviation * nm, "s-", color="tab:red", label="RMS(e_td)")
     ax.set_xlabel("trial")
     ax.set_ylabel("RMS [nm]")
     ax.set_title("(a) error per trial, f_alpha marked")
     ax.grid(True, which="both", alpha=0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     twin = ax.twinx()
-    twin.step(trials, data.frequency_hz, where="mid", color="grey", alpha=0.6, label="f_alpha")
+    twin.step(trials, data.frequency_hz, where="mid", color="grey", alpha=0.7, label="f_alpha")
     twin.set_ylabel("f_alpha [Hz]")
-    for t, ok in zip(trials, data.update_applied, strict=True):
-        if not ok:  # a refused update (lost samples, divergence): marked, not hidden
-            ax.axvline(t, color="red", alpha=0.3, linestyle=":")
+    refused = [t for t, ok in zip(trials, data.update_applied, strict=True) if not ok]
+    for number, t in enumerate(refused):  # refused updates (lost samples, divergence): marked
+        ax.axvline(
+            t,
+            color="red",
+            alpha=0.4,
+            linestyle=":",
+            label="update refused" if number == 0 else None,
+        )
+    campaigns = data.campaign_ids
+    starts = [i for i in range(1, len(campaigns)) if campaigns[i] != campaigns[i - 1]]
+    for number, t in enumerate(starts):
+        ax.axvline(
+            t - 0.5,
+            color="black",
+            alpha=0.6,
+            linestyle="--",
+            label="new campaign" if number == 0 else None,
+        )
     lines = ax.get_legend_handles_labels()
     twin_lines = twin.get_legend_handles_labels()
-    ax.legend(lines[0] + twin_lines[0], lines[1] + twin_lines[1], loc="upper right")
+    ax.legend(
+        lines[0] + twin_lines[0],
+        lines[1] + twin_lines[1],
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16),
+        ncol=5,
+        fontsize="small",
+        frameon=False,
+    )
 
-    cmap = plt.get_cmap("viridis")
     for position, s in enumerate(data.series):
-        color = cmap(position / max(1, len(data.series) - 1))
+        color = SERIES_COLOURS[position % len(SERIES_COLOURS)]
         label = f"trial {s.index} ({s.frequency_hz:.3g} Hz)"
         # Wrapped alpha: a disturbance reproducible in alpha lines up cycle over cycle.
         axes[0, 1].plot(
@@ -232,12 +328,12 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
             s.trend_deviation * nm,
             ".",
             color=color,
-            markersize=0.8,
+            markersize=1.0,
             label=label,
         )
         axes[1, 0].plot(s.time_s, s.trend_deviation * nm, color=color, lw=0.8, label=label)
         axes[1, 1].plot(
-            s.time_s, (s.alpha - s.alpha[0]) / (2 * np.pi), color=color, lw=1.0, label=label
+            s.time_s, (s.alpha - s.alpha[0]) / (2 * np.pi), color=color, lw=1.2, label=label
         )
     axes[0, 1].set(
         xlabel="alpha mod 2π [rad]",
@@ -253,8 +349,11 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     )
     for ax in (axes[0, 1], axes[1, 0], axes[1, 1]):
         ax.grid(True, alpha=0.3)
-        if data.series:
-            ax.legend(fontsize="small")
+        _legend_below(ax)
+    if data.series:  # markers of (b) are dots: show them larger in its legend
+        legend = axes[0, 1].get_legend()
+        for handle in legend.legend_handles if legend is not None else []:
+            handle.set_markersize(8)  # type: ignore[union-attr]
 
     for column, (channel, name) in enumerate(((2, "s1"), (3, "s2"))):
         ax = axes[2, column]
@@ -280,7 +379,7 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
             title=f"({'ef'[column]}) shear waveform {name}",
         )
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize="small", loc="lower right")
+        _legend_below(ax, columns=2)
     fig.savefig(out, dpi=FIGURE_DPI)
     plt.close(fig)
     return out

@@ -17,6 +17,8 @@ from piezo_ilc.service.report import (
     ReportError,
     build_report,
     load_report_data,
+    noise_floor_m,
+    summary_lines,
 )
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -34,8 +36,8 @@ def disturbed_trial(frequency_hz: float, seed: int, correction: float) -> RawSam
     return RawSamples(time_s, alpha, counts)
 
 
-def write_ledger(path: Path, retention: int = 50) -> list[float]:
-    """A campaign of TRIALS trials; returns the RMS(e_td) stored for each."""
+def write_ledger(path: Path, retention: int = 50, campaigns: int = 1) -> list[float]:
+    """TRIALS trials in ``campaigns`` campaigns; returns the RMS(e_td) stored for each."""
     settings = LearningSettings(harmonics=5)
     learner = Learner(settings.to_config())
     state = learner.initial_state()
@@ -46,7 +48,10 @@ def write_ledger(path: Path, retention: int = 50) -> list[float]:
         ledger.save_state(
             "x", campaign.id, NewState(0, state.to_json(), settings.model_dump_json(), "initial")
         )
+        per_campaign = TRIALS // campaigns
         for index in range(TRIALS):
+            if index and index % per_campaign == 0:
+                campaign = ledger.start_campaign("x", TRIALS, "{}")
             raw = disturbed_trial([2.0, 10.0][index % 2], index, correction=index / TRIALS)
             position = raw.counts * DEFAULT_METRES_PER_COUNT
             outcome = learner.learn(state, raw.alpha, position)
@@ -83,7 +88,7 @@ def write_ledger(path: Path, retention: int = 50) -> list[float]:
                 entry,
                 NewState(state.iteration, state.to_json(), settings.model_dump_json()),
                 raw,
-                campaign_finished=index == TRIALS - 1,
+                campaign_finished=(index + 1) % per_campaign == 0,
             )
     finally:
         ledger.close()
@@ -144,3 +149,20 @@ def test_report_cli(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == PNG_MAGIC
     assert main(["report", str(tmp_path / "nope.sqlite3")]) == 1
     assert main(["report", str(ledger), "--trials", "a,b"]) == 2
+
+
+def test_report_states_the_result_and_marks_campaigns(tmp_path: Path) -> None:
+    ledger = tmp_path / "ledger.sqlite3"
+    stored = write_ledger(ledger, campaigns=2)
+    data = load_report_data(ledger)
+    assert len(set(data.campaign_ids)) == 2
+    assert data.campaign_ids[0] != data.campaign_ids[TRIALS // 2]
+    # The synthetic trials carry 1 nm of white noise: the floor estimate finds it.
+    assert noise_floor_m(data.series[-1]) == pytest.approx(1e-9, rel=0.1)
+    first, latest, counts = summary_lines(data)
+    assert first.startswith(f"RMS(e_td): trial 0 {stored[0] * 1e9:.2f} nm → trial 3")
+    assert "noise floor ≈ 1.0" in first
+    assert latest.startswith("latest RMS(e) per f_α: 2 Hz ") and ", 10 Hz " in latest
+    assert counts == "4 trials in 2 campaign(s), 0 update(s) refused"
+    png = build_report(ledger, tmp_path / "report.png")
+    assert png.read_bytes()[:8] == PNG_MAGIC
