@@ -4,6 +4,10 @@ The observer methods run on the daemon's event loop. They only serialise the pay
 and hand it to a bounded queue; one worker thread owned by the publisher does the Zenoh
 ``put``. So a slow or congested network can never block an axis: when the queue is full
 the sample is dropped and counted (``dropped``).
+
+Telemetry is batched: the samples of one actuator are collected and put as one
+``TelemetryPayload`` every ``TELEMETRY_BATCH_PERIOD_S`` (or sooner at
+``TELEMETRY_BATCH_MAX_SAMPLES``), instead of one message per decimated sample.
 """
 
 from __future__ import annotations
@@ -28,6 +32,10 @@ from piezo_ilc.service.zenoh_api.keys import KeySpace
 QUEUE_CAPACITY = 1024  # puts waiting for the worker; a few seconds of every topic at full rate
 STATUS_MIN_INTERVAL_S = 0.2  # status "a few Hz": same-state updates closer than this are merged
 WORKER_JOIN_TIMEOUT_S = 5.0  # close() waits this long for the last puts to leave
+# Telemetry: a few messages a second are enough for a live plot, and each carries every
+# decimated sample since the last (a message per sample cost a put each).
+TELEMETRY_BATCH_PERIOD_S = 0.5
+TELEMETRY_BATCH_MAX_SAMPLES = 5000  # a batch is put at once when it holds this many
 
 
 @dataclass
@@ -39,6 +47,23 @@ class PublisherCounters:
     merged: int = 0
     failed: int = 0
     last_error: str | None = None
+
+
+@dataclass
+class _TelemetryBatch:
+    started_at: float
+    parts: list[TelemetryPayload] = field(default_factory=list)
+    samples: int = 0
+
+    def merged(self) -> TelemetryPayload:
+        first = self.parts[0]
+        return TelemetryPayload(
+            actuator=first.actuator,
+            time_s=[t for p in self.parts for t in p.time_s],
+            alpha_rad=[a for p in self.parts for a in p.alpha_rad],
+            position_m=[y for p in self.parts for y in p.position_m],
+            error_m=[e for p in self.parts for e in p.error_m],
+        )
 
 
 @dataclass
@@ -65,7 +90,8 @@ class ZenohPublisher:
         self._keys = keys
         self._queue: queue.Queue[tuple[str, bytes] | object] = queue.Queue(QUEUE_CAPACITY)
         self._latest = _LatestByActuator()
-        self._lock = threading.Lock()  # guards _latest: the queryables read it on Zenoh threads
+        self._lock = threading.Lock()  # guards _latest (read on Zenoh threads) and _telemetry
+        self._telemetry: dict[str, _TelemetryBatch] = {}
         self.counters = PublisherCounters()
         self._worker: threading.Thread | None = None
         self._closed = False
@@ -83,6 +109,7 @@ class ZenohPublisher:
         """Flush what is queued, stop the worker (idempotent; blocking, at most a few s)."""
         if self._closed:
             return
+        self.flush_telemetry()
         self._closed = True
         worker, self._worker = self._worker, None
         if worker is None:
@@ -116,7 +143,38 @@ class ZenohPublisher:
         self._enqueue(self._keys.waveform(payload.actuator), payload.model_dump_json())
 
     def on_telemetry(self, payload: TelemetryPayload) -> None:
-        self._enqueue(self._keys.telemetry(payload.actuator), payload.model_dump_json())
+        if not payload.time_s:
+            return
+        now = self._clock()
+        with self._lock:
+            batch = self._telemetry.setdefault(payload.actuator, _TelemetryBatch(now))
+            batch.parts.append(payload)
+            batch.samples += len(payload.time_s)
+            due = (
+                batch.samples >= TELEMETRY_BATCH_MAX_SAMPLES
+                or now - batch.started_at >= TELEMETRY_BATCH_PERIOD_S
+            )
+            if due:
+                del self._telemetry[payload.actuator]
+        if due:
+            self._put_telemetry(batch)
+
+    def flush_telemetry(self, older_than_s: float = 0.0) -> None:
+        """Put the telemetry batches collected for at least ``older_than_s``."""
+        now = self._clock()
+        with self._lock:
+            due = [
+                actuator
+                for actuator, batch in self._telemetry.items()
+                if now - batch.started_at >= older_than_s
+            ]
+            batches = [self._telemetry.pop(actuator) for actuator in due]
+        for batch in batches:
+            self._put_telemetry(batch)
+
+    def _put_telemetry(self, batch: _TelemetryBatch) -> None:
+        merged = batch.merged()
+        self._enqueue(self._keys.telemetry(merged.actuator), merged.model_dump_json())
 
     # -- what the queryables read -------------------------------------------------------
 
@@ -140,7 +198,13 @@ class ZenohPublisher:
 
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
+            # A batch that waited a full period goes out even when no more telemetry comes
+            # (the end of a trial), whether the queue is quiet or busy with other topics.
+            self.flush_telemetry(TELEMETRY_BATCH_PERIOD_S)
+            try:
+                item = self._queue.get(timeout=TELEMETRY_BATCH_PERIOD_S)
+            except queue.Empty:
+                continue
             if item is _STOP:
                 return
             assert isinstance(item, tuple)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from piezo_ilc.service.api.models import AxisState, StatusPayload, TelemetryPayload
+from piezo_ilc.service.api.models import AxisState, StatusPayload, TelemetryPayload, TrialPayload
 from piezo_ilc.service.zenoh_api import publisher as publisher_module
 from piezo_ilc.service.zenoh_api.keys import KeySpace
 from piezo_ilc.service.zenoh_api.publisher import QUEUE_CAPACITY, ZenohPublisher
@@ -25,9 +25,27 @@ class StalledSession:
         self.puts.append((key, data))
 
 
-def telemetry(i: int) -> TelemetryPayload:
+def telemetry(i: int, samples: int = 1) -> TelemetryPayload:
+    times = [float(i) + k / 1000 for k in range(samples)]
+    zeros = [0.0] * samples
     return TelemetryPayload(
-        actuator="x", time_s=[float(i)], alpha_rad=[0.0], position_m=[0.0], error_m=[0.0]
+        actuator="x", time_s=times, alpha_rad=zeros, position_m=zeros, error_m=zeros
+    )
+
+
+def trial(i: int) -> TrialPayload:
+    return TrialPayload(
+        actuator="x",
+        campaign_id=1,
+        trial_index=i,
+        iteration=i,
+        profile="constant 10 Hz",
+        mean_step_frequency_hz=10.0,
+        samples_received=1,
+        samples_lost=0,
+        metrics=None,
+        update_applied=False,
+        time_unix_s=0.0,
     )
 
 
@@ -36,22 +54,54 @@ def test_a_stalled_network_drops_and_counts_instead_of_blocking() -> None:
     publisher = ZenohPublisher(session, KeySpace("piezo"))  # type: ignore[arg-type]
     publisher.start()
     try:
-        publisher.on_telemetry(telemetry(0))
-        assert session.entered.wait(10)  # the worker holds sample 0 inside put()
+        publisher.on_trial(trial(0))
+        assert session.entered.wait(10)  # the worker holds trial 0 inside put()
         extra = 100
         for i in range(1, QUEUE_CAPACITY + extra + 1):
-            publisher.on_telemetry(telemetry(i))  # returns at once although put() is stuck
+            publisher.on_trial(trial(i))  # returns at once although put() is stuck
         assert publisher.counters.dropped == extra
     finally:
         session.release.set()
         publisher.close()
         publisher.close()  # idempotent
     assert publisher.counters.published == QUEUE_CAPACITY + 1
-    assert [key for key, _ in session.puts] == ["piezo/x/telemetry"] * (QUEUE_CAPACITY + 1)
-    first = TelemetryPayload.model_validate_json(session.puts[0][1])
-    assert first == telemetry(0)
-    publisher.on_telemetry(telemetry(-1))  # after close: ignored, not an error
+    assert [key for key, _ in session.puts] == ["piezo/x/trial"] * (QUEUE_CAPACITY + 1)
+    assert TrialPayload.model_validate_json(session.puts[0][1]) == trial(0)
+    publisher.on_trial(trial(-1))  # after close: ignored, not an error
     assert publisher.counters.published == QUEUE_CAPACITY + 1
+
+
+class TelemetrySession:
+    def __init__(self) -> None:
+        self.puts: list[TelemetryPayload] = []
+
+    def put(self, key: str, data: bytes, **_: object) -> None:
+        assert key == "piezo/x/telemetry"
+        self.puts.append(TelemetryPayload.model_validate_json(data))
+
+
+def test_telemetry_is_batched_at_a_few_messages_a_second() -> None:
+    session = TelemetrySession()
+    now = [0.0]
+    publisher = ZenohPublisher(session, KeySpace("piezo"), clock=lambda: now[0])  # type: ignore[arg-type]
+    publisher.start()
+    try:
+        # 10 decimated chunks a second for 2 s, 3 samples each (as the daemon feeds them).
+        for i in range(20):
+            publisher.on_telemetry(telemetry(i, samples=3))
+            now[0] += 0.1
+        time.sleep(0.2)
+        big = publisher_module.TELEMETRY_BATCH_MAX_SAMPLES
+        publisher.on_telemetry(telemetry(100, samples=big))  # a full batch goes at once
+    finally:
+        publisher.close()  # the last partial batch is flushed, not lost
+    sizes = [len(p.time_s) for p in session.puts]
+    assert sum(sizes) == 20 * 3 + big
+    period = publisher_module.TELEMETRY_BATCH_PERIOD_S
+    assert len(sizes) <= 2 / period + 2, sizes  # not one message per chunk
+    assert max(sizes[:-1]) >= 15, sizes
+    times = [t for p in session.puts for t in p.time_s]
+    assert times == sorted(times)  # oldest first, nothing reordered
 
 
 class RecordingSession:
