@@ -353,7 +353,7 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     if data.series:  # markers of (b) are dots: show them larger in its legend
         legend = axes[0, 1].get_legend()
         for handle in legend.legend_handles if legend is not None else []:
-            handle.set_markersize(8)  # type: ignore[union-attr]
+            handle.set_markersize(8)
 
     for column, (channel, name) in enumerate(((2, "s1"), (3, "s2"))):
         ax = axes[2, column]

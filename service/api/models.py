@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import json
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION: Final = 2
 """Version of the payload schemas (1: the unversioned payloads before it was added)."""
 
 MAX_STEP_FREQUENCY_HZ = 100.0

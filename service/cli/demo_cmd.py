@@ -388,7 +388,7 @@ def run(args: argparse.Namespace) -> int:
     first, last = _summary(console, result.trials)
     report_path: Path | None = run_dir / "report.png"
     try:
-        build_report(Path(config.ledger.path), report_path, actuator=DEMO_ACTUATOR)
+        build_report(Path(config.ledger.path), run_dir / "report.png", actuator=DEMO_ACTUATOR)
     except ReportError as exc:
         console.print(f"no report: {exc}", markup=False)
         report_path = None

@@ -242,4 +242,3 @@ async def test_fake_state_put_by_another_session_is_dropped(deployment: Deployme
         assert forged_seen, "the open deployment should show the attack"
         assert all(p.actuator == "x" for p in received)  # type: ignore[attr-defined]
         assert any("names actuator 'y'" in m for m in malformed), malformed
-
