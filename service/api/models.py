@@ -134,11 +134,9 @@ class TrialMetricsPayload(_Payload):
     alpha_coverage_rad: float = Field(description="alpha travelled during the trial [rad]")
 
 
-class TrialPayload(_Payload):
-    """`piezo/<actuator>/trial`: one per finished trial."""
+class _FinishedTrial(_Payload):
+    """What a finished trial says, live (`trial`) and from the ledger (`history`)."""
 
-    schema_version: SchemaVersion = SCHEMA_VERSION
-    actuator: ActuatorName
     campaign_id: int = Field(description="ledger id of the campaign")
     trial_index: int = Field(description="trial within the campaign, from 0")
     iteration: int = Field(description="learned-state iteration the trial ran with")
@@ -153,6 +151,13 @@ class TrialPayload(_Payload):
     )
     update_applied: bool = Field(description="whether the learning update was applied")
     reason: str | None = Field(None, description="why the update was not applied")
+
+
+class TrialPayload(_FinishedTrial):
+    """`piezo/<actuator>/trial`: one per finished trial."""
+
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    actuator: ActuatorName
     time_unix_s: UnixTime
 
 
@@ -263,21 +268,9 @@ class SetParams(_Payload):
         return self
 
 
-class HistoryEntry(_Payload):
+class HistoryEntry(_FinishedTrial):
     """One finished trial as the ledger recorded it."""
 
-    campaign_id: int = Field(description="ledger id of the campaign")
-    trial_index: int = Field(description="trial within the campaign, from 0")
-    iteration: int = Field(description="learned-state iteration the trial ran with")
-    profile: str = Field(description="human-readable f_alpha profile")
-    mean_step_frequency_hz: float = Field(description="mean f_alpha over the trial [Hz]")
-    samples_received: int = Field(description="telemetry samples received in the trial")
-    samples_lost: int = Field(description="telemetry samples detected missing")
-    metrics: TrialMetricsPayload | None = Field(
-        description="null when the trial had too few samples to compute them"
-    )
-    update_applied: bool = Field(description="whether the learning update was applied")
-    reason: str | None = Field(description="why the update was not applied")
     time_unix_s: float = Field(description="when the trial finished [s since 1970 UTC]")
 
 

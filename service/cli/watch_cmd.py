@@ -136,8 +136,8 @@ class LiveView:
         now = self._clock()
         names = sorted(set(statuses) | set(trials) | set(alive))
 
-        def table(title: str) -> Table:
-            return Table(
+        def table(title: str, columns: tuple[tuple[str, str], ...]) -> Table:
+            made = Table(
                 title=title,
                 title_justify="left",
                 box=box.SIMPLE_HEAD,
@@ -146,37 +146,37 @@ class LiveView:
                 pad_edge=False,
                 show_edge=False,
             )
+            for column, justify in columns:
+                made.add_column(
+                    Text(column),  # a Text: "[nm]" would be read as rich markup
+                    justify=justify,  # type: ignore[arg-type]
+                    no_wrap=True,
+                    min_width=len(column),  # headers are never cut
+                )
+            return made
 
-        state_table = table("piezo-ilc actuators")
-        for column, justify in (
-            ("actuator", "left"),
-            ("state", "left"),
-            ("campaign", "left"),
-            ("trial", "left"),
-            ("f_α [Hz]", "right"),
-            ("iter", "right"),
-        ):
-            state_table.add_column(
-                Text(column),  # a Text: "[nm]" would be read as rich markup
-                justify=justify,  # type: ignore[arg-type]
-                no_wrap=True,
-                min_width=len(column),
-            )
-        result_table = table("RMS per step frequency (latest trial)")
-        for column, justify in (
-            ("actuator", "left"),
-            ("f_α [Hz]", "right"),
-            ("trials", "right"),
-            ("RMS(e) [nm]", "right"),
-            ("RMS(e_td) [nm]", "right"),
-            ("e_td trend", "left"),
-        ):
-            result_table.add_column(
-                Text(column),  # a Text: "[nm]" would be read as rich markup
-                justify=justify,  # type: ignore[arg-type]
-                no_wrap=True,
-                min_width=len(column),
-            )
+        state_table = table(
+            "piezo-ilc actuators",
+            (
+                ("actuator", "left"),
+                ("state", "left"),
+                ("campaign", "left"),
+                ("trial", "left"),
+                ("f_α [Hz]", "right"),
+                ("iter", "right"),
+            ),
+        )
+        result_table = table(
+            "RMS per step frequency (latest trial)",
+            (
+                ("actuator", "left"),
+                ("f_α [Hz]", "right"),
+                ("trials", "right"),
+                ("RMS(e) [nm]", "right"),
+                ("RMS(e_td) [nm]", "right"),
+                ("e_td trend", "left"),
+            ),
+        )
         notes: list[Text] = []
         for name in names:
             shown = Text(printable(name)[:16])
