@@ -107,9 +107,7 @@ class StatusPayload(_Payload):
     )
     iteration: int = Field(0, description="learned-state iteration j (updates applied so far)")
     step_frequency_hz: float = Field(0.0, description="current commanded f_alpha [Hz]")
-    alpha_rad: float = Field(
-        0.0, description="latest commutation angle alpha, unwrapped [rad]"
-    )
+    alpha_rad: float = Field(0.0, description="latest commutation angle alpha, unwrapped [rad]")
     position_m: float = Field(0.0, description="latest encoder position [m]")
     faults: list[str] = Field(
         default_factory=list, description="active faults, axis and board (empty when none)"
