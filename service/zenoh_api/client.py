@@ -230,19 +230,22 @@ class OperatorClient:
 
     def _command(self, actuator: str, name: str, payload: bytes | None) -> CommandReply:
         key = self.keys.command(actuator, name)
-        if name != CommandName.ESTOP.value:
+        urgent = name == CommandName.ESTOP.value
+        if not urgent:
             self.require_actuator(actuator)
-            reply = self._get_one(key, key, CommandReply, self.command_timeout_s, payload)
-            return self._same_actuator(reply, actuator, key)
-        # E-stop: sent first, ahead of everything else this session has queued, and only
-        # explained by the liveliness look-up when nobody answered.
+        # The e-stop is sent first, ahead of everything else this session has queued, and
+        # only explained by the liveliness look-up when nobody answered.
         try:
             reply = self._get_one(
-                key, key, CommandReply, self.command_timeout_s, payload, urgent=True
+                key, key, CommandReply, self.command_timeout_s, payload, urgent=urgent
             )
-        except NoReply:
-            self.require_actuator(actuator)
-            raise
+        except NoReply as exc:
+            if urgent:
+                self.require_actuator(actuator)
+            raise NoReply(
+                f"{exc} (the daemon is busy, or this identity may not send commands: "
+                "an access-controlled daemon shows cmd/* to operators only)"
+            ) from exc
         return self._same_actuator(reply, actuator, key)
 
     def status(self, actuator: str) -> StatusPayload:

@@ -353,22 +353,25 @@ class OperatorSurface:
         """Runs on a Zenoh thread: hand the query to the event loop, never touch an axis."""
         arrived = time.perf_counter()
         loop = self._loop
-        if loop is None or self._closing:
+        estop = kind == "command" and str(query.key_expr) == self._keys.command(
+            actuator, CommandName.ESTOP.value
+        )
+        # An e-stop reaches the axis even while the surface closes (the axes outlive it).
+        if loop is None or (self._closing and not estop):
             self._reply_now(query, actuator, kind, "the daemon is shutting down")
             return
         try:
+            if estop:
+                # E-stop first: no lane, no admission bound, straight to the loop.
+                loop.call_soon_threadsafe(self._spawn_estop, query, actuator, arrived)
+                return
             if kind != "command":
                 if not self._reads.admit():
                     self._reply_now(query, actuator, kind, "the daemon is busy; try again")
                     return
                 loop.call_soon_threadsafe(self._spawn_read, query, actuator, kind)
                 return
-            key = str(query.key_expr)
-            name = key.rsplit("/", 1)[-1]
-            if key == self._keys.command(actuator, CommandName.ESTOP.value):
-                # E-stop first: no lane, no admission bound, straight to the loop.
-                loop.call_soon_threadsafe(self._spawn_estop, query, actuator, arrived)
-                return
+            name = str(query.key_expr).rsplit("/", 1)[-1]
             lane = self._lanes[actuator]
             if not lane.admission.admit():
                 self._refusals.refuse(
@@ -422,9 +425,6 @@ class OperatorSurface:
         self._own(self._answer_read(query, actuator, kind), f"zenoh-{kind}-{actuator}")
 
     def _spawn_estop(self, query: zenoh.Query, actuator: str, arrived: float) -> None:
-        if self._closing:
-            self._reply_now(query, actuator, "command", "the daemon is shutting down")
-            return
         self._own(self._answer_estop(query, actuator, arrived), f"zenoh-estop-{actuator}")
 
     def _enqueue_command(self, lane: _CommandLane, pending: _Pending) -> None:
