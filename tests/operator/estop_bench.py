@@ -71,7 +71,7 @@ class EstopFigures:
     end_to_end_s: float  # client estop get -> axis.estop()
     sets_done_at_estop: int
     waiting_at_estop: int
-    refused: int  # set replies that were refusals (lane full), counted after the e-stop
+    refused: int  # set replies that were 'lane full' refusals
     estop_reply: CommandReply
 
     def lines(self) -> list[str]:
@@ -82,26 +82,30 @@ class EstopFigures:
             f"  estop query arrival -> axis.estop() called: {self.dispatch_s * 1e3:.2f} ms",
             f"  client estop get    -> axis.estop() called: {self.end_to_end_s * 1e3:.2f} ms",
             f"  at that moment: {self.sets_done_at_estop} sets had run, "
-            f"{self.waiting_at_estop} were still waiting in the lane, "
-            f"{self.refused} had been refused as 'lane full'",
+            f"{self.waiting_at_estop} were still waiting in the lane; "
+            f"{self.refused} sets were refused as 'lane full'",
             f"  estop reply: ok={self.estop_reply.ok} state={self.estop_reply.state}",
         ]
 
 
-def _drain_refusals(handlers: list[zenoh.Handler[zenoh.Reply]]) -> int:
-    """Count the set replies already received that are 'lane full' refusals."""
+def _count_refusals(handlers: list[zenoh.Handler[zenoh.Reply]], wait: bool) -> int:
+    """Count the set replies that are 'lane full' refusals: those already received, or
+    (``wait``) every one, waiting for each query to end."""
     refused = 0
     for handler in handlers:
-        reply = handler.try_recv()
-        if reply is None or reply.ok is None:
-            continue
-        answer = CommandReply.model_validate_json(reply.ok.payload.to_bytes())
-        if not answer.ok and "already waiting" in (answer.reason or ""):
-            refused += 1
+        replies = list(handler) if wait else [handler.try_recv()]
+        for reply in replies:
+            if reply is None or reply.ok is None:
+                continue
+            answer = CommandReply.model_validate_json(reply.ok.payload.to_bytes())
+            if not answer.ok and "already waiting" in (answer.reason or ""):
+                refused += 1
     return refused
 
 
-def _flood_then_estop(client: OperatorClient, sets: int) -> tuple[float, float, CommandReply, int]:
+def _flood_then_estop(
+    client: OperatorClient, sets: int, wait_for_all: bool
+) -> tuple[float, float, CommandReply, int]:
     session = client.session
     body = SetParams(learning_gain=1.0e8).model_dump_json().encode()
     began = time.perf_counter()
@@ -127,7 +131,7 @@ def _flood_then_estop(client: OperatorClient, sets: int) -> tuple[float, float, 
     )
     assert replies and replies[0].ok is not None, "no reply to estop"
     reply = CommandReply.model_validate_json(replies[0].ok.payload.to_bytes())
-    return sent - began, estop_sent, reply, _drain_refusals(handlers)
+    return sent - began, estop_sent, reply, _count_refusals(handlers, wait_for_all)
 
 
 async def measure(
@@ -149,8 +153,10 @@ async def measure(
             OperatorClient, ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"], listen=[])
         )
         try:
+            # With a bounded lane every set is answered soon (run or refused): count them
+            # all; with every set queued, only what has arrived (the rest would take s).
             send_s, estop_sent, reply, refused = await asyncio.to_thread(
-                _flood_then_estop, client, sets
+                _flood_then_estop, client, sets, capacity is not None
             )
         finally:
             await asyncio.to_thread(client.close)
