@@ -276,9 +276,14 @@ def connect_when_up(args: argparse.Namespace, deadline: float | None) -> Operato
     while True:
         try:
             return OperatorClient(settings, command_timeout_s=timeout)
-        except DaemonUnreachable as exc:
+        except DaemonUnreachable:
             if not told:
-                print(f"piezo-ilc watch: {exc}; waiting (Ctrl-C ends)", file=sys.stderr)
+                where = ", ".join(settings.connect or settings.listen)
+                print(
+                    f"piezo-ilc watch: no daemon at {where} yet (or it refused the login); "
+                    "waiting, Ctrl-C ends",
+                    file=sys.stderr,
+                )
                 told = True
         if deadline is not None and time.monotonic() >= deadline:
             return None
