@@ -15,6 +15,7 @@ import functools
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -79,6 +80,9 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 def _child_init(parent_pid: int) -> None:
     """Child initializer: follow the parent's death; import the learning core now."""
+    # Ctrl-C in a terminal signals the whole process group: the daemon stops its pool
+    # itself, a child must not die mid-update with a KeyboardInterrupt traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
     _learner(LearningSettings().model_dump_json())
 

@@ -25,9 +25,10 @@ class LiveValues:
 
 
 class TelemetryPublisher:
-    """Per trial: updates ``LiveValues`` on every batch and publishes every
-    ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the learner's
-    tracking error relative to the trial's first sample."""
+    """Per trial: updates ``LiveValues`` on every batch, and publishes every
+    ``decimation``-th sample of the stream (no gaps between batches), gathered into one
+    payload at most every ``TELEMETRY_PERIOD_S``, with the learner's tracking error
+    relative to the trial's first sample."""
 
     def __init__(
         self,
@@ -47,22 +48,32 @@ class TelemetryPublisher:
         self._observer = observer
         self._recorder = recorder
         self._last = -float("inf")
+        self._phase = 0  # samples to skip at the start of the next batch
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def feed(self, chunk: TelemetryBatch, now: float) -> None:
         """Take one batch received at loop time ``now`` [s]."""
-        if chunk.alpha.size == 0:
+        n = chunk.alpha.size
+        if n == 0:
             return
         mpc = self._metres_per_count
         live = self._live
         live.alpha_rad = float(chunk.alpha[-1])
         live.position_m = float(chunk.counts[-1]) * mpc
         live.trial_progress = self._recorder.progress()
+        step = self._decimation
+        picked = slice(self._phase, None, step)
+        self._phase = (self._phase - n) % step
+        self._pending.append((chunk.time_s[picked], chunk.alpha[picked], chunk.counts[picked]))
         if now - self._last < TELEMETRY_PERIOD_S:
             return
         self._last = now
-        step = self._decimation
-        alpha = chunk.alpha[::step]
-        position = chunk.counts[::step].astype(np.float64) * mpc
+        time_s = np.concatenate([p[0] for p in self._pending])
+        alpha = np.concatenate([p[1] for p in self._pending])
+        position = np.concatenate([p[2] for p in self._pending]).astype(np.float64) * mpc
+        self._pending.clear()
+        if alpha.size == 0:
+            return
         origin = self._recorder.origin  # the trial's first sample, once it has started
         a0, y0 = (
             (origin[0], origin[1] * mpc)
@@ -74,7 +85,7 @@ class TelemetryPublisher:
         self._observer.on_telemetry(
             TelemetryPayload(
                 actuator=self._actuator,
-                time_s=chunk.time_s[::step].tolist(),
+                time_s=time_s.tolist(),
                 alpha_rad=alpha.tolist(),
                 position_m=position.tolist(),
                 error_m=error.tolist(),

@@ -36,6 +36,8 @@ MOTION = {
     "resume": "continue a paused campaign",
     "abort": "abandon the campaign",
     "estop": "emergency stop: the board first; always accepted, ahead of queued commands",
+    "clear-fault": "clear the faults latched on the board, an e-stop among them (the daemon "
+    "never clears an e-stop on its own)",
 }
 DEFAULT_SCHEMA_DIR = Path("docs/schemas")
 LINE_WIDTH = 80  # status and history fit an 80-column terminal
@@ -92,7 +94,7 @@ def register(subparsers: Any) -> None:
         parser = subparsers.add_parser(name, help=text, description=text)
         parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
         add_connection_options(parser)
-        parser.set_defaults(handler=run_motion, command_name=name)
+        parser.set_defaults(handler=run_motion, command_name=name.replace("-", "_"))
 
     text = "change bounded learning and campaign parameters from the next trial"
     parser = subparsers.add_parser("set", help=text, description=text)

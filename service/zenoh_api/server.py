@@ -102,6 +102,10 @@ class OperatedAxis(Protocol):
         """
         ...
 
+    async def clear_fault(self) -> None:
+        """Clear the board's latched faults, its e-stop included (the operator's word)."""
+        ...
+
     async def set_params(self, params: SetParams) -> None: ...
 
 

@@ -215,7 +215,8 @@ async def test_a_rogue_estop_is_a_latched_fault_the_daemon_never_clears(tmp_path
                 rogue.shutdown()
             assert axis.reason == ESTOP_LATCHED
             assert "board: ESTOP" in axis.status().faults
-            assert not axis.task_running  # no recovery loop probing (and clearing) the board
+            # no recovery loop probing (and clearing) the board: the task ends
+            await wait_for(lambda: not axis.task_running, "the campaign task ends")
             await asyncio.sleep(1.0)
             assert board.state is BoardState.FAULT and FaultFlag.ESTOP in board.fault_flags
             with pytest.raises(CommandRejected, match="e-stop"):

@@ -98,6 +98,11 @@ class FakeAxis:
         self._command(CommandName.ESTOP)
         self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign)
 
+    async def clear_fault(self) -> None:
+        self._command(CommandName.CLEAR_FAULT)
+        after = AxisState.STOPPED if self._facts.has_campaign else AxisState.IDLE
+        self._become(after, task_running=False, has_campaign=self._facts.has_campaign)
+
     async def set_params(self, params: SetParams) -> None:
         self._command(CommandName.SET)
         if params.learning_gain is not None and params.learning_gain >= 2 / DEFAULT_SHEAR_GAIN:
