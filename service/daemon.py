@@ -28,7 +28,7 @@ from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import Ledger
 from piezo_ilc.service.observer import DaemonObserver, ObserverFanout
 
-log = logging.getLogger("piezo_ilc.daemon")
+log = logging.getLogger(__name__)
 
 
 class DaemonState(StrEnum):
@@ -120,8 +120,13 @@ class Daemon:
                 try:
                     await self._axes[actuator.name].start()
                 except CommandRejected as exc:
-                    log.warning("axis=%s autostart refused: %s", actuator.name, exc.reason)
-        log.info("daemon started axes=%s ledger=%s", list(self._axes), self.config.ledger.path)
+                    log.warning(
+                        "autostart refused", extra={"axis": actuator.name, "reason": exc.reason}
+                    )
+        log.info(
+            "daemon started",
+            extra={"axes": ",".join(self._axes), "ledger": str(self.config.ledger.path)},
+        )
 
     async def _publish_status(self) -> None:
         period = self.config.status_period_s

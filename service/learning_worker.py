@@ -30,7 +30,7 @@ from piezo_ilc.service.learning import Learner, LearningError, LearningState, Tr
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.timeouts import LEARNING_SHUTDOWN_TIMEOUT_S, ORPHAN_POLL_S
 
-log = logging.getLogger("piezo_ilc.daemon")
+log = logging.getLogger(__name__)
 
 
 
@@ -166,4 +166,7 @@ class LearningWorker:
                 )
             except TimeoutError:
                 # the child finishes its update and exits on its own; stopping goes on
-                log.warning("learning process still busy after %.0f s", LEARNING_SHUTDOWN_TIMEOUT_S)
+                log.warning(
+                    "learning process still busy at shutdown",
+                    extra={"waited_s": LEARNING_SHUTDOWN_TIMEOUT_S},
+                )

@@ -12,7 +12,7 @@ from piezo_ilc.service.api.models import (
     WaveformPayload,
 )
 
-log = logging.getLogger("piezo_ilc.daemon")
+log = logging.getLogger(__name__)
 
 
 class DaemonObserver(Protocol):
@@ -48,7 +48,9 @@ class ObserverFanout:
                 getattr(observer, method)(payload)
             except Exception:  # an observer bug must not stop the actuator
                 self.failures += 1
-                log.exception("observer %r failed in %s", observer, method)
+                log.exception(
+                    "observer failed", extra={"observer": repr(observer), "method": method}
+                )
 
     def on_status(self, payload: StatusPayload) -> None:
         self._call("on_status", payload)

@@ -104,6 +104,6 @@ def test_daemon_process_with_zenoh_stops_cleanly_on_sigterm(tmp_path: Path) -> N
                 process.wait()
     text = log.read_text()
     assert code == 0, text
-    assert "level=info logger=piezo_ilc.daemon msg=\"daemon stopped\"" in text
+    assert "level=info logger=piezo_ilc.service.daemon msg=\"daemon stopped\"" in text
     assert "Traceback" not in text
     assert "zenoh operator surface not available" not in text
