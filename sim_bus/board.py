@@ -214,6 +214,8 @@ class SimulatedBoard:
         self.last_watchdog_delay_s: float | None = None  # set-point age when it tripped
         # (selection, alpha of its first sample, token) of every selection that took over
         self.bank_switches: list[tuple[tuple[int, int], float, int]] = []
+        # (first sample index, selection CRC) of every selection that took over
+        self.selection_log: list[tuple[int, int]] = []
         self.send_errors = 0
         self.overruns = 0
         self.setpoint_gaps = 0
@@ -506,12 +508,15 @@ class SimulatedBoard:
         if result is CommandResult.OK:
             self._heartbeat()  # report the switch (or the pending one) without delay
 
-    def _take_over(self, banks: tuple[int, int], token: int, alpha_raw: int) -> None:
+    def _take_over(self, banks: tuple[int, int], token: int, alpha_raw: int,
+                   offset: int = 0) -> None:
         self.selection, self.selection_token = banks, token
         self.selection_alpha_raw = alpha_raw
         self.pending = None
         self.switch_count += 1
         self.bank_switches.append((banks, alpha_raw * ALPHA_SCALE_RAD, token))
+        # what ran from which sample on: the truth a test holds the host's records against
+        self.selection_log.append((self.sample_index + offset, self.running_crc()))
 
     def _handle_uploads(self) -> None:
         while not self._cut_off.empty():
@@ -585,7 +590,7 @@ class SimulatedBoard:
             index = switch_index(alpha_raw, pending.switch_alpha_raw, direction)
             if index is not None:
                 old = self.selection
-                self._take_over(pending.banks, pending.token, int(alpha_raw[index]))
+                self._take_over(pending.banks, pending.token, int(alpha_raw[index]), index)
                 switched, first = True, index
         volts = np.zeros((4, n))
         if self.enabled:
