@@ -40,6 +40,10 @@ class ContactState:
     in_contact: tuple[bool, bool]
     anchor_offset: FloatArray  # (2,) b_g [m], meaningful only while in contact
     mover_position: float  # [m]
+    # tips [m] and clamp voltages above the threshold [V] at the last sample (None before
+    # the first): a touch-down in the first sample of the next chunk interpolates from them
+    last_tip: FloatArray | None = None
+    last_clamp_above: FloatArray | None = None
 
 
 def contact_mechanics(
@@ -77,6 +81,8 @@ def contact_mechanics(
     was_in_contact = list(state.in_contact)
     mover = state.mover_position
     position = np.empty(n)
+    last_tip = tip[:, 0] if state.last_tip is None else state.last_tip
+    last_above = above[:, 0] if state.last_clamp_above is None else state.last_clamp_above
     for start, end in zip(starts, ends, strict=True):
         run_code = int(code[start])
         touching = [bool(run_code & 1), bool(run_code & 2)]
@@ -89,7 +95,18 @@ def contact_mechanics(
                 here = mover
                 if touching[other] and was_in_contact[other]:
                     here = float(tip[other, start] + anchor[other])
-                anchor[group] = here - tip[group, start] + offsets[group]
+                # The clamp crossed the threshold between the previous sample and this
+                # one; landing at the sample instead would book the tips' relative motion
+                # over that fraction of a sample into the anchor, an offset that the mover
+                # then carries for ever (a beat pattern in time at high f_α).
+                tip_before = tip[group, start - 1] if start > 0 else last_tip[group]
+                above_before = above[group, start - 1] if start > 0 else last_above[group]
+                rise = float(above[group, start] - above_before)
+                late = float(above[group, start]) / rise if rise > 0.0 else 0.0
+                late = min(max(late, 0.0), 1.0)  # fraction of the interval after landing
+                tip_at_landing = tip[group, start] - late * (tip[group, start] - tip_before)
+                mover_at_landing = here - late * (here - mover)
+                anchor[group] = mover_at_landing - tip_at_landing + offsets[group]
         segment = slice(start, end)
         if not touching[0] and not touching[1]:
             position[segment] = mover
@@ -104,6 +121,8 @@ def contact_mechanics(
         in_contact=(was_in_contact[0], was_in_contact[1]),
         anchor_offset=anchor,
         mover_position=mover,
+        last_tip=tip[:, -1].copy(),
+        last_clamp_above=above[:, -1].copy(),
     )
     return position, new_state
 
