@@ -21,6 +21,13 @@ from piezo_ilc.service.learning.errors import ConfigurationError, DesignError
 from piezo_ilc.service.learning.tables import check_table_length
 
 DEFAULT_GAIN_RATIO = 0.5  # γ·ĉ: halves the error per trial and still converges for c < 4ĉ
+# An update may add at most this much RMS position noise per unit of measurement noise
+# (next RMS(e_td) ≈ σ·√(1 + g²): +4.4 % at 0.3); above, the update is shrunk by a ridge.
+DEFAULT_NOISE_GAIN_LIMIT = 0.3
+# Below this many samples per fitted parameter a trial is refused: even a well-spread
+# least-squares fit then has noise gain γĉ·√(m/N) > 0.25 at the default γĉ = 0.5.
+DEFAULT_MIN_SAMPLES_PER_PARAMETER = 4.0
+MAX_NOISE_GAIN_LIMIT = 10.0
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -120,6 +127,8 @@ class LearningConfig:
     constant: bool = True
     forgetting: float | Sequence[float] = 1.0
     forgetting_cutoff_harmonic: int | None = None
+    noise_gain_limit: float = DEFAULT_NOISE_GAIN_LIMIT
+    min_samples_per_parameter: float = DEFAULT_MIN_SAMPLES_PER_PARAMETER
 
     def __post_init__(self) -> None:
         if not isinstance(self.design, WaveformDesign):
@@ -142,6 +151,29 @@ class LearningConfig:
             raise ConfigurationError(
                 f"{self.harmonics} harmonics need a table of at least {4 * self.harmonics} "
                 f"entries to be represented (got {self.table_length})"
+            )
+        if self.rbf_count > self.table_length:
+            raise ConfigurationError(
+                f"{self.rbf_count} radial basis functions are more than the table's "
+                f"{self.table_length} entries can represent"
+            )
+        if not (
+            isinstance(self.noise_gain_limit, int | float)
+            and math.isfinite(self.noise_gain_limit)
+            and 0.0 < self.noise_gain_limit <= MAX_NOISE_GAIN_LIMIT
+        ):
+            raise ConfigurationError(
+                f"noise_gain_limit must be in (0, {MAX_NOISE_GAIN_LIMIT:g}], got "
+                f"{self.noise_gain_limit!r}"
+            )
+        if not (
+            isinstance(self.min_samples_per_parameter, int | float)
+            and math.isfinite(self.min_samples_per_parameter)
+            and self.min_samples_per_parameter >= 1.0
+        ):
+            raise ConfigurationError(
+                "min_samples_per_parameter must be a number >= 1, got "
+                f"{self.min_samples_per_parameter!r}"
             )
         if not (math.isfinite(self.rbf_width) and self.rbf_width >= 0.0):
             raise ConfigurationError(f"rbf_width must be finite and >= 0, got {self.rbf_width}")

@@ -37,3 +37,19 @@ class IllConditioned(LearningError):
 
 class StateMismatch(LearningError):
     """A learning state does not belong to this configuration, or is corrupt."""
+
+
+class InvalidTimeColumn(MalformedTrial):
+    """The time column is not strictly increasing or its sample rate is inconsistent."""
+
+
+class NonMonotonicAngle(MalformedTrial):
+    """α does not move monotonically in one direction (it reverses or stands still)."""
+
+
+class ImplausibleTrial(LearningError):
+    """The error is not plausible for the configured step size (e.g. a unit slip)."""
+
+
+class TooFewSamples(LearningError):
+    """Too few samples per parameter for an update whose noise the data can support."""

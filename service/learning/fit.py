@@ -52,14 +52,95 @@ ANGLE_RESOLUTION = 1e-9  # [rad] angles closer than this (mod 2π) count as one 
 DEFAULT_CHUNK = 1 << 16  # samples per accumulation step: bounded temporaries, few calls
 
 
+class ExponentialSums:
+    """Streaming Σ_k w_{r,k}·e^{inα_k}, n = 0…n_max, for several weight rows r.
+
+    Each angle is α_k = β_b + h·t_k with β_b the nearest of B grid points (h = 2π/B,
+    |t| ≤ ½); per-bin moments Σ w·t^p (p ≤ ``TAYLOR_ORDER``) are accumulated by
+    ``bincount`` and combined, once, by an FFT over the bins with the Taylor factors
+    (inh)^p/p!. Exact to double precision for B ≥ 32·n_max.
+    """
+
+    def __init__(self, n_max: int, rows: int) -> None:
+        self.n_max = int(n_max)
+        self.rows = int(rows)
+        self.bins = 1 << max(6, math.ceil(math.log2(BINS_PER_HARMONIC * max(self.n_max, 1))))
+        self._moments = np.zeros((self.rows, TAYLOR_ORDER + 1, self.bins))
+
+    def add(self, wrapped: FloatArray, weights: FloatArray) -> None:
+        """Accumulate angles in [0, 2π) (N,) with one weight per row and sample (rows, N)."""
+        scaled = wrapped * (self.bins / TWO_PI)
+        nearest = np.rint(scaled)
+        t = scaled - nearest  # in [-1/2, 1/2]
+        index = nearest.astype(np.int64) % self.bins
+        rows = weights.shape[0]
+        flat_index = (index[np.newaxis, :] + self.bins * np.arange(rows)[:, np.newaxis]).ravel()
+        power = np.ones_like(t)
+        for p in range(TAYLOR_ORDER + 1):
+            sums = np.bincount(flat_index, (weights * power).ravel(), minlength=rows * self.bins)
+            self._moments[:, p, :] += sums.reshape(rows, self.bins)
+            power = power * t
+
+    def sums(self) -> npt.NDArray[np.complex128]:
+        """Σ_k w_k e^{inα_k} for n = 0…n_max, every weight row: shape (rows, n_max + 1)."""
+        h = TWO_PI / self.bins
+        # Σ_b x_b e^{+inhb} of real x is conj(rfft(x)[n]); only n ≤ n_max < B/2 is needed
+        grid_sums = np.conj(np.fft.rfft(self._moments, axis=-1)[:, :, : self.n_max + 1])
+        n = np.arange(self.n_max + 1)
+        p = np.arange(TAYLOR_ORDER + 1)
+        factorial = np.array([math.factorial(int(k)) for k in p], dtype=np.float64)
+        coef = (1j * h * n[np.newaxis, :]) ** p[:, np.newaxis] / factorial[:, np.newaxis]
+        sums: npt.NDArray[np.complex128] = np.einsum("wpn,pn->wn", grid_sums, coef)
+        return sums
+
+
+def fourier_gram_block(sums: npt.NDArray[np.complex128], harmonics: int) -> FloatArray:
+    """Σ_k w_k·[cos iα_k; sin iα_k][cos jα_k; sin jα_k]ᵀ, (2M, 2M), from the weighted
+    exponential sums C_n + iS_n = Σ w e^{inα}, n = 0…2M (product-to-sum identities)."""
+    c, s = sums.real, sums.imag
+    i = np.arange(1, harmonics + 1)
+    diff = i[:, np.newaxis] - i[np.newaxis, :]
+    total = i[:, np.newaxis] + i[np.newaxis, :]
+    s_diff = np.sign(diff) * s[np.abs(diff)]
+    cc = 0.5 * (c[np.abs(diff)] + c[total])
+    ss = 0.5 * (c[np.abs(diff)] - c[total])
+    cs = 0.5 * (s[total] - s_diff)  # Σ cos(iα) sin(jα)
+    block: FloatArray = np.block([[cc, cs], [cs.T, ss]])
+    return block
+
+
+def fourier_projection(sums: npt.NDArray[np.complex128], harmonics: int) -> FloatArray:
+    """Σ_k w_k·[cos iα_k, sin iα_k] (i = 1…M) from Σ w e^{inα}; rows of ``sums`` stay rows."""
+    part = sums[..., 1 : harmonics + 1]
+    projection: FloatArray = np.concatenate([part.real, part.imag], axis=-1)
+    return projection
+
+
 @dataclass(frozen=True)
 class FitResult:
-    """Solution of one reconstruction: θ (m,), condition number of the scaled Gram."""
+    """Solution of one reconstruction: θ (m,), condition number of the scaled Gram.
+
+    ``ridge`` > 0 when the least-squares update would have added more noise than allowed
+    (``service.learning.solve``); ``noise_gain`` is the predicted RMS position noise the
+    update adds per unit of measurement noise, ``least_squares_noise_gain`` the same
+    without the ridge.
+    """
 
     theta: FloatArray
     condition: float
     sample_count: int
     residual_rms: float
+    ridge: float = 0.0
+    noise_gain: float = 0.0
+    least_squares_noise_gain: float = 0.0
+
+
+def residual_rms(
+    gram: FloatArray, rhs: FloatArray, theta: FloatArray, sum_e2: float, count: int
+) -> float:
+    """RMS of e − Φθ from the normal equations: ‖e‖² − 2θᵀr + θᵀGθ over N samples."""
+    residual = sum_e2 - 2.0 * float(theta @ rhs) + float(theta @ (gram @ theta))
+    return math.sqrt(max(residual, 0.0) / max(count, 1))
 
 
 class NormalEquations:
@@ -100,9 +181,8 @@ class NormalEquations:
         m_dense = len(dense_columns)
         self._g_dense = np.zeros((m_dense, m_dense))
         self._r_dense = np.zeros(m_dense)
+        self._sums: ExponentialSums | None = None
         if self._fourier is not None:
-            n_max = 2 * self._fourier.harmonics
-            self._bins = 1 << max(6, math.ceil(math.log2(BINS_PER_HARMONIC * n_max)))
             # weight rows: 0 = ones, 1 = error, 2… = dense columns other than the constant
             # (whose weights are the ones of row 0: one pass over the data fewer)
             constant = np.zeros(m_dense, dtype=bool)
@@ -113,7 +193,9 @@ class NormalEquations:
             rows = np.zeros(m_dense, dtype=np.int64)
             rows[self._own_row] = 2 + np.arange(int(self._own_row.sum()))
             self._weight_row = rows  # row of each dense column (0 for the constant)
-            self._moments = np.zeros((2 + int(self._own_row.sum()), TAYLOR_ORDER + 1, self._bins))
+            self._sums = ExponentialSums(
+                2 * self._fourier.harmonics, 2 + int(self._own_row.sum())
+            )
         self.sample_count = 0
         self._sum_e2 = 0.0
         self._alpha_min = math.inf
@@ -188,32 +270,10 @@ class NormalEquations:
         phi_d = self._dense_phi(a)
         self._g_dense += phi_d.T @ phi_d
         self._r_dense += phi_d.T @ e
-        if self._fourier is None:
+        if self._sums is None:
             return
-        scaled = wrapped * (self._bins / TWO_PI)
-        nearest = np.rint(scaled)
-        t = scaled - nearest  # in [-1/2, 1/2]
-        index = nearest.astype(np.int64) % self._bins
         weights = np.concatenate([np.ones((1, a.shape[0])), e[np.newaxis], phi_d.T[self._own_row]])
-        rows = weights.shape[0]
-        flat_index = (index[np.newaxis, :] + self._bins * np.arange(rows)[:, np.newaxis]).ravel()
-        power = np.ones_like(t)
-        for p in range(TAYLOR_ORDER + 1):
-            sums = np.bincount(flat_index, (weights * power).ravel(), minlength=rows * self._bins)
-            self._moments[:, p, :] += sums.reshape(rows, self._bins)
-            power = power * t
-
-    def _exp_sums(self, n_max: int) -> npt.NDArray[np.complex128]:
-        """Σ_k w_k e^{inα_k} for n = 0…n_max, every weight row: shape (rows, n_max + 1)."""
-        h = TWO_PI / self._bins
-        # Σ_b x_b e^{+inhb} of real x is conj(rfft(x)[n]); only n ≤ n_max < B/2 is needed
-        grid_sums = np.conj(np.fft.rfft(self._moments, axis=-1)[:, :, : n_max + 1])
-        n = np.arange(n_max + 1)
-        p = np.arange(TAYLOR_ORDER + 1)
-        factorial = np.array([math.factorial(int(k)) for k in p], dtype=np.float64)
-        coef = (1j * h * n[np.newaxis, :]) ** p[:, np.newaxis] / factorial[:, np.newaxis]
-        sums: npt.NDArray[np.complex128] = np.einsum("wpn,pn->wn", grid_sums, coef)
-        return sums
+        self._sums.add(wrapped, weights)
 
     def system(self) -> tuple[FloatArray, FloatArray]:
         """The accumulated (G, r) in θ order."""
@@ -223,26 +283,26 @@ class NormalEquations:
         dc = self._dense_columns
         gram[np.ix_(dc, dc)] = self._g_dense
         rhs[dc] = self._r_dense
-        if self._fourier is not None:
+        if self._fourier is not None and self._sums is not None:
             harmonics = self._fourier.harmonics
-            sums = self._exp_sums(2 * harmonics)
-            c, s = sums[0].real, sums[0].imag
-            i = np.arange(1, harmonics + 1)
-            diff = i[:, np.newaxis] - i[np.newaxis, :]
-            total = i[:, np.newaxis] + i[np.newaxis, :]
-            s_diff = np.sign(diff) * s[np.abs(diff)]
-            cc = 0.5 * (c[np.abs(diff)] + c[total])
-            ss = 0.5 * (c[np.abs(diff)] - c[total])
-            cs = 0.5 * (s[total] - s_diff)  # Σ cos(iα) sin(jα)
-            block = np.block([[cc, cs], [cs.T, ss]])
+            sums = self._sums.sums()
             fc = self._fourier_columns
-            gram[np.ix_(fc, fc)] = block
-            rhs[fc] = np.concatenate([sums[1, 1:].real[:harmonics], sums[1, 1:].imag[:harmonics]])
-            cross = sums[self._weight_row, 1 : harmonics + 1]  # (dense columns, harmonics)
-            cross_block = np.concatenate([cross.real, cross.imag], axis=1)  # (dense, 2M)
+            gram[np.ix_(fc, fc)] = fourier_gram_block(sums[0], harmonics)
+            rhs[fc] = fourier_projection(sums[1], harmonics)
+            cross_block = fourier_projection(sums[self._weight_row], harmonics)  # (dense, 2M)
             gram[np.ix_(dc, fc)] = cross_block
             gram[np.ix_(fc, dc)] = cross_block.T
         return gram, rhs
+
+    @property
+    def alpha_span(self) -> float:
+        """max α − min α of the samples added so far [rad]."""
+        return self._alpha_max - self._alpha_min if self.sample_count else 0.0
+
+    @property
+    def sum_squared_error(self) -> float:
+        """Σ e² of the samples added so far [m²]."""
+        return self._sum_e2
 
     def check(self) -> None:
         """Raise the specific LearningError when the data cannot support the fit."""

@@ -11,11 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.service.learning.basis import parameter_names, total_size
+from piezo_ilc.service.learning.basis import BasisFamily, parameter_names, total_size
 from piezo_ilc.service.learning.config import LearningConfig
+from piezo_ilc.service.learning.design import WaveformDesign
 from piezo_ilc.service.learning.errors import MalformedTrial
-from piezo_ilc.service.learning.fit import FitResult, NormalEquations
-from piezo_ilc.service.learning.metrics import TrialMetrics, trial_metrics, validated_trial
+from piezo_ilc.service.learning.fit import FitResult, NormalEquations, residual_rms
+from piezo_ilc.service.learning.metrics import TrialMetrics, tracking_error, trial_metrics
+from piezo_ilc.service.learning.solve import NoiseBlock, solve_bounded, table_moments
 from piezo_ilc.service.learning.state import LearningState
 from piezo_ilc.service.learning.tables import CHANNELS, WaveformTables, nominal_tables
 
@@ -47,9 +49,59 @@ class LearningOutcome:
     fit: FitResult
 
 
+def waveform_terms(
+    families: tuple[BasisFamily, ...], alpha: FloatArray, design: WaveformDesign
+) -> FloatArray:
+    """Read-only table terms of every parameter, (2, L, m): what a unit θ adds to s1, s2."""
+    terms = np.concatenate([f.waveform_terms(alpha, design) for f in families], axis=2)
+    terms.flags.writeable = False
+    return terms
+
+
+def limited_tables(
+    nominal: WaveformTables, terms: FloatArray, applied: npt.NDArray[np.bool_], theta: FloatArray
+) -> tuple[FloatArray, WaveformTables, tuple[VoltageLimit, ...]]:
+    """Tables for θ, scaling the applied correction down if it would leave the range.
+
+    Returns the θ actually used (scaled where limited: anti-windup, so the stored state
+    reproduces the emitted tables exactly), the tables and the limits applied.
+    """
+    correction = terms @ np.where(applied, theta, 0.0)  # (2, L): s1, s2 corrections [V]
+    shears_nominal = nominal.volts[2:]
+    requested = shears_nominal + correction
+    v_max = nominal.voltage_max
+    scale = 1.0
+    if np.max(np.abs(requested)) > v_max + LIMIT_TOLERANCE_V:
+        headroom = np.where(correction > 0.0, v_max - shears_nominal, -v_max - shears_nominal)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratios = np.where(correction != 0.0, headroom / correction, np.inf)
+        scale = float(max(0.0, min(1.0, float(np.min(ratios)))))
+    limits: list[VoltageLimit] = []
+    if scale < 1.0:
+        for k in range(2):
+            if np.max(np.abs(requested[k])) > v_max:
+                limits.append(
+                    VoltageLimit(
+                        CHANNELS[2 + k],
+                        float(requested[k].min()),
+                        float(requested[k].max()),
+                        scale,
+                    )
+                )
+        theta = np.where(applied, theta * scale, theta)
+        # rebuild from the stored θ so that tables(state) reproduces these exactly
+        correction = terms @ np.where(applied, theta, 0.0)
+    shears = np.clip(shears_nominal + correction, -v_max, v_max)  # clip: rounding only
+    volts = np.concatenate([nominal.volts[:2], shears])
+    tables = WaveformTables(volts, v_max, nominal.contact_threshold)
+    return theta, tables, tuple(limits)
+
+
 class Learner:
-    """α-domain ILC: θ_u ← Q·(θ_u + γ·θ_e), θ_e the least-squares fit of the trial's error
-    and Q the diagonal robustness filter of the configuration (``forgetting``)."""
+    """α-domain ILC with one table: θ_u ← Q·(θ_u + γ·θ_e), θ_e the least-squares fit of
+    the trial's error and Q the diagonal robustness filter of the configuration
+    (``forgetting``). The rate-aware learner (``RateAwareLearner``) keeps one such θ per
+    step frequency; this one is the paper's method as published."""
 
     def __init__(self, config: LearningConfig) -> None:
         self.config = config
@@ -58,15 +110,11 @@ class Learner:
         self.parameter_names = parameter_names(self.families)
         self.basis = tuple(f.description for f in self.families)
         self.nominal = nominal_tables(config.design, config.table_length)
-        alpha = self.nominal.alpha
-        terms = np.concatenate(
-            [f.waveform_terms(alpha, config.design) for f in self.families], axis=2
-        )  # (2, L, m)
-        terms.flags.writeable = False
-        self._terms = terms
+        self._terms = waveform_terms(self.families, self.nominal.alpha, config.design)
         self._applied = np.concatenate(
             [np.full(f.size, f.applied, dtype=bool) for f in self.families]
         )
+        self._noise_block = NoiseBlock(np.arange(self.size), table_moments(self._terms))
         forgetting = config.forgetting_factors()
         forgetting.flags.writeable = False
         self.forgetting = forgetting  # diagonal of Q, θ order
@@ -82,19 +130,35 @@ class Learner:
         )
 
     def error_of(self, alpha: npt.ArrayLike, position: npt.ArrayLike) -> FloatArray:
-        """e = κ·(α − α₀) − (y − y₀) [m] for one trial (validated 1-D arrays)."""
-        a, y = validated_trial(alpha, position, "position")
-        error: FloatArray = self.config.design.step_size * (a - a[0]) - (y - y[0])
-        return error
+        """The tracking error [m] of one trial (:func:`tracking_error`: offset removed)."""
+        return tracking_error(alpha, position, self.config.design.step_size)
 
     def fit(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> FitResult:
-        """Least-squares reconstruction of ``error`` on the basis (streaming, checked)."""
+        """Least-squares reconstruction of ``error`` on the basis (streaming, checked), with
+        the ridge that keeps the update's noise gain within ``noise_gain_limit``."""
         a = np.asarray(alpha, dtype=np.float64)
         if a.ndim != 1 or a.shape[0] == 0:
             raise MalformedTrial(f"alpha must be 1-D and non-empty, got shape {a.shape}")
         equations = NormalEquations(self.families, origin=float(a[0]))
         equations.add(a, error)
-        return equations.solve()
+        equations.check()
+        gram, rhs = equations.system()
+        solution = solve_bounded(
+            gram, rhs, [self._noise_block], self.config.gain_ratio,
+            self.config.noise_gain_limit, refuse_ill_conditioned=True,
+            names=self.parameter_names,
+        )
+        return FitResult(
+            theta=solution.theta,
+            condition=solution.condition,
+            sample_count=equations.sample_count,
+            residual_rms=residual_rms(
+                gram, rhs, solution.theta, equations.sum_squared_error, equations.sample_count
+            ),
+            ridge=solution.ridge,
+            noise_gain=solution.noise_gains[0],
+            least_squares_noise_gain=solution.least_squares_noise_gains[0],
+        )
 
     def reconstruct(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
         """θ_e such that e(α) ≈ Φ(α)·θ_e (non-periodic terms measured from α₀)."""
@@ -104,36 +168,7 @@ class Learner:
         self, theta: FloatArray
     ) -> tuple[FloatArray, WaveformTables, tuple[VoltageLimit, ...]]:
         """Tables for θ, scaling the applied correction down if it would leave the range."""
-        applied = np.where(self._applied, theta, 0.0)
-        correction = self._terms @ applied  # (2, L): s1, s2 corrections [V]
-        nominal = self.nominal.volts[2:]
-        requested = nominal + correction
-        v_max = self.config.design.voltage_max
-        scale = 1.0
-        if np.max(np.abs(requested)) > v_max + LIMIT_TOLERANCE_V:
-            headroom = np.where(correction > 0.0, v_max - nominal, -v_max - nominal)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratios = np.where(correction != 0.0, headroom / correction, np.inf)
-            scale = float(max(0.0, min(1.0, float(np.min(ratios)))))
-        limits: list[VoltageLimit] = []
-        if scale < 1.0:
-            for k in range(2):
-                if np.max(np.abs(requested[k])) > v_max:
-                    limits.append(
-                        VoltageLimit(
-                            CHANNELS[2 + k],
-                            float(requested[k].min()),
-                            float(requested[k].max()),
-                            scale,
-                        )
-                    )
-            theta = np.where(self._applied, theta * scale, theta)
-            # rebuild from the stored θ so that tables(state) reproduces these exactly
-            correction = self._terms @ np.where(self._applied, theta, 0.0)
-        shears = np.clip(nominal + correction, -v_max, v_max)  # clip: rounding only
-        volts = np.concatenate([self.nominal.volts[:2], shears])
-        tables = WaveformTables(volts, v_max, self.config.design.contact_threshold)
-        return theta, tables, tuple(limits)
+        return limited_tables(self.nominal, self._terms, self._applied, theta)
 
     def tables(self, state: LearningState) -> WaveformTables:
         """Waveform tables of a state (limited to the voltage range)."""

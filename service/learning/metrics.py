@@ -1,4 +1,9 @@
-"""Per-trial error metrics, including the trendline deviation e_td of the paper."""
+"""The tracking error of a trial and its metrics, including the paper's trendline deviation.
+
+``tracking_error`` is the one definition of e used by the learner, the CLI, the
+experiments and the daemon: e = κα − y with its mean removed, so that no single sample's
+noise becomes an offset and RMS(e) of a perfect actuator is the measurement noise.
+"""
 
 from __future__ import annotations
 
@@ -17,8 +22,9 @@ FloatArray = npt.NDArray[np.float64]
 class TrialMetrics:
     """Summary of one trial's error e(α) [m].
 
-    ``slope`` is the slope of e's best straight line in α [m/rad]; ``alpha_coverage`` the
-    α span of the trial [rad] (2π = one whole cycle).
+    ``rms_error`` and ``max_abs_error`` are of e with its mean removed (the offset is not
+    an error: see :func:`tracking_error`); ``slope`` is the slope of e's best straight line
+    in α [m/rad]; ``alpha_coverage`` the α span of the trial [rad] (2π = one whole cycle).
     """
 
     rms_error: float
@@ -42,6 +48,39 @@ def validated_trial(
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(v))):
         raise NonFiniteData(f"alpha or {what} contains NaN or infinite values")
     return a, v
+
+
+def tracking_error(
+    alpha: npt.ArrayLike, position: npt.ArrayLike, step_size: float
+) -> FloatArray:
+    r"""Tracking error of a trial with its offset removed.
+
+    .. math:: e_k = \kappa(\alpha_k - \bar\alpha) - (y_k - \bar y)
+
+    The reference κα is defined only up to where the trial starts, so the position offset
+    is not an error; removing the mean (rather than referencing the first sample, whose
+    noise would become an offset of the whole trial, floor √2·σ) leaves RMS(e) of an
+    actuator that follows κα exactly at σ·√(1 − 1/N), the measurement noise.
+
+    Parameters
+    ----------
+    alpha : array_like
+        Unwrapped commutation angles [rad], shape (N,), N >= 2.
+    position : array_like
+        Measured positions [m], shape (N,), any offset.
+    step_size : float
+        κ [m/rad].
+
+    Returns
+    -------
+    ndarray
+        e [m], shape (N,), mean zero.
+    """
+    a, y = validated_trial(alpha, position, "position")
+    if not (math.isfinite(step_size) and step_size > 0.0):
+        raise MalformedTrial(f"step size must be finite and > 0, got {step_size!r}")
+    error: FloatArray = step_size * (a - a.mean()) - (y - y.mean())
+    return error
 
 
 def _trend(a: FloatArray, e: FloatArray) -> tuple[float, float, float]:
@@ -75,15 +114,20 @@ def trend_deviation(alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
 
 
 def trial_metrics(alpha: npt.ArrayLike, error: npt.ArrayLike) -> TrialMetrics:
-    """RMS error, RMS of e_td, trend slope, max |e|, sample count and α coverage."""
+    """RMS error, RMS of e_td, trend slope, max |e|, sample count and α coverage.
+
+    The error's mean is removed before RMS and max (so an error referenced to any sample
+    gives the figures of :func:`tracking_error`).
+    """
     a, e = validated_trial(alpha, error)
     centre, offset, slope = _trend(a, e)
     deviation = e - offset - slope * (a - centre)
+    centred = e - offset
     return TrialMetrics(
-        rms_error=math.sqrt(float(e @ e) / e.shape[0]),
+        rms_error=math.sqrt(float(centred @ centred) / e.shape[0]),
         rms_trend_deviation=math.sqrt(float(deviation @ deviation) / e.shape[0]),
         slope=slope,
-        max_abs_error=float(np.max(np.abs(e))),
+        max_abs_error=float(np.max(np.abs(centred))),
         sample_count=int(e.shape[0]),
         alpha_coverage=float(a.max() - a.min()),
     )

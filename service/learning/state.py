@@ -161,11 +161,18 @@ class LearningState:
         (version 2) another forgetting filter."""
         try:
             data: Any = json.loads(text)
-        except (json.JSONDecodeError, TypeError) as exc:
-            raise StateMismatch(f"learning state is not valid JSON: {exc}") from exc
+        except (json.JSONDecodeError, TypeError, RecursionError, ValueError) as exc:
+            what = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+            raise StateMismatch(f"learning state is not valid JSON: {what}") from None
         if not isinstance(data, dict):
             raise StateMismatch("learning state must be a JSON object")
         version = data.get("version")
+        if data.get("format") == STATE_FORMAT and data.get("model") == "rate-aware":
+            raise StateMismatch(
+                f"this is a rate-aware learning state (version {version!r}, one table per "
+                "step frequency): read it with RateAwareState.from_json, not as a "
+                "single-table state"
+            )
         if (
             data.get("format") != STATE_FORMAT
             or isinstance(version, bool)

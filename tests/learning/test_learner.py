@@ -220,8 +220,12 @@ def test_metrics_and_trend_deviation() -> None:
     line = np.polyfit(alpha, etd, 1)
     np.testing.assert_allclose(line, [0.0, 0.0], atol=1e-18)
     assert metrics.rms_trend_deviation == pytest.approx(np.sqrt(np.mean(etd**2)), rel=1e-12)
-    assert metrics.rms_error == pytest.approx(np.sqrt(np.mean(error**2)), rel=1e-12)
-    assert metrics.max_abs_error == pytest.approx(np.max(np.abs(error)), rel=1e-12)
+    # RMS(e) and max |e| are of the error with its offset removed (tracking_error)
+    centred = error - error.mean()
+    assert metrics.rms_error == pytest.approx(np.sqrt(np.mean(centred**2)), rel=1e-12)
+    assert metrics.max_abs_error == pytest.approx(np.max(np.abs(centred)), rel=1e-12)
+    shifted = trial_metrics(alpha, error + 3e-7)  # the reference point does not matter
+    assert shifted.rms_error == pytest.approx(metrics.rms_error, rel=1e-9)
     assert metrics.sample_count == 4001
     assert metrics.alpha_coverage == pytest.approx(4 * TWO_PI)
     assert metrics.slope == pytest.approx(
