@@ -47,7 +47,11 @@ class ContactState:
 
 
 def contact_mechanics(
-    tip: FloatArray, clamp_volts: FloatArray, state: ContactState, params: ActuatorParams
+    tip: FloatArray,
+    clamp_volts: FloatArray,
+    state: ContactState,
+    params: ActuatorParams,
+    slip_scale: FloatArray | None = None,
 ) -> tuple[FloatArray, ContactState]:
     """Mover position for tip trajectories and clamp voltages.
 
@@ -61,6 +65,8 @@ def contact_mechanics(
         State after the previous sample.
     params : ActuatorParams
         Threshold, preload, engagement offsets and slip deflection.
+    slip_scale : ndarray, shape (n,), optional
+        Factor on the slip deflection per sample (a drifting friction); None: 1.
 
     Returns
     -------
@@ -114,7 +120,10 @@ def contact_mechanics(
             group = 0 if touching[0] else 1
             position[segment] = tip[group, segment] + anchor[group]
         else:
-            position[segment] = _takeover(tip[:, segment], above[:, segment], anchor, params)
+            scale = None if slip_scale is None else slip_scale[segment]
+            position[segment] = _takeover(
+                tip[:, segment], above[:, segment], anchor, params, scale
+            )
         mover = float(position[end - 1])
         was_in_contact = touching
     new_state = ContactState(
@@ -128,7 +137,11 @@ def contact_mechanics(
 
 
 def _takeover(
-    tip: FloatArray, above: FloatArray, anchor: FloatArray, params: ActuatorParams
+    tip: FloatArray,
+    above: FloatArray,
+    anchor: FloatArray,
+    params: ActuatorParams,
+    slip_scale: FloatArray | None,
 ) -> FloatArray:
     """Both groups in contact: stiffness-weighted position with stick/slip.
 
@@ -139,6 +152,8 @@ def _takeover(
     spread = tip[0] - tip[1]
     relative = spread + (anchor[0] - anchor[1])
     limit = params.slip_deflection_m * total / np.maximum(stiffness[0], stiffness[1])
+    if slip_scale is not None:
+        limit = limit * slip_scale
     if np.all(np.abs(relative) <= limit):
         b1 = np.full(tip.shape[1], anchor[0])
         b2 = np.full(tip.shape[1], anchor[1])

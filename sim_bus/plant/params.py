@@ -19,6 +19,11 @@ from typing import Any
 from piezo_ilc.sim_bus.plant.errors import ActuatorConfigError
 
 HYSTERESIS_MODELS = ("none", "prandtl-ishlinskii", "bouc-wen")
+# Drift is a slow change (about 1 % per minute for the operation tests); more than this
+# per minute is a different actuator, not drift.
+MAX_DRIFT_PER_MINUTE = 0.1
+# A drifting factor never leaves this band, however long the plant runs.
+DRIFT_FACTOR_BOUNDS = (0.5, 1.5)
 _PACKAGE = __name__.rpartition(".")[0]  # the shipped actuators live beside this module
 
 
@@ -35,8 +40,8 @@ class ActuatorParams:
     contact_threshold_v: float = 0.0
     contact_preload_v: float = 0.5
     amplifier_lag: bool = True
-    shear_time_constant_s: float = 30e-6
-    clamp_time_constant_s: float = 80e-6
+    shear_time_constant_s: float = 50e-6
+    clamp_time_constant_s: float = 250e-6
     # shear elements and the design values the waveform designer uses
     step_size_m_per_rad: float = 3e-7
     nominal_shear_gain_m_per_v: float = 3e-9
@@ -57,8 +62,8 @@ class ActuatorParams:
     hysteresis_operators: int = 6
     # rate-dependent gain (quasi-static logarithmic creep)
     creep: bool = True
-    creep_per_decade: float = 0.01
-    creep_time_constant_s: float = 0.05
+    creep_per_decade: float = 0.025
+    creep_time_constant_s: float = 1e-3
     creep_reference_rate_v_per_s: float = 720.0
     # encoder
     encoder_period_m: float = 0.5e-6
@@ -67,6 +72,9 @@ class ActuatorParams:
     # time-domain disturbance
     vibration_amplitude_m: float = 0.0
     vibration_frequency_hz: float = 120.0
+    # slow drift over the plant's running time (off by default): relative change per minute
+    shear_gain_drift_per_minute: float = 0.0
+    slip_deflection_drift_per_minute: float = 0.0
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -102,6 +110,12 @@ class ActuatorParams:
         for name in non_negative:
             if getattr(self, name) < 0.0:
                 raise ActuatorConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("shear_gain_drift_per_minute", "slip_deflection_drift_per_minute"):
+            if abs(getattr(self, name)) > MAX_DRIFT_PER_MINUTE:
+                raise ActuatorConfigError(
+                    f"|{name}| must be <= {MAX_DRIFT_PER_MINUTE} (a relative change per "
+                    f"minute), got {getattr(self, name)}"
+                )
         if not self.voltage_min < self.contact_threshold_v < self.voltage_max:
             raise ActuatorConfigError(
                 "need voltage_min < contact_threshold_v < voltage_max, got "
@@ -148,6 +162,16 @@ class ActuatorParams:
         return self.encoder_period_m / self.encoder_counts_per_period
 
     @property
+    def drifts(self) -> bool:
+        """True when any slow drift is configured."""
+        rates = (self.shear_gain_drift_per_minute, self.slip_deflection_drift_per_minute)
+        return any(rate != 0.0 for rate in rates)
+
+    def without_drift(self) -> ActuatorParams:
+        """The same actuator with every slow drift off."""
+        return self.replace(shear_gain_drift_per_minute=0.0, slip_deflection_drift_per_minute=0.0)
+
+    @property
     def shear_gains_m_per_v(self) -> tuple[float, float]:
         """Quasi-static shear gains of group 1 and group 2 [m/V]."""
         return (self.shear_gain_group1_m_per_v, self.shear_gain_group2_m_per_v)
@@ -176,11 +200,14 @@ class ActuatorParams:
         """Amplifier lag and creep off; everything else unchanged."""
         return self.replace(amplifier_lag=False, creep=False)
 
+    def measurement_only(self) -> ActuatorParams:
+        """Every disturbance of the mechanics off (α-reproducible sources, rate effects,
+        drift); the encoder's noise and quantisation and the vibration stay."""
+        return self.without_alpha_reproducible().without_rate_effects().without_drift()
+
     def ideal(self) -> ActuatorParams:
         """Every disturbance off: the mechanics should follow κ·α exactly."""
-        return self.without_alpha_reproducible().without_rate_effects().replace(
-            encoder_noise_m=0.0, vibration_amplitude_m=0.0
-        )
+        return self.measurement_only().replace(encoder_noise_m=0.0, vibration_amplitude_m=0.0)
 
 
 SECTIONS: dict[str, tuple[str, ...]] = {
@@ -207,6 +234,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     ),
     "encoder": ("encoder_period_m", "encoder_counts_per_period", "encoder_noise_m"),
     "vibration": ("vibration_amplitude_m", "vibration_frequency_hz"),
+    "drift": ("shear_gain_drift_per_minute", "slip_deflection_drift_per_minute"),
 }
 
 

@@ -24,7 +24,7 @@ from piezo_ilc.sim_bus.plant.bouc_wen import BoucWenShape, bouc_wen
 from piezo_ilc.sim_bus.plant.errors import PlantInputError
 from piezo_ilc.sim_bus.plant.mechanics import ContactState, contact_mechanics
 from piezo_ilc.sim_bus.plant.operators import clamp_scan, play_mean
-from piezo_ilc.sim_bus.plant.params import ActuatorParams
+from piezo_ilc.sim_bus.plant.params import DRIFT_FACTOR_BOUNDS, ActuatorParams
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -46,11 +46,19 @@ class PlantChunk:
 
 
 class StepperPlant:
-    """Simulated actuator, stepped with voltage samples at ``params.sample_rate_hz``."""
+    """Simulated actuator, stepped with voltage samples at ``params.sample_rate_hz``.
 
-    def __init__(self, params: ActuatorParams, seed: int = 0) -> None:
+    ``start_time_s`` is the plant's running time at its first sample; only the slow drift
+    (off by default) depends on it, so consecutive trials of one drifting actuator can each
+    start where the last one ended.
+    """
+
+    def __init__(self, params: ActuatorParams, seed: int = 0, start_time_s: float = 0.0) -> None:
+        if not math.isfinite(start_time_s):
+            raise PlantInputError(f"start_time_s must be finite, got {start_time_s}")
         self.params = params
         self.seed = seed
+        self.start_time_s = float(start_time_s)
         widths = np.arange(1, params.hysteresis_operators + 1, dtype=np.float64)
         self._play_widths = widths * (params.hysteresis_max_width_v / widths.size)
         self._amp_pole = np.array(
@@ -154,6 +162,8 @@ class StepperPlant:
         gains = np.array(params.shear_gains_m_per_v)[:, None] * self._rate_gain(
             shear, shear_previous
         )
+        if params.shear_gain_drift_per_minute != 0.0:
+            gains = gains * self._drift(params.shear_gain_drift_per_minute, shear.shape[1])
         tilts = np.array([params.clamp_tilt_group1_rad, params.clamp_tilt_group2_rad])[:, None]
         clamp_extension = params.clamp_gain_m_per_v * (lagged[0:2] - params.contact_threshold_v)
         tips: FloatArray = gains * strain_volts + tilts * clamp_extension
@@ -214,10 +224,21 @@ class StepperPlant:
         )
         return gain
 
+    def _drift(self, per_minute: float, n: int) -> FloatArray:
+        """Drift factor 1 + rate·t/60 s of the next ``n`` samples, t the running time."""
+        t = self.start_time_s + (self._sample_index + np.arange(n)) / self.params.sample_rate_hz
+        factor: FloatArray = np.clip(1.0 + per_minute * t / 60.0, *DRIFT_FACTOR_BOUNDS)
+        return factor
+
     def _mechanics(self, tip: FloatArray, clamp_volts: FloatArray) -> FloatArray:
         """Mover position at the output samples, contacts resolved on the sub-step grid."""
         params = self.params
         substeps = params.contact_substeps
+        slip_scale = None
+        if params.slip_deflection_drift_per_minute != 0.0:
+            slip_scale = np.repeat(
+                self._drift(params.slip_deflection_drift_per_minute, tip.shape[1]), substeps
+            )
         if substeps > 1:
             last_tip = self._last_tip if self._last_tip is not None else tip[:, 0]
             last_clamp = (
@@ -226,7 +247,9 @@ class StepperPlant:
             fraction = np.arange(1, substeps + 1, dtype=np.float64) / substeps
             tip = _refine(last_tip, tip, fraction)
             clamp_volts = _refine(last_clamp, clamp_volts, fraction)
-        position, self._contact = contact_mechanics(tip, clamp_volts, self._contact, params)
+        position, self._contact = contact_mechanics(
+            tip, clamp_volts, self._contact, params, slip_scale
+        )
         result: FloatArray = position[substeps - 1 :: substeps]
         return result
 

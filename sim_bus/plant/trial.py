@@ -18,10 +18,12 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 StepFrequency = float | Callable[[FloatArray], npt.ArrayLike]
 
-# Walking before t = 0 settles the creep rate estimate and the hysteresis memory, so a
-# trial starts from the state of an actuator that was already stepping at f_α(0), as it
-# is on the bench. Five creep time constants of the default actuator.
+# Walking before t = 0 settles the rate gain, the amplifier lags and the hysteresis memory,
+# so a trial starts from the state of an actuator that was already stepping at f_α(0), as
+# it is on the bench: at least this long, and at least one whole cycle (the hysteresis
+# memory of a fresh plant is wiped only by a full cycle of each shear).
 DEFAULT_WARMUP_S = 0.25
+DEFAULT_WARMUP_CYCLES = 1.0
 
 
 @dataclass(frozen=True)
@@ -38,14 +40,6 @@ class TrialRecord:
     step_size_m_per_rad: float
     sample_rate_hz: float
 
-    def error(self) -> FloatArray:
-        """Tracking error e = κ·(α − α₀) − (y − y₀) of the measured position [m]."""
-        kappa = self.step_size_m_per_rad
-        result: FloatArray = kappa * (self.alpha - self.alpha[0]) - (
-            self.position_measured - self.position_measured[0]
-        )
-        return result
-
 
 def validated_tables(tables_volts: npt.ArrayLike) -> FloatArray:
     """Tables as a float (4, L) array, L >= 2, finite; else :class:`PlantInputError`."""
@@ -58,7 +52,6 @@ def validated_tables(tables_volts: npt.ArrayLike) -> FloatArray:
     if not np.all(np.isfinite(tables)):
         raise PlantInputError("tables contain NaN or infinity")
     return tables
-
 
 
 def step_frequency_samples(f_alpha: StepFrequency, t: FloatArray) -> FloatArray:
@@ -80,6 +73,20 @@ def commutation_angle(t: FloatArray, f_samples: FloatArray, alpha0: float) -> Fl
     return alpha
 
 
+def warmup_samples(
+    f_alpha_hz: float,
+    sample_rate_hz: float,
+    warmup_s: float = DEFAULT_WARMUP_S,
+    warmup_cycles: float = DEFAULT_WARMUP_CYCLES,
+) -> int:
+    """Samples of the warm-up walk at ``f_alpha_hz``: ``warmup_s`` or ``warmup_cycles``
+    cycles, whichever is longer (only ``warmup_s`` when standing)."""
+    duration = warmup_s
+    if f_alpha_hz != 0.0:
+        duration = max(duration, warmup_cycles / abs(f_alpha_hz))
+    return round(duration * sample_rate_hz)
+
+
 def run_trial(
     params: ActuatorParams,
     tables_volts: npt.ArrayLike,
@@ -90,17 +97,24 @@ def run_trial(
     seed: int = 0,
     alpha0: float = 0.0,
     warmup_s: float = DEFAULT_WARMUP_S,
+    start_time_s: float = 0.0,
+    warmup_cycles: float = DEFAULT_WARMUP_CYCLES,
 ) -> TrialRecord:
     """Simulate one trial of ``duration_s`` from a fresh plant (after a warm-up).
 
-    The plant first walks ``warmup_s`` at the constant f_α(0), ending at α₀; then the
-    recorded trial runs with α = α₀ + 2π∫f_α dt and the tables interpolated at α.
+    The plant first walks at the constant f_α(0) for ``warmup_s`` or ``warmup_cycles``
+    cycles, whichever is longer (:func:`warmup_samples`), ending at α₀; then the recorded
+    trial runs with α = α₀ + 2π∫f_α dt and the tables interpolated at α.
+    ``start_time_s`` is the plant's running time at the first recorded sample (only a
+    drifting actuator depends on it).
     """
     tables = validated_tables(tables_volts)
     if not (math.isfinite(duration_s) and duration_s > 0.0):
         raise PlantInputError(f"duration_s must be a positive number, got {duration_s}")
     if not (math.isfinite(warmup_s) and warmup_s >= 0.0):
         raise PlantInputError(f"warmup_s must be >= 0, got {warmup_s}")
+    if not (math.isfinite(warmup_cycles) and warmup_cycles >= 0.0):
+        raise PlantInputError(f"warmup_cycles must be >= 0, got {warmup_cycles}")
     if not math.isfinite(alpha0):
         raise PlantInputError(f"alpha0 must be finite, got {alpha0}")
     if sample_rate_hz is not None and sample_rate_hz != params.sample_rate_hz:
@@ -113,8 +127,8 @@ def run_trial(
     f_samples = step_frequency_samples(f_alpha, t)
     alpha = commutation_angle(t, f_samples, alpha0)
     volts = sample_tables(tables, alpha)
-    plant = StepperPlant(params, seed=seed)
-    warmup_n = round(warmup_s * rate)
+    warmup_n = warmup_samples(float(f_samples[0]), rate, warmup_s, warmup_cycles)
+    plant = StepperPlant(params, seed=seed, start_time_s=start_time_s - warmup_n / rate)
     if warmup_n > 0:
         lead = np.arange(-warmup_n, 0) / rate
         plant.step(sample_tables(tables, alpha0 + 2.0 * math.pi * f_samples[0] * lead))

@@ -15,8 +15,8 @@ from piezo_ilc.sim_bus.plant import (
     load_actuator,
     reference_tables,
     run_trial,
-    trend_deviation,
 )
+from piezo_ilc.sim_bus.plant.trial import warmup_samples
 
 
 def test_tables_are_sampled_periodically_and_linearly() -> None:
@@ -55,7 +55,7 @@ def test_record_layout_and_measured_position() -> None:
 def test_trial_equals_stepping_the_plant_by_hand() -> None:
     params = load_actuator("stiff-hysteretic")
     tables = reference_tables(params)
-    record = run_trial(params, tables, 3.0, 0.3, seed=7, warmup_s=0.0)
+    record = run_trial(params, tables, 3.0, 0.3, seed=7, warmup_s=0.0, warmup_cycles=0.0)
     plant = StepperPlant(params, seed=7)
     assert_array_equal(plant.step(record.volts).encoder_counts, record.encoder_counts)
 
@@ -76,11 +76,14 @@ def test_bad_trial_input_raises(tables: np.ndarray, f_alpha: object, duration: f
         run_trial(load_actuator("default"), tables, f_alpha, duration)  # type: ignore[arg-type]
 
 
-def test_trend_deviation_removes_exactly_a_line() -> None:
-    alpha = np.linspace(0.0, 20.0, 500)
-    bump = 1e-8 * np.sin(alpha)
-    e_td = trend_deviation(alpha, 3e-9 + 2e-9 * alpha + bump)
-    assert_allclose(trend_deviation(alpha, e_td), e_td, rtol=0, atol=1e-20)
-    assert abs(np.polyfit(alpha, e_td, 1)[0]) < 1e-20
-    with pytest.raises(PlantInputError):
-        trend_deviation(np.zeros(5), np.zeros(5))
+def test_warm_up_walks_at_least_one_whole_cycle() -> None:
+    assert warmup_samples(1.0, 10_000.0) == 10_000  # 1 s at 1 Hz: one cycle
+    assert warmup_samples(-2.0, 10_000.0) == 5_000  # walking back: |f|
+    assert warmup_samples(21.0, 10_000.0) == 2_500  # the 0.25 s floor is longer
+    assert warmup_samples(0.0, 10_000.0) == 2_500  # standing: the time floor only
+    params = load_actuator("default")
+    tables = reference_tables(params)
+    record = run_trial(params, tables, 1.0, 0.2, seed=3)
+    plant = StepperPlant(params, seed=3)
+    plant.step(sample_tables(tables, 2 * math.pi * (np.arange(-10_000, 0) / 10_000.0)))
+    assert_array_equal(plant.step(record.volts).encoder_counts, record.encoder_counts)
