@@ -4,13 +4,13 @@ alternatives, on the simulated actuator with the learning core (no bus, no async
 ``piezo-ilc experiment NAME`` runs one; see docs/experiments.md. Public API:
 ``registry.run_experiment(name, ExperimentOptions(...))``, the methods of
 ``service.experiments.methods`` behind ``CompensationMethod``, ``runner.run_campaign`` /
-``run_side_by_side`` on any ``runner.TrialSimulator``, and ``simulator.PlantSimulator``.
+``run_side_by_side`` on any ``runner.TrialSimulator``, ``simulator.PlantSimulator``, and
+``analysis`` (noise floor, α-reproducibility) on the learning core's error definitions.
 """
 
 from piezo_ilc.service.experiments.errors import (
     ExperimentError,
     MethodConfigError,
-    MissingPiece,
     TrialDataError,
     UnknownExperiment,
 )
@@ -28,7 +28,6 @@ __all__ = [
     "ExperimentOptions",
     "ExperimentResult",
     "MethodConfigError",
-    "MissingPiece",
     "TrialDataError",
     "UnknownExperiment",
     "get_experiment",

@@ -1,17 +1,53 @@
-"""Pieces shared by the named experiments: schedules, methods, output files, plot style."""
+"""Pieces shared by the named experiments: options and results, schedules, output files,
+plot style."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from piezo_ilc.service.experiments.errors import MissingPiece
 from piezo_ilc.service.experiments.trial import FAlpha
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+DEFAULT_OUT_ROOT = Path("runs/experiments")
+DEFAULT_SEED = 0
+ACTUATORS = ("default", "stiff-hysteretic")
+Progress = Callable[[str], None]  # receives one line of progress text
+
+
+@dataclass(frozen=True)
+class ExperimentOptions:
+    """Options shared by every experiment (the CLI flags).
+
+    ``progress`` receives a line of text whenever a part of a long experiment is done
+    (None: silent).
+    """
+
+    seed: int = DEFAULT_SEED
+    out_dir: Path = DEFAULT_OUT_ROOT
+    actuators: tuple[str, ...] = ()  # empty: the experiment's own default
+    progress: Progress | None = None
+
+    def report(self, line: str) -> None:
+        """Pass a line of progress on, if anyone listens."""
+        if self.progress is not None:
+            self.progress(line)
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    """Files an experiment wrote and a printable summary of its figures."""
+
+    name: str
+    seed: int
+    csv_paths: list[Path] = field(default_factory=list)
+    png_paths: list[Path] = field(default_factory=list)
+    summary: str = ""
 
 TRIAL_COUNT = 21  # trials 0…20: "after 20 trials" is the error measured in trial 20
 BLOCK_LENGTH = 5  # trials per step frequency in the cycling schedules (paper Figs. 10, 13)
@@ -36,16 +72,6 @@ def constant_schedule(
     frequency_hz: float = CONSTANT_FREQUENCY_HZ, trial_count: int = TRIAL_COUNT
 ) -> list[FAlpha]:
     return [frequency_hz] * trial_count
-
-
-def require(module: str) -> Any:
-    """Import a project piece, or raise ``MissingPiece`` saying which one is missing."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as error:
-        raise MissingPiece(f"experiments need {module}, which does not import: {error}") from error
 
 
 def output_dir(out_dir: Path) -> Path:

@@ -1,4 +1,4 @@
-"""`compare`: the five methods side by side, both actuators, constant and varying f_α.
+"""`compare`: the methods side by side, both actuators, constant and varying f_α.
 
 Same plant, same trials, same noise: every method of one (actuator, schedule) cell runs
 the same trial seeds, so trial j sees the same noise realisation whatever the method.
@@ -6,18 +6,22 @@ the same trial seeds, so trial j sees the same noise realisation whatever the me
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from piezo_ilc.service.experiments.common import (
+    ACTUATORS,
     CONVERGED_MULTIPLE,
     FIG10_FREQUENCIES_HZ,
     REPORT_AFTER,
     TRIAL_COUNT,
     TRIAL_DURATION_S,
+    ExperimentOptions,
+    ExperimentResult,
+    Progress,
     constant_schedule,
     cycling_schedule,
     format_ratio,
@@ -30,20 +34,32 @@ from piezo_ilc.service.experiments.methods import (
     BinnedCorrection,
     CompensationMethod,
     NoLearning,
+    RateAwareILC,
     TimeDomainILC,
 )
-from piezo_ilc.service.experiments.registry import ACTUATORS, ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
 from piezo_ilc.service.experiments.simulator import PlantSimulator
 from piezo_ilc.service.experiments.trial import FAlpha
+from piezo_ilc.service.learning import LearningConfig, RateAwareConfig
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-METHOD_ORDER = ("nominal", "time-ILC", "binned", "alpha-RBF", "alpha-Fourier+slope")
+METHOD_ORDER = (
+    "nominal", "time-ILC", "time-ILC γĉ=0.5", "binned", "alpha-RBF", "alpha-RBF+slope",
+    "alpha-Fourier+slope", "rate-aware",
+)
+TIME_METHODS = ("time-ILC", "time-ILC γĉ=0.5")
+ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-RBF+slope", "alpha-Fourier+slope", "rate-aware")
+SLOPE_METHODS = ("alpha-RBF+slope", "alpha-Fourier+slope", "rate-aware")
+# RBF + slope converges slower (its Gram is ill-conditioned: the ridge shrinks it), and on
+# the stiff actuator the voltage limit scales its whole correction (see docs/experiments.md)
+FAST_ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-Fourier+slope", "rate-aware")
 BIN_COUNT = 1024
 RBF_COUNT = 200  # about as many parameters as M = 100 harmonics (200 + slope)
 HARMONICS = 100
+SOFT_GAIN_RATIO = 0.5  # the time-domain ILC also at γĉ = 0.5: it carries less trial noise
+SOFT_SETTLING_TRIALS = 5  # (1 − 0.5)^5: γĉ = 0.5 is within 3 % of its end after five trials
 
 
 @dataclass(frozen=True)
@@ -64,15 +80,17 @@ def schedules(trial_count: int = TRIAL_COUNT) -> dict[str, list[FAlpha]]:
 
 
 def make_methods(simulator: PlantSimulator, gain_ratio: float = 1.0) -> list[CompensationMethod]:
-    """The five methods, all with the same learning gain γ = gain_ratio / ĉ."""
-    from piezo_ilc.service.learning import LearningConfig
-
+    """The methods of ``METHOD_ORDER``, all with the learning gain γ = gain_ratio / ĉ (and
+    the time-domain ILC once more at γĉ = ``SOFT_GAIN_RATIO``)."""
     design = simulator.design
     nominal = simulator.nominal_volts
     gain = gain_ratio / design.shear_gain
+    fourier = LearningConfig(design=design, learning_gain=gain, harmonics=HARMONICS, slope=True)
     return [
         NoLearning(nominal),
         TimeDomainILC(nominal, gain, design.step_size, offset_limit_volts=design.voltage_max),
+        TimeDomainILC(nominal, SOFT_GAIN_RATIO / design.shear_gain, design.step_size,
+                      offset_limit_volts=design.voltage_max, name="time-ILC γĉ=0.5"),
         BinnedCorrection(nominal, gain, design.step_size, bin_count=BIN_COUNT),
         AlphaDomainILC(
             "alpha-RBF",
@@ -81,9 +99,12 @@ def make_methods(simulator: PlantSimulator, gain_ratio: float = 1.0) -> list[Com
             learn_trend_deviation=True,
         ),
         AlphaDomainILC(
-            "alpha-Fourier+slope",
-            LearningConfig(design=design, learning_gain=gain, harmonics=HARMONICS, slope=True),
+            "alpha-RBF+slope",
+            LearningConfig(design=design, learning_gain=gain, harmonics=0,
+                           rbf_count=RBF_COUNT, slope=True),
         ),
+        AlphaDomainILC("alpha-Fourier+slope", fourier),
+        RateAwareILC("rate-aware", RateAwareConfig(fourier)),
     ]
 
 
@@ -93,21 +114,25 @@ def run_cells(
     trial_count: int = TRIAL_COUNT,
     duration_s: float = TRIAL_DURATION_S,
     schedule_set: dict[str, list[FAlpha]] | None = None,
+    progress: Progress | None = None,
 ) -> list[Cell]:
     """Every method on every (actuator, schedule) cell (``schedules()`` unless given)."""
     cells: list[Cell] = []
     chosen = schedule_set if schedule_set is not None else schedules(trial_count)
+    total = len(actuators) * len(chosen)
     for actuator in actuators:
         simulator = PlantSimulator(actuator)
         for schedule_name, schedule in chosen.items():
+            if progress is not None:
+                progress(f"compare: cell {len(cells) + 1}/{total}, {actuator}, {schedule_name}")
             campaigns = run_side_by_side(
-                make_methods(simulator), simulator, schedule, duration_s, seed
+                make_methods(simulator), simulator, schedule, duration_s, seed,
+                progress=progress,
             )
             cells.append(Cell(actuator, schedule_name, campaigns))
     return cells
 
 
-ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-Fourier+slope")
 
 
 @dataclass(frozen=True)
@@ -141,37 +166,74 @@ def conclusions(cells: Sequence[Cell]) -> list[Conclusion]:
     for cell in cells:
         name = f"{cell.actuator}, {cell.schedule_name}"
         methods = _by_name(cell)
+
+        def claim(statement: str, holds: bool, name: str = name) -> None:
+            found.append(Conclusion(name, statement, bool(holds)))
+
         nominal = methods["nominal"].floor_ratios()
-        for method in ("time-ILC", *ALPHA_METHODS):
+        for method in (*TIME_METHODS, *ALPHA_METHODS):
             ratios = methods[method].floor_ratios()
-            found.append(Conclusion(
-                name, f"{method} lowers RMS(e_td) to under half the nominal one by trial 3",
-                bool(ratios[3] < 0.5 * nominal[3])))
-        for method in ALPHA_METHODS:
+            claim(f"{method} lowers RMS(e_td) to under half the nominal one by trial 3",
+                  ratios[3] < 0.5 * nominal[3])
+        for method in FAST_ALPHA_METHODS:
             reached = methods[method].trials_to_reach(CONVERGED_MULTIPLE)
-            found.append(Conclusion(
-                name, f"{method} reaches {CONVERGED_MULTIPLE}× the floor within 3 trials",
-                reached is not None and reached <= 3))
+            claim(f"{method} reaches {CONVERGED_MULTIPLE}× the floor within 3 trials",
+                  reached is not None and reached <= 3)
         changed = changed_trials(methods["nominal"])
-        time_ilc = methods["time-ILC"].floor_ratios()
         if changed:
             worst_alpha = max(float(np.mean(methods[m].floor_ratios()[changed]))
-                              for m in ALPHA_METHODS)
-            found.append(Conclusion(
-                name, "time-ILC is at least 3× worse than every α-domain method right after "
-                "each change of f_α", bool(np.mean(time_ilc[changed]) >= 3.0 * worst_alpha)))
-        else:
-            found.append(Conclusion(
-                name, "time-ILC converges to within 2× the floor at constant f_α",
-                bool(np.all(time_ilc[3:] < 2.0))))
+                              for m in FAST_ALPHA_METHODS)
+            for method in TIME_METHODS:
+                ratio = float(np.mean(methods[method].floor_ratios()[changed]))
+                claim(f"{method} is at least 3× worse than binned, RBF, Fourier+slope and "
+                      "rate-aware right after each change of f_α", ratio >= 3.0 * worst_alpha)
+            _rate_aware_claims(methods, claim)
+        elif len(nominal) > 2 * SOFT_SETTLING_TRIALS:
+            # the second half of the campaign: both have converged by then
+            hard, soft = (
+                methods[m].floor_ratios()[len(nominal) // 2 :] for m in TIME_METHODS
+            )
+            claim("time-ILC converges to within 2× the floor at constant f_α, at both gains",
+                  bool(np.all(hard < 2.0) and np.all(soft < 2.0)))
+            claim("time-ILC at γĉ = 0.5 settles closer to the floor than at γĉ = 1 (it carries "
+                  "less of each trial's noise)", float(np.mean(soft)) < float(np.mean(hard)))
         settled = settled_trials(methods["nominal"])
-        fourier = float(np.mean(methods["alpha-Fourier+slope"].series("rms_error")[settled]))
-        others = min(float(np.mean(c.series("rms_error")[settled]))
-                     for c in cell.campaigns if c.method != "alpha-Fourier+slope")
-        found.append(Conclusion(
-            name, "only Fourier+slope removes the slope: its mean RMS(e) over settled trials "
-            "is under 0.2× every other method's", bool(fourier < 0.2 * others)))
+        without_slope = min(
+            float(np.mean(c.series("rms_error")[settled]))
+            for c in cell.campaigns if c.method not in SLOPE_METHODS
+        )
+        for method in ("alpha-Fourier+slope", "rate-aware"):
+            with_slope = float(np.mean(methods[method].series("rms_error")[settled]))
+            claim(f"{method} removes the slope: its mean RMS(e) over settled trials is under "
+                  "0.2× that of every method without a slope term",
+                  with_slope < 0.2 * without_slope)
     return found
+
+
+def _rate_aware_claims(
+    methods: dict[str, Campaign], claim: Callable[[str, bool], None]
+) -> None:
+    """Varying f_α: the rate-aware model is right at a frequency it learned before (the
+    return to 1 Hz, trial 20) and one between learned knots (the first 17 Hz trial)."""
+    frequencies = methods["nominal"].series("f_alpha_hz")
+    error = {m: methods[m].series("rms_error") for m in ("alpha-Fourier+slope", "rate-aware")}
+    e_td = {m: methods[m].floor_ratios() for m in ("alpha-Fourier+slope", "rate-aware")}
+    last = len(frequencies) - 1
+    if last >= 20 and frequencies[last] == frequencies[0]:
+        fourier, rate_aware = error["alpha-Fourier+slope"][last], error["rate-aware"][last]
+        claim("rate-aware: back at the first frequency (trial 20) RMS(e) is under 0.2× "
+              "Fourier+slope's", rate_aware < 0.2 * fourier)
+        claim("rate-aware: back at the first frequency its RMS(e_td) is at most "
+              "Fourier+slope's (the α-periodic part depends on f_α too)",
+              e_td["rate-aware"][last] <= e_td["alpha-Fourier+slope"][last])
+    between = [
+        j for j in changed_trials(methods["nominal"])
+        if frequencies[:j].min() < frequencies[j] < frequencies[:j].max()
+    ]
+    for j in between:
+        claim(f"rate-aware: trial {j} at {frequencies[j]:g} Hz, never visited but between "
+              "learned frequencies, has RMS(e) under 0.2× Fourier+slope's",
+              error["rate-aware"][j] < 0.2 * error["alpha-Fourier+slope"][j])
 
 
 def ranking(cell: Cell, after: int = 1) -> list[str]:
@@ -229,7 +291,7 @@ def plot(cells: Sequence[Cell]) -> Figure:
 def run(options: ExperimentOptions) -> ExperimentResult:
     """Run the comparison; write ``compare.csv`` and ``compare.png``."""
     actuators = options.actuators or ACTUATORS
-    cells = run_cells(actuators, options.seed)
+    cells = run_cells(actuators, options.seed, progress=options.progress)
     out = output_dir(options.out_dir)
     rows = []
     for cell in cells:

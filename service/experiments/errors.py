@@ -22,7 +22,3 @@ class TrialDataError(ExperimentError, ValueError):
 
 class MethodConfigError(ExperimentError, ValueError):
     """A compensation method was configured with values it cannot work with."""
-
-
-class MissingPiece(ExperimentError, ImportError):
-    """A project piece an experiment needs (learning core, plant, guard) is not importable."""

@@ -15,18 +15,20 @@ from piezo_ilc.service.experiments.common import (
     FIG10_FREQUENCIES_HZ,
     TRIAL_COUNT,
     TRIAL_DURATION_S,
+    ExperimentOptions,
+    ExperimentResult,
     cycling_schedule,
     new_figure,
     output_dir,
     save_figure,
 )
 from piezo_ilc.service.experiments.methods import AlphaDomainILC
-from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.learning import LearningConfig
 
 FIG11_TRIALS = (0, 5, 9, 10, 15)
 # the last two trials of each block: is what learning leaves reproducible, and in what?
@@ -41,8 +43,6 @@ def learn_campaign(
     duration_s: float = TRIAL_DURATION_S, keep_trials: tuple[int, ...] = FIG11_TRIALS,
 ) -> tuple[PlantSimulator, Campaign]:
     """The Fig. 10 campaign: γ = 1/ĉ, M = 100 harmonics plus the slope."""
-    from piezo_ilc.service.learning import LearningConfig
-
     simulator = PlantSimulator(actuator)
     design = simulator.design
     method = AlphaDomainILC(

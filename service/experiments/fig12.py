@@ -9,9 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezo_ilc.service.experiments.common import TRIAL_COUNT, new_figure, output_dir, save_figure
+from piezo_ilc.service.experiments.common import (
+    TRIAL_COUNT,
+    ExperimentOptions,
+    ExperimentResult,
+    new_figure,
+    output_dir,
+    save_figure,
+)
 from piezo_ilc.service.experiments.fig10 import learn_campaign
-from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import write_csv
 
 CHANNEL_NAMES = ("c1", "c2", "s1", "s2")

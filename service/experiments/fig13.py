@@ -13,6 +13,8 @@ from piezo_ilc.service.experiments.common import (
     FIG13_FREQUENCIES_HZ,
     TRIAL_COUNT,
     TRIAL_DURATION_S,
+    ExperimentOptions,
+    ExperimentResult,
     cycling_schedule,
     format_ratio,
     new_figure,
@@ -21,9 +23,9 @@ from piezo_ilc.service.experiments.common import (
 )
 from piezo_ilc.service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
 from piezo_ilc.service.experiments.methods import AlphaDomainILC, CompensationMethod, NoLearning
-from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_side_by_side, write_csv
 from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.learning import LearningConfig
 
 DEFAULT_ACTUATOR = "stiff-hysteretic"
 HARMONICS = 100
@@ -33,8 +35,6 @@ def campaigns(
     actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
     duration_s: float = TRIAL_DURATION_S,
 ) -> tuple[PlantSimulator, list[Campaign]]:
-    from piezo_ilc.service.learning import LearningConfig
-
     simulator = PlantSimulator(actuator)
     design = simulator.design
     model = HysteresisModel.simple_for(simulator.params)

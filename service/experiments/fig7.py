@@ -10,22 +10,33 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezo_ilc.service.experiments.common import new_figure, output_dir, require, save_figure
-from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
+from piezo_ilc.service.experiments.analysis import (
+    FIG7_FREQUENCIES_HZ,
+    alpha_reproducibility,
+    record_error,
+    rms,
+)
+from piezo_ilc.service.experiments.common import (
+    ExperimentOptions,
+    ExperimentResult,
+    new_figure,
+    output_dir,
+    save_figure,
+)
 from piezo_ilc.service.experiments.runner import trial_seed, write_csv
 from piezo_ilc.service.experiments.simulator import PlantSimulator
+from piezo_ilc.service.learning import trend_deviation
 
 DURATION_S = 2.0  # two cycles at 1 Hz: the common α range of all four trials
 ZOOM_RAD = (3.05, 3.2)  # around the takeover at α ≈ π, where e_td changes fastest
 
 
 def run(options: ExperimentOptions) -> ExperimentResult:
-    plant = require("piezo_ilc.sim_bus.plant")
     actuator = options.actuators[0] if options.actuators else "default"
     simulator = PlantSimulator(actuator)
     seed = trial_seed(options.seed, 0)
-    result = plant.alpha_reproducibility(
-        simulator.params, simulator.nominal_volts, plant.FIG7_FREQUENCIES_HZ, DURATION_S,
+    result = alpha_reproducibility(
+        simulator.params, simulator.nominal_volts, FIG7_FREQUENCIES_HZ, DURATION_S,
         seed=seed,
     )
     out = output_dir(options.out_dir)
@@ -34,14 +45,14 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     for index, (frequency, record) in enumerate(
         zip(result.frequencies_hz, result.records, strict=True)
     ):
-        deviation = plant.trend_deviation(record.alpha, record.error())
+        deviation = trend_deviation(record.alpha, record_error(record))
         others = [k for k in range(count) if k != index]
         rows.append({
             "trial": index,
             "seed": seed + index,  # alpha_reproducibility seeds trial k with seed + k
             "f_alpha_hz": float(frequency),
             "sample_count": int(record.t.size),
-            "rms_error": float(np.sqrt(np.mean(record.error() ** 2))),
+            "rms_error": rms(record_error(record)),
             "rms_trend_deviation": float(np.sqrt(np.mean(deviation**2))),
             "min_correlation_alpha": float(np.min(result.correlation_alpha[index, others])),
             "max_abs_correlation_time": float(
@@ -61,7 +72,7 @@ def run(options: ExperimentOptions) -> ExperimentResult:
         record = result.records[index]
         relative = record.alpha - record.alpha[0]
         common = relative <= result.alpha_grid[-1]
-        samples_td = plant.trend_deviation(relative[common], record.error()[common])
+        samples_td = trend_deviation(relative[common], record_error(record)[common])
         window = (relative[common] >= ZOOM_RAD[0]) & (relative[common] <= ZOOM_RAD[1])
         zoom.plot(relative[common][window], samples_td[window] * 1e9, "o",
                   markersize=1.5 + 1.5 * index, fillstyle="none", linewidth=0, label=label)

@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from piezo_ilc.service.experiments.errors import MethodConfigError
 from piezo_ilc.service.experiments.methods import CompensationMethod
 from piezo_ilc.service.experiments.trial import SHEAR_CHANNELS, Command, FloatArray, TrialData
-
-if TYPE_CHECKING:
-    from piezo_ilc.sim_bus.plant import ActuatorParams
+from piezo_ilc.sim_bus.plant import ActuatorParams
 
 INVERSE_TOLERANCE_V = 1e-6  # far below one DAC code (250 V / 32767 ≈ 7.6 mV)
 INVERSE_MAX_SWEEPS = 60  # f ≤ 0.8 reaches the tolerance from 250 V well within this

@@ -9,15 +9,18 @@ for a :class:`Command` and then shown the :class:`TrialData` that came back:
   k: what one would do without the insight that the disturbance lives in α.
 - :class:`BinnedCorrection`: a position-binned correction table as in motor anticogging:
   the error averaged per α bin, added to both shear tables with a gain.
-- :class:`AlphaDomainILC`: the learning core (``service.learning.Learner``), with periodic
-  radial basis functions (the 2020 variant) or Fourier harmonics plus the slope term (the
-  2023 method), depending on the ``LearningConfig`` it is given.
+- :class:`AlphaDomainILC`: the learning core's single-table learner
+  (``service.learning.Learner``), with periodic radial basis functions (the 2020 variant,
+  with or without the slope term) or Fourier harmonics plus the slope term (the 2023
+  method), depending on the ``LearningConfig`` it is given.
+- :class:`RateAwareILC`: the rate-aware learner (``service.learning.RateAwareLearner``):
+  one table per knot frequency, blended by f_α on the board.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -26,12 +29,18 @@ from piezo_ilc.service.experiments.trial import (
     SHEAR_CHANNELS,
     Command,
     FloatArray,
+    KnotSet,
     TrialData,
-    tracking_error,
 )
-
-if TYPE_CHECKING:
-    from piezo_ilc.service.learning import LearningConfig
+from piezo_ilc.service.learning import (
+    Learner,
+    LearningConfig,
+    RateAwareConfig,
+    RateAwareLearner,
+    RateAwareOutcome,
+    tracking_error,
+    trend_deviation,
+)
 
 
 class CompensationMethod(Protocol):
@@ -54,21 +63,6 @@ class CompensationMethod(Protocol):
 def _check_gain(learning_gain: float) -> None:
     if not (math.isfinite(learning_gain) and learning_gain > 0.0):
         raise MethodConfigError(f"learning gain must be finite and > 0, got {learning_gain}")
-
-
-def remove_line(alpha: FloatArray, error: FloatArray) -> FloatArray:
-    """The error minus its least-squares straight line in α (the trendline deviation).
-
-    Parameters
-    ----------
-    alpha : (N,) unwrapped angle [rad].
-    error : (N,) error [m].
-    """
-    centred = alpha - alpha.mean()
-    regressors = np.column_stack((np.ones_like(centred), centred))
-    coefficients, *_ = np.linalg.lstsq(regressors, error, rcond=None)
-    residual: FloatArray = error - regressors @ coefficients
-    return residual
 
 
 class NoLearning:
@@ -111,8 +105,6 @@ class TimeDomainILC:
     disturbance itself. A trial of another length is truncated or padded with zeros.
     """
 
-    name = "time-ILC"
-
     def __init__(
         self,
         nominal_volts: FloatArray,
@@ -120,8 +112,10 @@ class TimeDomainILC:
         step_size: float,
         offset_limit_volts: float,
         detrend: bool = True,
+        name: str = "time-ILC",
     ) -> None:
         _check_gain(gain_volts_per_metre)
+        self.name = name
         if not offset_limit_volts > 0.0:
             raise MethodConfigError(f"offset limit must be > 0, got {offset_limit_volts}")
         self._tables = nominal_volts.copy()
@@ -143,7 +137,7 @@ class TimeDomainILC:
     def learn(self, trial: TrialData) -> None:
         error = tracking_error(trial.alpha, trial.position, self._step_size)
         if self._detrend:
-            error = remove_line(trial.t, error)
+            error = trend_deviation(trial.t, error)
         offset = self._offset_for(trial.sample_count) + self._gain * error
         self._offset = np.clip(offset, -self._limit, self._limit)
 
@@ -210,7 +204,7 @@ class BinnedCorrection:
     def learn(self, trial: TrialData) -> None:
         error = tracking_error(trial.alpha, trial.position, self._step_size)
         if self._detrend:
-            error = remove_line(trial.alpha, error)
+            error = trend_deviation(trial.alpha, error)
         width = 2.0 * np.pi / self._bin_count
         bins = np.minimum(
             (np.mod(trial.alpha, 2.0 * np.pi) / width).astype(np.int64), self._bin_count - 1
@@ -242,8 +236,6 @@ class AlphaDomainILC:
     def __init__(
         self, name: str, config: LearningConfig, learn_trend_deviation: bool = False
     ) -> None:
-        from piezo_ilc.service.learning import Learner
-
         self._name = name
         self._step_size = config.design.step_size
         self._learn_trend_deviation = learn_trend_deviation
@@ -268,7 +260,7 @@ class AlphaDomainILC:
         position = trial.position
         if self._learn_trend_deviation:
             error = tracking_error(trial.alpha, trial.position, self._step_size)
-            position = self._step_size * (trial.alpha - trial.alpha[0]) - remove_line(
+            position = self._step_size * (trial.alpha - trial.alpha[0]) - trend_deviation(
                 trial.alpha, error
             )
         outcome = self._learner.learn(self._state, trial.alpha, position)
@@ -276,3 +268,51 @@ class AlphaDomainILC:
         self._tables = np.asarray(outcome.tables.volts, dtype=np.float64).copy()
         if outcome.limited:
             self.limited_trials += 1
+
+
+class RateAwareILC:
+    """The rate-aware learner: a table per knot frequency, the board blending them by f_α.
+
+    It learns from the trial's time column, angle and position, as the daemon does; the
+    command holds the knot sets of both directions (a direction without knots runs the
+    other's when the configuration mirrors, else the nominal tables).
+    """
+
+    def __init__(self, name: str, config: RateAwareConfig) -> None:
+        self._name = name
+        self.learner = RateAwareLearner(config)
+        self.state = self.learner.initial_state()
+        self.outcomes: list[RateAwareOutcome] = []
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    def knot_set(self, direction: int) -> KnotSet:
+        """What the board holds for one direction (one nominal knot when nothing is)."""
+        source = [
+            k for k in self.learner.knots(self.state)
+            if (k.frequency_hz > 0.0) == (direction > 0)
+        ]
+        if not source and self.learner.config.mirror_direction:
+            source = [
+                k for k in self.learner.knots(self.state)
+                if (k.frequency_hz > 0.0) != (direction > 0)
+            ]
+        if not source:
+            nominal = np.asarray(self.learner.nominal.volts, dtype=np.float64)
+            return KnotSet(np.array([1.0]), nominal[np.newaxis])
+        source.sort(key=lambda k: abs(k.frequency_hz))
+        return KnotSet(
+            np.array([abs(k.frequency_hz) for k in source]),
+            np.stack([np.asarray(k.tables.volts, dtype=np.float64) for k in source]),
+        )
+
+    def command(self, sample_count: int) -> Command:
+        forward, backward = self.knot_set(1), self.knot_set(-1)
+        return Command(forward.tables_volts[0], knots=(forward, backward))
+
+    def learn(self, trial: TrialData) -> None:
+        outcome = self.learner.learn(self.state, trial.t, trial.alpha, trial.position)
+        self.state = outcome.state
+        self.outcomes.append(outcome)

@@ -2,37 +2,38 @@
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
+from piezo_ilc.service.experiments import (
+    compare,
+    fig7,
+    fig10,
+    fig12,
+    fig13,
+    rate,
+    robustness,
+)
+from piezo_ilc.service.experiments.common import (
+    ACTUATORS,
+    DEFAULT_OUT_ROOT,
+    DEFAULT_SEED,
+    ExperimentOptions,
+    ExperimentResult,
+)
 from piezo_ilc.service.experiments.errors import UnknownExperiment
 
-DEFAULT_OUT_ROOT = Path("runs/experiments")
-DEFAULT_SEED = 0
-ACTUATORS = ("default", "stiff-hysteretic")
-
-
-@dataclass(frozen=True)
-class ExperimentOptions:
-    """Options shared by every experiment (the CLI flags)."""
-
-    seed: int = DEFAULT_SEED
-    out_dir: Path = DEFAULT_OUT_ROOT
-    actuators: tuple[str, ...] = ()  # empty: the experiment's own default
-
-
-@dataclass(frozen=True)
-class ExperimentResult:
-    """Files an experiment wrote and a printable summary of its figures."""
-
-    name: str
-    seed: int
-    csv_paths: list[Path] = field(default_factory=list)
-    png_paths: list[Path] = field(default_factory=list)
-    summary: str = ""
-
+__all__ = [
+    "ACTUATORS",
+    "DEFAULT_OUT_ROOT",
+    "DEFAULT_SEED",
+    "EXPERIMENTS",
+    "ExperimentOptions",
+    "ExperimentResult",
+    "ExperimentSpec",
+    "get_experiment",
+    "run_experiment",
+]
 
 Runner = Callable[[ExperimentOptions], ExperimentResult]
 
@@ -41,41 +42,38 @@ Runner = Callable[[ExperimentOptions], ExperimentResult]
 class ExperimentSpec:
     name: str
     summary: str
-    module: str  # module defining ``run(options) -> ExperimentResult``
-
-    def runner(self) -> Runner:
-        """The experiment's ``run`` function (its module is imported on first use)."""
-        run: Runner = importlib.import_module(self.module).run
-        return run
+    run: Runner
 
 
 EXPERIMENTS: dict[str, ExperimentSpec] = {
     spec.name: spec
     for spec in (
         ExperimentSpec(
-            "fig7", "trendline deviation at 1, π, 2√6, 8 Hz in time and in α",
-            "piezo_ilc.service.experiments.fig7",
+            "fig7", "trendline deviation at 1, π, 2√6, 8 Hz in time and in α", fig7.run,
         ),
         ExperimentSpec(
             "fig10", "20 trials over 1, 10, 21, 17 Hz, M = 100 + slope: RMS(e), RMS(e_td), "
-            "error versus α at trials 0, 5, 9, 10, 15 (Fig. 11)",
-            "piezo_ilc.service.experiments.fig10",
+            "error versus α at trials 0, 5, 9, 10, 15 (Fig. 11)", fig10.run,
         ),
         ExperimentSpec(
-            "fig12", "learned shear waveforms at trial 20 against the nominal ones",
-            "piezo_ilc.service.experiments.fig12",
+            "fig12", "learned shear waveforms at trial 20 against the nominal ones", fig12.run,
         ),
         ExperimentSpec(
             "fig13", "1, 5, 8, 3 Hz with hysteresis: learning with and without a hysteresis "
-            "feed-forward", "piezo_ilc.service.experiments.fig13",
+            "feed-forward", fig13.run,
         ),
         ExperimentSpec(
-            "compare", "five methods side by side, both actuators, constant and varying f_α",
-            "piezo_ilc.service.experiments.compare",
+            "rate", "one table against the rate-aware model: RMS(e), RMS(e_td) over 1-21 Hz "
+            "after the 1, 10, 21, 17 Hz campaign, learned and unvisited frequencies, a ramp",
+            rate.run,
+        ),
+        ExperimentSpec(
+            "compare", "the methods side by side, both actuators, constant and varying f_α",
+            compare.run,
         ),
         ExperimentSpec(
             "robustness", "gain errors of ĉ (γ·c = 2.5 … 0.5) with the divergence guard, and "
-            "M = 10, 50, 100, 200", "piezo_ilc.service.experiments.robustness",
+            "M = 10, 50, 100, 200", robustness.run,
         ),
     )
 }
@@ -90,6 +88,5 @@ def get_experiment(name: str) -> ExperimentSpec:
 
 
 def run_experiment(name: str, options: ExperimentOptions) -> ExperimentResult:
-    """Run the named experiment; its files go to ``options.out_dir / name``."""
-    spec = get_experiment(name)
-    return spec.runner()(options)
+    """Run the named experiment; its files go to ``options.out_dir``."""
+    return get_experiment(name).run(options)

@@ -19,17 +19,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from piezo_ilc.service.divergence import DivergenceGuard
 from piezo_ilc.service.experiments.common import (
     CONSTANT_FREQUENCY_HZ,
     FIG10_FREQUENCIES_HZ,
     TRIAL_COUNT,
     TRIAL_DURATION_S,
+    ExperimentOptions,
+    ExperimentResult,
     constant_schedule,
     cycling_schedule,
     format_ratio,
     new_figure,
     output_dir,
-    require,
     save_figure,
 )
 from piezo_ilc.service.experiments.methods import (
@@ -38,10 +40,10 @@ from piezo_ilc.service.experiments.methods import (
     CompensationMethod,
     TimeDomainILC,
 )
-from piezo_ilc.service.experiments.registry import ExperimentOptions, ExperimentResult
 from piezo_ilc.service.experiments.runner import Campaign, figures_rows, run_campaign, write_csv
 from piezo_ilc.service.experiments.simulator import PlantSimulator
 from piezo_ilc.service.experiments.trial import FAlpha, FloatArray
+from piezo_ilc.service.learning import LearningConfig, WaveformDesign
 
 GAIN_ERRORS = (-0.6, -0.4, -0.2, 0.2, 1.0)  # ε: ĉ = c·(1 + ε)
 HARMONIC_COUNTS = (10, 50, 100, 200)
@@ -63,10 +65,9 @@ class GainRun:
     guard_reason: str
 
 
-def _fourier(design: object, harmonics: int = 100, gain_ratio: float = 1.0) -> AlphaDomainILC:
-    from piezo_ilc.service.learning import LearningConfig, WaveformDesign
-
-    assert isinstance(design, WaveformDesign)
+def _fourier(
+    design: WaveformDesign, harmonics: int = 100, gain_ratio: float = 1.0
+) -> AlphaDomainILC:
     return AlphaDomainILC(
         f"M={harmonics}",
         LearningConfig(design=design, learning_gain=gain_ratio / design.shear_gain,
@@ -77,7 +78,6 @@ def _fourier(design: object, harmonics: int = 100, gain_ratio: float = 1.0) -> A
 def gain_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
                duration_s: float = TRIAL_DURATION_S) -> list[GainRun]:
     """One campaign per ε at constant 10 Hz, each trial fed to a fresh DivergenceGuard."""
-    divergence = require("piezo_ilc.service.divergence")
     base = PlantSimulator(actuator).params.replace(step_size_m_per_rad=ROBUSTNESS_STEP_SIZE)
     runs: list[GainRun] = []
     for gain_error in GAIN_ERRORS:
@@ -90,7 +90,7 @@ def gain_study(actuator: str, seed: int, trial_count: int = TRIAL_COUNT,
         method = _fourier(simulator.design)
         campaign = run_campaign(method, simulator, constant_schedule(trial_count=trial_count),
                                 duration_s, seed, label=f"gamma_c={scale:.2f}")
-        guard = divergence.DivergenceGuard(
+        guard = DivergenceGuard(
             GUARD_GROWTH_TOLERANCE, GUARD_WINDOW, GUARD_FREQUENCY_MATCH
         )
         trip, reason = None, ""

@@ -8,23 +8,27 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from piezo_ilc.service.experiments.analysis import NoiseFloor
 from piezo_ilc.service.experiments.errors import ExperimentError, TrialDataError
-from piezo_ilc.service.experiments.methods import CompensationMethod, remove_line
+from piezo_ilc.service.experiments.methods import CompensationMethod
 from piezo_ilc.service.experiments.trial import (
     Command,
     FAlpha,
     FloatArray,
     TrialData,
     mean_frequency,
-    tracking_error,
 )
+from piezo_ilc.service.learning import tracking_error, trend_deviation
+
+Progress = Callable[[str], None]  # receives one line of progress text
 
 SEED_STRIDE = 1000  # trial j of base seed s runs with seed s·1000 + j: distinct, printable
 
@@ -44,8 +48,8 @@ class TrialSimulator(Protocol):
         """Run one whole trial from the same initial position."""
         ...
 
-    def noise_floor(self, f_alpha: FAlpha, duration_s: float, seed: int) -> float:
-        """RMS(e_td) [m] left with a perfect compensation of the α-reproducible part."""
+    def noise_floors(self, f_alpha: FAlpha, duration_s: float, seed: int) -> NoiseFloor:
+        """RMS(e_td) and RMS(e) [m] of the measurement alone for this trial."""
         ...
 
 
@@ -70,11 +74,17 @@ class TrialFigures:
     rms_error: float
     rms_trend_deviation: float
     noise_floor: float
+    error_floor: float
 
     @property
     def floor_ratio(self) -> float:
-        """RMS(e_td) as a multiple of the noise floor."""
+        """RMS(e_td) as a multiple of its noise floor."""
         return self.rms_trend_deviation / self.noise_floor
+
+    @property
+    def error_floor_ratio(self) -> float:
+        """RMS(e) as a multiple of its noise floor."""
+        return self.rms_error / self.error_floor
 
 
 @dataclass(frozen=True)
@@ -112,22 +122,50 @@ class Campaign:
 
 
 class NoiseFloors:
-    """Noise floor per trial, computed once and shared by every method."""
+    """Noise floors per trial, computed once and shared by every method."""
 
     def __init__(self, simulator: TrialSimulator) -> None:
         self._simulator = simulator
-        self._cache: dict[tuple[int, float, float | int], float] = {}
+        self._cache: dict[tuple[int, float, float | int], NoiseFloor] = {}
 
-    def get(self, trial: int, f_alpha: FAlpha, duration_s: float, seed: int) -> float:
-        del trial  # the seed already names the trial; kept for readable call sites
+    def get(self, f_alpha: FAlpha, duration_s: float, seed: int) -> NoiseFloor:
         profile = id(f_alpha) if callable(f_alpha) else float(f_alpha)
         key = (seed, duration_s, profile)
         if key not in self._cache:
-            floor = self._simulator.noise_floor(f_alpha, duration_s, seed)
-            if not (math.isfinite(floor) and floor > 0.0):
-                raise TrialDataError(f"noise floor must be finite and > 0, got {floor}")
+            floor = self._simulator.noise_floors(f_alpha, duration_s, seed)
+            for value in (floor.trend_deviation, floor.error):
+                if not (math.isfinite(value) and value > 0.0):
+                    raise TrialDataError(f"noise floor must be finite and > 0, got {value}")
             self._cache[key] = floor
         return self._cache[key]
+
+
+def evaluate(
+    command: Command,
+    simulator: TrialSimulator,
+    f_alpha: FAlpha,
+    duration_s: float,
+    seed: int,
+    floors: NoiseFloors,
+    method: str = "",
+    trial: int = 0,
+) -> tuple[TrialFigures, TrialData]:
+    """Run one trial of a command (nothing learned) and its figures."""
+    data = simulator.run(command, f_alpha, duration_s, seed)
+    error = tracking_error(data.alpha, data.position, simulator.step_size)
+    floor = floors.get(f_alpha, duration_s, seed)
+    figures = TrialFigures(
+        method=method,
+        trial=trial,
+        seed=seed,
+        f_alpha_hz=mean_frequency(f_alpha, duration_s),
+        sample_count=data.sample_count,
+        rms_error=rms(error),
+        rms_trend_deviation=rms(trend_deviation(data.alpha, error)),
+        noise_floor=floor.trend_deviation,
+        error_floor=floor.error,
+    )
+    return figures, data
 
 
 def run_campaign(
@@ -139,6 +177,7 @@ def run_campaign(
     keep_trials: Iterable[int] = (),
     floors: NoiseFloors | None = None,
     label: str | None = None,
+    progress: Progress | None = None,
 ) -> Campaign:
     """Run ``len(schedule)`` trials of one method, learning after each.
 
@@ -152,32 +191,26 @@ def run_campaign(
     keep_trials : trial indices whose error and tables are kept for plots.
     floors : shared noise floors (a fresh cache when None).
     label : name of the campaign in figures and CSV rows (default: the method's name).
+    progress : called with a line of text when the campaign is done.
     """
     floors = floors or NoiseFloors(simulator)
     keep = set(keep_trials)
     campaign = Campaign(label or method.name)
     sample_count = round(duration_s * simulator.sample_rate_hz)
+    started = time.monotonic()
     for trial_index, f_alpha in enumerate(schedule):
         seed_j = trial_seed(seed, trial_index)
         command = method.command(sample_count)
-        trial = simulator.run(command, f_alpha, duration_s, seed_j)
-        error = tracking_error(trial.alpha, trial.position, simulator.step_size)
-        deviation = remove_line(trial.alpha, error)
-        campaign.figures.append(
-            TrialFigures(
-                method=campaign.method,
-                trial=trial_index,
-                seed=seed_j,
-                f_alpha_hz=mean_frequency(f_alpha, duration_s),
-                sample_count=trial.sample_count,
-                rms_error=rms(error),
-                rms_trend_deviation=rms(deviation),
-                noise_floor=floors.get(trial_index, f_alpha, duration_s, seed_j),
-            )
+        figures, trial = evaluate(
+            command, simulator, f_alpha, duration_s, seed_j, floors, campaign.method,
+            trial_index,
         )
+        campaign.figures.append(figures)
         if trial_index in keep:
+            error = tracking_error(trial.alpha, trial.position, simulator.step_size)
             campaign.snapshots[trial_index] = TrialSnapshot(
-                trial.alpha, error, deviation, command.tables_volts.copy()
+                trial.alpha, error, trend_deviation(trial.alpha, error),
+                command.tables_volts.copy(),
             )
         try:
             method.learn(trial)
@@ -188,6 +221,13 @@ def run_campaign(
                 f"{campaign.method} could not learn from trial {trial_index}: {error}"
             ) from error
     campaign.next_tables_volts = method.command(sample_count).tables_volts.copy()
+    if progress is not None and campaign.figures:
+        last = campaign.figures[-1]
+        progress(
+            f"{campaign.method}: {len(campaign.figures)} trials in "
+            f"{time.monotonic() - started:.1f} s, last RMS(e_td) {last.floor_ratio:.3g}x "
+            f"and RMS(e) {last.error_floor_ratio:.3g}x the floor"
+        )
     return campaign
 
 
@@ -198,12 +238,13 @@ def run_side_by_side(
     duration_s: float,
     seed: int,
     keep_trials: Iterable[int] = (),
+    progress: Progress | None = None,
 ) -> list[Campaign]:
     """Run every method on the same trials (same seeds, same schedule, same floors)."""
     floors = NoiseFloors(simulator)
     keep = tuple(keep_trials)
     return [
-        run_campaign(method, simulator, schedule, duration_s, seed, keep, floors)
+        run_campaign(method, simulator, schedule, duration_s, seed, keep, floors, None, progress)
         for method in methods
     ]
 
@@ -218,6 +259,7 @@ def figures_rows(
             row: dict[str, object] = dict(context or {})
             row.update(asdict(figures))
             row["floor_ratio"] = figures.floor_ratio
+            row["error_floor_ratio"] = figures.error_floor_ratio
             rows.append(row)
     return rows
 

@@ -1,9 +1,10 @@
 """Trial data handed between the simulator adapter, the methods and the runner.
 
 A *command* is what a method asks the actuator to do in one trial: waveform tables
-(indexed by the commutation angle) and, for time-domain methods only, an extra shear
-voltage indexed by sample number. A *trial* is what came back: time, unwrapped angle and
-measured position, plus the tracking error ``e = κ·(α − α₀) − (y − y₀)``.
+(indexed by the commutation angle) or, for the rate-aware method, tables at knot
+frequencies that the board blends by f_α, and, for time-domain methods only, an extra
+shear voltage indexed by sample number. A *trial* is what came back: time, unwrapped
+angle and measured position (the tracking error is ``service.learning.tracking_error``).
 """
 
 from __future__ import annotations
@@ -23,18 +24,45 @@ SHEAR_CHANNELS = (2, 3)  # rows s1, s2 of a (4, L) table, order c1 c2 s1 s2
 
 
 @dataclass(frozen=True)
+class KnotSet:
+    """Tables held at knot frequencies of one walking direction, blended by the board.
+
+    Attributes
+    ----------
+    frequencies_hz : (K,) |f_α| of the knots, increasing [Hz].
+    tables_volts : (K, 4, L) their tables.
+    """
+
+    frequencies_hz: FloatArray
+    tables_volts: FloatArray
+
+    def __post_init__(self) -> None:
+        f, tables = self.frequencies_hz, self.tables_volts
+        if f.ndim != 1 or f.shape[0] < 1 or np.any(f <= 0.0) or np.any(np.diff(f) <= 0.0):
+            raise TrialDataError(f"knot frequencies must be > 0 and increasing, got {f}")
+        if tables.ndim != 3 or tables.shape[:2] != (f.shape[0], 4):
+            raise TrialDataError(f"knot tables must have shape (K, 4, L), got {tables.shape}")
+        if not np.all(np.isfinite(tables)):
+            raise TrialDataError("knot tables contain NaN or infinity")
+
+
+@dataclass(frozen=True)
 class Command:
     """Inputs of one trial.
 
     Attributes
     ----------
-    tables_volts : (4, L) waveform tables, c1 c2 s1 s2, entry i at α_i = 2π·i/L.
+    tables_volts : (4, L) waveform tables, c1 c2 s1 s2, entry i at α_i = 2π·i/L (for a
+        rate-aware command: the tables at the first forward knot, for plots).
     shear_offset_volts : optional (N,) voltage added to both shear channels at sample k
         (only the time-domain ILC uses it; ``None`` for every α-domain method).
+    knots : optional (forward, backward) knot sets: the board then runs the blend of the
+        set of the trial's direction by f_α instead of ``tables_volts``.
     """
 
     tables_volts: FloatArray
     shear_offset_volts: FloatArray | None = None
+    knots: tuple[KnotSet, KnotSet] | None = None
 
     def __post_init__(self) -> None:
         tables = self.tables_volts
@@ -45,6 +73,12 @@ class Command:
         offset = self.shear_offset_volts
         if offset is not None and (offset.ndim != 1 or not np.all(np.isfinite(offset))):
             raise TrialDataError("shear offset must be a finite 1-D array")
+
+    def knots_for(self, f_alpha_hz: float) -> KnotSet | None:
+        """The knot set the board runs walking at ``f_alpha_hz`` (None: one table)."""
+        if self.knots is None:
+            return None
+        return self.knots[0] if f_alpha_hz >= 0.0 else self.knots[1]
 
 
 @dataclass(frozen=True)
@@ -80,20 +114,6 @@ class TrialData:
     @property
     def sample_count(self) -> int:
         return int(self.t.shape[0])
-
-
-def tracking_error(alpha: FloatArray, position: FloatArray, step_size: float) -> FloatArray:
-    """Tracking error of a trial, ``e = κ·(α − α₀) − (y − y₀)`` [m].
-
-    Parameters
-    ----------
-    alpha : (N,) unwrapped commutation angle [rad].
-    position : (N,) measured position [m].
-    step_size : κ [m/rad].
-    """
-    error: FloatArray = step_size * (alpha - alpha[0]) - (position - position[0])
-    return error
-
 
 
 def alpha_of_time(f_alpha: FAlpha, t: FloatArray) -> FloatArray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezo_ilc.drivers.protocol.tables import sample_tables
-from piezo_ilc.service.experiments.methods import remove_line
+from piezo_ilc.service.experiments.analysis import NoiseFloor, rms
 from piezo_ilc.service.experiments.trial import (
     Command,
     FAlpha,
@@ -19,6 +19,7 @@ from piezo_ilc.service.experiments.trial import (
     alpha_of_time,
     mean_frequency,
 )
+from piezo_ilc.service.learning import tracking_error, trend_deviation
 
 STEP_SIZE = 3e-7
 SHEAR_GAIN = 3e-9
@@ -79,7 +80,7 @@ class SyntheticPlant:
         )
         return TrialData(t, alpha, position, mean_frequency(f_alpha, duration_s))
 
-    def noise_floor(self, f_alpha: FAlpha, duration_s: float, seed: int) -> float:
+    def noise_floors(self, f_alpha: FAlpha, duration_s: float, seed: int) -> NoiseFloor:
         t, alpha = self._axes(f_alpha, duration_s)
-        noise = self._noise(seed, t.size)
-        return float(np.sqrt(np.mean(remove_line(alpha, noise - noise[0]) ** 2)))
+        error = tracking_error(alpha, STEP_SIZE * alpha - self._noise(seed, t.size), STEP_SIZE)
+        return NoiseFloor(rms(trend_deviation(alpha, error)), rms(error))

@@ -11,7 +11,6 @@ from piezo_ilc.service.experiments.methods import (
     BinnedCorrection,
     NoLearning,
     TimeDomainILC,
-    remove_line,
 )
 from piezo_ilc.service.experiments.runner import run_campaign, run_side_by_side
 from piezo_ilc.service.experiments.trial import Command, TrialData, alpha_of_time
@@ -44,13 +43,6 @@ def test_alpha_of_time_constant_and_profile_agree() -> None:
     np.testing.assert_allclose(profile, constant, rtol=1e-12, atol=1e-12)
     ramp = alpha_of_time(lambda tt: 2.0 * tt, t)  # α = 2π t²
     np.testing.assert_allclose(ramp[-1], 2 * np.pi * 4.0, rtol=1e-6)
-
-
-def test_remove_line_removes_exactly_a_line() -> None:
-    alpha = np.linspace(3.0, 40.0, 999)
-    periodic = np.sin(5 * alpha)
-    residual = remove_line(alpha, 2.5e-3 * alpha - 7.0 + periodic)
-    np.testing.assert_allclose(residual, remove_line(alpha, periodic), rtol=0, atol=1e-10)
 
 
 def test_bad_inputs_raise_specific_errors() -> None:

@@ -25,7 +25,9 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_registry_and_list(capsys: pytest.CaptureFixture[str]) -> None:
-    assert set(EXPERIMENTS) == {"fig7", "fig10", "fig12", "fig13", "compare", "robustness"}
+    assert set(EXPERIMENTS) == {
+        "fig7", "fig10", "fig12", "fig13", "rate", "compare", "robustness"
+    }
     with pytest.raises(UnknownExperiment) as caught:
         get_experiment("fig99")
     assert isinstance(caught.value, LookupError)

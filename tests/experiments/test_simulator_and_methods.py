@@ -7,10 +7,16 @@ import pytest
 
 from piezo_ilc.service.experiments.errors import MethodConfigError, TrialDataError
 from piezo_ilc.service.experiments.hysteresis import HysteresisFeedForward, HysteresisModel
-from piezo_ilc.service.experiments.methods import AlphaDomainILC, NoLearning, TimeDomainILC
-from piezo_ilc.service.experiments.runner import run_campaign, run_side_by_side
+from piezo_ilc.service.experiments.methods import (
+    AlphaDomainILC,
+    NoLearning,
+    RateAwareILC,
+    TimeDomainILC,
+)
+from piezo_ilc.service.experiments.runner import NoiseFloors, run_campaign, run_side_by_side
 from piezo_ilc.service.experiments.simulator import PlantSimulator
-from piezo_ilc.service.experiments.trial import Command
+from piezo_ilc.service.experiments.trial import Command, KnotSet
+from piezo_ilc.service.learning import LearningConfig, RateAwareConfig, blended_output
 from piezo_ilc.sim_bus.plant import load_actuator, run_trial
 
 
@@ -20,8 +26,6 @@ def simulator() -> PlantSimulator:
 
 
 def _fourier(simulator: PlantSimulator, **kwargs: object) -> AlphaDomainILC:
-    from piezo_ilc.service.learning import LearningConfig
-
     design = simulator.design
     config = LearningConfig(design=design, learning_gain=1.0 / design.shear_gain, **kwargs)
     return AlphaDomainILC("fourier", config)
@@ -113,10 +117,38 @@ def test_a_trial_the_learner_refuses_is_a_trial_data_error(simulator: PlantSimul
 
 
 def test_noise_floors_depend_on_the_step_frequency(simulator: PlantSimulator) -> None:
-    from piezo_ilc.service.experiments.runner import NoiseFloors
-
     floors = NoiseFloors(simulator)
-    slow = floors.get(0, 1.0, 1.1, seed=9)
-    fast = floors.get(0, 21.0, 1.1, seed=9)
+    slow = floors.get(1.0, 1.1, seed=9)
+    fast = floors.get(21.0, 1.1, seed=9)
     assert slow != fast
-    assert floors.get(0, 1.0, 1.1, seed=9) == slow
+    assert floors.get(1.0, 1.1, seed=9) == slow
+
+
+def test_a_knot_command_runs_the_boards_blend(simulator: PlantSimulator) -> None:
+    nominal = simulator.nominal_volts
+    other = nominal.copy()
+    other[2:] *= 1.02  # a steeper shear at the high knot
+    knots = KnotSet(np.array([2.0, 8.0]), np.stack([nominal, other]))
+    command = Command(nominal, knots=(knots, knots))
+    t = simulator.time_axis(0.3)
+    f = np.full(t.shape, 4.0)
+    alpha = 2 * np.pi * 4.0 * t
+    expected = blended_output(knots.frequencies_hz, knots.tables_volts, alpha, f)
+    np.testing.assert_array_equal(simulator.volts_for(command, alpha, f), expected)
+    # a single knot is that table at every frequency: the plain table path, bit for bit
+    single = Command(nominal, knots=(KnotSet(np.array([5.0]), nominal[np.newaxis]),) * 2)
+    plain = simulator.run(Command(nominal), 7.0, 0.3, seed=4)
+    np.testing.assert_array_equal(simulator.run(single, 7.0, 0.3, seed=4).position, plain.position)
+
+
+def test_rate_aware_method_keeps_a_knot_per_frequency(simulator: PlantSimulator) -> None:
+    design = simulator.design
+    config = RateAwareConfig(LearningConfig(design=design, learning_gain=1.0 / design.shear_gain))
+    rate_aware = RateAwareILC("rate-aware", config)
+    one_table = _fourier(simulator)
+    schedule = [2.0, 2.0, 12.0, 12.0, 2.0]
+    one, rate = run_side_by_side([one_table, rate_aware], simulator, schedule, 1.0, seed=2)
+    assert [k.frequency_hz for k in rate_aware.state.knots] == [2.0, 12.0]
+    # back at 2 Hz the rate-aware model still has its 2 Hz table; one table moved to 12 Hz
+    assert rate.series("rms_error")[4] < 0.2 * one.series("rms_error")[4]
+    assert rate.floor_ratios()[4] < 1.3
