@@ -1,7 +1,7 @@
 """Draw the paper's Fig. 7 for the simulator: e_td at 1, π, 2√6, 8 Hz in time and in α.
 
-Thin wrapper: the numbers come from ``sim_bus.plant.alpha_reproducibility`` with the
-project's nominal tables. Run:
+Thin wrapper: the numbers come from ``service.experiments.analysis.alpha_reproducibility``
+with the project's nominal tables. Run:
 ``.venv/bin/python scripts/plot_alpha_reproducibility.py --out fig7.png``
 """
 
@@ -25,8 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from piezo_ilc.service.experiments.analysis import alpha_reproducibility
+    from piezo_ilc.service.experiments.errors import TrialDataError
     from piezo_ilc.service.learning import WaveformDesign, nominal_tables
-    from piezo_ilc.sim_bus.plant import PlantError, alpha_reproducibility, load_actuator
+    from piezo_ilc.sim_bus.plant import PlantError, load_actuator
 
     try:
         params = load_actuator(args.actuator)
@@ -34,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
             params, nominal_tables(WaveformDesign(), 1024).volts, duration_s=args.duration,
             seed=args.seed,
         )
-    except PlantError as exc:
+    except (PlantError, TrialDataError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     labels = ["1", "π", "2√6", "8"] if len(result.frequencies_hz) == 4 else None

@@ -19,11 +19,21 @@ def register(subparsers: Any) -> None:
         "(no bus). Writes per-trial figures as CSV and plots as PNG. "
         "`piezo-ilc experiment list` lists the experiments.",
     )
-    parser.add_argument("name", choices=["list", *EXPERIMENTS], help="experiment, or list")
-    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="base seed (printed)")
     parser.add_argument(
-        "--out", type=Path, default=None,
+        "name", choices=["list", *EXPERIMENTS], metavar="NAME",
+        help=f"experiment ({', '.join(EXPERIMENTS)}), or list to describe them",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=DEFAULT_SEED, metavar="S",
+        help="base seed (trial j runs with seed S*1000 + j; printed and in the CSV)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, metavar="DIR",
         help=f"output directory (default {DEFAULT_OUT_ROOT}/<name>/)",
+    )
+    parser.add_argument(
+        "--quiet", action="store_true",
+        help="no progress lines on standard error while the experiment runs",
     )
     parser.add_argument(
         "--actuator", action="append", default=None, metavar="NAME_OR_TOML",
@@ -33,6 +43,8 @@ def register(subparsers: Any) -> None:
 
 
 def _handle(args: argparse.Namespace) -> int:
+    import time
+
     from piezo_ilc.service.experiments.errors import ExperimentError
     from piezo_ilc.service.experiments.registry import (
         DEFAULT_OUT_ROOT,
@@ -48,8 +60,14 @@ def _handle(args: argparse.Namespace) -> int:
             print(f"{spec.name:<{width}}  {spec.summary}")
         return 0
     out_dir = args.out if args.out is not None else DEFAULT_OUT_ROOT / args.name
+    started = time.monotonic()
+
+    def progress(line: str) -> None:
+        print(f"[{time.monotonic() - started:6.1f} s] {line}", file=sys.stderr, flush=True)
+
     options = ExperimentOptions(
-        seed=args.seed, out_dir=out_dir, actuators=tuple(args.actuator or ())
+        seed=args.seed, out_dir=out_dir, actuators=tuple(args.actuator or ()),
+        progress=None if args.quiet else progress,
     )
     print(
         f"experiment {args.name}: seed {options.seed} (trial j runs with seed "

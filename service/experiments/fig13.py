@@ -59,6 +59,7 @@ def campaigns(
 def run(options: ExperimentOptions) -> ExperimentResult:
     actuator = options.actuators[0] if options.actuators else DEFAULT_ACTUATOR
     simulator, results = campaigns(actuator, options.seed)
+    options.report(f"fig13: {len(results)} campaigns done")
     out = output_dir(options.out_dir)
     csv_path = write_csv(out / "fig13.csv", figures_rows(results, {"actuator": simulator.name}))
     figure, axes = new_figure(1, 2, 11.0, 4.0)

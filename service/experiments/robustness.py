@@ -168,9 +168,13 @@ def run(options: ExperimentOptions) -> ExperimentResult:
     actuator = options.actuators[0] if options.actuators else "default"
     out = output_dir(options.out_dir)
     gains = gain_study(actuator, options.seed)
+    options.report("robustness: gain study done (1/4)")
     harmonics = harmonics_study(actuator, options.seed)
+    options.report("robustness: harmonics study done (2/4)")
     sparse = sparse_study(actuator, options.seed)
+    options.report("robustness: sparse-sample study done (3/4)")
     time_ilc = time_ilc_study(actuator, options.seed)
+    options.report("robustness: time-ILC study done (4/4)")
     rows = figures_rows([g.campaign for g in gains], {"study": "gain", "actuator": actuator})
     rows += figures_rows(harmonics, {"study": "harmonics", "actuator": actuator})
     rows += figures_rows([c for _, c in sparse], {"study": "sparse", "actuator": actuator})

@@ -217,15 +217,27 @@ def plan_knots(
             return f"its samples cover {coverage:.2f} of a cycle, a whole cycle needed"
         return ""
 
+    if not existing_hz and not new_positions:
+        n = x.shape[0]
+        return KnotPlan(
+            frequencies_hz=np.zeros(0), new=np.zeros(0, dtype=bool),
+            fitted=np.zeros(0, dtype=bool), support=np.zeros(0), coverage_cycles=np.zeros(0),
+            weights=np.zeros((n, 0)), used=np.zeros(n, dtype=bool), reasons=(),
+            dropped=(
+                f"no step frequency held long enough for a knot: {n} samples, "
+                f"{required_support:.0f} needed within ±{math.expm1(log_tolerance):.0%} of one "
+                "frequency",
+            ),
+        )
     while True:
         knots, is_new, weights, support, coverage = evaluate(new_positions)
         weak = [
-            j for j in np.flatnonzero(is_new) if shortfall(support[j], coverage[j])
+            int(j) for j in np.flatnonzero(is_new) if shortfall(support[j], coverage[j])
         ]
         too_many = knots.shape[0] > max_knots
         if not weak and not too_many:
             break
-        pool = weak if weak else list(np.flatnonzero(is_new))
+        pool = weak if weak else [int(j) for j in np.flatnonzero(is_new)]
         if not pool:
             break  # only existing knots left: nothing to drop
         j = min(pool, key=lambda k: support[k])

@@ -313,9 +313,12 @@ class RateAwareLearner:
         )
 
     def _refuse(self, plan: KnotPlan, direction: int) -> None:
-        lines = [
+        lines = [  # knots the trial did not touch at all are not news
             f"{direction * f:g} Hz: {reason}"
-            for f, reason in zip(plan.frequencies_hz, plan.reasons, strict=True) if reason
+            for f, reason, support in zip(
+                plan.frequencies_hz, plan.reasons, plan.support, strict=True
+            )
+            if reason and support > 0.0
         ]
         lines += list(plan.dropped)
         detail = "; ".join(lines) if lines else "no sample could be used"

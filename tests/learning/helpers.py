@@ -93,3 +93,25 @@ def assert_settings_refused(path: Path, toml_text: str, match: str) -> None:
     path.write_text(toml_text)
     with pytest.raises(SettingsFileError, match=match):
         load_learning_settings(path)
+
+
+def blended_following_positions(
+    knot_hz: FloatArray,
+    knot_volts: FloatArray,
+    alpha: FloatArray,
+    f_hz: FloatArray,
+    shear_gain: float,
+    contact_threshold: float = 0.0,
+) -> FloatArray:
+    """Positions [m] of a plant that follows the board's output sample by sample: the
+    blend of the knots' tables by f (``blended_output``); the mover moves with the shear
+    of the group in contact (the mean of both during a takeover). Needs fine sampling."""
+    from piezo_ilc.service.learning import blended_output
+
+    volts = blended_output(knot_hz, knot_volts, alpha, f_hz)
+    contact = volts[:2] >= contact_threshold
+    steps = np.diff(volts[2:], axis=1, prepend=volts[2:, :1])
+    carried = np.maximum(contact.sum(axis=0), 1)
+    moved = (steps * contact).sum(axis=0) / carried
+    position: FloatArray = shear_gain * np.cumsum(moved)
+    return position

@@ -57,7 +57,9 @@ def test_drift_continues_across_trials_and_changes_the_walk() -> None:
     assert stroke[2] / stroke[0] == pytest.approx(1.0, abs=1e-3)
 
 
-@pytest.mark.parametrize("name", ["shear_gain_drift_per_minute", "slip_deflection_drift_per_minute"])
+@pytest.mark.parametrize(
+    "name", ["shear_gain_drift_per_minute", "slip_deflection_drift_per_minute"]
+)
 def test_drift_rates_are_bounded(name: str) -> None:
     with pytest.raises(ActuatorConfigError, match=name):
         load_actuator("default").replace(**{name: 0.5})
