@@ -146,7 +146,7 @@ class Learner:
         solution = solve_bounded(
             gram, rhs, [self._noise_block], self.config.gain_ratio,
             self.config.noise_gain_limit, refuse_ill_conditioned=True,
-            names=self.parameter_names,
+            names=self.parameter_names, nuisance=np.flatnonzero(~self._applied).tolist(),
         )
         return FitResult(
             theta=solution.theta,

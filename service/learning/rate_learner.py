@@ -371,6 +371,7 @@ class RateAwareLearner:
         solution = solve_bounded(
             gram, rhs, blocks, self.learning.gain_ratio, self.learning.noise_gain_limit,
             refuse_ill_conditioned=False, names=names,
+            nuisance=[gram.shape[0] - 1] if constant else [],
         )
         gains = list(zip(solution.noise_gains, solution.least_squares_noise_gains, strict=True))
         return FitResult(

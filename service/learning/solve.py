@@ -95,9 +95,15 @@ def solve_bounded(
     *,
     refuse_ill_conditioned: bool,
     names: Sequence[str] | None = None,
+    nuisance: Sequence[int] = (),
 ) -> BoundedSolution:
     """θ = (G + μD)⁻¹r with the smallest μ >= 0 that keeps every block's noise gain at or
     below ``noise_gain_limit``.
+
+    ``nuisance`` columns (estimated, never applied: the position offset) are profiled out
+    before the ridge and never shrunk: a penalised offset would push part of the trial's
+    offset into applied terms (over a fraction of a cycle the constant and the first
+    harmonics are nearly collinear), which the next trial would then see as an error.
 
     Parameters
     ----------
@@ -119,19 +125,66 @@ def solve_bounded(
         raise IllConditioned(f"basis functions {dead} are zero on every sample")
     scale = 1.0 / np.sqrt(diagonal)
     scaled = gram * scale[:, np.newaxis] * scale[np.newaxis, :]
+    full_eigenvalues = np.linalg.eigvalsh(scaled)
+    condition = (
+        float(full_eigenvalues[-1] / full_eigenvalues[0]) if full_eigenvalues[0] > 0 else math.inf
+    )
+    if refuse_ill_conditioned and full_eigenvalues[0] <= full_eigenvalues[-1] / MAX_CONDITION:
+        raise IllConditioned(
+            f"normal equations have condition number {condition:.3g} > "
+            f"{MAX_CONDITION:.0e} after scaling: basis functions are nearly dependent on "
+            "these samples (e.g. RBF combined with Fourier/constant, or samples too "
+            "clustered)"
+        )
+    kept_columns = np.array([k for k in range(gram.shape[0]) if k not in set(nuisance)])
+    fixed = np.array(sorted(set(nuisance)), dtype=np.int64)
+    reduced_gram, reduced_rhs = gram, rhs
+    if fixed.size:
+        # profile the nuisance out: G_r = G_aa − G_an G_nn⁻¹ G_na (the applied parameters'
+        # information once the offset is fitted exactly)
+        g_nn = gram[np.ix_(fixed, fixed)]
+        g_an = gram[np.ix_(kept_columns, fixed)]
+        coupling = np.linalg.solve(g_nn, g_an.T)  # G_nn⁻¹ G_na
+        reduced_gram = gram[np.ix_(kept_columns, kept_columns)] - g_an @ coupling
+        reduced_rhs = rhs[kept_columns] - coupling.T @ rhs[fixed]
+    position = {int(c): i for i, c in enumerate(kept_columns)}
+    reduced_blocks = []
+    for block in blocks:
+        keep = [i for i, c in enumerate(block.columns) if int(c) in position]
+        columns = np.array([position[int(block.columns[i])] for i in keep], dtype=np.int64)
+        reduced_blocks.append(NoiseBlock(columns, block.moments[np.ix_(keep, keep)]))
+    theta_applied, ridge, after, plain, kept = _ridge_solve(
+        reduced_gram, reduced_rhs, reduced_blocks, gain_ratio, noise_gain_limit
+    )
+    theta = np.zeros(gram.shape[0])
+    theta[kept_columns] = theta_applied
+    if fixed.size:
+        offset_rhs = rhs[fixed] - gram[np.ix_(fixed, kept_columns)] @ theta_applied
+        theta[fixed] = np.linalg.solve(gram[np.ix_(fixed, fixed)], offset_rhs)
+    return BoundedSolution(
+        theta=theta,
+        condition=condition,
+        ridge=ridge,
+        noise_gains=after,
+        least_squares_noise_gains=plain,
+        kept=kept,
+    )
+
+
+def _ridge_solve(
+    gram: FloatArray,
+    rhs: FloatArray,
+    blocks: Sequence[NoiseBlock],
+    gain_ratio: float,
+    noise_gain_limit: float,
+) -> tuple[FloatArray, float, tuple[float, ...], tuple[float, ...], float]:
+    """θ, μ/λ_max, noise gains after and without the ridge, and the kept fraction."""
+    diagonal = np.diag(gram).copy()
+    scale = 1.0 / np.sqrt(np.maximum(diagonal, np.finfo(float).tiny))
+    scaled = gram * scale[:, np.newaxis] * scale[np.newaxis, :]
     eigenvalues, vectors = np.linalg.eigh(scaled)
     largest, smallest = float(eigenvalues[-1]), float(eigenvalues[0])
-    condition = largest / smallest if smallest > 0.0 else math.inf
-    floor_mu = 0.0
-    if smallest <= largest / MAX_CONDITION:
-        if refuse_ill_conditioned:
-            raise IllConditioned(
-                f"normal equations have condition number {condition:.3g} > "
-                f"{MAX_CONDITION:.0e} after scaling: basis functions are nearly dependent on "
-                "these samples (e.g. RBF combined with Fourier/constant, or samples too "
-                "clustered)"
-            )
-        floor_mu = largest / MAX_CONDITION
+    floor_mu = largest / MAX_CONDITION if smallest <= largest / MAX_CONDITION else 0.0
     # B_bi = mean_r (Ψ_b S_b V_b)²_ri = diag(V_bᵀ S_b M_b S_b V_b)_i, M_b = Ψ_bᵀΨ_b / R
     weights = np.zeros((len(blocks), eigenvalues.shape[0]))
     for b, block in enumerate(blocks):
@@ -161,15 +214,14 @@ def solve_bounded(
     kept_fraction = positive / (positive + mu) if mu > 0.0 else np.ones_like(positive)
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = np.where(positive + mu > 0.0, 1.0 / (positive + mu), 0.0)
-    theta = scale * (vectors @ ((vectors.T @ (scale * rhs)) * inverse))
+    theta: FloatArray = scale * (vectors @ ((vectors.T @ (scale * rhs)) * inverse))
     after = np.sqrt(_noise_gain_squares(weights, eigenvalues, mu, gain_ratio))
-    return BoundedSolution(
-        theta=theta,
-        condition=condition,
-        ridge=mu / largest if mu > 0.0 else 0.0,
-        noise_gains=tuple(float(g) for g in after),
-        least_squares_noise_gains=tuple(float(g) for g in plain),
-        kept=float(np.mean(kept_fraction)),
+    return (
+        theta,
+        mu / largest if mu > 0.0 else 0.0,
+        tuple(float(g) for g in after),
+        tuple(float(g) for g in plain),
+        float(np.mean(kept_fraction)),
     )
 
 
