@@ -41,6 +41,7 @@ from piezo_ilc.service.learning.errors import (
     NonFiniteData,
     TooFewDistinctAngles,
 )
+from piezo_ilc.service.learning.solve import BoundedSolution
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -141,6 +142,22 @@ def residual_rms(
     """RMS of e − Φθ from the normal equations: ‖e‖² − 2θᵀr + θᵀGθ over N samples."""
     residual = sum_e2 - 2.0 * float(theta @ rhs) + float(theta @ (gram @ theta))
     return math.sqrt(max(residual, 0.0) / max(count, 1))
+
+
+def bounded_fit_result(
+    solution: BoundedSolution, gram: FloatArray, rhs: FloatArray, sum_e2: float, count: int
+) -> FitResult:
+    """The ``FitResult`` of a bounded solve of (G, r) from ``count`` samples (Σe² = sum_e2);
+    its noise gains are the worst block's."""
+    return FitResult(
+        theta=solution.theta,
+        condition=solution.condition,
+        sample_count=count,
+        residual_rms=residual_rms(gram, rhs, solution.theta, sum_e2, count),
+        ridge=solution.ridge,
+        noise_gain=max(solution.noise_gains, default=0.0),
+        least_squares_noise_gain=max(solution.least_squares_noise_gains, default=0.0),
+    )
 
 
 class NormalEquations:

@@ -15,7 +15,7 @@ from piezo_ilc.service.learning.basis import BasisFamily, parameter_names, total
 from piezo_ilc.service.learning.config import LearningConfig
 from piezo_ilc.service.learning.design import WaveformDesign
 from piezo_ilc.service.learning.errors import MalformedTrial
-from piezo_ilc.service.learning.fit import FitResult, NormalEquations, residual_rms
+from piezo_ilc.service.learning.fit import FitResult, NormalEquations, bounded_fit_result
 from piezo_ilc.service.learning.metrics import TrialMetrics, tracking_error, trial_metrics
 from piezo_ilc.service.learning.solve import NoiseBlock, solve_bounded, table_moments
 from piezo_ilc.service.learning.state import LearningState
@@ -148,16 +148,8 @@ class Learner:
             self.config.noise_gain_limit, refuse_ill_conditioned=True,
             names=self.parameter_names, nuisance=np.flatnonzero(~self._applied).tolist(),
         )
-        return FitResult(
-            theta=solution.theta,
-            condition=solution.condition,
-            sample_count=equations.sample_count,
-            residual_rms=residual_rms(
-                gram, rhs, solution.theta, equations.sum_squared_error, equations.sample_count
-            ),
-            ridge=solution.ridge,
-            noise_gain=solution.noise_gains[0],
-            least_squares_noise_gain=solution.least_squares_noise_gains[0],
+        return bounded_fit_result(
+            solution, gram, rhs, equations.sum_squared_error, equations.sample_count
         )
 
     def reconstruct(self, alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:

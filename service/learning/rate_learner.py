@@ -25,7 +25,7 @@ from piezo_ilc.service.learning.errors import (
     IncompleteCycleCoverage,
     TooFewSamples,
 )
-from piezo_ilc.service.learning.fit import FitResult, NormalEquations, residual_rms
+from piezo_ilc.service.learning.fit import FitResult, NormalEquations, bounded_fit_result
 from piezo_ilc.service.learning.knot_fit import KnotNormalEquations, slope_regressors
 from piezo_ilc.service.learning.knots import knot_weights
 from piezo_ilc.service.learning.learner import (
@@ -374,17 +374,10 @@ class RateAwareLearner:
             nuisance=[gram.shape[0] - 1] if constant else [],
         )
         gains = list(zip(solution.noise_gains, solution.least_squares_noise_gains, strict=True))
-        return FitResult(
-            theta=solution.theta,
-            condition=solution.condition,
-            sample_count=equations.sample_count,
-            residual_rms=residual_rms(
-                gram, rhs, solution.theta, equations.sum_squared_error, equations.sample_count
-            ),
-            ridge=solution.ridge,
-            noise_gain=max(solution.noise_gains),
-            least_squares_noise_gain=max(solution.least_squares_noise_gains),
-        ), gains
+        fit = bounded_fit_result(
+            solution, gram, rhs, equations.sum_squared_error, equations.sample_count
+        )
+        return fit, gains
 
     def _frequency_metrics(
         self, samples: TrialSamples, plan: KnotPlan, direction: int
