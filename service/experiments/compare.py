@@ -52,9 +52,7 @@ METHOD_ORDER = (
 TIME_METHODS = ("time-ILC", "time-ILC γĉ=0.5")
 ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-RBF+slope", "alpha-Fourier+slope", "rate-aware")
 SLOPE_METHODS = ("alpha-RBF+slope", "alpha-Fourier+slope", "rate-aware")
-# RBF + slope converges slower (its Gram is ill-conditioned: the ridge shrinks it), and on
-# the stiff actuator the voltage limit scales its whole correction (see docs/experiments.md)
-FAST_ALPHA_METHODS = ("binned", "alpha-RBF", "alpha-Fourier+slope", "rate-aware")
+
 BIN_COUNT = 1024
 RBF_COUNT = 200  # about as many parameters as M = 100 harmonics (200 + slope)
 HARMONICS = 100
@@ -175,18 +173,18 @@ def conclusions(cells: Sequence[Cell]) -> list[Conclusion]:
             ratios = methods[method].floor_ratios()
             claim(f"{method} lowers RMS(e_td) to under half the nominal one by trial 3",
                   ratios[3] < 0.5 * nominal[3])
-        for method in FAST_ALPHA_METHODS:
+        for method in ALPHA_METHODS:
             reached = methods[method].trials_to_reach(CONVERGED_MULTIPLE)
             claim(f"{method} reaches {CONVERGED_MULTIPLE}× the floor within 3 trials",
                   reached is not None and reached <= 3)
         changed = changed_trials(methods["nominal"])
         if changed:
             worst_alpha = max(float(np.mean(methods[m].floor_ratios()[changed]))
-                              for m in FAST_ALPHA_METHODS)
+                              for m in ALPHA_METHODS)
             for method in TIME_METHODS:
                 ratio = float(np.mean(methods[method].floor_ratios()[changed]))
-                claim(f"{method} is at least 3× worse than binned, RBF, Fourier+slope and "
-                      "rate-aware right after each change of f_α", ratio >= 3.0 * worst_alpha)
+                claim(f"{method} is at least 3× worse than every α-domain method right after "
+                      "each change of f_α", ratio >= 3.0 * worst_alpha)
             _rate_aware_claims(methods, claim)
         elif len(nominal) > 2 * SOFT_SETTLING_TRIALS:
             # the second half of the campaign: both have converged by then
@@ -202,7 +200,7 @@ def conclusions(cells: Sequence[Cell]) -> list[Conclusion]:
             float(np.mean(c.series("rms_error")[settled]))
             for c in cell.campaigns if c.method not in SLOPE_METHODS
         )
-        for method in ("alpha-Fourier+slope", "rate-aware"):
+        for method in SLOPE_METHODS:
             with_slope = float(np.mean(methods[method].series("rms_error")[settled]))
             claim(f"{method} removes the slope: its mean RMS(e) over settled trials is under "
                   "0.2× that of every method without a slope term",
