@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NoReturn
 
 import numpy as np
 import numpy.typing as npt
@@ -312,7 +313,8 @@ class RateAwareLearner:
             notes=tuple(n for n in notes if n),
         )
 
-    def _refuse(self, plan: KnotPlan, direction: int) -> None:
+    def _refuse(self, plan: KnotPlan, direction: int) -> NoReturn:
+        """Raise why no knot can be updated (coverage only: IncompleteCycleCoverage)."""
         lines = [  # knots the trial did not touch at all are not news
             f"{direction * f:g} Hz: {reason}"
             for f, reason, support in zip(
