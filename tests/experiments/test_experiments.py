@@ -124,13 +124,14 @@ def test_full_comparison_conclusions_hold_for_two_seeds(seed: int) -> None:
     assert not failed, failed
     for cell in cells:
         order = compare.ranking(cell)
-        assert order[-1] == "nominal" and order[-2] == "time-ILC", (cell.schedule_name, order)
-        assert set(order[:3]) == set(compare.ALPHA_METHODS)
+        assert order[-1] == "nominal", (cell.schedule_name, order)
+        assert set(order[-3:-1]) == set(compare.TIME_METHODS), (cell.schedule_name, order)
+        assert set(order[:5]) == set(compare.ALPHA_METHODS), (cell.schedule_name, order)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("name", ["fig10", "fig12", "fig13", "robustness"])
+@pytest.mark.parametrize("name", ["fig10", "fig12", "fig13", "rate", "robustness"])
 def test_each_experiment_writes_its_csv_and_png(name: str, tmp_path: Path) -> None:
     result = run_experiment(name, ExperimentOptions(seed=1, out_dir=tmp_path))
     assert result.csv_paths and result.png_paths
