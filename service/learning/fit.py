@@ -312,11 +312,6 @@ class NormalEquations:
         return gram, rhs
 
     @property
-    def alpha_span(self) -> float:
-        """max α − min α of the samples added so far [rad]."""
-        return self._alpha_max - self._alpha_min if self.sample_count else 0.0
-
-    @property
     def sum_squared_error(self) -> float:
         """Σ e² of the samples added so far [m²]."""
         return self._sum_e2

@@ -120,8 +120,6 @@ class KnotNormalEquations:
         self._explicit = self._fourier is None or bool(others)
         self.sample_count = 0
         self._sum_e2 = 0.0
-        self._alpha_min = math.inf
-        self._alpha_max = -math.inf
         if self._explicit:
             self._gram = np.zeros((self.size, self.size))
             self._rhs = np.zeros(self.size)
@@ -185,8 +183,6 @@ class KnotNormalEquations:
             return
         self.sample_count += a.shape[0]
         self._sum_e2 += float(e @ e)
-        self._alpha_min = min(self._alpha_min, float(a.min()))
-        self._alpha_max = max(self._alpha_max, float(a.max()))
         if self._explicit:
             phi = self._explicit_phi(a, w, r)
             self._gram += phi.T @ phi
@@ -244,8 +240,5 @@ class KnotNormalEquations:
 
     @property
     def sum_squared_error(self) -> float:
+        """Σ e² of the samples added so far [m²]."""
         return self._sum_e2
-
-    @property
-    def alpha_span(self) -> float:
-        return self._alpha_max - self._alpha_min if self.sample_count else 0.0
