@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from piezo_ilc.service.api.models import AxisState
-from piezo_ilc.sim_bus.plant import load_actuator, noise_floor
+from piezo_ilc.service.experiments.analysis import noise_floor
+from piezo_ilc.sim_bus.plant import load_actuator
 from tests.rig import boards, daemon_config, running_daemon, wait_state
 
 FLOOR_FACTOR = 1.5

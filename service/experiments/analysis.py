@@ -1,4 +1,8 @@
-"""Trend deviation, noise floor and the α-reproducibility experiment (paper Fig. 7)."""
+"""What a simulated trial measured: noise floor, α-reproducibility (paper Fig. 7), harmonic
+content. Built on the learning core's single definitions of the tracking error and the
+trendline deviation (``service.learning.tracking_error``, ``trend_deviation``), so the
+plant (``sim_bus.plant``) stays pure physics.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.sim_bus.plant.errors import PlantInputError
-from piezo_ilc.sim_bus.plant.params import ActuatorParams
+from piezo_ilc.service.experiments.errors import TrialDataError
+from piezo_ilc.service.learning import tracking_error, trend_deviation
+from piezo_ilc.sim_bus.plant import ActuatorParams, TrialRecord, run_trial
 from piezo_ilc.sim_bus.plant.reference import reference_tables
-from piezo_ilc.sim_bus.plant.trial import StepFrequency, TrialRecord, run_trial, validated_tables
+from piezo_ilc.sim_bus.plant.trial import StepFrequency, validated_tables
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -20,33 +25,15 @@ FloatArray = npt.NDArray[np.float64]
 FIG7_FREQUENCIES_HZ = (1.0, math.pi, 2.0 * math.sqrt(6.0), 8.0)
 
 
-def trend_deviation(alpha: npt.ArrayLike, error: npt.ArrayLike) -> FloatArray:
-    """Error minus its least-squares trendline in α (the paper's e_td).
+def record_error(record: TrialRecord) -> FloatArray:
+    """The tracking error of a simulated trial (measured position, offset removed) [m]."""
+    return tracking_error(record.alpha, record.position_measured, record.step_size_m_per_rad)
 
-    Parameters
-    ----------
-    alpha : array_like, shape (n,)
-        Commutation angle [rad], at least two distinct values.
-    error : array_like, shape (n,)
-        Tracking error [m].
 
-    Returns
-    -------
-    ndarray, shape (n,)
-        ``error − (a + b·α)`` with a, b from a least-squares fit.
-    """
-    a = np.asarray(alpha, dtype=np.float64)
-    e = np.asarray(error, dtype=np.float64)
-    if a.shape != e.shape or a.ndim != 1 or a.size < 2:
-        raise PlantInputError(f"alpha and error must be equal-length 1-D, got {a.shape}, {e.shape}")
-    centred = a - a.mean()
-    spread = float(np.dot(centred, centred))
-    if spread == 0.0:
-        raise PlantInputError("alpha does not vary: no trendline")
-    slope = float(np.dot(centred, e - e.mean())) / spread
-    result: FloatArray = e - e.mean() - slope * centred
-    return result
-
+def rms(values: npt.ArrayLike) -> float:
+    """Root mean square."""
+    array = np.asarray(values, dtype=np.float64)
+    return float(np.sqrt(np.mean(array * array)))
 
 def harmonic_energy_fraction(
     alpha: npt.ArrayLike, signal: npt.ArrayLike, harmonics: int
@@ -59,19 +46,54 @@ def harmonic_energy_fraction(
     a = np.asarray(alpha, dtype=np.float64)
     y = np.asarray(signal, dtype=np.float64)
     if harmonics < 1:
-        raise PlantInputError(f"harmonics must be >= 1, got {harmonics}")
+        raise TrialDataError(f"harmonics must be >= 1, got {harmonics}")
     orders = np.arange(1, harmonics + 1)
     phase = np.outer(a, orders)
     basis = np.hstack((np.ones((a.size, 1)), np.sin(phase), np.cos(phase)))
     theta, _, rank, _ = np.linalg.lstsq(basis, y, rcond=None)
     if rank < basis.shape[1]:
-        raise PlantInputError(f"α samples support rank {rank} < {basis.shape[1]} basis terms")
+        raise TrialDataError(f"α samples support rank {rank} < {basis.shape[1]} basis terms")
     centred = y - y.mean()
     total = float(np.dot(centred, centred))
     if total == 0.0:
         return 1.0
     residual = y - basis @ theta
     return 1.0 - float(np.dot(residual, residual)) / total
+
+
+@dataclass(frozen=True)
+class NoiseFloor:
+    """What a perfect compensation leaves of one trial: RMS(e_td) and RMS(e) [m]."""
+
+    trend_deviation: float
+    error: float
+
+
+def noise_floors(
+    params: ActuatorParams,
+    f_alpha: StepFrequency,
+    duration_s: float,
+    seed: int = 0,
+    *,
+    tables_volts: npt.ArrayLike | None = None,
+) -> NoiseFloor:
+    """RMS(e_td) and RMS(e) of the measurement alone: the floor of both figures.
+
+    Computed by simulation: the same trial (f_α profile, duration, seed, so the same noise
+    realisation) on the actuator with every disturbance of the mechanics off
+    (:meth:`ActuatorParams.measurement_only`: no α-reproducible source, no rate effect,
+    no drift) driven with tables exact for it (:func:`reference_tables` by default), so
+    what remains is the encoder's noise and quantisation and the vibration. A learner
+    that also learns the rate effects (the α-periodic part that depends on f_α, the slope
+    change) can reach it at every frequency.
+    """
+    clean = params.measurement_only()
+    tables = (
+        reference_tables(clean) if tables_volts is None else validated_tables(tables_volts)
+    )
+    record = run_trial(clean, tables, f_alpha, duration_s, seed=seed)
+    error = record_error(record)
+    return NoiseFloor(rms(trend_deviation(record.alpha, error)), rms(error))
 
 
 def noise_floor(
@@ -82,21 +104,10 @@ def noise_floor(
     *,
     tables_volts: npt.ArrayLike | None = None,
 ) -> float:
-    """RMS of e_td left after a perfect compensation of the α-reproducible disturbance.
-
-    Computed by simulation: the same actuator with every α-reproducible source off
-    (:meth:`ActuatorParams.without_alpha_reproducible`: nominal shear gains, no clamp
-    tilt, no engagement offset, no hysteresis) driven with tables that are exact for it
-    (by default :func:`reference_tables`), so what remains is encoder noise and
-    quantisation, vibration and the rate effects (amplifier lag, creep) as configured.
-    """
-    clean = params.without_alpha_reproducible()
-    tables = (
-        reference_tables(clean) if tables_volts is None else validated_tables(tables_volts)
-    )
-    record = run_trial(clean, tables, f_alpha, duration_s, seed=seed)
-    deviation = trend_deviation(record.alpha, record.error())
-    return float(np.sqrt(np.mean(deviation**2)))
+    """RMS(e_td) floor of a trial [m] (:func:`noise_floors`)."""
+    return noise_floors(
+        params, f_alpha, duration_s, seed, tables_volts=tables_volts
+    ).trend_deviation
 
 
 @dataclass(frozen=True)
@@ -147,9 +158,9 @@ def alpha_reproducibility(
     """
     tables = validated_tables(tables_volts)
     if len(frequencies_hz) < 2 or any(not (f > 0.0 and math.isfinite(f)) for f in frequencies_hz):
-        raise PlantInputError(f"need >= 2 positive frequencies, got {frequencies_hz}")
+        raise TrialDataError(f"need >= 2 positive frequencies, got {frequencies_hz}")
     if grid_points < 16:
-        raise PlantInputError(f"grid_points must be >= 16, got {grid_points}")
+        raise TrialDataError(f"grid_points must be >= 16, got {grid_points}")
     records = tuple(
         run_trial(params, tables, f, duration_s, seed=seed + index)
         for index, f in enumerate(frequencies_hz)
@@ -160,7 +171,7 @@ def alpha_reproducibility(
     in_alpha = np.empty((len(records), grid_points))
     in_time = np.empty((len(records), grid_points))
     for row, record in enumerate(records):
-        error = record.error()
+        error = record_error(record)
         relative = record.alpha - record.alpha[0]
         window = relative <= common_alpha
         in_alpha[row] = np.interp(
