@@ -234,7 +234,9 @@ async def test_a_transfer_cut_off_is_answered_incomplete(injector: Injector) -> 
             finally:
                 stack.txfn = send
             assert info.value.status is UploadStatus.INCOMPLETE
-            assert sim.uploads_cut_off == 2 and sim.banks[1] is None
+            # the board thread counts it on its own tick: it may follow the verdict
+            await wait_until(lambda: sim.uploads_cut_off == 2)
+            assert sim.banks[1] is None
             await board.upload_table(reference_codes(1024), bank=1)  # and a retry succeeds
     finally:
         transport.close()

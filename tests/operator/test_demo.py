@@ -65,7 +65,15 @@ async def test_short_demo_learns_records_and_is_watched_from_another_process(
         stderr=asyncio.subprocess.PIPE,
         env={**os.environ, "COLUMNS": "80"},
     )
+    early = b""
     try:
+        # The demo starts once watch says it waits (a loaded machine starts it slowly).
+        assert watch.stderr is not None
+        async with asyncio.timeout(90):
+            while b"waiting" not in early:
+                line = await watch.stderr.readline()
+                assert line, f"watch ended before it waited: {early!r}"
+                early += line
         demo = await asyncio.to_thread(
             subprocess.run,
             _cli(
@@ -86,7 +94,8 @@ async def test_short_demo_learns_records_and_is_watched_from_another_process(
             text=True,
             timeout=200,
         )
-        watched, watch_errors = await asyncio.wait_for(watch.communicate(), 60)
+        watched, later_errors = await asyncio.wait_for(watch.communicate(), 60)
+        watch_errors = early + later_errors
     finally:
         if watch.returncode is None:
             watch.kill()
