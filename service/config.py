@@ -25,7 +25,6 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, Self, Union, get_args, get_origin
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
@@ -38,10 +37,8 @@ from pydantic_settings import (
 
 from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
-    DAC_CODE_MAX,
     DAC_FULL_SCALE_V,
     NODE_COUNT,
-    TABLE_MIN_LENGTH,
 )
 from piezo_ilc.drivers.recording import check_rotation, recording_format
 from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
@@ -51,7 +48,6 @@ from piezo_ilc.service.config_files import (
     key_path,
     read_toml,
 )
-from piezo_ilc.service.learning import WaveformTables
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
 from piezo_ilc.service.logs import LogFormat
@@ -331,24 +327,7 @@ class ActuatorConfig(_Strict):
                 f"voltage_max = {value.voltage_max:g} V is above the board's DAC full scale "
                 f"(DAC_FULL_SCALE_V = {DAC_FULL_SCALE_V:g} V)"
             )
-        # The tables reach the board as DAC codes; an entry at the top of the range must
-        # come out as that voltage, whatever scaling the learning core applies.
-        out = _board_output_volts(value.voltage_max, value.voltage_max)
-        if abs(out - value.voltage_max) > DAC_FULL_SCALE_V / DAC_CODE_MAX:
-            raise ValueError(
-                f"voltage_max = {value.voltage_max:g} V: a {value.voltage_max:g} V table entry "
-                f"would reach the board as {out:.4g} V (the learning core scales the DAC codes "
-                f"by voltage_max, the board by its full scale DAC_FULL_SCALE_V = "
-                f"{DAC_FULL_SCALE_V:g} V); set voltage_max = {DAC_FULL_SCALE_V:g}"
-            )
         return value
-
-
-def _board_output_volts(volts: float, voltage_max: float) -> float:
-    """The voltage the board outputs for a table entry of ``volts`` (the upload's codes)."""
-    table = np.full((4, TABLE_MIN_LENGTH), volts)
-    code = int(WaveformTables(table, voltage_max=voltage_max).to_dac_codes()[0, 0])
-    return code / DAC_CODE_MAX * DAC_FULL_SCALE_V
 
 
 class DaemonConfig(BaseSettings):

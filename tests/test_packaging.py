@@ -4,7 +4,6 @@ repository keeps at the top (service/, drivers/, sim_bus/)."""
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import sysconfig
@@ -13,6 +12,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+
+from tests.wheel import build_wheel
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"service": "piezo_ilc.service", "drivers": "piezo_ilc.drivers",
@@ -36,18 +37,7 @@ def test_the_package_list_names_every_package_folder() -> None:
 
 @pytest.mark.timeout(600)
 def test_the_wheel_has_one_top_level_name_and_runs_from_anywhere(tmp_path: Path) -> None:
-    # Built offline (the tests run in a network namespace): the dev extras carry setuptools.
-    # From a copy: an in-tree build leaves build/lib behind, whose stale modules a later
-    # build would package.
-    source = tmp_path / "source"
-    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
-        ".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", "runs", "out"))
-    subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-         "-w", str(tmp_path / "dist"), str(source)],
-        check=True, cwd=tmp_path,
-    )
-    (wheel,) = (tmp_path / "dist").glob("piezo_ilc-*.whl")
+    wheel = build_wheel(tmp_path)
     with zipfile.ZipFile(wheel) as archive:
         names = archive.namelist()
     top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from piezo_ilc.drivers.protocol.constants import DAC_CODE_MAX, DAC_FULL_SCALE_V
 from piezo_ilc.service.learning.delta import delta_functions
 from piezo_ilc.service.learning.design import TWO_PI, WaveformDesign
 from piezo_ilc.service.learning.errors import DesignError
@@ -17,7 +18,7 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 Int16Array = npt.NDArray[np.int16]
 
-DAC_FULL_SCALE = 32767  # symmetric int16 range: code = round(V / v_max · 32767)
+DAC_FULL_SCALE = DAC_CODE_MAX  # symmetric int16 range: code = round(V / 250 V · 32767)
 MIN_TABLE_LENGTH = 256
 MAX_TABLE_LENGTH = 4096
 CHANNELS = ("c1", "c2", "s1", "s2")
@@ -86,8 +87,9 @@ class WaveformTables:
         return table_angles(self.length)
 
     def to_dac_codes(self) -> Int16Array:
-        """Signed 16-bit DAC codes, (4, L): round(V / v_max · 32767)."""
-        codes = np.rint(self.volts / self.voltage_max * DAC_FULL_SCALE)
+        """Signed 16-bit DAC codes, (4, L): round(V / DAC_FULL_SCALE_V · 32767), the board's
+        own scaling (``voltage_max`` is the range the tables keep to, at most that)."""
+        codes = np.rint(self.volts / DAC_FULL_SCALE_V * DAC_FULL_SCALE)
         return np.clip(codes, -DAC_FULL_SCALE, DAC_FULL_SCALE).astype(np.int16)
 
     @classmethod
@@ -97,13 +99,14 @@ class WaveformTables:
         voltage_max: float = 250.0,
         contact_threshold: float = 0.0,
     ) -> WaveformTables:
-        """Tables from DAC codes (4, L); −32768 is refused (outside the symmetric range)."""
+        """Tables from DAC codes (4, L) at the board's scaling; −32768 is refused (outside
+        the symmetric range), and so are codes beyond ``voltage_max``."""
         raw = np.asarray(codes)
         if raw.dtype.kind not in "iu":
             raise DesignError(f"DAC codes must be integers, got dtype {raw.dtype}")
         if raw.size and (int(raw.min()) < -DAC_FULL_SCALE or int(raw.max()) > DAC_FULL_SCALE):
             raise DesignError("DAC codes outside −32767…32767")
-        volts = raw.astype(np.float64) / DAC_FULL_SCALE * voltage_max
+        volts = raw.astype(np.float64) / DAC_FULL_SCALE * DAC_FULL_SCALE_V
         return cls(volts, voltage_max=voltage_max, contact_threshold=contact_threshold)
 
     def crc32(self) -> int:

@@ -160,15 +160,14 @@ def test_voltage_range_above_the_dac_full_scale_is_refused(tmp_path: Path) -> No
         f"(DAC_FULL_SCALE_V = {DAC_FULL_SCALE_V:g} V)" in message
 
 
-def test_voltage_range_the_board_would_not_output_is_refused(tmp_path: Path) -> None:
-    # The learning core scales DAC codes by voltage_max: a 200 V range would send a 200 V
-    # entry as full-scale codes, 250 V at the board. Refused while that is so.
+def test_a_voltage_range_below_the_dac_full_scale_is_taken_as_written(tmp_path: Path) -> None:
+    # The codes are scaled by the board's full scale, so a 200 V range is a 200 V range
+    # (tests/learning/test_waveforms.py checks the codes).
     text = MINIMAL + (
         "[actuators.learning]\nvoltage_max = 200.0\nclamp_clamped = 150.0\n"
         "clamp_lifted = -150.0\n"
     )
-    message = _refused(tmp_path, text)
-    assert "a 200 V table entry would reach the board as 250 V" in message
+    assert load_config(_write(tmp_path, text)).actuators[0].learning.voltage_max == 200.0
 
 
 def test_voltage_range_at_the_dac_full_scale_is_accepted(tmp_path: Path) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from tests.deploy.notify import NotifiedProcess
+from tests.wheel import build_wheel
 
 REPO = Path(__file__).resolve().parents[2]
 INSTALL = REPO / "deploy" / "install.sh"
@@ -31,14 +32,7 @@ PREFIX = "/opt/piezo-ilc"
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    dist = tmp_path_factory.mktemp("dist")
-    subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-         "-w", str(dist), str(REPO)],
-        check=True, cwd=dist, timeout=300,
-    )
-    (built,) = dist.glob("piezo_ilc-*.whl")
-    return built
+    return build_wheel(tmp_path_factory.mktemp("wheel"))
 
 
 def install(root: Path, wheel: Path, *extra: str) -> subprocess.CompletedProcess[str]:

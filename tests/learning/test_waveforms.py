@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from piezo_ilc.drivers.protocol.constants import DAC_FULL_SCALE_V
 from piezo_ilc.service.learning import (
     DAC_FULL_SCALE,
     DesignError,
@@ -70,7 +71,7 @@ def test_clamp_swings_are_sampled_over_several_entries() -> None:
 @pytest.mark.parametrize("length", LENGTHS)
 def test_quantised_within_half_lsb_and_in_range(length: int) -> None:
     tables = nominal_tables(WaveformDesign(), length)
-    lsb = tables.voltage_max / DAC_FULL_SCALE
+    lsb = DAC_FULL_SCALE_V / DAC_FULL_SCALE  # the board's scaling, whatever voltage_max
     quantised = tables.quantised()
     assert np.max(np.abs(quantised.volts - tables.volts)) <= 0.5 * lsb * (1 + 1e-9)
     codes = tables.to_dac_codes()
@@ -142,3 +143,15 @@ def test_any_valid_design_walks_at_kappa(
     alpha = np.linspace(1.0, 1.0 + 4 * np.pi, 3000)
     y = table_following_positions(tables.volts, alpha, design.shear_gain, None, threshold)
     np.testing.assert_allclose(y - y[0], design.step_size * (alpha - alpha[0]), rtol=0, atol=1e-15)
+
+
+def test_codes_use_the_boards_full_scale_not_the_tables_range() -> None:
+    # A 200 V clamp learned with voltage_max = 220 V must reach the board as 200 V (it
+    # went out as 220/250 of it when the codes were scaled by voltage_max).
+    volts = np.full((4, 256), 200.0)
+    volts[2:] = -150.0
+    codes = WaveformTables(volts, voltage_max=220.0).to_dac_codes()
+    board_volts = codes / DAC_FULL_SCALE * DAC_FULL_SCALE_V
+    np.testing.assert_allclose(board_volts, volts, rtol=0, atol=0.5 * DAC_FULL_SCALE_V / 32767)
+    back = WaveformTables.from_dac_codes(codes, voltage_max=220.0)
+    np.testing.assert_allclose(back.volts, volts, rtol=0, atol=DAC_FULL_SCALE_V / 32767)
