@@ -247,7 +247,9 @@ class CampaignSettings(_Strict):
     )
     min_cycles: int = Field(2, ge=1, le=10_000, description="never fewer whole cycles")
     settle_s: float = Field(
-        0.2, ge=0.0, le=60.0, description="pause between trials (board stopped, held)"
+        0.0, ge=0.0, le=60.0,
+        description="pause between trials, board standing (0: walk through, switch tables "
+        "while walking)",
     )
 
     @field_validator("step_frequencies_hz")
@@ -269,6 +271,75 @@ class DivergenceSettings(_Strict):
     absolute_tolerance_m: float = Field(0.0, ge=0.0)
 
 
+class WindowDirections(StrEnum):
+    """Which operation windows are learned from, by the direction the mover walked."""
+
+    FORWARD = "forward"  # alpha rising, as in the campaigns that learned the tables
+    BACKWARD = "backward"
+    BOTH = "both"
+
+
+class OperationSettings(_Strict):
+    """Positioning with the learned waveforms (``service.axis.motion``): limits, the
+    trajectory's bounds, the position loop, settling and learning in operation."""
+
+    min_position_m: float = Field(-1e-3, description="soft limit: no move or jog below this")
+    max_position_m: float = Field(1e-3, description="soft limit: no move or jog above this")
+    max_step_frequency_hz: float = Field(
+        21.0, gt=0.0, le=MAX_STEP_FREQUENCY_HZ, description="|f_alpha| bound of trajectories"
+    )
+    max_step_rate_hz_per_s: float = Field(
+        200.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| bound of trajectories"
+    )
+    landing_step_frequency_hz: float = Field(
+        1.0, ge=0.0, le=MAX_STEP_FREQUENCY_HZ,
+        description="every stop ends from this |f_alpha| at the landing rate (0: none)",
+    )
+    landing_rate_hz_per_s: float = Field(
+        10.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| of the landing"
+    )
+    position_gain_per_s: float = Field(
+        25.0, gt=0.0, le=200.0, description="K_p of the position loop (its crossover) [1/s]"
+    )
+    integral_gain_per_s2: float = Field(0.0, ge=0.0, le=10_000.0, description="K_i [1/s^2]")
+    setpoint_lead_s: float = Field(
+        0.005, ge=0.0, le=0.1,
+        description="feed-forward this far ahead: the latency plus half a set-point period",
+    )
+    setpoint_latency_s: float = Field(
+        0.0, ge=0.0, le=0.1,
+        description="from the telemetry a set-point answers to its effect on the board",
+    )
+    position_tolerance_m: float = Field(
+        5e-9, gt=0.0, le=1e-3, description="in position: |y - target| within this ..."
+    )
+    settle_hold_s: float = Field(0.05, ge=0.0, le=10.0, description="... for this long [s]")
+    following_error_limit_m: float = Field(
+        1e-6, gt=0.0, le=1e-2, description="halt with a fault beyond this |y - y_ref| [m]"
+    )
+    learning: bool = Field(True, description="learn from operation windows (set can switch)")
+    learning_window_cycles: int = Field(
+        5, ge=1, le=10_000, description="whole cycles of motion in one direction per window"
+    )
+    learning_directions: WindowDirections = Field(
+        WindowDirections.FORWARD,
+        description="learn from windows walked this way (the others are recorded only)",
+    )
+    switch_margin_cycles: float = Field(
+        1.5, ge=1.0, le=100.0,
+        description="activate new tables only with this many cycles still to walk",
+    )
+
+    @model_validator(mode="after")
+    def _limits_in_order(self) -> OperationSettings:
+        if not self.min_position_m < self.max_position_m:
+            raise ValueError(
+                f"min_position_m ({self.min_position_m}) must be below max_position_m "
+                f"({self.max_position_m})"
+            )
+        return self
+
+
 class ActuatorConfig(_Strict):
     """One actuator axis: which board, how to learn and what to run."""
 
@@ -279,6 +350,7 @@ class ActuatorConfig(_Strict):
     metres_per_count: float = Field(DEFAULT_METRES_PER_COUNT, gt=0.0)
     learning: LearningSettings = Field(default_factory=LearningSettings)
     campaign: CampaignSettings = Field(default_factory=CampaignSettings)
+    operation: OperationSettings = Field(default_factory=OperationSettings)
     autostart: bool = Field(False, description="start (or resume) the campaign at daemon start")
     divergence: DivergenceSettings = Field(default_factory=DivergenceSettings)
     min_alpha_coverage_cycles: float = Field(

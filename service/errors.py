@@ -47,6 +47,18 @@ class ProfileError(DaemonError, ValueError):
     """An f_alpha profile that cannot be run (empty, non-positive or non-finite values)."""
 
 
+class TrajectoryError(DaemonError, ValueError):
+    """A motion that cannot be planned (non-finite end points, non-positive bounds)."""
+
+
+class FollowingError(DaemonError):
+    """The position left its reference by more than the following-error limit."""
+
+
+class TelemetryStalled(DaemonError, TimeoutError):
+    """No telemetry while the axis controls the position: it cannot close the loop."""
+
+
 class LedgerError(DaemonError):
     """The ledger cannot be opened or written."""
 

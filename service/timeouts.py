@@ -16,3 +16,6 @@ RECOVERY_MAX_RETRY_S = 10.0  # probes back off to this, so a board away for hour
 LEARNING_SHUTDOWN_TIMEOUT_S = 10.0  # a child still learning when the daemon stops
 ORPHAN_POLL_S = 0.5  # how soon an orphaned learning child (daemon killed -9) exits
 LEDGER_BUSY_TIMEOUT_S = 10.0  # another process (report, CLI history) may hold a read lock
+TELEMETRY_SILENCE_S = 0.25  # the board streams every 10 ms tick: 25 ticks of nothing while
+# the position loop runs means it no longer sees what it controls (halt, fault)
+UPLOAD_TIMEOUT_S = 30.0  # a table upload over ISO-TP while walking: seconds on a busy host

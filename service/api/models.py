@@ -30,6 +30,9 @@ class AxisState(StrEnum):
     PAUSED = "paused"
     FAULT = "fault"
     STOPPED = "stopped"
+    MOVING = "moving"  # operation: a move's trajectory is under way
+    JOGGING = "jogging"  # operation: walking at a velocity (up to the soft limit)
+    HOLDING = "holding"  # operation: the position loop holds a target
 
 
 class StatusPayload(_Payload):
@@ -45,6 +48,12 @@ class StatusPayload(_Payload):
     step_frequency_hz: float = 0.0
     alpha_rad: float = 0.0
     position_m: float = 0.0
+    target_position_m: float | None = Field(
+        None, description="where the position loop takes the mover (operation only)"
+    )
+    in_position: bool = Field(
+        False, description="within the position tolerance of the target for the hold time"
+    )
     faults: list[str] = Field(default_factory=list)
     reason: str | None = Field(None, description="why the axis is paused, faulted or stopped")
     time_unix_s: float
@@ -62,10 +71,11 @@ class TrialMetricsPayload(_Payload):
 
 
 class TrialPayload(_Payload):
-    """`piezo/<actuator>/trial`, one per finished trial."""
+    """`piezo/<actuator>/trial`, one per finished trial (or operation window)."""
 
     actuator: str
-    campaign_id: int
+    campaign_id: int | None = Field(description="None for an operation window")
+    kind: str = Field("campaign", description="campaign (a planned trial) or operation")
     trial_index: int
     iteration: int
     profile: str = Field(description="human-readable f_alpha profile")
@@ -112,9 +122,19 @@ class CommandName(StrEnum):
     ESTOP = "estop"
     CLEAR_FAULT = "clear_fault"
     SET = "set"
+    MOVE = "move"
+    JOG = "jog"
+    HOLD = "hold"
+    ZERO = "zero"
 
 
-MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - {CommandName.SET}
+ARGUMENT_COMMANDS: frozenset[CommandName] = frozenset(
+    {CommandName.SET, CommandName.MOVE, CommandName.JOG}
+)
+"""Commands whose query payload is a JSON object of arguments (SetParams, MoveParams,
+JogParams)."""
+
+MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - ARGUMENT_COMMANDS
 """Commands without arguments (their query payload is empty or ``{}``)."""
 
 
@@ -153,24 +173,55 @@ class SetParams(_Payload):
     step_frequencies_hz: list[StepFrequency] | None = Field(
         None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
     )
+    operation_learning: bool | None = Field(
+        None, description="learn from the windows of normal operation (on/off)"
+    )
 
     @model_validator(mode="after")
     def _something_to_set(self) -> SetParams:
         if (
             self.learning_gain is None
             and self.cycles_per_trial is None
-            and (self.step_frequencies_hz is None)
+            and self.step_frequencies_hz is None
+            and self.operation_learning is None
         ):
             raise ValueError(
-                "set needs at least one of learning_gain, cycles_per_trial, step_frequencies_hz"
+                "set needs at least one of learning_gain, cycles_per_trial, "
+                "step_frequencies_hz, operation_learning"
             )
         return self
 
 
-class HistoryEntry(_Payload):
-    """One finished trial as the ledger recorded it."""
+class MoveParams(_Payload):
+    """Arguments of `move`: an absolute position, optionally a lower step-frequency bound."""
 
-    campaign_id: int
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    position_m: float = Field(description="target position [m] in the board's reference")
+    max_step_frequency_hz: StepFrequency | None = Field(
+        None, description="|f_alpha| bound of this move [Hz]; default the configured one"
+    )
+
+
+class JogParams(_Payload):
+    """Arguments of `jog`: walk at a velocity until hold, stop or the soft limit."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    velocity_m_per_s: float = Field(description="signed velocity [m/s], not zero")
+
+    @model_validator(mode="after")
+    def _moving(self) -> JogParams:
+        if self.velocity_m_per_s == 0.0:
+            raise ValueError("jog needs a non-zero velocity_m_per_s (use hold to stand still)")
+        return self
+
+
+class HistoryEntry(_Payload):
+    """One finished trial (or operation window) as the ledger recorded it."""
+
+    campaign_id: int | None
+    kind: str = Field("campaign", description="campaign (a planned trial) or operation")
     trial_index: int
     iteration: int
     profile: str
@@ -197,6 +248,8 @@ ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
     TelemetryPayload,
     CommandReply,
     SetParams,
+    MoveParams,
+    JogParams,
     HistoryReply,
     ErrorReply,
 )

@@ -1,11 +1,13 @@
 """One actuator axis: the owner of its lifecycle state, and its operator commands.
 
 The axis is the only writer of its state: commands are checked against the rule table
-(``service.axis.rules.COMMAND_RULES``), and what the campaign runner does comes in as
-``RunnerEvents``, each transition checked against ``TRANSITIONS``. The campaign itself
-(connect, upload, trial, learn, record, recover) runs in one task owned by the axis;
-``pause`` takes effect after the current trial has been learned from and recorded,
-``stop``/``abort``/``estop`` cancel the task and bring the board to rest.
+(``service.axis.rules.COMMAND_RULES``), and what its runners do comes in as events
+(``RunnerEvents`` of the campaign, ``OperationEvents`` of the operation), each
+transition checked against ``TRANSITIONS``. One task at a time, owned by the axis, runs
+either the campaign (connect, upload, trial, learn, record, recover) or the operation
+(move, jog, hold; learning from the motion); ``pause`` takes effect after the current
+trial has been learned from and recorded, ``stop``/``abort``/``estop`` cancel the task
+and bring the board to rest.
 """
 
 from __future__ import annotations
@@ -14,24 +16,37 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
+from typing import Any
 
 from piezo_ilc.service.api.models import (
     AxisState,
     CommandName,
     HistoryEntry,
+    JogParams,
+    MoveParams,
     SetParams,
     StatusPayload,
 )
 from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
+from piezo_ilc.service.axis.books import TrialBooks
+from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues
+from piezo_ilc.service.axis.motion import Goal, MotionMode
+from piezo_ilc.service.axis.operation import OperationRunner
 from piezo_ilc.service.axis.recovery import RecoveryPolicy
 from piezo_ilc.service.axis.rules import (
+    OPERATING,
     AxisFacts,
     check_command,
     transition_allowed,
 )
-from piezo_ilc.service.axis.runner import CampaignProgress, CampaignRunner, Phase
+from piezo_ilc.service.axis.runner import (
+    CampaignProgress,
+    CampaignRunner,
+    CampaignTiming,
+    Phase,
+)
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import CommandRejected, InvalidTransition, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
@@ -67,6 +82,22 @@ class _RunnerEvents:
         self._axis._progress = progress
 
 
+class _OperationEvents:
+    """The operation's view of its axis."""
+
+    def __init__(self, axis: Axis) -> None:
+        self._axis = axis
+
+    def mode(self, mode: MotionMode) -> None:
+        self._axis._enter(AxisState(mode.value))
+
+    def faulted(self, reason: str) -> None:
+        self._axis._enter(AxisState.FAULT, reason)
+
+    def changed(self) -> None:
+        self._axis._observer.on_status(self._axis.status())
+
+
 class Axis:
     """One actuator: its lifecycle state, campaign task and board."""
 
@@ -90,6 +121,10 @@ class Axis:
         self._progress = CampaignProgress(None, None, None, 0)
         self.live = LiveValues()
         self.board = AxisBoard(config.name, lambda: open_session(config))
+        self.learning = LearningLink(config.learning)
+        # without a daemon-owned worker, learn in the loop's thread pool
+        books = TrialBooks(config, ledger, observer, self.learning,
+                           worker if worker is not None else LearningWorker(WorkerKind.THREAD))
         self._runner = CampaignRunner(
             config=config,
             ledger=ledger,
@@ -98,11 +133,23 @@ class Axis:
             observer=observer,
             live=self.live,
             telemetry_decimation=telemetry_decimation,
-            # without a daemon-owned worker, learn in the loop's thread pool
-            worker=worker if worker is not None else LearningWorker(WorkerKind.THREAD),
+            learning=self.learning,
+            books=books,
             recovery=recovery,
         )
+        self.operation = OperationRunner(
+            config=config,
+            ledger=ledger,
+            board=self.board,
+            events=_OperationEvents(self),
+            observer=observer,
+            live=self.live,
+            learning=self.learning,
+            books=books,
+            telemetry_decimation=telemetry_decimation,
+        )
         self._task: asyncio.Task[None] | None = None
+        self._operating = False  # the task is the operation's
         self._command_lock = asyncio.Lock()
         self._waiting_commands = 0
         self._closed = False
@@ -117,6 +164,11 @@ class Axis:
         return self._reason
 
     @property
+    def campaign_timing(self) -> CampaignTiming:
+        """Where the wall time of the latest campaign run went (recorded, between trials)."""
+        return self._runner.timing
+
+    @property
     def task_running(self) -> bool:
         return self._task is not None and not self._task.done()
 
@@ -126,6 +178,7 @@ class Axis:
             task_running=self.task_running,
             has_campaign=self._runner.has_campaign,
             shut_down=self._closed,
+            operating=self._operating and self.task_running,
         )
 
     def _enter(self, state: AxisState, reason: str | None = None) -> None:
@@ -149,6 +202,10 @@ class Axis:
     def status(self) -> StatusPayload:
         """The axis's current status payload."""
         progress = self._progress
+        operating = self._state in OPERATING
+        reason = self._reason
+        if reason is None and operating:
+            reason = self.operation.learning_note
         return StatusPayload(
             actuator=self.name,
             state=self._state,
@@ -156,12 +213,14 @@ class Axis:
             trial_index=progress.trial_index,
             trial_count=progress.trial_count,
             trial_progress=self.live.trial_progress,
-            iteration=progress.iteration,
+            iteration=self.learning.iteration,
             step_frequency_hz=self.board.commanded_hz,
             alpha_rad=self.live.alpha_rad,
             position_m=self.live.position_m,
+            target_position_m=self.live.target_position_m if operating else None,
+            in_position=self.live.in_position and operating,
             faults=[*self._faults, *(f"board: {name}" for name in self.board.faults())],
-            reason=self._reason,
+            reason=reason,
             time_unix_s=time.time(),
         )
 
@@ -194,6 +253,7 @@ class Axis:
     async def load(self) -> None:
         """Read the last committed learned state and any unfinished campaign."""
         await self._runner.load()
+        await self.operation.load()
 
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
@@ -205,25 +265,83 @@ class Axis:
                 )
             await self._runner.prepare_campaign()
             self._enter(AxisState.CONNECTING)
-            self._task = asyncio.create_task(self._run(), name=f"axis-{self.name}")
+            self._spawn(self._run(), operating=False)
+
+    def _spawn(self, work: Coroutine[Any, Any, None], operating: bool) -> None:
+        self._operating = operating
+        kind = "operation" if operating else "campaign"
+        self._task = asyncio.create_task(work, name=f"axis-{self.name}-{kind}")
 
     async def _run(self) -> None:
+        if await self._guarded(self._runner.run(), "campaign task failed"):
+            self._enter(AxisState.IDLE, "campaign finished")
+
+    async def _operate(self) -> None:
+        await self._guarded(self.operation.run(), "operation task failed")
+
+    async def _guarded(self, work: Coroutine[Any, Any, bool | None], what: str) -> bool:
+        """Run a task's work; a failure halts the board and faults the axis with the
+        reason. True when the work returned True."""
         try:
-            finished = await self._runner.run()
+            return bool(await work)
         except asyncio.CancelledError:
             raise
         except LedgerError as exc:  # disk full, file removed: nothing more can be recorded
             log.error("ledger failed", extra={"axis": self.name, "error": str(exc)})
-            await self.board.halt(HALT_TIMEOUT_S)
-            self._enter(AxisState.FAULT, f"ledger error: {exc}")
-            return
+            reason = f"ledger error: {exc}"
+        except BOARD_FAULTS as exc:  # the campaign recovers on its own; the operation not
+            log.warning("board fault", extra={"axis": self.name, "error": str(exc)})
+            reason = f"board fault: {type(exc).__name__}: {exc}"
         except Exception as exc:  # an internal bug: stop motion, report, keep the ledger
-            log.exception("campaign task failed", extra={"axis": self.name})
-            await self.board.halt(HALT_TIMEOUT_S)
-            self._enter(AxisState.FAULT, f"internal error: {type(exc).__name__}: {exc}")
-            return
-        if finished:
-            self._enter(AxisState.IDLE, "campaign finished")
+            log.exception(what, extra={"axis": self.name})
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+        await self.board.halt(HALT_TIMEOUT_S)
+        self._enter(AxisState.FAULT, reason)
+        return False
+
+    # -- operation ------------------------------------------------------------------------
+    async def move(self, params: MoveParams) -> None:
+        """Walk to ``params.position_m`` on a planned trajectory, then hold it."""
+        async with self._turn(CommandName.MOVE):
+            reason = self.operation.refusal(params.position_m, params.max_step_frequency_hz)
+            if reason is not None:
+                raise CommandRejected(f"move refused: {reason}")
+            goal = Goal(MotionMode.MOVING, params.position_m, params.max_step_frequency_hz)
+            self._command_motion("move", goal, AxisState.MOVING)
+
+    async def jog(self, params: JogParams) -> None:
+        """Walk at ``params.velocity_m_per_s`` until hold, stop or the soft limit ahead."""
+        async with self._turn(CommandName.JOG):
+            try:
+                goal = self.operation.controller.jog_goal(params.velocity_m_per_s)
+            except ValueError as exc:
+                raise CommandRejected(f"jog refused: {exc}") from exc
+            self._command_motion("jog", goal, AxisState.JOGGING)
+
+    async def hold(self) -> None:
+        """Hold the position (a move or jog brakes to rest first)."""
+        async with self._turn(CommandName.HOLD):
+            self._command_motion("hold", Goal(MotionMode.HOLDING), AxisState.HOLDING)
+
+    def _command_motion(self, what: str, goal: Goal, state: AxisState) -> None:
+        if self.board.estop_latched():
+            raise CommandRejected(
+                f"{what} refused: the e-stop of {self.name}'s board is latched; clear_fault "
+                "first"
+            )
+        self.operation.command(goal)
+        if not self.task_running:
+            self._spawn(self._operate(), operating=True)
+        self._enter(state)
+
+    async def zero(self) -> None:
+        """Make the current position the zero of the position reference."""
+        async with self._turn(CommandName.ZERO):
+            try:
+                await self.operation.zero()
+            except BOARD_FAULTS as exc:
+                raise CommandRejected(f"zero failed: {type(exc).__name__}: {exc}") from exc
+            self._observer.on_status(self.status())
 
     async def _cancel_task(self) -> None:
         task, self._task = self._task, None
@@ -299,6 +417,8 @@ class Axis:
                 await self._runner.apply_params(params)
             except ValueError as exc:
                 raise CommandRejected(f"set refused: {exc}") from exc
+            if params.operation_learning is not None:
+                self.operation.set_learning(params.operation_learning)
             self._observer.on_status(self.status())
 
     async def shutdown(self, reason: str = "daemon shutting down") -> None:

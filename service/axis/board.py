@@ -12,14 +12,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import Protocol, Self, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
-from piezo_ilc.drivers.errors import BoardError
+from piezo_ilc.drivers.errors import BoardError, BoardTimeout
 from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.buses import BusPool
@@ -27,6 +29,7 @@ from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import (
     BoardUnresponsive,
     EStopLatched,
+    TelemetryStalled,
     TrialDataError,
     TrialTimeout,
 )
@@ -36,6 +39,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+TWO_PI = 2.0 * math.pi
 ESTOP_FAULT = FaultFlag.ESTOP.name  # as board_faults() names it
 HEARTBEAT_POLL_S = 0.01  # the board heartbeats at 20 Hz; look at its latest this often
 
@@ -48,6 +52,7 @@ BOARD_FAULTS: tuple[type[BaseException], ...] = (
     EStopLatched,
     TrialTimeout,
     TrialDataError,
+    TelemetryStalled,
 )
 
 
@@ -61,6 +66,42 @@ async def bounded(operation: Awaitable[T], timeout_s: float, what: str) -> T:
         if not scope.expired():
             raise  # the operation's own timeout (a driver BoardTimeout), not ours
         raise BoardUnresponsive(f"{what}: no answer within {timeout_s:g} s") from exc
+
+
+@dataclass(frozen=True)
+class BankSwitch:
+    """Where a bank took over, in the board's unwrapped α [rad] (the telemetry's).
+
+    The board switches where α crosses a multiple of 2π while it walks, at once while it
+    stands. ``earliest`` and ``latest`` bound the α of the switch: equal when it is
+    known exactly (at rest, or one boundary between the last heartbeat before it and
+    the first after it), apart when several boundaries were crossed in between: no
+    sample between them can be attributed to either table.
+    """
+
+    bank: int
+    earliest_alpha: float
+    latest_alpha: float
+
+    @property
+    def exact(self) -> bool:
+        return self.earliest_alpha == self.latest_alpha
+
+
+def switch_bounds(bank: int, before: float, after: float) -> BankSwitch:
+    """The switch between the heartbeat α ``before`` it (old bank) and ``after`` it
+    (new bank): the multiples of 2π strictly between them, or the α itself at rest."""
+    if abs(after - before) < 1e-12:
+        return BankSwitch(bank, after, after)
+    low, high = min(before, after), max(before, after)
+    first = math.floor(low / TWO_PI) + 1  # multiples k·2π with low < k·2π <= high
+    last = math.floor(high / TWO_PI)
+    if last < first:  # no boundary between (a board that switched where it stood)
+        return BankSwitch(bank, before, after)
+    boundaries = (first * TWO_PI, last * TWO_PI)
+    if after < before:  # walking backwards: the first boundary crossed is the highest
+        return BankSwitch(bank, boundaries[1], boundaries[0])
+    return BankSwitch(bank, *boundaries)
 
 
 class TelemetryStream(Protocol):
@@ -86,6 +127,16 @@ class BoardSession(Protocol):
         ...
 
     async def activate_bank(self, bank: int) -> None: ...
+
+    async def switch_bank(self, bank: int) -> BankSwitch:
+        """Activate ``bank`` (walking: at the next cycle boundary; standing: at once) and
+        say where it took over. Waits for the switch however long the board takes to
+        reach a boundary (the caller bounds it, or cancels)."""
+        ...
+
+    async def zero_position(self) -> None:
+        """Make the current encoder position the zero of the board's reference."""
+        ...
 
     async def enable(self) -> None: ...
 
@@ -129,6 +180,40 @@ class ClientSession:
 
     async def activate_bank(self, bank: int) -> None:
         await self.client.activate_bank(bank)
+
+    async def switch_bank(self, bank: int) -> BankSwitch:
+        # Today's driver has no "where did it switch": the heartbeats bracket it. The
+        # last heartbeat that still shows the old bank and the first that shows the new
+        # one enclose the boundary (the board sends one right after it acknowledges the
+        # activation and one right after it switched, so exactly one boundary lies
+        # between them). A driver that reports the switch α replaces all of this.
+        statuses = self.client.status_updates()
+        latest = self.client.status
+        before = latest.alpha_rad if latest is not None else math.nan
+        activation = asyncio.ensure_future(self.client.activate_bank(bank))
+        try:
+            async for status in statuses:
+                if status.active_bank == bank and not status.activation_pending:
+                    with contextlib.suppress(BoardTimeout):  # a long wait is no fault here
+                        await activation
+                    if math.isnan(before):
+                        before = status.alpha_rad
+                    return switch_bounds(bank, before, status.alpha_rad)
+                before = status.alpha_rad
+                if activation.done() and activation.exception() is not None and not (
+                    isinstance(activation.exception(), BoardTimeout)
+                ):
+                    await activation  # the board refused (CommandNacked) or is lost
+            raise BoardError("the status stream ended before the bank switch")
+        finally:
+            statuses.close()
+            if not activation.done():
+                activation.cancel()
+                with contextlib.suppress(asyncio.CancelledError, *BOARD_FAULTS):
+                    await activation
+
+    async def zero_position(self) -> None:
+        await self.client.zero_position()
 
     async def enable(self) -> None:
         await self.client.enable()

@@ -9,10 +9,13 @@ ahead of what a restart would find.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
 from dataclasses import dataclass
+
+import numpy as np
 
 from piezo_ilc.service.api.models import TrialMetricsPayload, TrialPayload, WaveformPayload
 from piezo_ilc.service.axis.campaign import TrialPlan
@@ -39,10 +42,60 @@ from piezo_ilc.service.ledger import (
     TrialEntry,
     TrialRow,
     TrialVerdict,
+    WindowKind,
 )
 from piezo_ilc.service.observer import DaemonObserver
 
 log = logging.getLogger(__name__)
+
+SPEED_STEP_S = 0.01  # an operation window's speed range is measured over steps this long
+
+
+@dataclass(frozen=True)
+class _Row:
+    """What a trial row says besides its data and verdict."""
+
+    kind: WindowKind
+    campaign_id: int | None
+    index: int
+    profile: str
+    profile_json: str
+    mean_hz: float
+    started_unix_s: float
+    campaign_finished: bool
+
+
+@dataclass(frozen=True)
+class WindowProfile:
+    """How an operation window walked, as its row describes it."""
+
+    text: str
+    json: str
+    mean_hz: float
+    min_hz: float
+    max_hz: float
+
+
+def describe_window(data: TrialData) -> WindowProfile:
+    """The measured f_α of a window: direction, range and mean (|cycles| / duration)."""
+    duration = float(data.time_s[-1] - data.time_s[0]) if data.time_s.size > 1 else 0.0
+    cycles = data.alpha_span_rad / (2.0 * math.pi)
+    mean_hz = cycles / duration if duration > 0.0 else 0.0
+    # the speed over 10 ms steps (a sample-to-sample rate is mostly α quantisation)
+    marks = np.unique(np.searchsorted(
+        data.time_s, np.arange(float(data.time_s[0]), float(data.time_s[-1]), SPEED_STEP_S)
+    )) if duration > 0.0 else np.zeros(0, dtype=np.int64)
+    if marks.size > 2:
+        rate = np.abs(np.diff(data.alpha[marks]) / np.diff(data.time_s[marks])) / (2.0 * math.pi)
+        low, high = float(rate.min()), float(rate.max())
+    else:
+        low = high = mean_hz
+    way = "forward" if data.direction > 0 else "backward"
+    text = (f"operation window: {data.cycles} cycles {way}, f_alpha {low:.3g}-{high:.3g} Hz "
+            f"(mean {mean_hz:.3g} Hz, {duration:.3g} s)")
+    record = {"window": "operation", "cycles": data.cycles, "direction": data.direction,
+              "min_hz": low, "max_hz": high, "mean_hz": mean_hz, "duration_s": duration}
+    return WindowProfile(text, json.dumps(record, separators=(",", ":")), mean_hz, low, high)
 
 
 @dataclass(frozen=True)
@@ -52,6 +105,8 @@ class ClosedTrial:
     verdict: Verdict
     metrics: TrialMetricsPayload | None
     committed: CommittedTrial
+    learn_s: float = 0.0  # in the worker (and metrics), wall time
+    commit_s: float = 0.0  # the ledger transaction, wall time
 
 
 class TrialBooks:
@@ -106,14 +161,61 @@ class TrialBooks:
         guard: DivergenceGuard,
         started_unix_s: float,
     ) -> ClosedTrial:
-        """Learn from ``data``, judge, commit the trial once, adopt, publish."""
-        learning = self._learning
-        counts = WindowCounts(
-            data.samples_received,
-            data.samples_lost,
-            float(data.alpha[-1] - data.alpha[0]) if data.samples_received else 0.0,
+        """Learn from a campaign trial, judge, commit it once, adopt, publish."""
+        return await self._close(
+            data,
+            guard,
+            _Row(
+                kind=WindowKind.CAMPAIGN,
+                campaign_id=campaign.id,
+                index=plan.index,
+                profile=plan.profile.describe(),
+                profile_json=plan.profile.to_json(),
+                mean_hz=plan.profile.mean_hz,
+                started_unix_s=started_unix_s,
+                campaign_finished=plan.index + 1 >= campaign.trial_count,
+            ),
         )
-        refusal = screen(counts, self.limits)
+
+    async def close_window(
+        self,
+        data: TrialData,
+        guard: DivergenceGuard | None,
+        index: int,
+        started_unix_s: float,
+        refusal: str | None = None,
+    ) -> ClosedTrial:
+        """The same for an operation window (no campaign; ``refusal``: record it without
+        learning, e.g. learning in operation is switched off; no ``guard``: not watched)."""
+        profile = describe_window(data)
+        return await self._close(
+            data,
+            guard,
+            _Row(
+                kind=WindowKind.OPERATION,
+                campaign_id=None,
+                index=index,
+                profile=profile.text,
+                profile_json=profile.json,
+                mean_hz=profile.mean_hz,
+                started_unix_s=started_unix_s,
+                campaign_finished=False,
+            ),
+            refusal,
+        )
+
+    async def _close(
+        self,
+        data: TrialData,
+        guard: DivergenceGuard | None,
+        row: _Row,
+        refusal: str | None = None,
+    ) -> ClosedTrial:
+        learning = self._learning
+        began = time.monotonic()
+        counts = WindowCounts(data.samples_received, data.samples_lost, data.alpha_span_rad)
+        if refusal is None:
+            refusal = screen(counts, self.limits)
         update: LearnedUpdate | None = None
         metrics: TrialMetricsPayload | None = None
         if refusal is None:
@@ -122,29 +224,31 @@ class TrialBooks:
             metrics = await self._metrics_only(data)
         ran_iteration, ran_state_id = learning.iteration, learning.state_id
         tripped = None
-        if metrics is not None and self.config.divergence.enabled:
+        if (guard is not None and metrics is not None and self.config.divergence.enabled
+                and row.mean_hz > 0.0):
             tripped = guard.observe(
-                ran_iteration, plan.profile.mean_hz, metrics.rms_trend_deviation_m, ran_state_id
+                ran_iteration, row.mean_hz, metrics.rms_trend_deviation_m, ran_state_id
             )
         verdict = judge(refusal, update, tripped)
 
         entry = TrialEntry(
-            campaign_id=campaign.id,
+            campaign_id=row.campaign_id,
             actuator=self.config.name,
-            trial_index=plan.index,
+            trial_index=row.index,
             iteration=ran_iteration,
             ran_state_id=ran_state_id,
             table_crc32=self.table_crc,
-            profile=plan.profile.describe(),
-            profile_json=plan.profile.to_json(),
-            mean_step_frequency_hz=plan.profile.mean_hz,
+            profile=row.profile,
+            profile_json=row.profile_json,
+            mean_step_frequency_hz=row.mean_hz,
             samples_received=data.samples_received,
             samples_lost=data.samples_lost,
             metrics=metrics,
             verdict=verdict.kind,
             reason=verdict.reason,
-            started_unix_s=started_unix_s,
+            started_unix_s=row.started_unix_s,
             finished_unix_s=time.time(),
+            kind=row.kind,
         )
         new_state = (
             None
@@ -152,17 +256,19 @@ class TrialBooks:
             else NewState(verdict.update.iteration, verdict.update.state_json,
                           learning.config_json)
         )
+        learned = time.monotonic()
         committed = await asyncio.to_thread(
             self._ledger.record_trial,
             entry,
             new_state,
             RawSamples(data.time_s, data.alpha, data.counts),
-            plan.index + 1 >= campaign.trial_count,
+            row.campaign_finished,
             verdict.revert_to_state_id,
         )
+        commit_s = time.monotonic() - learned
         await self._adopt(verdict, committed)
         self._publish(entry, verdict)
-        return ClosedTrial(verdict, metrics, committed)
+        return ClosedTrial(verdict, metrics, committed, learned - began, commit_s)
 
     async def _adopt(self, verdict: Verdict, committed: CommittedTrial) -> None:
         """Committed: only now does memory follow the ledger, by the row id it returned."""
@@ -183,6 +289,7 @@ class TrialBooks:
             TrialPayload(
                 actuator=entry.actuator,
                 campaign_id=entry.campaign_id,
+                kind=entry.kind.value,
                 trial_index=entry.trial_index,
                 iteration=entry.iteration,
                 profile=entry.profile,
@@ -199,6 +306,7 @@ class TrialBooks:
             "trial recorded",
             extra={
                 "axis": entry.actuator,
+                "kind": entry.kind.value,
                 "trial": entry.trial_index,
                 "iteration": entry.iteration,
                 "verdict": verdict.kind.value,

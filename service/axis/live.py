@@ -22,12 +22,15 @@ class LiveValues:
     trial_progress: float = 0.0
     alpha_rad: float = 0.0
     position_m: float = 0.0
+    target_position_m: float | None = None  # operation: where the loop takes the mover
+    in_position: bool = False
 
 
 class TelemetryPublisher:
-    """Per trial: updates ``LiveValues`` on every batch and publishes every
-    ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the learner's
-    tracking error relative to the trial's first sample."""
+    """Per trial (or operation run): updates ``LiveValues`` on every batch and publishes
+    every ``decimation``-th sample at most every ``TELEMETRY_PERIOD_S``, with the learner's
+    tracking error relative to the trial's first sample (without a recorder, to the
+    payload's first sample)."""
 
     def __init__(
         self,
@@ -37,7 +40,7 @@ class TelemetryPublisher:
         decimation: int,
         live: LiveValues,
         observer: DaemonObserver,
-        recorder: TrialRecorder,
+        recorder: TrialRecorder | None,
     ) -> None:
         self._actuator = actuator
         self._metres_per_count = metres_per_count
@@ -56,14 +59,16 @@ class TelemetryPublisher:
         live = self._live
         live.alpha_rad = float(chunk.alpha[-1])
         live.position_m = float(chunk.counts[-1]) * mpc
-        live.trial_progress = self._recorder.progress()
+        recorder = self._recorder
+        if recorder is not None:
+            live.trial_progress = recorder.progress()
         if now - self._last < TELEMETRY_PERIOD_S:
             return
         self._last = now
         step = self._decimation
         alpha = chunk.alpha[::step]
         position = chunk.counts[::step].astype(np.float64) * mpc
-        origin = self._recorder.origin  # the trial's first sample, once it has started
+        origin = None if recorder is None else recorder.origin  # the trial's first sample
         a0, y0 = (
             (origin[0], origin[1] * mpc)
             if origin is not None

@@ -18,9 +18,12 @@ from piezo_ilc.service.errors import CommandRejected
 IDLE, CONNECTING, UPLOADING = AxisState.IDLE, AxisState.CONNECTING, AxisState.UPLOADING
 RUNNING, LEARNING, PAUSED = AxisState.RUNNING, AxisState.LEARNING, AxisState.PAUSED
 FAULT, STOPPED = AxisState.FAULT, AxisState.STOPPED
+MOVING, JOGGING, HOLDING = AxisState.MOVING, AxisState.JOGGING, AxisState.HOLDING
 
 ALL_STATES = frozenset(AxisState)
 CAMPAIGN_ACTIVE = frozenset({CONNECTING, UPLOADING, RUNNING, LEARNING})
+OPERATING = frozenset({MOVING, JOGGING, HOLDING})
+AT_REST = frozenset({IDLE, STOPPED, FAULT})
 
 
 class TaskCondition(StrEnum):
@@ -30,6 +33,7 @@ class TaskCondition(StrEnum):
     RUNNING = "running"  # the campaign task must be running
     NOT_RUNNING = "not running"  # it must not be
     RUNNING_OR_CAMPAIGN = "running, or an unfinished campaign"
+    NO_CAMPAIGN = "none, or the operation"  # no campaign task (the operation's may run)
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,7 @@ class AxisFacts:
     task_running: bool
     has_campaign: bool
     shut_down: bool = False
+    operating: bool = False  # the running task is the operation (move, jog, hold)
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,8 @@ class CommandRule:
             return not facts.task_running
         if self.task is TaskCondition.RUNNING_OR_CAMPAIGN:
             return facts.task_running or facts.has_campaign
+        if self.task is TaskCondition.NO_CAMPAIGN:
+            return facts.operating or not facts.task_running
         return True
 
     def allows(self, facts: AxisFacts) -> bool:
@@ -104,8 +111,8 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.STOP,
                 ALL_STATES,
                 TaskCondition.RUNNING,
-                "discard the running trial, halt the board (f_α 0, stop, disable); the "
-                "campaign stays resumable → stopped",
+                "discard the running trial (or motion), halt the board (f_α 0, stop, "
+                "disable); the campaign stays resumable → stopped",
                 "nothing is running",
             ),
             _rule(
@@ -135,9 +142,43 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.SET,
                 ALL_STATES,
                 TaskCondition.ANY,
-                "γ (checked against 0 < γĉ < 2), cycles per trial, frequencies; validated "
-                "completely before anything changes; applies from the next trial",
+                "γ (checked against 0 < γĉ < 2), cycles per trial, frequencies, learning in "
+                "operation on/off; validated completely before anything changes; applies "
+                "from the next trial (or window)",
                 "always allowed",
+            ),
+            _rule(
+                CommandName.MOVE,
+                AT_REST | OPERATING,
+                TaskCondition.NO_CAMPAIGN,
+                "walk to an absolute position [m] (optional lower f_α bound) on a planned "
+                "trajectory, then hold it → moving, holding; refused beyond the soft limits "
+                "and while the board's e-stop is latched",
+                "allowed when idle, stopped, faulted or operating (not during a campaign)",
+            ),
+            _rule(
+                CommandName.JOG,
+                AT_REST | OPERATING,
+                TaskCondition.NO_CAMPAIGN,
+                "walk at a velocity [m/s] until hold or stop; it brakes to rest at the soft "
+                "limit ahead → jogging, holding",
+                "allowed when idle, stopped, faulted or operating (not during a campaign)",
+            ),
+            _rule(
+                CommandName.HOLD,
+                AT_REST | OPERATING,
+                TaskCondition.NO_CAMPAIGN,
+                "hold the position: a move or jog brakes to rest and the loop holds where it "
+                "stopped; at rest, hold the current position → holding",
+                "allowed when idle, stopped, faulted or operating (not during a campaign)",
+            ),
+            _rule(
+                CommandName.ZERO,
+                AT_REST,
+                TaskCondition.NOT_RUNNING,
+                "make the current position the zero of the position reference (the board's "
+                "ZERO_POSITION); soft limits and targets refer to it",
+                "allowed at rest (idle, stopped or faulted, nothing running)",
             ),
         ]
     )
@@ -152,7 +193,11 @@ def check_command(command: CommandName, facts: AxisFacts, axis_name: str) -> Non
     if not rule.allows(facts):
         hint = rule.allowed_hint
         if not rule.task_allows(facts) and rule.task is TaskCondition.NOT_RUNNING:
-            hint = "it is already running (use resume when paused)"
+            hint = (
+                "the axis is operating (stop it first)"
+                if facts.operating
+                else "it is already running (use resume when paused)"
+            )
         raise CommandRejected(
             f"{command.value} is not allowed while {axis_name} is {facts.state.value}; {hint}"
         )
@@ -160,13 +205,18 @@ def check_command(command: CommandName, facts: AxisFacts, axis_name: str) -> Non
 
 # Lifecycle transitions an axis may make (from -> to). Everything an axis does goes
 # through one of these; FAULT, STOPPED and IDLE are reachable from every state because
-# a fault, a stop or an abort may come at any moment.
+# a fault, a stop or an abort may come at any moment. Operation (moving, jogging,
+# holding) starts from rest and moves among its own states only: a campaign starts
+# again from rest.
 _ALWAYS = frozenset({FAULT, STOPPED, IDLE})
 TRANSITIONS: Mapping[AxisState, frozenset[AxisState]] = MappingProxyType(
     {
-        IDLE: _ALWAYS | {CONNECTING},
-        STOPPED: _ALWAYS | {CONNECTING},
-        FAULT: _ALWAYS | {CONNECTING, PAUSED},
+        IDLE: _ALWAYS | {CONNECTING} | OPERATING,
+        STOPPED: _ALWAYS | {CONNECTING} | OPERATING,
+        FAULT: _ALWAYS | {CONNECTING, PAUSED} | OPERATING,
+        MOVING: _ALWAYS | OPERATING,
+        JOGGING: _ALWAYS | OPERATING,
+        HOLDING: _ALWAYS | OPERATING,
         CONNECTING: _ALWAYS | {CONNECTING, UPLOADING, RUNNING, PAUSED},
         UPLOADING: _ALWAYS | {CONNECTING, RUNNING, PAUSED},
         RUNNING: _ALWAYS | {CONNECTING, LEARNING, PAUSED},

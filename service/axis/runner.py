@@ -20,23 +20,23 @@ import asyncio
 import contextlib
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
 
 from piezo_ilc.drivers.errors import UploadRejected
 from piezo_ilc.service.api.models import SetParams
-from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
+from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession, TelemetryStream
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
 from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.window import TrialData, TrialRecorder
+from piezo_ilc.service.axis.switching import TableSwitcher
+from piezo_ilc.service.axis.window import FIRST_SAMPLE, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
-from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TRIAL_SLACK_S
@@ -68,6 +68,39 @@ class CampaignProgress:
     iteration: int
 
 
+@dataclass
+class CampaignTiming:
+    """Where a campaign's wall time went (monotonic clock): recorded trial windows, and
+    between them learning, uploads and the wait for the cycle boundary of a switch."""
+
+    started: float
+    finished: float | None = None
+    recorded_s: float = 0.0  # first to last sample of every trial window
+    learning_s: list[float] = field(default_factory=list)  # trial end -> committed, adopted
+    learn_s: list[float] = field(default_factory=list)  # of which in the learning worker
+    commit_s: list[float] = field(default_factory=list)  # of which the ledger transaction
+    uploads_s: list[float] = field(default_factory=list)
+    boundary_waits_s: list[float] = field(default_factory=list)  # upload done -> switched
+
+    @property
+    def wall_s(self) -> float:
+        end = self.finished if self.finished is not None else time.monotonic()
+        return end - self.started
+
+    def summary(self) -> dict[str, float]:
+        wall = self.wall_s
+        return {
+            "recorded_s": round(self.recorded_s, 3),
+            "wall_s": round(wall, 3),
+            "recorded_fraction": round(self.recorded_s / wall, 4) if wall > 0 else 0.0,
+            "learning_s": round(sum(self.learning_s), 3),
+            "learn_s": round(sum(self.learn_s), 3),
+            "commit_s": round(sum(self.commit_s), 3),
+            "uploads_s": round(sum(self.uploads_s), 3),
+            "boundary_waits_s": round(sum(self.boundary_waits_s), 3),
+        }
+
+
 class RunnerEvents(Protocol):
     """What a runner tells its axis; the axis owns the state these change."""
 
@@ -92,7 +125,8 @@ class CampaignRunner:
         observer: DaemonObserver,
         live: LiveValues,
         telemetry_decimation: int,
-        worker: LearningWorker,
+        learning: LearningLink,
+        books: TrialBooks,
         recovery: RecoveryPolicy | None = None,
     ) -> None:
         self.config = config
@@ -103,7 +137,7 @@ class CampaignRunner:
         self._live = live
         self._decimation = telemetry_decimation
         self._recovery = recovery or RecoveryPolicy(Backoff(), retry_on=BOARD_FAULTS)
-        self.learning = LearningLink(config.learning)
+        self.learning = learning
         self._campaign: CampaignRecord | None = None
         self._settings: CampaignSettings = config.campaign
         self._plan = Campaign(self._settings)
@@ -112,7 +146,9 @@ class CampaignRunner:
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
         self.guard = self._new_guard()
-        self._books = TrialBooks(config, ledger, observer, self.learning, worker)
+        self._books = books
+        self._switcher = TableSwitcher(board, books, learning)
+        self.timing = CampaignTiming(time.monotonic())
 
     @property
     def has_campaign(self) -> bool:
@@ -257,7 +293,7 @@ class CampaignRunner:
     async def _pause(self, reason: str) -> None:
         self._pause_reason = None
         self._resume_event.clear()
-        self._board.commanded_hz = 0.0
+        self._board.commanded_hz = 0.0  # the board stands (the caller stopped it)
         await self.mark_campaign(CampaignStatus.PAUSED, reason)
         self._events.paused(reason)
         self._waiting_for_resume = True
@@ -273,27 +309,42 @@ class CampaignRunner:
             self._events.phase(Phase.CONNECTING)
         return await self._board.connect()
 
-    async def _ensure_tables(self, session: BoardSession) -> bool:
-        """Upload and activate the current tables unless the board already runs them."""
-        tables = self.learning.tables
-        crc = tables.crc32()
-        if crc == self._board.running_crc:
-            return True
+    @property
+    def _walking(self) -> bool:
+        return self._board.enabled and self._board.commanded_hz != 0.0
+
+    async def _stand(self) -> None:
+        """Bring the walking board to a stand (f_α 0; clamped, enabled)."""
+        if self._board.session is not None:
+            self._board.set_step_frequency(0.0)
+
+    async def _tables_for_trial(self, session: BoardSession) -> float | None:
+        """Make sure the board runs the current tables; the α the trial may start at
+        (``FIRST_SAMPLE``: any sample; while walking, where the new tables took over), or
+        None when the board refused the upload (paused with its reason)."""
+        if not self._switcher.needed:
+            return FIRST_SAMPLE
         self._events.phase(Phase.UPLOADING)
-        self._board.set_step_frequency(0.0)
+        walking = self._walking
+        started = time.monotonic()
         try:
-            bank = await session.upload_tables(tables.to_dac_codes())
-            await session.activate_bank(bank)
+            uploaded = await self._switcher.upload(session)
         except UploadRejected as exc:
+            await self._stand()
             await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
-            return False
-        self._board.running_crc = crc
-        await self._books.record_tables(crc, bank)
-        return True
+            return None
+        uploaded_at = time.monotonic()
+        switch = await self._switcher.switch(session, uploaded)
+        self.timing.uploads_s.append(uploaded_at - started)
+        if walking:
+            self.timing.boundary_waits_s.append(time.monotonic() - uploaded_at)
+            return switch.latest_alpha
+        return FIRST_SAMPLE
 
     async def run(self) -> bool:
         """Run the remaining trials; True when the campaign finished, False when it ended
         in a fault that needs the operator (the board's e-stop latched)."""
+        self.timing = CampaignTiming(time.monotonic())
         while True:
             try:
                 await self._run_trials()
@@ -302,8 +353,22 @@ class CampaignRunner:
                     return False
                 continue
             await self._board.halt(HALT_TIMEOUT_S)
+            self.timing.finished = time.monotonic()
+            log.info("campaign finished", extra={"axis": self.config.name,
+                                                 **self.timing.summary()})
             self.forget_campaign()
             return True
+
+    def _between_hz(self, plan: TrialPlan, count: int) -> float:
+        """f_α while the next tables are learned and switched in: walk on, at the faster
+        of this trial's end and the next one's start (so the boundary comes soon);
+        stand when the board is to stand between trials or nothing follows."""
+        if self._settings.settle_s > 0.0 or plan.index + 1 >= count or (
+            self._pause_reason is not None
+        ):
+            return 0.0
+        following = self._plan.plan(plan.index + 1).profile.initial_hz
+        return max(plan.profile.final_hz, following)
 
     async def _run_trials(self) -> None:
         campaign = self._campaign
@@ -311,15 +376,28 @@ class CampaignRunner:
         while self._trial_index < campaign.trial_count:
             session = await self._connect()
             if self._pause_reason is not None:
+                await self._stand()
                 await self._pause(self._pause_reason)
                 continue
-            if not await self._ensure_tables(session):
-                continue
             plan = self._plan.plan(self._trial_index)
-            started = time.time()
-            data = await self._run_trial(session, plan)
+            # subscribed before the switch: the trial starts where the new tables took over
+            stream = session.telemetry()
+            try:
+                start_alpha = await self._tables_for_trial(session)
+                if start_alpha is None:
+                    continue
+                started = time.time()
+                between = self._between_hz(plan, campaign.trial_count)
+                data = await self._run_trial(session, plan, stream, start_alpha, between)
+            finally:
+                stream.close()
+            self.timing.recorded_s += data.duration_s
             self._events.phase(Phase.LEARNING)
+            learn_started = time.monotonic()
             closed = await self._books.close_trial(campaign, plan, data, self.guard, started)
+            self.timing.learning_s.append(time.monotonic() - learn_started)
+            self.timing.learn_s.append(closed.learn_s)
+            self.timing.commit_s.append(closed.commit_s)
             self._trial_index += 1
             self._live.trial_progress = 0.0
             self._progressed()
@@ -327,21 +405,32 @@ class CampaignRunner:
                 self.guard.reset()
                 self.request_pause(closed.verdict.divergence)
             if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
+                await self._stand()
                 await asyncio.sleep(self._settings.settle_s)
 
-    async def _run_trial(self, session: BoardSession, plan: TrialPlan) -> TrialData:
+    async def _run_trial(
+        self,
+        session: BoardSession,
+        plan: TrialPlan,
+        stream: TelemetryStream,
+        start_alpha: float,
+        after_hz: float,
+    ) -> TrialData:
+        """Record the trial from ``start_alpha`` on; leave the board at ``after_hz``."""
         self._events.phase(Phase.RUNNING)
-        recorder = TrialRecorder(plan.cycles, block_size=session.telemetry_block_size)
+        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha)
         profile = plan.profile
-        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the first boundary
+        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
         board = self._board
-        board.set_step_frequency(profile.initial_hz)
+        walking = self._walking
+        if not walking:
+            board.set_step_frequency(profile.initial_hz)
         if not board.enabled:
             await session.enable()
             board.enabled = True
-        profile_t0: float | None = None
+        profile_t0: float | None = None  # board time of the trial's first sample
         publisher = TelemetryPublisher(
             self.config.name,
             self.config.metres_per_count,
@@ -351,7 +440,6 @@ class CampaignRunner:
             self._observer,
             recorder,
         )
-        stream = session.telemetry()
         try:
             async with asyncio.timeout(deadline_s):
                 async for chunk in stream:
@@ -360,12 +448,13 @@ class CampaignRunner:
                     done = recorder.feed(
                         chunk.time_s, chunk.alpha, chunk.counts, seq=chunk.seq, lost=chunk.lost
                     )
-                    now = loop.time()
                     if recorder.started:
                         if profile_t0 is None:
-                            profile_t0 = now
-                        board.set_step_frequency(float(profile.frequency_at(now - profile_t0)))
-                    publisher.feed(chunk, now)
+                            first = recorder.first_time_s
+                            profile_t0 = float(chunk.time_s[0]) if first is None else first
+                        elapsed = float(chunk.time_s[-1]) - profile_t0
+                        board.set_step_frequency(float(profile.frequency_at(elapsed)))
+                    publisher.feed(chunk, loop.time())
                     if done:
                         break
         except TimeoutError as exc:
@@ -373,9 +462,9 @@ class CampaignRunner:
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
             ) from exc
         finally:
-            stream.close()
             with contextlib.suppress(*BOARD_FAULTS):
-                board.set_step_frequency(0.0)
+                # walk on while the next tables are learned (or stand, on any failure)
+                board.set_step_frequency(after_hz if recorder.done else 0.0)
         return recorder.result()
 
     async def _fault_and_recover(self, exc: BaseException) -> bool:

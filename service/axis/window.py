@@ -1,9 +1,11 @@
-"""Cut one trial out of the telemetry stream: from a cycle boundary to the last whole cycle.
+"""Cut one trial out of the telemetry stream: a window of whole cycles.
 
 Pure and synchronous (no board, no asyncio), so the windowing is tested on its own. The
 axis feeds every telemetry batch it receives after starting the motion; the recorder
-drops the run-in before the first multiple of 2π, keeps samples until alpha has advanced
-by the planned number of whole cycles, and counts the samples lost inside the window.
+drops what comes before the window's start (by default the first multiple of 2π; any α
+the caller names, such as where new tables took over, or the first sample), keeps samples
+until alpha has advanced by the planned number of whole cycles, and counts the samples
+lost inside the window. A window walks forward (alpha rising) or backward.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy.typing as npt
 from piezo_ilc.service.errors import TrialDataError
 
 TWO_PI = 2.0 * math.pi
+FIRST_SAMPLE = -math.inf  # start_alpha: the first sample (the last one standing, if any)
 
 
 @dataclass(frozen=True)
@@ -26,13 +29,24 @@ class TrialData:
     time_s: npt.NDArray[np.float64]
     alpha: npt.NDArray[np.float64]  # unwrapped, from the starting cycle boundary
     counts: npt.NDArray[np.int64]
-    start_alpha: float  # the cycle boundary the trial started at [rad]
+    start_alpha: float  # where the window started [rad] (a boundary, a switch, a sample)
     cycles: int
     samples_lost: int
+    direction: int = 1  # +1: alpha rising, -1: falling
+
+    @property
+    def alpha_span_rad(self) -> float:
+        """|α covered| by the samples [rad]."""
+        return abs(float(self.alpha[-1] - self.alpha[0])) if self.alpha.size else 0.0
 
     @property
     def samples_received(self) -> int:
         return int(self.alpha.size)
+
+    @property
+    def duration_s(self) -> float:
+        """Board time from the first to the last sample [s]."""
+        return float(self.time_s[-1] - self.time_s[0]) if self.time_s.size > 1 else 0.0
 
     def position(self, metres_per_count: float) -> npt.NDArray[np.float64]:
         """Encoder position [m] (absolute; the learner takes it relative to the start)."""
@@ -51,17 +65,35 @@ class TrialRecorder:
         CAN FD, the decimation (10) for classic CAN, which sends one sample per block at a
         dithered offset, so a sample's block is ``seq // block_size`` and the gaps between
         sequence numbers (1..19 board samples) say nothing by themselves.
+    start_alpha : float, optional
+        The window starts at the first sample at or beyond this α [rad] in the direction
+        of travel (``FIRST_SAMPLE``, an infinity: at the first sample, or, when the mover
+        stands, at the last sample before it moves); None: at the first multiple of 2π.
+    direction : {1, -1}
+        1: alpha rises through the window; -1: it falls.
     """
 
-    def __init__(self, cycles: int, block_size: int = 1) -> None:
+    def __init__(
+        self,
+        cycles: int,
+        block_size: int = 1,
+        start_alpha: float | None = None,
+        direction: int = 1,
+    ) -> None:
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
         if block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {block_size}")
+        if direction not in (1, -1):
+            raise ValueError(f"direction must be 1 or -1, got {direction}")
+        if start_alpha is not None and math.isnan(start_alpha):
+            raise ValueError("start_alpha must not be NaN")
         self.cycles = cycles
         self.block_size = block_size
+        self.direction = direction
         self._start_alpha: float | None = None
-        self._boundary: float | None = None
+        self._boundary: float | None = start_alpha
+        self._rest_alpha: float | None = None  # FIRST_SAMPLE: where the mover stood
         self._end_alpha: float | None = None
         self._chunks: list[tuple[npt.NDArray[np.float64], ...]] = []
         self._counts: list[npt.NDArray[np.int64]] = []
@@ -79,6 +111,11 @@ class TrialRecorder:
         return self._start_alpha
 
     @property
+    def first_time_s(self) -> float | None:
+        """Board time of the window's first sample, once started."""
+        return float(self._chunks[0][0][0]) if self._chunks else None
+
+    @property
     def origin(self) -> tuple[float, int] | None:
         """(alpha [rad], encoder counts) of the window's first sample, once started."""
         if not self._chunks:
@@ -89,8 +126,8 @@ class TrialRecorder:
         """Fraction of the trial's alpha range covered so far, 0..1."""
         if self._start_alpha is None or self._end_alpha is None or not self._chunks:
             return 0.0
-        span = self._end_alpha - self._start_alpha
-        covered = float(self._chunks[-1][1][-1]) - self._start_alpha
+        span = abs(self._end_alpha - self._start_alpha)
+        covered = abs(float(self._chunks[-1][1][-1]) - self._start_alpha)
         return min(1.0, max(0.0, covered / span))
 
     def feed(
@@ -121,26 +158,36 @@ class TrialRecorder:
             return False
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(t))):
             raise TrialDataError("telemetry batch holds non-finite alpha or time")
-        if a[0] < self._last_alpha - 1e-9 or np.any(np.diff(a) < -1e-9):
+        d = self.direction
+        walked = d * a  # rising through the window, whichever way the mover walks
+        if walked[0] < self._last_alpha - 1e-9 or np.any(np.diff(walked) < -1e-9):
             raise TrialDataError("alpha ran backwards inside a trial (unwrapped alpha expected)")
-        self._last_alpha = float(a[-1])
+        self._last_alpha = float(walked[-1])
         if self._start_alpha is None:
             if self._boundary is None:
-                # The first multiple of 2π at or after the first sample seen; fixed once,
+                # The first multiple of 2π at or beyond the first sample seen; fixed once,
                 # since the crossing may fall between two batches.
-                self._boundary = TWO_PI * math.ceil(float(a[0]) / TWO_PI - 1e-9)
+                self._boundary = d * TWO_PI * math.ceil(float(walked[0]) / TWO_PI - 1e-9)
             boundary = self._boundary
-            inside = np.nonzero(a >= boundary)[0]
+            if math.isinf(boundary):
+                # FIRST_SAMPLE: from the last sample standing before the motion
+                if self._rest_alpha is None:
+                    self._rest_alpha = float(a[0])
+                moved = np.flatnonzero(np.abs(a - self._rest_alpha) > 1e-9)
+                inside = moved[:1] - (1 if moved.size and moved[0] > 0 else 0)
+            else:
+                inside = np.nonzero(walked >= d * boundary)[0]
             if inside.size == 0:
-                return False  # still in the run-in towards the first cycle boundary
-            self._start_alpha = boundary
-            self._end_alpha = boundary + TWO_PI * self.cycles
+                return False  # still before the window's start
             first = int(inside[0])
-            t, a, c = t[first:], a[first:], c[first:]
+            start = boundary if math.isfinite(boundary) else float(a[first])
+            self._start_alpha = start
+            self._end_alpha = start + d * TWO_PI * self.cycles
+            t, a, c, walked = t[first:], a[first:], c[first:], walked[first:]
             q = None if q is None else q[first:]
-            lost = 0  # losses before the boundary are not the trial's
+            lost = 0  # losses before the start are not the trial's
         assert self._end_alpha is not None
-        end = int(np.searchsorted(a, self._end_alpha, side="right"))
+        end = int(np.searchsorted(walked, d * self._end_alpha, side="right"))
         if end < a.size:
             self.done = True
         t, a, c = t[:end], a[:end], c[:end]
@@ -182,4 +229,5 @@ class TrialRecorder:
             start_alpha=self._start_alpha,
             cycles=self.cycles,
             samples_lost=self._lost,
+            direction=self.direction,
         )

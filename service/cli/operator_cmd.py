@@ -1,4 +1,4 @@
-"""`piezo-ilc start|stop|pause|resume|abort|estop|set|status|history|schemas`.
+"""`piezo-ilc start|stop|pause|resume|abort|estop|set|move|jog|hold|zero|status|history|schemas`.
 
 Each command talks to a running daemon over Zenoh (``--connect``, default
 tcp/127.0.0.1:7447) and exits 0 when the daemon accepted it, or non-zero with the
@@ -54,12 +54,39 @@ def register(subparsers: Any) -> None:
         add_connection_options(parser)
         parser.set_defaults(handler=run_motion, command_name=name)
 
+    parser = subparsers.add_parser("move", help="walk an actuator to an absolute position")
+    parser.add_argument("actuator")
+    parser.add_argument("--to", dest="position_m", type=float, required=True,
+                        metavar="METRES", help="target position [m], e.g. 25e-6")
+    parser.add_argument("--max-frequency", dest="max_step_frequency_hz", type=float,
+                        metavar="HZ", help="|f_alpha| bound of this move (default: configured)")
+    add_connection_options(parser)
+    parser.set_defaults(handler=run_move, command_name="move")
+
+    parser = subparsers.add_parser("jog", help="walk an actuator at a velocity")
+    parser.add_argument("actuator")
+    parser.add_argument("--velocity", dest="velocity_m_per_s", type=float, required=True,
+                        metavar="M_PER_S", help="signed velocity [m/s], e.g. -20e-6")
+    add_connection_options(parser)
+    parser.set_defaults(handler=run_jog, command_name="jog")
+
+    for name, text in (("hold", "hold an actuator's position (a move or jog brakes first)"),
+                       ("zero", "make an actuator's current position the zero")):
+        parser = subparsers.add_parser(name, help=text)
+        parser.add_argument("actuator")
+        add_connection_options(parser)
+        parser.set_defaults(handler=run_motion, command_name=name)
+
     parser = subparsers.add_parser("set", help="change bounded learning/campaign parameters")
     parser.add_argument("actuator")
     parser.add_argument("--gain", type=float, help="learning gain gamma [V/m] (0 < gamma < 2/c)")
     parser.add_argument("--cycles", type=int, help="commutation cycles per trial")
     parser.add_argument(
         "--frequencies", help="comma-separated f_alpha of successive trials [Hz], e.g. 1,10,21"
+    )
+    parser.add_argument(
+        "--operation-learning", choices=("on", "off"),
+        help="learn from the windows of normal operation",
     )
     parser.add_argument("--json", dest="raw_json", help="the SetParams JSON object, verbatim")
     add_connection_options(parser)
@@ -152,6 +179,26 @@ def run_motion(args: argparse.Namespace) -> int:
     return with_client(args, action)
 
 
+def _run_with_arguments(args: argparse.Namespace, fields: dict[str, Any]) -> int:
+    # Sent as given: the daemon validates and its reason is what the operator sees.
+    payload = json.dumps({k: v for k, v in fields.items() if v is not None},
+                         allow_nan=True).encode()
+
+    def action(client: OperatorClient) -> int:
+        return _report_reply(client.command_raw(args.actuator, args.command_name, payload))
+
+    return with_client(args, action)
+
+
+def run_move(args: argparse.Namespace) -> int:
+    return _run_with_arguments(args, {"position_m": args.position_m,
+                                      "max_step_frequency_hz": args.max_step_frequency_hz})
+
+
+def run_jog(args: argparse.Namespace) -> int:
+    return _run_with_arguments(args, {"velocity_m_per_s": args.velocity_m_per_s})
+
+
 def run_set(args: argparse.Namespace) -> int:
     if args.raw_json is not None:
         payload = args.raw_json.encode()
@@ -161,6 +208,8 @@ def run_set(args: argparse.Namespace) -> int:
             fields["learning_gain"] = args.gain
         if args.cycles is not None:
             fields["cycles_per_trial"] = args.cycles
+        if args.operation_learning is not None:
+            fields["operation_learning"] = args.operation_learning == "on"
         if args.frequencies is not None:
             try:
                 fields["step_frequencies_hz"] = [
@@ -196,6 +245,12 @@ def run_status(args: argparse.Namespace) -> int:
                 f"{status.actuator}: {status.state.value}  trial {trial}  "
                 f"iteration {status.iteration}  f_alpha {status.step_frequency_hz:g} Hz"
             )
+            if status.target_position_m is not None:
+                line += (
+                    f"  position {status.position_m:.9g} m  target "
+                    f"{status.target_position_m:.9g} m"
+                    f"{'  in position' if status.in_position else ''}"
+                )
             if status.reason:
                 line += f"  reason: {status.reason}"
             if status.faults:
@@ -219,8 +274,9 @@ def run_history(args: argparse.Namespace) -> int:
         for t in reply.trials:
             rms = f"{t.metrics.rms_error_m * 1e9:10.2f}" if t.metrics else f"{'-':>10}"
             td = f"{t.metrics.rms_trend_deviation_m * 1e9:12.2f}" if t.metrics else f"{'-':>12}"
+            campaign = "op" if t.campaign_id is None else t.campaign_id
             print(
-                f"{t.campaign_id:>8} {t.trial_index:>5} {t.iteration:>4} "
+                f"{campaign:>8} {t.trial_index:>5} {t.iteration:>4} "
                 f"{t.mean_step_frequency_hz:>8.2f} {rms} {td} "
                 f"{'yes' if t.update_applied else 'no ':>7}  {t.reason or ''}"
             )

@@ -556,6 +556,7 @@ class Ledger:
         return [
             HistoryEntry(
                 campaign_id=row.campaign_id,
+                kind=row.kind.value,
                 trial_index=row.trial_index,
                 iteration=row.iteration,
                 profile=row.profile,

@@ -19,6 +19,8 @@ from piezo_ilc.service.api.models import (
     CommandReply,
     ErrorReply,
     HistoryReply,
+    JogParams,
+    MoveParams,
     SetParams,
     StatusPayload,
     TelemetryPayload,
@@ -143,7 +145,12 @@ class OperatorClient:
                 raise QueryRefused(error.reason)
         raise NoReply(f"no reply to {selector} within {timeout_s:g} s")
 
-    def command(self, actuator: str, name: str, params: SetParams | None = None) -> CommandReply:
+    def command(
+        self,
+        actuator: str,
+        name: str,
+        params: SetParams | MoveParams | JogParams | None = None,
+    ) -> CommandReply:
         """Send one operator command; the reply says ok or the daemon's reason."""
         self.require_actuator(actuator)
         payload = params.model_dump_json(exclude_none=True).encode() if params else None

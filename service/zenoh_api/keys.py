@@ -7,6 +7,7 @@ Layout under a prefix (default ``piezo``)::
     <prefix>/<actuator>/waveform      put on every table change; also a queryable (latest)
     <prefix>/<actuator>/telemetry     put, decimated live samples
     <prefix>/<actuator>/cmd/<name>    queryable: start stop pause resume abort estop set
+                                      clear_fault move jog hold zero
     <prefix>/<actuator>/history       queryable: ?limit=N latest trials from the ledger
     <prefix>/<actuator>/alive         liveliness token per actuator
     <prefix>/_daemon/<daemon-id>      liveliness token per running daemon

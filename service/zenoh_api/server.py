@@ -25,6 +25,8 @@ from piezo_ilc.service.api.models import (
     ErrorReply,
     HistoryEntry,
     HistoryReply,
+    JogParams,
+    MoveParams,
     SetParams,
     StatusPayload,
 )
@@ -68,6 +70,22 @@ class OperatedAxis(Protocol):
     async def estop(self) -> None: ...
 
     async def set_params(self, params: SetParams) -> None: ...
+
+    async def move(self, params: MoveParams) -> None: ...
+
+    async def jog(self, params: JogParams) -> None: ...
+
+    async def hold(self) -> None: ...
+
+    async def zero(self) -> None: ...
+
+
+# Commands with a JSON object of arguments: the model that validates it.
+ARGUMENTS: dict[CommandName, type[SetParams] | type[MoveParams] | type[JogParams]] = {
+    CommandName.SET: SetParams,
+    CommandName.MOVE: MoveParams,
+    CommandName.JOG: JogParams,
+}
 
 
 class ObservedDaemon(Protocol):
@@ -280,18 +298,23 @@ class OperatorSurface:
             return refused(f"unknown command {name!r} (known: {known})")
         if self._settings.commands is CommandAccess.READ_ONLY:
             return refused(f"{name} refused: this daemon is a read-only deployment")
-        params: SetParams | None = None
-        if command is CommandName.SET:
+        params: SetParams | MoveParams | JogParams | None = None
+        model = ARGUMENTS.get(command)
+        if model is not None:
             try:
-                params = SetParams.model_validate_json(data or b"{}")
+                params = model.model_validate_json(data or b"{}")
             except ValidationError as exc:
                 problems = "; ".join(describe_validation_error(exc, "arguments"))
-                return refused(f"invalid arguments for set: {problems}")
+                return refused(f"invalid arguments for {name}: {problems}")
         elif command in MOTION_COMMANDS and data.strip() not in (b"", b"{}", b"null"):
             return refused(f"{name} takes no arguments, got {data[:80]!r}")
         try:
-            if params is not None:
+            if isinstance(params, SetParams):
                 await axis.set_params(params)
+            elif isinstance(params, MoveParams):
+                await axis.move(params)
+            elif isinstance(params, JogParams):
+                await axis.jog(params)
             else:
                 await getattr(axis, command.value)()
         except CommandRejected as exc:

@@ -17,7 +17,7 @@ from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import AxisState, SetParams
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.axis.axis import MAX_WAITING_COMMANDS
-from piezo_ilc.service.axis.board import BOARD_FAULTS, BoardSession
+from piezo_ilc.service.axis.board import BOARD_FAULTS, BankSwitch, BoardSession
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import CommandRejected
@@ -112,6 +112,13 @@ class FakeSession:
 
     async def activate_bank(self, bank: int) -> None:
         self.log.append(f"activate {bank}")
+
+    async def switch_bank(self, bank: int) -> BankSwitch:
+        await self.activate_bank(bank)
+        return BankSwitch(bank, 0.0, 0.0)  # standing: at once
+
+    async def zero_position(self) -> None:
+        self.log.append("zero")
 
     async def enable(self) -> None:
         self.log.append("enable")

@@ -52,10 +52,11 @@ def test_the_docs_table_is_the_rule_table() -> None:
 @pytest.mark.parametrize("state", list(AxisState))
 @pytest.mark.parametrize("task_running", [False, True])
 @pytest.mark.parametrize("has_campaign", [False, True])
+@pytest.mark.parametrize("operating", [False, True])
 def test_the_test_double_follows_the_rules(
-    state: AxisState, task_running: bool, has_campaign: bool
+    state: AxisState, task_running: bool, has_campaign: bool, operating: bool
 ) -> None:
-    facts = AxisFacts(state, task_running, has_campaign)
+    facts = AxisFacts(state, task_running, has_campaign, operating=operating)
     for command in CommandName:
         fake = FakeAxis("x")
         fake.force(facts)
@@ -86,3 +87,30 @@ def test_every_state_can_fault_stop_and_go_idle() -> None:
     assert not transition_allowed(AxisState.PAUSED, AxisState.LEARNING)
     assert set(TRANSITIONS) == set(AxisState)
     assert {r.task for r in COMMAND_RULES.values()} <= set(TaskCondition)
+
+
+def test_operation_beside_campaigns() -> None:
+    """Moves start from rest or from operation, never during a campaign; a campaign
+    starts only from rest; zero only with nothing running."""
+    at_rest = AxisFacts(AxisState.IDLE, task_running=False, has_campaign=True)
+    holding = AxisFacts(AxisState.HOLDING, task_running=True, has_campaign=False,
+                        operating=True)
+    campaign = AxisFacts(AxisState.RUNNING, task_running=True, has_campaign=True)
+    recovering = AxisFacts(AxisState.FAULT, task_running=True, has_campaign=True)
+    for command in (CommandName.MOVE, CommandName.JOG, CommandName.HOLD):
+        check_command(command, at_rest, "x")
+        check_command(command, holding, "x")
+        for busy in (campaign, recovering):
+            with pytest.raises(CommandRejected, match="not during a campaign"):
+                check_command(command, busy, "x")
+    with pytest.raises(CommandRejected, match="operating"):
+        check_command(CommandName.START, holding, "x")
+    with pytest.raises(CommandRejected):
+        check_command(CommandName.ZERO, holding, "x")
+    check_command(CommandName.ZERO, at_rest, "x")
+    check_command(CommandName.STOP, holding, "x")
+    for state in (AxisState.MOVING, AxisState.JOGGING, AxisState.HOLDING):
+        assert transition_allowed(AxisState.IDLE, state)
+        assert not transition_allowed(state, AxisState.RUNNING)
+        assert not transition_allowed(state, AxisState.CONNECTING)
+        assert not transition_allowed(AxisState.PAUSED, state)

@@ -14,6 +14,8 @@ from piezo_ilc.service.api.models import (
     AxisState,
     CommandName,
     HistoryEntry,
+    JogParams,
+    MoveParams,
     SetParams,
     StatusPayload,
 )
@@ -27,7 +29,7 @@ class FakeAxis:
         self.name = name
         self._facts = AxisFacts(AxisState.IDLE, task_running=False, has_campaign=False)
         self.calls: list[str] = []
-        self.params: list[SetParams] = []
+        self.params: list[SetParams | MoveParams | JogParams] = []
         self.gate: asyncio.Event | None = None  # when set by a test, start waits on it
         self._history = [
             HistoryEntry(
@@ -106,3 +108,22 @@ class FakeAxis:
                 f"convergence bound 0 < gamma < 2/c = {2 / DEFAULT_SHEAR_GAIN:g}"
             )
         self.params.append(params)
+
+    def _operate(self, command: CommandName, state: AxisState) -> None:
+        self._command(command)
+        self._facts = AxisFacts(state, task_running=True,
+                                has_campaign=self._facts.has_campaign, operating=True)
+
+    async def move(self, params: MoveParams) -> None:
+        self._operate(CommandName.MOVE, AxisState.MOVING)
+        self.params.append(params)
+
+    async def jog(self, params: JogParams) -> None:
+        self._operate(CommandName.JOG, AxisState.JOGGING)
+        self.params.append(params)
+
+    async def hold(self) -> None:
+        self._operate(CommandName.HOLD, AxisState.HOLDING)
+
+    async def zero(self) -> None:
+        self._command(CommandName.ZERO)

@@ -1,0 +1,123 @@
+"""How much of a campaign's wall time is recorded data: the default 20-trial campaign
+(1, 10, 21, 17 Hz) on the simulated board over the virtual bus, through the daemon.
+
+Walking through (settle_s = 0, the default): every trial is a window of whole cycles
+starting where the new tables took over; the board keeps walking while the previous
+trial is learned from, committed and its tables uploaded, and switches banks at the next
+cycle boundary. For comparison the same campaign stop-and-go (settle_s = 0.2: the board
+stands between trials, as before).
+
+Printed: recorded time (first to last sample of every trial), wall time (start command
+to campaign finished), their ratio, and where the rest went (learning + commit, uploads,
+the wait for the cycle boundary of each switch). The boundary wait is what switching at a
+host-given α would save: the projection replaces each wait by one board tick (10 ms), and
+says so. Asserts nothing.
+
+Run: .venv/bin/python benchmarks/bench_campaign_time.py [--trials N] [--stop-and-go]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import can
+
+SWITCH_AT_ALPHA_LATENCY_S = 0.01  # one board tick: the command lands, the bank switches
+
+
+async def run_campaign(trials: int, settle_s: float, worker: str) -> dict[str, Any]:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from piezo_ilc.service.api.models import AxisState
+    from piezo_ilc.service.config import config_from_mapping
+    from piezo_ilc.service.daemon import Daemon
+    from piezo_ilc.sim_bus.board import SimulatedBoard
+
+    channel = f"bench-campaign-{uuid.uuid4().hex[:8]}"
+    with tempfile.TemporaryDirectory() as tmp:
+        config = config_from_mapping({
+            "ledger": {"path": str(Path(tmp) / "ledger.sqlite3")},
+            "zenoh_enabled": False,
+            "log_level": "WARNING",
+            "learning_worker": worker,
+            "actuators": [{
+                "name": "x", "node_id": 1, "fd": True,
+                "bus": {"interface": "virtual", "channel": channel, "fd": True},
+                "campaign": {"trials": trials, "settle_s": settle_s},
+            }],
+        }, source="bench")
+        bus = can.Bus(interface="virtual", channel=channel)
+        board = SimulatedBoard(bus, node_id=1, fd=True, seed=0)
+        board.start()
+        daemon = Daemon(config)
+        try:
+            await daemon.start()
+            axis = daemon.axes["x"]
+            began = time.monotonic()
+            await axis.start()
+            while axis.state is not AxisState.IDLE or axis.task_running:
+                if axis.state in (AxisState.FAULT, AxisState.PAUSED, AxisState.STOPPED):
+                    raise RuntimeError(f"campaign ended in {axis.state}: {axis.reason}")
+                await asyncio.sleep(0.05)
+            command_wall = time.monotonic() - began
+            timing = axis.campaign_timing
+            lost = board.telemetry_samples_dropped
+        finally:
+            await daemon.stop()
+            board.stop()
+            bus.shutdown()
+    return {"timing": timing, "command_wall_s": command_wall, "dropped": lost}
+
+
+def report(label: str, result: dict[str, Any]) -> None:
+    timing = result["timing"]
+    wall = timing.wall_s
+    recorded = timing.recorded_s
+    learning, uploads, waits = (sum(timing.learning_s), sum(timing.uploads_s),
+                                sum(timing.boundary_waits_s))
+    print(f"{label}:")
+    print(f"  recorded {recorded:.2f} s of trial data in {wall:.2f} s "
+          f"(start command to finished {result['command_wall_s']:.2f} s): "
+          f"{recorded / wall:.1%}")
+    print(f"  between trials: learning+commit {learning:.2f} s, uploads {uploads:.2f} s, "
+          f"waits for the cycle boundary {waits:.2f} s ({len(timing.boundary_waits_s)} "
+          f"switches while walking, mean {waits / max(1, len(timing.boundary_waits_s)):.3f} s)")
+    print(f"  of learning+commit: in the learning worker {sum(timing.learn_s):.2f} s, "
+          f"ledger transactions {sum(timing.commit_s):.2f} s")
+    rest = wall - recorded - learning - uploads - waits
+    print(f"  other (connect, first upload, start-up, loop): {rest:.2f} s")
+    if timing.boundary_waits_s:
+        projected = wall - waits + SWITCH_AT_ALPHA_LATENCY_S * len(timing.boundary_waits_s)
+        print(f"  projection, switch at a host-given alpha (each boundary wait replaced by "
+              f"{SWITCH_AT_ALPHA_LATENCY_S * 1e3:.0f} ms): {recorded / projected:.1%} "
+              "(not measured: today's board switches only at 2*pi boundaries)")
+
+
+async def main_async(args: argparse.Namespace) -> None:
+    walk = await run_campaign(args.trials, 0.0, args.worker)
+    report(f"walking through (settle_s = 0), {args.trials} trials", walk)
+    if args.stop_and_go:
+        stop = await run_campaign(args.trials, 0.2, args.worker)
+        report(f"stop-and-go (settle_s = 0.2), {args.trials} trials", stop)
+        print(f"ratio of recorded fractions, walking / stop-and-go: "
+              f"{(walk['timing'].recorded_s / walk['timing'].wall_s) / (stop['timing'].recorded_s / stop['timing'].wall_s):.2f}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description="campaign recorded time / wall time")
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--worker", default="process", choices=("process", "thread"))
+    parser.add_argument("--stop-and-go", action="store_true",
+                        help="also run the campaign stop-and-go (settle_s = 0.2)")
+    asyncio.run(main_async(parser.parse_args()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,303 @@
+"""Operation of one axis: position the mover with the learned waveforms, keep learning.
+
+``OperationRunner.run`` is the operation task (one per axis, owned by ``Axis``, which
+hands it goals: move, jog, hold). Per telemetry batch:
+
+1. the motion controller (``service.axis.motion``, pure) answers with a step frequency,
+   which is streamed at once; a following error or a position beyond the soft limits
+   halts the board and ends the task with a fault;
+2. the batch goes to the window cutter (``service.axis.motion_windows``): a stretch of
+   whole cycles walked in one direction, any speed profile, is handed to the update
+   pipeline, which learns from it off the loop (the learning worker), judges and commits
+   it like a trial (kind ``operation``), uploads the new tables to the inactive bank and,
+   once the mover walks with at least ``switch_margin_cycles`` still ahead, switches the
+   board to them at a cycle boundary WHILE it walks; the next window starts after the
+   switch.
+
+The runner never writes the axis's state: it reports modes and faults through
+``OperationEvents``. Board failures (``BOARD_FAULTS``) leave the task: the axis halts
+the board and faults with the reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from typing import Protocol
+
+import numpy as np
+
+from piezo_ilc.drivers.stream import TelemetryBatch
+from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession, bounded
+from piezo_ilc.service.axis.books import TrialBooks, describe_window
+from piezo_ilc.service.axis.divergence import DivergenceGuard
+from piezo_ilc.service.axis.learning import LearningLink
+from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
+from piezo_ilc.service.axis.motion import Batch, ControlOutput, Goal, MotionController, MotionMode
+from piezo_ilc.service.axis.motion_windows import MotionWindows
+from piezo_ilc.service.axis.switching import TableSwitcher
+from piezo_ilc.service.axis.window import TrialData
+from piezo_ilc.service.config import ActuatorConfig, WindowDirections
+from piezo_ilc.service.errors import EStopLatched, TelemetryStalled
+from piezo_ilc.service.ledger import Ledger, TrialVerdict, WindowKind
+from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TELEMETRY_SILENCE_S
+
+log = logging.getLogger(__name__)
+
+LEARNING_OFF = "refused: learning in operation is switched off"
+# The divergence guard compares windows at comparable f_alpha; a window whose speed
+# varied more than this (an acceleration) has no one f_alpha to compare by.
+GUARDED_SPEED_RATIO = 1.2
+
+
+class OperationEvents(Protocol):
+    """What the operation tells its axis; the axis owns the state these change."""
+
+    def mode(self, mode: MotionMode) -> None: ...
+
+    def faulted(self, reason: str) -> None: ...
+
+    def changed(self) -> None:
+        """Something the status shows changed (in position, target, learning)."""
+        ...
+
+
+class OperationRunner:
+    """Runs one axis's operation; owned by ``service.axis.Axis``."""
+
+    def __init__(
+        self,
+        config: ActuatorConfig,
+        ledger: Ledger,
+        board: AxisBoard,
+        events: OperationEvents,
+        observer: DaemonObserver,
+        live: LiveValues,
+        learning: LearningLink,
+        books: TrialBooks,
+        telemetry_decimation: int,
+    ) -> None:
+        self.config = config
+        self.settings = config.operation
+        self._ledger = ledger
+        self._board = board
+        self._events = events
+        self._observer = observer
+        self._live = live
+        self._learning = learning
+        self._books = books
+        self._switcher = TableSwitcher(board, books, learning)
+        self._decimation = telemetry_decimation
+        self.controller = MotionController(self.settings, learning.step_size)
+        self.learning_enabled = self.settings.learning
+        self.learning_note: str | None = None  # why learning in operation went off
+        d = config.divergence
+        self.guard = DivergenceGuard(d.growth_tolerance, d.window, d.frequency_match,
+                                     d.absolute_tolerance_m)
+        self._window_index = 0
+        self._pipeline: asyncio.Task[None] | None = None
+        self._room_to_switch = asyncio.Event()
+        self.updates_applied = 0  # tables switched in while walking, since construction
+        self.switches: list[float] = []  # α [rad] where each took over (latest bound)
+
+    # -- commands (from the axis, on the loop) ------------------------------------------
+    def command(self, goal: Goal) -> None:
+        self.controller.command(goal)
+
+    def refusal(self, target_m: float, max_hz: float | None) -> str | None:
+        """Why a move to ``target_m`` (at most ``max_hz``) is refused (None: it is not)."""
+        reason = self.controller.check_target(target_m)
+        bound = self.settings.max_step_frequency_hz
+        if reason is None and max_hz is not None and max_hz > bound:
+            reason = (f"max_step_frequency_hz {max_hz:g} Hz is above the configured bound "
+                      f"operation.max_step_frequency_hz = {bound:g} Hz")
+        return reason
+
+    def set_learning(self, enabled: bool) -> None:
+        self.learning_enabled = enabled
+        self.learning_note = None
+        self._events.changed()
+
+    async def load(self) -> None:
+        """Continue the numbering of operation windows from the ledger."""
+        rows = await asyncio.to_thread(
+            self._ledger.trial_rows, self.config.name, 1, WindowKind.OPERATION
+        )
+        self._window_index = rows[-1].trial_index + 1 if rows else 0
+
+    async def zero(self) -> None:
+        """The board's ZERO_POSITION (at rest, between runs)."""
+        session = await self._board.connect()
+        await bounded(session.zero_position(), PROBE_TIMEOUT_S, "zero position")
+        self.controller.forget()
+        self._live.target_position_m, self._live.in_position = None, False
+
+    # -- the task -------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Control the position until cancelled, or until a fault (then halted, reported)."""
+        await self.load()
+        session = await self._board.connect()
+        if self._switcher.needed:
+            self._board.set_step_frequency(0.0)
+            await self._switcher.install(session)  # the board stands: switched at once
+        self.controller.forget()
+        windows = MotionWindows(self.settings.learning_window_cycles,
+                                session.telemetry_block_size)
+        publisher = TelemetryPublisher(
+            self.config.name, self.config.metres_per_count, self._learning.learner,
+            self._decimation, self._live, self._observer, None,
+        )
+        stream = session.telemetry()  # before enable: the first batch anchors the loop
+        if not self._board.enabled:
+            await session.enable()
+            self._board.enabled = True
+        loop = asyncio.get_running_loop()
+        mode: MotionMode | None = None
+        in_position = False
+        try:
+            while True:
+                try:
+                    async with asyncio.timeout(TELEMETRY_SILENCE_S):
+                        chunk = await anext(stream)
+                except TimeoutError as exc:
+                    raise TelemetryStalled(
+                        f"no telemetry for {TELEMETRY_SILENCE_S:g} s while holding the "
+                        "position loop"
+                    ) from exc
+                if self._board.estop_latched():
+                    raise EStopLatched("the board's e-stop is latched (from any node)")
+                out = self._control(chunk)
+                if out is None:
+                    continue
+                if out.fault is not None:
+                    await self._halt_with(out.fault)
+                    return
+                if out.mode is not mode:
+                    mode = out.mode
+                    self._events.mode(mode)
+                if out.in_position is not in_position or self._live.target_position_m != (
+                    out.target_m
+                ):
+                    in_position = out.in_position
+                    self._live.in_position, self._live.target_position_m = (
+                        in_position, out.target_m)
+                    self._events.changed()
+                publisher.feed(chunk, loop.time())
+                self._room(out)
+                self._raise_pipeline_failure()
+                window = windows.feed(chunk.time_s, chunk.alpha, chunk.counts, chunk.seq)
+                if window is not None:
+                    self._start_pipeline(session, window, windows)
+        finally:
+            stream.close()
+            await self._stop_pipeline()
+            with contextlib.suppress(*BOARD_FAULTS):
+                self._board.set_step_frequency(0.0)
+
+    def _control(self, chunk: TelemetryBatch) -> ControlOutput | None:
+        if chunk.alpha.size == 0:
+            return None
+        position = chunk.counts.astype(np.float64) * self.config.metres_per_count
+        out = self.controller.step(Batch(chunk.time_s, chunk.alpha, position))
+        self._board.set_step_frequency(out.step_frequency_hz)  # sent at once
+        return out
+
+    async def _halt_with(self, reason: str) -> None:
+        """Following error or soft limit: f_α 0 is already out; stop, disable, fault."""
+        log.warning("operation halted", extra={"axis": self.config.name, "reason": reason})
+        await self._board.halt(HALT_TIMEOUT_S)
+        self._live.in_position = False
+        self._events.faulted(reason)
+
+    def _room(self, out: ControlOutput) -> None:
+        """Let a waiting switch go while the mover walks with cycles still ahead."""
+        walking = out.mode is not MotionMode.HOLDING and abs(out.step_frequency_hz) > 0.0
+        if walking and self.controller.remaining_cycles >= self.settings.switch_margin_cycles:
+            self._room_to_switch.set()
+        else:
+            self._room_to_switch.clear()
+
+    # -- learning in operation --------------------------------------------------------------
+    def _start_pipeline(self, session: BoardSession, window: TrialData,
+                        windows: MotionWindows) -> None:
+        if self._pipeline is not None and not self._pipeline.done():  # pragma: no cover
+            raise RuntimeError("a window was cut while the previous one is in the pipeline")
+        self.controller.map.observe(window.alpha, window.position(self.config.metres_per_count))
+        self._pipeline = asyncio.create_task(
+            self._update_from(session, window, windows), name=f"axis-{self.config.name}-update"
+        )
+
+    def _raise_pipeline_failure(self) -> None:
+        """An update that failed (board refused the tables, ledger error) ends the run."""
+        task = self._pipeline
+        if task is not None and task.done() and not task.cancelled():
+            self._pipeline = None
+            error = task.exception()
+            if error is not None:
+                raise error
+
+    async def _stop_pipeline(self) -> None:
+        task, self._pipeline = self._pipeline, None
+        if task is not None and not task.done():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            current = asyncio.current_task()
+            if current is not None and current.cancelling():
+                raise asyncio.CancelledError
+
+    async def _update_from(self, session: BoardSession, window: TrialData,
+                           windows: MotionWindows) -> None:
+        """Learn from one window, commit it, and switch to its tables while walking."""
+        index, self._window_index = self._window_index, self._window_index + 1
+        refusal = self._refusal(window)
+        profile = describe_window(window)
+        steady = profile.min_hz > 0.0 and profile.max_hz / profile.min_hz <= GUARDED_SPEED_RATIO
+        closed = await self._books.close_window(
+            window,
+            self.guard if refusal is None and steady else None,
+            index,
+            time.time() - window.duration_s,
+            refusal=refusal,
+        )
+        verdict = closed.verdict
+        if verdict.kind is TrialVerdict.REVERTED:
+            self.guard.reset()
+            self._learning_off(verdict.reason or "divergence guard")
+        if not self._switcher.needed:
+            windows.resume()  # same tables: the next window starts now
+            return
+        # UploadRejected (a board fault) ends the run: memory holds the new state, the
+        # board the old tables, so no window may be learned until they agree again (the
+        # next run installs the tables at rest)
+        uploaded = await self._switcher.upload(session)
+        await self._room_to_switch.wait()
+        switch = await self._switcher.switch(session, uploaded)
+        self.updates_applied += 1
+        self.switches.append(switch.latest_alpha)
+        log.info("tables switched while walking", extra={
+            "axis": self.config.name, "iteration": self._learning.iteration,
+            "alpha_rad": switch.latest_alpha, "exact": switch.exact})
+        windows.resume()
+        self._events.changed()
+
+    def _refusal(self, window: TrialData) -> str | None:
+        """Why this window is recorded but not learned from (None: it is learned from)."""
+        if not self.learning_enabled:
+            return LEARNING_OFF
+        directions = self.settings.learning_directions
+        walked = WindowDirections.FORWARD if window.direction > 0 else WindowDirections.BACKWARD
+        if directions is not WindowDirections.BOTH and walked is not directions:
+            return (f"refused: a {walked.value} window; learning_directions = "
+                    f"{directions.value}")
+        return None
+
+    def _learning_off(self, reason: str) -> None:
+        self.learning_enabled = False
+        self.learning_note = f"learning in operation switched off: {reason}"
+        log.warning("learning in operation off", extra={"axis": self.config.name,
+                                                        "reason": reason})
+        self._events.changed()
