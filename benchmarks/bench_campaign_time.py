@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
+import statistics
 import sys
 import tempfile
 import time
@@ -33,7 +35,6 @@ SWITCH_AT_ALPHA_LATENCY_S = 0.01  # one board tick: the command lands, the bank 
 
 
 async def run_campaign(trials: int, settle_s: float, worker: str) -> dict[str, Any]:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from piezo_ilc.service.api.models import AxisState
     from piezo_ilc.service.config import config_from_mapping
     from piezo_ilc.service.daemon import Daemon
@@ -75,28 +76,34 @@ async def run_campaign(trials: int, settle_s: float, worker: str) -> dict[str, A
     return {"timing": timing, "command_wall_s": command_wall, "dropped": lost}
 
 
+def _mean_ms(values: list[float]) -> float:
+    return 1e3 * statistics.fmean(values) if values else 0.0
+
+
 def report(label: str, result: dict[str, Any]) -> None:
     timing = result["timing"]
     wall = timing.wall_s
     recorded = timing.recorded_s
-    learning, uploads, waits = (sum(timing.learning_s), sum(timing.uploads_s),
-                                sum(timing.boundary_waits_s))
+    gaps = len(timing.learning_s)
     print(f"{label}:")
     print(f"  recorded {recorded:.2f} s of trial data in {wall:.2f} s "
           f"(start command to finished {result['command_wall_s']:.2f} s): "
           f"{recorded / wall:.1%}")
-    print(f"  between trials: learning+commit {learning:.2f} s, uploads {uploads:.2f} s, "
-          f"waits for the cycle boundary {waits:.2f} s ({len(timing.boundary_waits_s)} "
-          f"switches while walking, mean {waits / max(1, len(timing.boundary_waits_s)):.3f} s)")
-    print(f"  of learning+commit: in the learning worker {sum(timing.learn_s):.2f} s, "
-          f"ledger transactions {sum(timing.commit_s):.2f} s")
-    rest = wall - recorded - learning - uploads - waits
-    print(f"  other (connect, first upload, start-up, loop): {rest:.2f} s")
+    print(f"  not recorded: {wall - recorded:.2f} s, {1e3 * (wall - recorded) / max(1, gaps):.0f} "
+          f"ms per trial; between trials (means): learn and judge "
+          f"{_mean_ms(timing.learn_s):.0f} ms, then the ledger commit "
+          f"{_mean_ms(timing.commit_s):.0f} ms while the tables upload "
+          f"{_mean_ms(timing.uploads_s):.0f} ms and the board walks to the cycle boundary "
+          f"{_mean_ms(timing.boundary_waits_s):.0f} ms "
+          f"({len(timing.boundary_waits_s)} switches while walking)")
+    print(f"  load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    waits = sum(timing.boundary_waits_s)
     if timing.boundary_waits_s:
         projected = wall - waits + SWITCH_AT_ALPHA_LATENCY_S * len(timing.boundary_waits_s)
-        print(f"  projection, switch at a host-given alpha (each boundary wait replaced by "
-              f"{SWITCH_AT_ALPHA_LATENCY_S * 1e3:.0f} ms): {recorded / projected:.1%} "
-              "(not measured: today's board switches only at 2*pi boundaries)")
+        print(f"  the 2*pi boundary costs {waits:.2f} s ({waits / wall:.1%} of the wall "
+              f"time); switching at a host-given alpha (each wait replaced by "
+              f"{SWITCH_AT_ALPHA_LATENCY_S * 1e3:.0f} ms, a projection, not measured: "
+              f"today's board switches only at 2*pi boundaries): {recorded / projected:.1%}")
 
 
 async def main_async(args: argparse.Namespace) -> None:
@@ -105,11 +112,12 @@ async def main_async(args: argparse.Namespace) -> None:
     if args.stop_and_go:
         stop = await run_campaign(args.trials, 0.2, args.worker)
         report(f"stop-and-go (settle_s = 0.2), {args.trials} trials", stop)
-        print(f"ratio of recorded fractions, walking / stop-and-go: "
-              f"{(walk['timing'].recorded_s / walk['timing'].wall_s) / (stop['timing'].recorded_s / stop['timing'].wall_s):.2f}")
+        fractions = [r["timing"].recorded_s / r["timing"].wall_s for r in (walk, stop)]
+        print(f"recorded fraction, walking / stop-and-go: {fractions[0] / fractions[1]:.2f}")
 
 
 def main() -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # a plain checkout
     parser = argparse.ArgumentParser(description="campaign recorded time / wall time")
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--worker", default="process", choices=("process", "thread"))

@@ -19,3 +19,5 @@ LEDGER_BUSY_TIMEOUT_S = 10.0  # another process (report, CLI history) may hold a
 TELEMETRY_SILENCE_S = 0.25  # the board streams every 10 ms tick: 25 ticks of nothing while
 # the position loop runs means it no longer sees what it controls (halt, fault)
 UPLOAD_TIMEOUT_S = 30.0  # a table upload over ISO-TP while walking: seconds on a busy host
+SWITCH_SLACK_S = 1.0  # a bank switch while walking at f waits at most 1/f for the cycle
+# boundary; beyond that, this much for the heartbeat that reports it on a busy host

@@ -47,6 +47,7 @@ from piezo_ilc.service.axis.runner import (
     CampaignTiming,
     Phase,
 )
+from piezo_ilc.service.axis.tasks import cancel_and_wait
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import CommandRejected, InvalidTransition, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
@@ -345,15 +346,7 @@ class Axis:
 
     async def _cancel_task(self) -> None:
         task, self._task = self._task, None
-        if task is None or task.done():
-            return
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        # The caller's own cancellation must still propagate.
-        current = asyncio.current_task()
-        if current is not None and current.cancelling():
-            raise asyncio.CancelledError
+        await cancel_and_wait(task)
 
     async def pause(self) -> None:
         """Pause after the current trial has been learned from and recorded."""

@@ -22,7 +22,11 @@ import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BoardError, BoardTimeout
-from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
+from piezo_ilc.drivers.protocol.constants import (
+    TELEMETRY_CLASSIC_DECIMATION,
+    BoardState,
+    FaultFlag,
+)
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig
@@ -193,6 +197,11 @@ class ClientSession:
         activation = asyncio.ensure_future(self.client.activate_bank(bank))
         try:
             async for status in statuses:
+                if status.state is BoardState.FAULT:
+                    raise BoardError(
+                        f"the board went to FAULT before switching to bank {bank} "
+                        f"(faults {status.fault_flags!r})"
+                    )
                 if status.active_bank == bank and not status.activation_pending:
                     with contextlib.suppress(BoardTimeout):  # a long wait is no fault here
                         await activation

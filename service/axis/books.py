@@ -31,7 +31,7 @@ from piezo_ilc.service.axis.verdict import (
 )
 from piezo_ilc.service.axis.window import TrialData
 from piezo_ilc.service.config import ActuatorConfig
-from piezo_ilc.service.learning import LearningError, LearningState
+from piezo_ilc.service.learning import LearningError, LearningState, WaveformTables
 from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import (
     CampaignRecord,
@@ -63,6 +63,31 @@ class _Row:
     mean_hz: float
     started_unix_s: float
     campaign_finished: bool
+
+
+def _campaign_row(campaign: CampaignRecord, plan: TrialPlan, started_unix_s: float) -> _Row:
+    return _Row(
+        kind=WindowKind.CAMPAIGN,
+        campaign_id=campaign.id,
+        index=plan.index,
+        profile=plan.profile.describe(),
+        profile_json=plan.profile.to_json(),
+        mean_hz=plan.profile.mean_hz,
+        started_unix_s=started_unix_s,
+        campaign_finished=plan.index + 1 >= campaign.trial_count,
+    )
+
+
+@dataclass(frozen=True)
+class JudgedTrial:
+    """A trial learned from and judged, not committed yet."""
+
+    entry: TrialEntry
+    verdict: Verdict
+    metrics: TrialMetricsPayload | None
+    data: TrialData
+    campaign_finished: bool
+    learn_s: float
 
 
 @dataclass(frozen=True)
@@ -162,20 +187,7 @@ class TrialBooks:
         started_unix_s: float,
     ) -> ClosedTrial:
         """Learn from a campaign trial, judge, commit it once, adopt, publish."""
-        return await self._close(
-            data,
-            guard,
-            _Row(
-                kind=WindowKind.CAMPAIGN,
-                campaign_id=campaign.id,
-                index=plan.index,
-                profile=plan.profile.describe(),
-                profile_json=plan.profile.to_json(),
-                mean_hz=plan.profile.mean_hz,
-                started_unix_s=started_unix_s,
-                campaign_finished=plan.index + 1 >= campaign.trial_count,
-            ),
-        )
+        return await self._close(data, guard, _campaign_row(campaign, plan, started_unix_s))
 
     async def close_window(
         self,
@@ -211,6 +223,27 @@ class TrialBooks:
         row: _Row,
         refusal: str | None = None,
     ) -> ClosedTrial:
+        return await self.commit(await self._judge(data, guard, row, refusal))
+
+    async def judge_trial(
+        self,
+        campaign: CampaignRecord,
+        plan: TrialPlan,
+        data: TrialData,
+        guard: DivergenceGuard,
+        started_unix_s: float,
+    ) -> JudgedTrial:
+        """The first half of ``close_trial``: learn and judge, nothing committed yet (the
+        caller may put the new tables on the board while ``commit`` runs)."""
+        return await self._judge(data, guard, _campaign_row(campaign, plan, started_unix_s))
+
+    async def _judge(
+        self,
+        data: TrialData,
+        guard: DivergenceGuard | None,
+        row: _Row,
+        refusal: str | None = None,
+    ) -> JudgedTrial:
         learning = self._learning
         began = time.monotonic()
         counts = WindowCounts(data.samples_received, data.samples_lost, data.alpha_span_rad)
@@ -230,7 +263,6 @@ class TrialBooks:
                 ran_iteration, row.mean_hz, metrics.rms_trend_deviation_m, ran_state_id
             )
         verdict = judge(refusal, update, tripped)
-
         entry = TrialEntry(
             campaign_id=row.campaign_id,
             actuator=self.config.name,
@@ -250,25 +282,37 @@ class TrialBooks:
             finished_unix_s=time.time(),
             kind=row.kind,
         )
+        return JudgedTrial(entry, verdict, metrics, data, row.campaign_finished,
+                           time.monotonic() - began)
+
+    def tables_of(self, judged: JudgedTrial) -> WaveformTables | None:
+        """The tables a learned verdict leads to (None: the tables stay, or a revert,
+        whose tables are known once committed)."""
+        update = judged.verdict.update
+        return None if update is None else self._learning.learner.tables(update.state)
+
+    async def commit(self, judged: JudgedTrial) -> ClosedTrial:
+        """The second half: one ledger transaction, then memory adopts, then publish."""
+        verdict, data = judged.verdict, judged.data
         new_state = (
             None
             if verdict.update is None
             else NewState(verdict.update.iteration, verdict.update.state_json,
-                          learning.config_json)
+                          self._learning.config_json)
         )
-        learned = time.monotonic()
+        began = time.monotonic()
         committed = await asyncio.to_thread(
             self._ledger.record_trial,
-            entry,
+            judged.entry,
             new_state,
             RawSamples(data.time_s, data.alpha, data.counts),
-            row.campaign_finished,
+            judged.campaign_finished,
             verdict.revert_to_state_id,
         )
-        commit_s = time.monotonic() - learned
+        commit_s = time.monotonic() - began
         await self._adopt(verdict, committed)
-        self._publish(entry, verdict)
-        return ClosedTrial(verdict, metrics, committed, learned - began, commit_s)
+        self._publish(judged.entry, verdict)
+        return ClosedTrial(verdict, judged.metrics, committed, judged.learn_s, commit_s)
 
     async def _adopt(self, verdict: Verdict, committed: CommittedTrial) -> None:
         """Committed: only now does memory follow the ledger, by the row id it returned."""

@@ -22,6 +22,7 @@ and its errors are all measured on the board's own samples.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -42,6 +43,7 @@ KAPPA_TRUST_FRACTION = 0.2
 KAPPA_SMOOTHING = 0.3
 # The loop may command this much more than the trajectory bound, to correct.
 LOOP_AUTHORITY = 1.25
+PLANS_KEPT = 100  # recent plans kept for the record
 
 
 class MotionMode(StrEnum):
@@ -132,6 +134,18 @@ class ControlOutput:
     following_error_m: float  # largest |y_ref − y| in the batch
     trajectory_done: bool
     fault: str | None = None  # set: halt the board now, with this reason
+    fault_time_s: float | None = None  # board time of the first sample at fault
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """A planned motion, on the board's clock (for the status, tests and the demo)."""
+
+    mode: MotionMode
+    target_m: float
+    start_m: float  # the reference where it started
+    start_s: float  # board time of its start
+    end_s: float  # board time its trajectory ends
 
 
 @dataclass
@@ -205,6 +219,7 @@ class MotionController:
         self._integral = 0.0
         self._last_time: float | None = None
         self._last_f = 0.0
+        self.plans: deque[PlanRecord] = deque(maxlen=PLANS_KEPT)
 
     @property
     def mode(self) -> MotionMode:
@@ -290,36 +305,43 @@ class MotionController:
         self._reference = _Reference(trajectory, now, cycles, y0, kappa, target)
         self._mode = goal.mode if trajectory.segments else MotionMode.HOLDING
         self.settle.reset()
+        self.plans.append(
+            PlanRecord(goal.mode, target, y0, now, now + trajectory.duration_s)
+        )
 
     # -- the loop -------------------------------------------------------------------------
     def step(self, batch: Batch) -> ControlOutput:
         """The step frequency to send after ``batch`` (and whether to halt, and why)."""
         s = self.settings
+        if self._reference is None:  # no goal yet: hold where the mover is
+            self._plan(Goal(MotionMode.HOLDING), batch)
+        reference = self._reference
+        assert reference is not None
+        # the batch is judged against the reference it was walked by, before a new goal
+        y_ref, _ = reference.at(batch.time_s)
+        errors = np.abs(y_ref - batch.position_m)
+        following = float(np.max(errors))
+        if following > s.following_error_limit_m:
+            over = int(np.argmax(errors > s.following_error_limit_m))
+            return self._fault(
+                f"following error {following * 1e9:.0f} nm exceeds following_error_limit_m "
+                f"= {s.following_error_limit_m * 1e9:.0f} nm (position "
+                f"{float(batch.position_m[-1]):.9g} m, reference {float(y_ref[-1]):.9g} m)",
+                batch, following, float(batch.time_s[over]))
+        y = float(batch.position_m[-1])
+        margin = s.following_error_limit_m
+        if not (s.min_position_m - margin <= y <= s.max_position_m + margin):
+            return self._fault(
+                f"position {y:.9g} m is outside the soft limits [{s.min_position_m:.9g}, "
+                f"{s.max_position_m:.9g}] m", batch, following, batch.now_s)
         if self._pending is not None:
             goal, self._pending = self._pending, None
             try:
                 self._plan(goal, batch)
             except TrajectoryError as exc:
                 return self._fault(f"cannot plan the motion: {exc}", batch)
-        if self._reference is None:  # no goal yet: hold where the mover is
-            self._plan(Goal(MotionMode.HOLDING), batch)
-        reference = self._reference
-        assert reference is not None
-        y_ref, _ = reference.at(batch.time_s)
-        errors = y_ref - batch.position_m
-        following = float(np.max(np.abs(errors)))
-        if following > s.following_error_limit_m:
-            return self._fault(
-                f"following error {following * 1e9:.0f} nm exceeds following_error_limit_m "
-                f"= {s.following_error_limit_m * 1e9:.0f} nm (position "
-                f"{float(batch.position_m[-1]):.9g} m, reference {float(y_ref[-1]):.9g} m)",
-                batch, following)
-        y = float(batch.position_m[-1])
-        margin = s.following_error_limit_m
-        if not (s.min_position_m - margin <= y <= s.max_position_m + margin):
-            return self._fault(
-                f"position {y:.9g} m is outside the soft limits [{s.min_position_m:.9g}, "
-                f"{s.max_position_m:.9g}] m", batch, following)
+            reference = self._reference
+            assert reference is not None
         now = batch.now_s
         done = reference.done(now)
         if done and self._mode is not MotionMode.HOLDING:
@@ -351,11 +373,13 @@ class MotionController:
             in_position = False
         return ControlOutput(f, self._mode, in_position, reference.target_m, following, done)
 
-    def _fault(self, reason: str, batch: Batch, following: float = 0.0) -> ControlOutput:
+    def _fault(self, reason: str, batch: Batch, following: float = 0.0,
+               at_s: float | None = None) -> ControlOutput:
         target = self._reference.target_m if self._reference is not None else float(
             batch.position_m[-1])
         self._reference = None
         self._pending = None
         self._integral = 0.0
         self.settle.reset()
-        return ControlOutput(0.0, self._mode, False, target, following, True, fault=reason)
+        return ControlOutput(0.0, self._mode, False, target, following, True, fault=reason,
+                             fault_time_s=batch.now_s if at_s is None else at_s)

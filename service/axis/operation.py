@@ -38,6 +38,7 @@ from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.motion import Batch, ControlOutput, Goal, MotionController, MotionMode
 from piezo_ilc.service.axis.motion_windows import MotionWindows
 from piezo_ilc.service.axis.switching import TableSwitcher
+from piezo_ilc.service.axis.tasks import cancel_and_wait
 from piezo_ilc.service.axis.window import TrialData
 from piezo_ilc.service.config import ActuatorConfig, WindowDirections
 from piezo_ilc.service.errors import EStopLatched, TelemetryStalled
@@ -241,13 +242,7 @@ class OperationRunner:
 
     async def _stop_pipeline(self) -> None:
         task, self._pipeline = self._pipeline, None
-        if task is not None and not task.done():
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-            current = asyncio.current_task()
-            if current is not None and current.cancelling():
-                raise asyncio.CancelledError
+        await cancel_and_wait(task)
 
     async def _update_from(self, session: BoardSession, window: TrialData,
                            windows: MotionWindows) -> None:

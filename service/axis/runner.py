@@ -26,20 +26,33 @@ from typing import Protocol
 
 from piezo_ilc.drivers.errors import UploadRejected
 from piezo_ilc.service.api.models import SetParams
-from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession, TelemetryStream
+from piezo_ilc.service.axis.board import (
+    BOARD_FAULTS,
+    AxisBoard,
+    BankSwitch,
+    BoardSession,
+    TelemetryStream,
+    bounded,
+)
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
 from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.switching import TableSwitcher
+from piezo_ilc.service.axis.switching import TableSwitcher, Uploaded
+from piezo_ilc.service.axis.tasks import cancel_and_wait
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
-from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TRIAL_SLACK_S
+from piezo_ilc.service.timeouts import (
+    HALT_TIMEOUT_S,
+    PROBE_TIMEOUT_S,
+    SWITCH_SLACK_S,
+    TRIAL_SLACK_S,
+)
 
 log = logging.getLogger(__name__)
 
@@ -334,12 +347,17 @@ class CampaignRunner:
             await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
             return None
         uploaded_at = time.monotonic()
-        switch = await self._switcher.switch(session, uploaded)
+        switch = await bounded(
+            self._switcher.switch(session, uploaded),
+            (1.0 / abs(self._board.commanded_hz) if walking else 0.0) + SWITCH_SLACK_S,
+            "bank switch",
+        )
         self.timing.uploads_s.append(uploaded_at - started)
         if walking:
             self.timing.boundary_waits_s.append(time.monotonic() - uploaded_at)
             return switch.latest_alpha
         return FIRST_SAMPLE
+
 
     async def run(self) -> bool:
         """Run the remaining trials; True when the campaign finished, False when it ended
@@ -373,40 +391,99 @@ class CampaignRunner:
     async def _run_trials(self) -> None:
         campaign = self._campaign
         assert campaign is not None
-        while self._trial_index < campaign.trial_count:
-            session = await self._connect()
-            if self._pause_reason is not None:
-                await self._stand()
-                await self._pause(self._pause_reason)
-                continue
-            plan = self._plan.plan(self._trial_index)
-            # subscribed before the switch: the trial starts where the new tables took over
-            stream = session.telemetry()
-            try:
-                start_alpha = await self._tables_for_trial(session)
-                if start_alpha is None:
+        # Walking through, the next trial's telemetry is subscribed to before its tables
+        # switch, and the trial starts where they took over (``start``), or, when the
+        # tables did not change, with the first sample after the last trial.
+        stream: TelemetryStream | None = None
+        start: float | None = None  # None: the tables still have to be made sure of
+        try:
+            while self._trial_index < campaign.trial_count:
+                session = await self._connect()
+                if self._pause_reason is not None:
+                    _closed(stream)
+                    stream, start = None, None
+                    await self._stand()
+                    await self._pause(self._pause_reason)
                     continue
+                plan = self._plan.plan(self._trial_index)
+                if stream is None:
+                    stream = session.telemetry()
+                if start is None:
+                    start = await self._tables_for_trial(session)
+                    if start is None:  # the board refused the upload: paused
+                        _closed(stream)
+                        stream = None
+                        continue
                 started = time.time()
                 between = self._between_hz(plan, campaign.trial_count)
-                data = await self._run_trial(session, plan, stream, start_alpha, between)
-            finally:
-                stream.close()
-            self.timing.recorded_s += data.duration_s
-            self._events.phase(Phase.LEARNING)
-            learn_started = time.monotonic()
-            closed = await self._books.close_trial(campaign, plan, data, self.guard, started)
-            self.timing.learning_s.append(time.monotonic() - learn_started)
-            self.timing.learn_s.append(closed.learn_s)
-            self.timing.commit_s.append(closed.commit_s)
-            self._trial_index += 1
-            self._live.trial_progress = 0.0
-            self._progressed()
-            if closed.verdict.divergence is not None:
-                self.guard.reset()
-                self.request_pause(closed.verdict.divergence)
-            if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
-                await self._stand()
-                await asyncio.sleep(self._settings.settle_s)
+                data = await self._run_trial(session, plan, stream, start, between)
+                _closed(stream)
+                stream, start = None, None
+                self.timing.recorded_s += data.duration_s
+                if between != 0.0:
+                    stream = session.telemetry()
+                start = await self._learn_and_switch(session, campaign, plan, data, started,
+                                                     walking=between != 0.0)
+                if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
+                    await self._stand()
+                    await asyncio.sleep(self._settings.settle_s)
+        finally:
+            _closed(stream)
+
+    async def _learn_and_switch(
+        self,
+        session: BoardSession,
+        campaign: CampaignRecord,
+        plan: TrialPlan,
+        data: TrialData,
+        started_unix_s: float,
+        walking: bool,
+    ) -> float | None:
+        """Learn from the trial and commit it; walking on, the new tables are uploaded and
+        switched in at a cycle boundary while the ledger commits. Returns where the next
+        trial may start (None: its tables still have to be made sure of)."""
+        self._events.phase(Phase.LEARNING)
+        began = time.monotonic()
+        judged = await self._books.judge_trial(campaign, plan, data, self.guard,
+                                               started_unix_s)
+        commit = asyncio.ensure_future(self._books.commit(judged))
+        uploaded: Uploaded | None = None
+        switch: BankSwitch | None = None
+        try:
+            tables = self._books.tables_of(judged) if walking else None
+            if tables is not None:
+                self._events.phase(Phase.UPLOADING)
+                upload_began = time.monotonic()
+                with contextlib.suppress(UploadRejected):  # retried (and paused) before next
+                    uploaded = await self._switcher.upload(session, tables)
+                if uploaded is not None:
+                    switching = time.monotonic()
+                    self.timing.uploads_s.append(switching - upload_began)
+                    switch = await bounded(
+                        self._switcher.switch(session, uploaded, record=False),
+                        1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
+                        "bank switch at the next cycle boundary",
+                    )
+                    self.timing.boundary_waits_s.append(time.monotonic() - switching)
+            closed = await commit
+        finally:
+            await cancel_and_wait(commit)
+        if uploaded is not None:
+            await self._switcher.record(uploaded)  # its state is committed now
+        self.timing.learning_s.append(time.monotonic() - began)
+        self.timing.learn_s.append(closed.learn_s)
+        self.timing.commit_s.append(closed.commit_s)
+        self._trial_index += 1
+        self._live.trial_progress = 0.0
+        self._progressed()
+        if closed.verdict.divergence is not None:
+            self.guard.reset()
+            self.request_pause(closed.verdict.divergence)
+        if switch is not None:
+            return switch.latest_alpha
+        if walking and not self._switcher.needed:
+            return FIRST_SAMPLE  # the same tables since the last trial: start at once
+        return None
 
     async def _run_trial(
         self,
@@ -493,3 +570,9 @@ class CampaignRunner:
             return False
         await self._pause(f"board back after {reason}; resume to continue")
         return True
+
+
+def _closed(stream: TelemetryStream | None) -> None:
+    """Close a telemetry subscription, if any; the stream variable becomes None."""
+    if stream is not None:
+        stream.close()

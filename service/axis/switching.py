@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from piezo_ilc.service.axis.board import AxisBoard, BankSwitch, BoardSession, bounded
 from piezo_ilc.service.axis.books import TrialBooks
 from piezo_ilc.service.axis.learning import LearningLink
+from piezo_ilc.service.learning import WaveformTables
 from piezo_ilc.service.timeouts import UPLOAD_TIMEOUT_S
 
 
@@ -38,21 +39,32 @@ class TableSwitcher:
         """The board does not run the current tables (as last confirmed)."""
         return self._learning.tables.crc32() != self._board.running_crc
 
-    async def upload(self, session: BoardSession) -> Uploaded:
-        """Write the current tables to the inactive bank (UploadRejected: the board said
-        no, the active tables stay)."""
-        tables = self._learning.tables
+    async def upload(
+        self, session: BoardSession, tables: WaveformTables | None = None
+    ) -> Uploaded:
+        """Write the current tables (or ``tables``, those of a state about to be
+        committed) to the inactive bank (UploadRejected: the board said no, the active
+        tables stay)."""
+        tables = self._learning.tables if tables is None else tables
         bank = await bounded(
             session.upload_tables(tables.to_dac_codes()), UPLOAD_TIMEOUT_S, "table upload"
         )
         return Uploaded(bank, tables.crc32())
 
-    async def switch(self, session: BoardSession, uploaded: Uploaded) -> BankSwitch:
-        """Switch to an uploaded bank (walking: at the next boundary), record the table set."""
+    async def switch(
+        self, session: BoardSession, uploaded: Uploaded, record: bool = True
+    ) -> BankSwitch:
+        """Switch to an uploaded bank (walking: at the next boundary), record the table set
+        (``record=False``: the caller does, once the state behind it is committed)."""
         switch = await session.switch_bank(uploaded.bank)
         self._board.running_crc = uploaded.crc
-        await self._books.record_tables(uploaded.crc, uploaded.bank)
+        if record:
+            await self.record(uploaded)
         return switch
+
+    async def record(self, uploaded: Uploaded) -> None:
+        """The table set is on the board and runs: into the ledger, to the observers."""
+        await self._books.record_tables(uploaded.crc, uploaded.bank)
 
     async def install(self, session: BoardSession) -> BankSwitch:
         """Upload and switch in one go."""
