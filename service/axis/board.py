@@ -86,26 +86,27 @@ class BankSwitch:
     bank: int
     earliest_alpha: float
     latest_alpha: float
+    reported_s: float = 0.0  # board time of the heartbeat that reported the new bank
 
     @property
     def exact(self) -> bool:
         return self.earliest_alpha == self.latest_alpha
 
 
-def switch_bounds(bank: int, before: float, after: float) -> BankSwitch:
+def switch_bounds(bank: int, before: float, after: float, reported_s: float = 0.0) -> BankSwitch:
     """The switch between the heartbeat α ``before`` it (old bank) and ``after`` it
     (new bank): the multiples of 2π strictly between them, or the α itself at rest."""
     if abs(after - before) < 1e-12:
-        return BankSwitch(bank, after, after)
+        return BankSwitch(bank, after, after, reported_s)
     low, high = min(before, after), max(before, after)
     first = math.floor(low / TWO_PI) + 1  # multiples k·2π with low < k·2π <= high
     last = math.floor(high / TWO_PI)
     if last < first:  # no boundary between (a board that switched where it stood)
-        return BankSwitch(bank, before, after)
+        return BankSwitch(bank, before, after, reported_s)
     boundaries = (first * TWO_PI, last * TWO_PI)
     if after < before:  # walking backwards: the first boundary crossed is the highest
-        return BankSwitch(bank, boundaries[1], boundaries[0])
-    return BankSwitch(bank, *boundaries)
+        return BankSwitch(bank, boundaries[1], boundaries[0], reported_s)
+    return BankSwitch(bank, *boundaries, reported_s)
 
 
 class TelemetryStream(Protocol):
@@ -207,7 +208,7 @@ class ClientSession:
                         await activation
                     if math.isnan(before):
                         before = status.alpha_rad
-                    return switch_bounds(bank, before, status.alpha_rad)
+                    return switch_bounds(bank, before, status.alpha_rad, status.time)
                 before = status.alpha_rad
                 if activation.done() and activation.exception() is not None and not (
                     isinstance(activation.exception(), BoardTimeout)

@@ -30,7 +30,13 @@ from typing import Protocol
 import numpy as np
 
 from piezo_ilc.drivers.stream import TelemetryBatch
-from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession, bounded
+from piezo_ilc.service.axis.board import (
+    BOARD_FAULTS,
+    AxisBoard,
+    BankSwitch,
+    BoardSession,
+    bounded,
+)
 from piezo_ilc.service.axis.books import TrialBooks, describe_window
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
@@ -101,8 +107,9 @@ class OperationRunner:
         self._window_index = 0
         self._pipeline: asyncio.Task[None] | None = None
         self._room_to_switch = asyncio.Event()
+        self.last_fault_time_s: float | None = None  # board time of the last halt's cause
         self.updates_applied = 0  # tables switched in while walking, since construction
-        self.switches: list[float] = []  # α [rad] where each took over (latest bound)
+        self.switches: list[BankSwitch] = []  # where each update took over, walking
 
     # -- commands (from the axis, on the loop) ------------------------------------------
     def command(self, goal: Goal) -> None:
@@ -174,6 +181,7 @@ class OperationRunner:
                 if out is None:
                     continue
                 if out.fault is not None:
+                    self.last_fault_time_s = out.fault_time_s
                     await self._halt_with(out.fault)
                     return
                 if out.mode is not mode:
@@ -272,7 +280,7 @@ class OperationRunner:
         await self._room_to_switch.wait()
         switch = await self._switcher.switch(session, uploaded)
         self.updates_applied += 1
-        self.switches.append(switch.latest_alpha)
+        self.switches.append(switch)
         log.info("tables switched while walking", extra={
             "axis": self.config.name, "iteration": self._learning.iteration,
             "alpha_rad": switch.latest_alpha, "exact": switch.exact})

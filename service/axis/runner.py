@@ -550,8 +550,9 @@ class CampaignRunner:
         reason = f"board fault: {type(exc).__name__}: {exc}"
         log.warning("board fault", extra={"axis": self.config.name, "reason": reason})
         if self._board.estop_latched():
-            self._events.faulted(ESTOP_LATCHED)
+            # recorded first: the state says FAULT only once nothing is left to do
             await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            self._events.faulted(ESTOP_LATCHED)
             return False
         self._events.faulted(reason)
         await self._board.halt(PROBE_TIMEOUT_S)
@@ -565,8 +566,8 @@ class CampaignRunner:
         )
         self._board.adopt(recovered.value)
         if self._board.estop_latched():
-            self._events.faulted(ESTOP_LATCHED)
             await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            self._events.faulted(ESTOP_LATCHED)
             return False
         await self._pause(f"board back after {reason}; resume to continue")
         return True
