@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from piezo_ilc.service.axis.axis import Axis
 
 DEFAULT_HOLD_S = 0.1  # the final error is measured over this long, once in position
+# The demo's operating phase: a handful of targets across ±50 µm, both directions.
+DEMO_TARGETS_M = (25e-6, -40e-6, 47.5e-6, -12.5e-6, 0.0)
 SMOOTHING_S = 0.001  # settling is judged on 1 ms means (encoder noise averaged)
 POLL_S = 0.01
 
@@ -152,3 +154,28 @@ async def _until(axis: Axis, condition: Callable[[], bool], timeout_s: float) ->
             if axis.state is AxisState.FAULT:
                 raise RuntimeError(f"{axis.name} faulted: {axis.reason}")
             await asyncio.sleep(POLL_S)
+
+
+async def operating_phase(axis: Axis, targets_m: Sequence[float] = DEMO_TARGETS_M,
+                          timeout_s: float = 30.0) -> list[MoveOutcome]:
+    """The demo's operating phase after a campaign: move to each target, hold, measure.
+    The axis must be at rest (the campaign finished); it is left holding the last target
+    (``stop`` ends that)."""
+    return await run_moves(axis, targets_m, timeout_s=timeout_s)
+
+
+def outcome_lines(outcomes: Sequence[MoveOutcome]) -> list[str]:
+    """A table of moves for a console, and its worst values, one line each."""
+    lines = [f"{'target [um]':>12} {'move [s]':>9} {'settle [s]':>11} {'final RMS [nm]':>15} "
+             f"{'final mean [nm]':>16} {'overshoot [nm]':>15}"]
+    for o in outcomes:
+        lines.append(f"{o.target_m * 1e6:12.3f} {o.trajectory_s:9.2f} {o.settle_s:11.3f} "
+                     f"{o.final_rms_m * 1e9:15.2f} {o.final_mean_m * 1e9:16.2f} "
+                     f"{o.overshoot_m * 1e9:15.1f}")
+    if outcomes:
+        lines.append(
+            f"worst: final RMS {max(o.final_rms_m for o in outcomes) * 1e9:.2f} nm over "
+            f"{DEFAULT_HOLD_S * 1e3:.0f} ms, settled {max(o.settle_s for o in outcomes):.3f} s "
+            f"after the trajectory, overshoot {max(o.overshoot_m for o in outcomes) * 1e9:.1f} nm"
+        )
+    return lines

@@ -354,3 +354,19 @@ def test_zenoh_configuration_errors_exit_2(
     assert main(argv) == 2  # systemd: RestartPreventExitStatus=2, no restart loop
     assert expected in capsys.readouterr().err
     assert not (tmp_path / "l.db").exists()  # refused before anything was opened
+
+
+def test_operation_settings_are_checked(tmp_path: Path) -> None:
+    text = MINIMAL + "[actuators.operation]\nmin_position_m = 1e-3\nmax_position_m = -1e-3\n"
+    with pytest.raises(ConfigError, match=r"min_position_m .* must be below max_position_m"):
+        load_config(_write(tmp_path, text))
+    text = MINIMAL + '[actuators.operation]\nlearning_directions = "sideways"\n'
+    with pytest.raises(ConfigError, match="learning_directions"):
+        load_config(_write(tmp_path, text))
+    text = MINIMAL + "[actuators.operation]\nlearning = 1\nposition_gain_per_s = true\n"
+    with pytest.raises(ConfigError, match="learning: expected true or false") as raised:
+        load_config(_write(tmp_path, text))
+    assert "position_gain_per_s: expected a number" in str(raised.value)
+    config = load_config(_write(tmp_path, MINIMAL))
+    assert config.actuators[0].operation.max_step_frequency_hz == 21.0
+    assert config.actuators[0].campaign.settle_s == 0.0  # walking through by default

@@ -12,7 +12,12 @@ import pytest
 
 from piezo_ilc.drivers.protocol.constants import METRES_PER_COUNT, BoardState
 from piezo_ilc.service.api.models import AxisState, JogParams, MoveParams, SetParams
-from piezo_ilc.service.axis.positioning import run_moves
+from piezo_ilc.service.axis.positioning import (
+    DEMO_TARGETS_M,
+    operating_phase,
+    outcome_lines,
+    run_moves,
+)
 from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.ledger import Ledger, WindowKind
 from piezo_ilc.sim_bus.plant import StepperPlant, load_actuator
@@ -181,3 +186,21 @@ async def test_learning_while_walking_switches_tables_without_stopping(tmp_path:
     assert sum(r.update_applied for r in rows) >= updates
     assert after_off and all("switched off" in (t.reason or "") for t in after_off)
     assert all(t.kind == "operation" and t.campaign_id is None for t in after_off)
+
+
+@pytest.mark.timeout(120)
+async def test_the_demos_operating_phase_after_a_campaign(tmp_path: Path) -> None:
+    with boards(1) as (channel, _):
+        config = daemon_config(tmp_path, [actuator("x", channel, campaign={
+            "trials": 4, "step_frequencies_hz": [10.0, 21.0], "settle_s": 0.0})])
+        async with running_daemon(config) as (daemon, _):
+            axis = daemon.axes["x"]
+            await axis.start()
+            await wait_for(lambda: axis.state is AxisState.IDLE and not axis.task_running,
+                           "campaign finished", 60.0)
+            outcomes = await operating_phase(axis)
+            lines = outcome_lines(outcomes)
+    print("\n" + "\n".join(lines))
+    assert [o.target_m for o in outcomes] == list(DEMO_TARGETS_M)
+    assert all(o.in_position and o.final_rms_m < 5e-9 for o in outcomes)
+    assert len(lines) == len(outcomes) + 2 and lines[-1].startswith("worst: final RMS")

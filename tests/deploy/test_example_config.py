@@ -19,6 +19,7 @@ from piezo_ilc.service.config import (
     DaemonConfig,
     DivergenceSettings,
     LedgerSettings,
+    OperationSettings,
     load_config,
 )
 from piezo_ilc.service.learning_config import LearningSettings
@@ -33,6 +34,7 @@ SECTIONS: dict[str, type[BaseModel]] = {
     "actuators.bus": BusSettings,
     "actuators.campaign": CampaignSettings,
     "actuators.divergence": DivergenceSettings,
+    "actuators.operation": OperationSettings,
     "actuators.learning": LearningSettings,
 }
 _HEADER = re.compile(r"^\[\[?([\w.]+)\]\]?\s*$")

@@ -16,6 +16,8 @@ from pydantic import BaseModel
 from piezo_ilc.service.api.models import (
     AxisState,
     CommandReply,
+    JogParams,
+    MoveParams,
     SetParams,
     TrialMetricsPayload,
     TrialPayload,
@@ -121,6 +123,34 @@ async def test_set_passes_bounded_params_and_the_axis_reason(stack: Stack) -> No
     assert axis.params == [params]
     too_high = await call(client.command, "a", "set", SetParams(learning_gain=1.0e9))
     assert not too_high.ok and "convergence bound" in (too_high.reason or "")
+
+
+async def test_move_jog_hold_zero_reach_the_axis_with_their_arguments(stack: Stack) -> None:
+    client, axis = stack.client, stack.axes["a"]
+    move = MoveParams(position_m=25e-6, max_step_frequency_hz=10.0)
+    reply = await call(client.command, "a", "move", move)
+    assert reply.ok and reply.state is AxisState.MOVING, reply
+    jog = JogParams(velocity_m_per_s=-20e-6)
+    assert (await call(client.command, "a", "jog", jog)).state is AxisState.JOGGING
+    assert (await call(client.command, "a", "hold")).state is AxisState.HOLDING
+    assert axis.params == [move, jog]
+    started = await call(client.command, "a", "start")
+    assert not started.ok and "operating" in (started.reason or "")
+    zero = await call(client.command, "a", "zero")
+    assert not zero.ok and "not allowed while a is holding" in (zero.reason or "")
+    assert (await call(client.command, "a", "stop")).ok
+    assert (await call(client.command, "a", "zero")).ok
+    bad = {
+        ("move", b"{}"): "position_m: Field required",
+        ("move", b'{"position_m": NaN}'): "invalid arguments for move",
+        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 0}'): "greater than 0",
+        ("jog", b'{"velocity_m_per_s": 0}'): "non-zero velocity",
+        ("hold", b'{"now": true}'): "hold takes no arguments",
+    }
+    for (name, payload), expected in bad.items():
+        reply = await call(client.command_raw, "a", name, payload)
+        assert not reply.ok and expected in (reply.reason or ""), (name, reply.reason)
+    assert axis.calls == ["move", "jog", "hold", "start", "zero", "stop", "zero"]
 
 
 async def test_unknown_actuator_names_the_live_ones(stack: Stack) -> None:

@@ -1,0 +1,61 @@
+"""A campaign walks through: no stop between trials, each trial from where its tables took
+over, the next tables learned and switched in while the board walks."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezo_ilc.drivers.protocol.constants import ALPHA_SCALE_RAD
+from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.ledger import Ledger
+from tests.rig import actuator, boards, daemon_config, running_daemon, wait_for
+
+TWO_PI = 2.0 * math.pi
+
+
+@pytest.mark.timeout(120)
+async def test_a_campaign_walks_through_its_trials(tmp_path: Path) -> None:
+    with boards(1, keep_truth=True) as (channel, (board,)):
+        config = daemon_config(tmp_path, [actuator("x", channel, campaign={
+            "trials": 6, "step_frequencies_hz": [10.0, 21.0], "cycles_per_trial": None,
+            "min_duration_s": 0.5, "settle_s": 0.0})], learning_worker="thread")
+        async with running_daemon(config) as (daemon, recorder):
+            axis = daemon.axes["x"]
+            await axis.start()
+            await wait_for(lambda: axis.state is AxisState.IDLE and not axis.task_running,
+                           "campaign finished", 60.0)
+            timing = axis.campaign_timing
+        _, alpha_raw, _ = board.truth_arrays()
+        switches = list(board.bank_switches)
+    assert [t.update_applied for t in recorder.trials] == [True] * 6
+    ledger = Ledger(tmp_path / "ledger.sqlite3", read_only=True)
+    try:
+        raws = [ledger.raw_samples(row.id) for row in ledger.trial_rows("x")]
+    finally:
+        ledger.close()
+    assert all(raw is not None for raw in raws)
+    starts = [float(raw.alpha[0]) for raw in raws if raw is not None]
+    ends = [float(raw.alpha[-1]) for raw in raws if raw is not None]
+    # trials 2..6 start where the tables learned from the trial before took over
+    walking_switches = [a for _, a in switches[1:]]
+    assert len(walking_switches) == 5
+    for start, switched in zip(starts[1:], walking_switches, strict=True):
+        assert switched / TWO_PI == pytest.approx(round(switched / TWO_PI), abs=0.01)
+        # the first sample after (telemetry α is rounded to ALPHA_SCALE_RAD)
+        assert -ALPHA_SCALE_RAD <= start - switched < 21.0 * TWO_PI / 1e4 + ALPHA_SCALE_RAD
+    # the board never stood still from the first trial's start to the last one's end
+    alpha = alpha_raw * ALPHA_SCALE_RAD
+    inside = (alpha >= starts[0]) & (alpha <= ends[-1])
+    span = np.flatnonzero(inside)
+    steps = np.diff(alpha[span[0]:span[-1] + 1])
+    window = 100  # 10 ms of board samples
+    walked = np.convolve(steps, np.ones(window), mode="valid")
+    slowest_hz = float(walked.min()) / TWO_PI / (window / 1e4)
+    assert slowest_hz > 5.0, slowest_hz
+    print(f"\nslowest f_alpha between the first and last sample of the campaign: "
+          f"{slowest_hz:.1f} Hz; recorded {timing.recorded_s:.2f} s of {timing.wall_s:.2f} s "
+          f"({timing.recorded_s / timing.wall_s:.1%})")
