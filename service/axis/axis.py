@@ -292,7 +292,11 @@ class Axis:
             reason = f"ledger error: {exc}"
         except BOARD_FAULTS as exc:  # the campaign recovers on its own; the operation not
             log.warning("board fault", extra={"axis": self.name, "error": str(exc)})
-            reason = f"board fault: {type(exc).__name__}: {exc}"
+            await self.board.halt(HALT_TIMEOUT_S)
+            if not self.board.estop_latched():  # a session that failed: the next command
+                await self.board.close()  # opens a new one (a latched e-stop stays seen)
+            self._enter(AxisState.FAULT, f"board fault: {type(exc).__name__}: {exc}")
+            return False
         except Exception as exc:  # an internal bug: stop motion, report, keep the ledger
             log.exception(what, extra={"axis": self.name})
             reason = f"internal error: {type(exc).__name__}: {exc}"

@@ -2,11 +2,15 @@
 
 ``CampaignRunner.run`` is the procedure of the method, one iteration per trial:
 
-1. make sure the board holds the current tables (upload to the inactive bank, activate);
-2. run the trial: stream the f_alpha profile, cut the telemetry from a cycle boundary to
-   the last whole cycle (``service.axis.window.TrialRecorder``);
-3. learn in a worker process, judge, commit once, adopt (``service.axis.books``);
+1. make sure the board holds the current tables (upload to the inactive bank, switch);
+2. run the trial: stream the f_alpha profile, cut a window of whole cycles from the
+   telemetry, from where the trial's tables took over (``service.axis.window``);
+3. learn in a worker process and judge; while the trial commits (once), the board walks
+   on, the new tables go to the inactive bank and the board switches to them at the next
+   cycle boundary, where the next trial starts (``service.axis.books``, ``switching``);
 4. on divergence (the books reverted to the best state) pause with the reason.
+
+With ``settle_s > 0`` the board stands between trials instead (stop-and-go).
 
 The runner never writes the axis's state: it reports what it does through
 ``RunnerEvents`` and the axis, the state's only owner, checks and applies it. Board
@@ -326,7 +330,7 @@ class CampaignRunner:
     def _walking(self) -> bool:
         return self._board.enabled and self._board.commanded_hz != 0.0
 
-    async def _stand(self) -> None:
+    def _stand(self) -> None:
         """Bring the walking board to a stand (f_α 0; clamped, enabled)."""
         if self._board.session is not None:
             self._board.set_step_frequency(0.0)
@@ -343,7 +347,7 @@ class CampaignRunner:
         try:
             uploaded = await self._switcher.upload(session)
         except UploadRejected as exc:
-            await self._stand()
+            self._stand()
             await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
             return None
         uploaded_at = time.monotonic()
@@ -357,7 +361,6 @@ class CampaignRunner:
             self.timing.boundary_waits_s.append(time.monotonic() - uploaded_at)
             return switch.latest_alpha
         return FIRST_SAMPLE
-
 
     async def run(self) -> bool:
         """Run the remaining trials; True when the campaign finished, False when it ended
@@ -402,7 +405,7 @@ class CampaignRunner:
                 if self._pause_reason is not None:
                     _closed(stream)
                     stream, start = None, None
-                    await self._stand()
+                    self._stand()
                     await self._pause(self._pause_reason)
                     continue
                 plan = self._plan.plan(self._trial_index)
@@ -425,7 +428,7 @@ class CampaignRunner:
                 start = await self._learn_and_switch(session, campaign, plan, data, started,
                                                      walking=between != 0.0)
                 if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
-                    await self._stand()
+                    self._stand()
                     await asyncio.sleep(self._settings.settle_s)
         finally:
             _closed(stream)

@@ -204,3 +204,19 @@ async def test_the_demos_operating_phase_after_a_campaign(tmp_path: Path) -> Non
     assert [o.target_m for o in outcomes] == list(DEMO_TARGETS_M)
     assert all(o.in_position and o.final_rms_m < 5e-9 for o in outcomes)
     assert len(lines) == len(outcomes) + 2 and lines[-1].startswith("worst: final RMS")
+
+
+@pytest.mark.timeout(120)
+async def test_a_board_lost_mid_move_faults_and_the_next_move_reconnects(tmp_path: Path) -> None:
+    with boards(1) as (channel, (board,)):
+        async with running_daemon(_config(tmp_path, channel, learning=False)) as (daemon, _):
+            axis = daemon.axes["x"]
+            await axis.move(MoveParams(position_m=40e-6))
+            await wait_for(lambda: axis.live.position_m > 5e-6, "under way", 10.0)
+            board.silent = True  # no telemetry, no heartbeat; it hears nothing either
+            await wait_state(axis, AxisState.FAULT, timeout_s=10.0)
+            assert "board fault" in (axis.reason or "")
+            assert board.watchdog_trips >= 1  # the board halted itself
+            board.silent = False
+            outcome, = await run_moves(axis, [10e-6])
+    assert outcome.in_position and outcome.final_rms_m < 5e-9
