@@ -26,7 +26,12 @@ from enum import StrEnum
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.service.learning import Learner, LearningError, LearningState, TrialMetrics
+from piezo_ilc.service.learning import (
+    LearningError,
+    RateAwareLearner,
+    RateAwareState,
+    TrialMetrics,
+)
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.timeouts import LEARNING_SHUTDOWN_TIMEOUT_S, ORPHAN_POLL_S
 
@@ -45,29 +50,36 @@ class LearningWorkerError(LearningError):
 
 @dataclass(frozen=True)
 class WorkerOutcome:
-    """What comes back from one update: the new state (JSON), metrics, whether limited."""
+    """What comes back from one update: the new state (JSON), the trial's metrics, whether
+    a knot was limited to the voltage range, and what the learner says it refused or
+    shrank (in words)."""
 
     state_json: str
     metrics: TrialMetrics
     limited: bool
+    notes: tuple[str, ...]
 
 
 @functools.lru_cache(maxsize=8)
-def _learner(settings_json: str) -> Learner:
-    return Learner(LearningSettings.model_validate_json(settings_json).to_config())
+def _learner(settings_json: str) -> RateAwareLearner:
+    settings = LearningSettings.model_validate_json(settings_json)
+    return RateAwareLearner(settings.to_rate_aware_config())
 
 
 def learn_once(
     settings_json: str,
     state_json: str,
+    time_s: npt.NDArray[np.float64],
     alpha: npt.NDArray[np.float64],
     position: npt.NDArray[np.float64],
 ) -> WorkerOutcome:
     """One update, from picklable arguments (runs in the child process or thread)."""
     learner = _learner(settings_json)
-    state = LearningState.from_json(state_json, learner.config)
-    outcome = learner.learn(state, alpha, position)
-    return WorkerOutcome(outcome.state.to_json(), outcome.metrics, bool(outcome.limited))
+    state = RateAwareState.from_json(state_json, learner.config)
+    outcome = learner.learn(state, time_s, alpha, position)
+    return WorkerOutcome(
+        outcome.state.to_json(), outcome.metrics, bool(outcome.limited), outcome.notes
+    )
 
 
 def _exit_with_parent(parent_pid: int) -> None:
@@ -139,7 +151,8 @@ class LearningWorker:
     async def learn(
         self,
         settings: LearningSettings,
-        state: LearningState,
+        state: RateAwareState,
+        time_s: npt.NDArray[np.float64],
         alpha: npt.NDArray[np.float64],
         position: npt.NDArray[np.float64],
     ) -> WorkerOutcome:
@@ -147,7 +160,7 @@ class LearningWorker:
         if self._closed:
             raise LearningWorkerError("the learning worker is closed")
         loop = asyncio.get_running_loop()
-        args = (settings.model_dump_json(), state.to_json(), alpha, position)
+        args = (settings.model_dump_json(), state.to_json(), time_s, alpha, position)
         try:
             return await loop.run_in_executor(self._executor(), learn_once, *args)
         except BrokenProcessPool as exc:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.service.ledger import Ledger, LedgerError, RawSamples
+from piezo_ilc.service.ledger import Ledger, LedgerError, RawSamples, WindowKind
 
 DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)
 TRIALS_SHOWN = 3  # trials drawn in the alpha/time panels when none are chosen
@@ -79,13 +79,13 @@ def ledger_actuators(path: Path) -> list[str]:
 def _series(
     index: int, frequency: float, raw: RawSamples, step_size: float, mpc: float
 ) -> TrialSeries | None:
-    from piezo_ilc.service.learning import trend_deviation
+    from piezo_ilc.service.learning import tracking_error, trend_deviation
 
     if raw.alpha.size < 3:
         return None
     position = raw.counts.astype(np.float64) * mpc
-    error = step_size * (raw.alpha - raw.alpha[0]) - (position - position[0])
     try:
+        error = tracking_error(raw.alpha, position, step_size)
         deviation = trend_deviation(raw.alpha, error)
     except ValueError:
         return None
@@ -110,7 +110,13 @@ def load_report_data(
 
     The ledger stores encoder counts; ``metres_per_count`` turns them into position.
     """
-    from piezo_ilc.service.learning import Learner, LearningState
+    from piezo_ilc.service.learning import (
+        LearningState,
+        RateAwareLearner,
+        RateAwareState,
+        SingleTableState,
+        migrate_single_table,
+    )
     from piezo_ilc.service.learning_config import LearningSettings
 
     path = Path(ledger_path)
@@ -128,15 +134,16 @@ def load_report_data(
     except LedgerError as exc:
         raise ReportError(f"cannot open ledger {path}: {exc}") from exc
     try:
-        rows = ledger.trial_rows(actuator)
+        # the campaigns' trials (the windows of normal operation are no calibration)
+        rows = ledger.trial_rows(actuator, kind=WindowKind.CAMPAIGN)
         stored = ledger.latest_state(actuator)
         settings = (
             LearningSettings.model_validate_json(stored.config_json)
             if stored is not None
             else LearningSettings()
         )
-        learner = Learner(settings.to_config())
-        step_size = float(learner.config.design.step_size)
+        learner = RateAwareLearner(settings.to_rate_aware_config())
+        step_size = float(learner.learning.design.step_size)
         rms, rms_td, freq, applied, campaigns = [], [], [], [], []
         for row in rows:
             # operation windows (no campaign) are drawn with campaign -1
@@ -157,8 +164,16 @@ def load_report_data(
             made = _series(number, freq[number], raw, step_size, metres_per_count)
             if made is not None:
                 series.append(made)
-        nominal = learner.tables(learner.initial_state())
-        learned = learner.tables(LearningState.from_json(stored.state_json)) if stored else None
+        nominal = learner.nominal
+        # the learned tables drawn are those the board runs at the last trial's f_alpha
+        learned = None
+        if stored is not None and freq:
+            try:
+                state = RateAwareState.from_json(stored.state_json, learner.config)
+            except SingleTableState:  # a ledger of the first release: its one table
+                single = LearningState.from_json(stored.state_json, learner.learning)
+                state = migrate_single_table(single, freq[-1], learner.config)
+            learned = learner.tables_at(state, freq[-1])
     finally:
         ledger.close()
     length = nominal.volts.shape[1]

@@ -76,6 +76,9 @@ class AxisState(StrEnum):
     PAUSED = "paused"
     FAULT = "fault"
     STOPPED = "stopped"
+    MOVING = "moving"  # operation: a move's trajectory is under way
+    JOGGING = "jogging"  # operation: walking at a velocity (up to the soft limit)
+    HOLDING = "holding"  # operation: the position loop holds a target
 
 
 ActuatorName = Annotated[
@@ -109,6 +112,12 @@ class StatusPayload(_Payload):
     step_frequency_hz: float = Field(0.0, description="current commanded f_alpha [Hz]")
     alpha_rad: float = Field(0.0, description="latest commutation angle alpha, unwrapped [rad]")
     position_m: float = Field(0.0, description="latest encoder position [m]")
+    target_position_m: float | None = Field(
+        None, description="where the position loop takes the mover (operation only) [m]"
+    )
+    in_position: bool = Field(
+        False, description="within the position tolerance of the target for the hold time"
+    )
     faults: list[str] = Field(
         default_factory=list, description="active faults, axis and board (empty when none)"
     )
@@ -133,10 +142,19 @@ class TrialMetricsPayload(_Payload):
 
 
 class _FinishedTrial(_Payload):
-    """What a finished trial says, live (`trial`) and from the ledger (`history`)."""
+    """What a finished trial (or operation window) says, live (`trial`) and from the
+    ledger (`history`)."""
 
-    campaign_id: int = Field(description="ledger id of the campaign")
-    trial_index: int = Field(description="trial within the campaign, from 0")
+    campaign_id: int | None = Field(
+        description="ledger id of the campaign; null for a window of normal operation"
+    )
+    kind: str = Field(
+        "campaign", description="campaign (a planned trial) or operation (a window of "
+        "whole cycles walked in normal operation, learned from)"
+    )
+    trial_index: int = Field(
+        description="trial within the campaign, from 0 (operation: window number)"
+    )
     iteration: int = Field(description="learned-state iteration the trial ran with")
     profile: str = Field(description="human-readable f_alpha profile")
     mean_step_frequency_hz: float = Field(
@@ -188,8 +206,8 @@ class TelemetryPayload(_Payload):
     alpha_rad: list[float] = Field(description="commutation angle alpha, unwrapped [rad]")
     position_m: list[float] = Field(description="encoder position [m]")
     error_m: list[float] = Field(
-        description="error kappa*(alpha - alpha0) - (y - y0) relative to the trial's first "
-        "sample [m]"
+        description="tracking error kappa*(alpha - mean alpha) - (y - mean y) of these "
+        "samples, offset removed (service.learning.tracking_error) [m]"
     )
 
 
@@ -204,9 +222,19 @@ class CommandName(StrEnum):
     ESTOP = "estop"
     CLEAR_FAULT = "clear_fault"
     SET = "set"
+    MOVE = "move"
+    JOG = "jog"
+    HOLD = "hold"
+    ZERO = "zero"
 
 
-MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - {CommandName.SET}
+ARGUMENT_COMMANDS: frozenset[CommandName] = frozenset(
+    {CommandName.SET, CommandName.MOVE, CommandName.JOG}
+)
+"""Commands whose query payload is a JSON object of arguments (SetParams, MoveParams,
+JogParams)."""
+
+MOTION_COMMANDS: frozenset[CommandName] = frozenset(CommandName) - ARGUMENT_COMMANDS
 """Commands without arguments (their query payload is empty or ``{}``)."""
 
 
@@ -253,22 +281,54 @@ class SetParams(_Payload):
     step_frequencies_hz: list[StepFrequency] | None = Field(
         None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
     )
+    operation_learning: bool | None = Field(
+        None, description="learn from the windows of normal operation (on/off)"
+    )
 
     @model_validator(mode="after")
     def _something_to_set(self) -> SetParams:
         if (
             self.learning_gain is None
             and self.cycles_per_trial is None
-            and (self.step_frequencies_hz is None)
+            and self.step_frequencies_hz is None
+            and self.operation_learning is None
         ):
             raise ValueError(
-                "set needs at least one of learning_gain, cycles_per_trial, step_frequencies_hz"
+                "set needs at least one of learning_gain, cycles_per_trial, "
+                "step_frequencies_hz, operation_learning"
             )
         return self
 
 
+class MoveParams(_Payload):
+    """Arguments of `move`: an absolute position, optionally a lower step-frequency bound."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    position_m: float = Field(description="target position [m] in the board's reference")
+    max_step_frequency_hz: StepFrequency | None = Field(
+        None, description="|f_alpha| bound of this move [Hz]; default the configured one"
+    )
+
+
+class JogParams(_Payload):
+    """Arguments of `jog`: walk at a velocity until hold, stop or the soft limit."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+
+    schema_version: SchemaVersion = SCHEMA_VERSION
+    velocity_m_per_s: float = Field(description="signed velocity [m/s], not zero")
+
+    @model_validator(mode="after")
+    def _moving(self) -> JogParams:
+        if self.velocity_m_per_s == 0.0:
+            raise ValueError("jog needs a non-zero velocity_m_per_s (use hold to stand still)")
+        return self
+
+
 class HistoryEntry(_FinishedTrial):
-    """One finished trial as the ledger recorded it."""
+    """One finished trial (or operation window) as the ledger recorded it."""
 
     time_unix_s: float = Field(description="when the trial finished [s since 1970 UTC]")
 
@@ -288,6 +348,8 @@ ALL_PAYLOADS: tuple[type[BaseModel], ...] = (
     TelemetryPayload,
     CommandReply,
     SetParams,
+    MoveParams,
+    JogParams,
     HistoryReply,
     ErrorReply,
 )

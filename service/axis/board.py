@@ -12,7 +12,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import Protocol, Self, TypeVar
 
 import numpy as np
@@ -21,13 +23,19 @@ import numpy.typing as npt
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BoardError
 from piezo_ilc.drivers.protocol import codec
-from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION, FaultFlag
+from piezo_ilc.drivers.protocol.constants import (
+    TABLE_BANKS,
+    TELEMETRY_CLASSIC_DECIMATION,
+    FaultFlag,
+)
+from piezo_ilc.drivers.protocol.selection import BankContent
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import (
     BoardUnresponsive,
     EStopLatched,
+    TelemetryStalled,
     TrialDataError,
     TrialTimeout,
 )
@@ -37,6 +45,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+TWO_PI = 2.0 * math.pi
 ESTOP_FAULT = FaultFlag.ESTOP.name  # as board_faults() names it
 HEARTBEAT_POLL_S = 0.01  # the board heartbeats at 20 Hz; look at its latest this often
 
@@ -49,6 +58,7 @@ BOARD_FAULTS: tuple[type[BaseException], ...] = (
     EStopLatched,
     TrialTimeout,
     TrialDataError,
+    TelemetryStalled,
 )
 
 
@@ -62,6 +72,15 @@ async def bounded(operation: Awaitable[T], timeout_s: float, what: str) -> T:
         if not scope.expired():
             raise  # the operation's own timeout (a driver BoardTimeout), not ours
         raise BoardUnresponsive(f"{what}: no answer within {timeout_s:g} s") from exc
+
+
+@dataclass(frozen=True)
+class BankSwitch:
+    """Where a selection of banks took over: the α [rad] of the first sample under it
+    (the board's unwrapped α, the telemetry's), as the board reported it."""
+
+    selection: tuple[int, int]
+    alpha_rad: float
 
 
 class TelemetryStream(Protocol):
@@ -82,11 +101,31 @@ class BoardSession(Protocol):
         """Board samples per telemetry block, one sample sent per block (1 FD, 10 classic)."""
         ...
 
-    async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
-        """Write the tables to the inactive bank (verified by CRC); return that bank."""
+    def bank_contents(self) -> tuple[BankContent | None, ...]:
+        """What each bank holds (data CRC, knot), as the latest heartbeat reports it."""
         ...
 
-    async def activate_bank(self, bank: int) -> None: ...
+    def running_selection(self) -> tuple[int, int] | None:
+        """The banks (low, high) the board runs, or None."""
+        ...
+
+    async def upload_table(
+        self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None
+    ) -> int:
+        """Write the tables to ``bank`` (not one the board runs) and return their CRC,
+        once a heartbeat shows the bank holding them."""
+        ...
+
+    async def select_banks(
+        self, low: int, high: int, at_alpha_rad: float | None = None
+    ) -> BankSwitch:
+        """Run banks (low, high) from ``at_alpha_rad`` on (None: the next cycle boundary;
+        a board that stands switches at once) and say where they took over."""
+        ...
+
+    async def zero_position(self) -> None:
+        """Make the current encoder position the zero of the board's reference."""
+        ...
 
     async def enable(self) -> None: ...
 
@@ -128,12 +167,31 @@ class ClientSession:
     def telemetry_block_size(self) -> int:
         return 1 if self.client.fd else TELEMETRY_CLASSIC_DECIMATION
 
-    async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
-        result = await self.client.upload_tables(codes)
-        return int(result.bank)
+    def bank_contents(self) -> tuple[BankContent | None, ...]:
+        status = self.client.status
+        if status is None:
+            return (None,) * TABLE_BANKS
+        return tuple(bank.content if bank.valid else None for bank in status.banks)
 
-    async def activate_bank(self, bank: int) -> None:
-        await self.client.activate_bank(bank)
+    def running_selection(self) -> tuple[int, int] | None:
+        status = self.client.status
+        return None if status is None else status.selection
+
+    async def upload_table(
+        self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None
+    ) -> int:
+        result = await self.client.upload_table(codes, bank=bank, knot_hz=knot_hz)
+        return int(result.crc32)
+
+    async def select_banks(
+        self, low: int, high: int, at_alpha_rad: float | None = None
+    ) -> BankSwitch:
+        # bounded by the driver: the time f_alpha needs to reach the angle, plus a margin
+        result = await self.client.select_banks(low, high, switch_alpha_rad=at_alpha_rad)
+        return BankSwitch(result.selection, result.switch_alpha_rad)
+
+    async def zero_position(self) -> None:
+        await self.client.zero_position()
 
     async def enable(self) -> None:
         await self.client.enable()

@@ -1,21 +1,32 @@
-"""The axis's handle on the learning core: learner, current state, its tables.
+"""The axis's handle on the learning core: the rate-aware learner, the state it runs, and
+the tables of that state the board must hold.
 
 Keeps the in-memory learned state consistent with the ledger: a state is adopted only
 after the transaction that stored it committed (``adopt``), so memory never runs ahead
-of what a restart would find.
+of what a restart would find. A stored state of the single-table kind (ledgers of the
+first release) is adopted as a one-knot rate-aware state, which is the same table at
+every step frequency: exactly what the board ran before.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.service.api.models import TrialMetricsPayload
+from piezo_ilc.service.axis.banks import BoardTable, knots_for
 from piezo_ilc.service.learning import (
-    Learner,
     LearningState,
+    RateAwareLearner,
+    RateAwareState,
+    SingleTableState,
     TrialMetrics,
     WaveformTables,
+    migrate_single_table,
+    tracking_error,
     trial_metrics,
 )
 from piezo_ilc.service.learning_config import LearningSettings
@@ -39,11 +50,12 @@ class LearningLink:
 
     def __init__(self, settings: LearningSettings) -> None:
         self.settings = settings
-        self.learner = Learner(settings.to_config())
-        self.state: LearningState = self.learner.initial_state()
+        self.learner = RateAwareLearner(settings.to_rate_aware_config())
+        self.state: RateAwareState = self.learner.initial_state()
         self.state_id: int | None = None
-        self.tables: WaveformTables = self.learner.tables(self.state)
         self.limited = False
+        # a migrated single-table state: where its one knot sits until a trial says more
+        self.migration_frequency_hz = 1.0
 
     @property
     def iteration(self) -> int:
@@ -52,22 +64,59 @@ class LearningLink:
     @property
     def step_size(self) -> float:
         """kappa [m/rad] of the waveform design."""
-        return float(self.learner.config.design.step_size)
+        return float(self.learner.config.learning.design.step_size)
 
     @property
     def config_json(self) -> str:
         return self.settings.model_dump_json()
 
     @property
-    def theta(self) -> list[float]:
-        return [float(v) for v in np.asarray(self.state.theta_u).ravel()]
-
-    @property
     def basis_names(self) -> list[str]:
         """Basis family descriptions in theta order (e.g. ``fourier(100)``, ``slope``)."""
-        return list(self.learner.basis)
+        return list(self.state.basis)
 
-    # -- adopting states --------------------------------------------------------------
+    @property
+    def knot_frequencies_hz(self) -> list[float]:
+        return [k.frequency_hz for k in self.state.knots]
+
+    def theta_at(self, step_frequency_hz: float) -> list[float]:
+        """θ the board runs at a step frequency (the blend of the knots)."""
+        theta = self.learner.theta_at(self.state, [step_frequency_hz])[0]
+        return [float(v) for v in np.asarray(theta).ravel()]
+
+    # -- what the board must hold --------------------------------------------------------
+    def tables_at(self, step_frequency_hz: float) -> WaveformTables:
+        return self.learner.tables_at(self.state, step_frequency_hz)
+
+    def board_pair(
+        self, step_frequency_hz: float, state: RateAwareState | None = None
+    ) -> tuple[BoardTable, BoardTable]:
+        """The two tables the board blends at ``step_frequency_hz`` for ``state`` (default
+        the current one): the knots around |f| in the direction of f, or the nominal
+        tables (no knot) where that direction has none."""
+        direction = 1 if step_frequency_hz > 0.0 else -1
+        knots = self.learner.direction_knots(self.state if state is None else state, direction)
+        tables = [BoardTable(k.tables, abs(k.frequency_hz)) for k in knots]
+        pair = knots_for(tables, step_frequency_hz)
+        if pair is None:
+            nominal = BoardTable(self.learner.nominal, None)
+            return nominal, nominal
+        return pair
+
+    def knot_span(
+        self, low_hz: float, high_hz: float, state: RateAwareState | None = None
+    ) -> int:
+        """How many distinct tables the board needs to follow f from ``low_hz`` to
+        ``high_hz`` (same sign) with the model: the knots within, and the two around."""
+        pairs = {self.board_pair(f, state) for f in (low_hz, high_hz)}
+        inside = {
+            k.frequency_hz for k in (state or self.state).knots
+            if min(low_hz, high_hz) < k.frequency_hz < max(low_hz, high_hz)
+        }
+        ends = {t.content for pair in pairs for t in pair}
+        return len(ends) + len(inside)
+
+    # -- adopting states -----------------------------------------------------------------
     def initial_new_state(self) -> NewState:
         state = self.learner.initial_state()
         return NewState(
@@ -81,19 +130,36 @@ class LearningLink:
         """Adopt a ledger row (raises LedgerCorruptError when it does not decode)."""
         self.adopt(self.decode(stored), stored.id)
 
-    def decode(self, stored: StoredState) -> LearningState:
+    def decode(self, stored: StoredState) -> RateAwareState:
         try:
-            return LearningState.from_json(stored.state_json, self.learner.config)
+            return RateAwareState.from_json(stored.state_json, self.learner.config)
+        except SingleTableState:
+            return self._migrated(stored)
         except ValueError as exc:
             raise LedgerCorruptError(
                 f"learned_states row {stored.id} of {stored.actuator} does not decode: {exc}"
             ) from exc
 
-    def adopt(self, state: LearningState, state_id: int | None) -> None:
-        tables = self.learner.tables(state)
-        self.state, self.state_id, self.tables = state, state_id, tables
+    def _migrated(self, stored: StoredState) -> RateAwareState:
+        try:
+            single = LearningState.from_json(stored.state_json, self.learner.config.learning)
+            migrated = migrate_single_table(
+                single, self.migration_frequency_hz, self.learner.config
+            )
+        except ValueError as exc:
+            raise LedgerCorruptError(
+                f"learned_states row {stored.id} of {stored.actuator} (a single-table state) "
+                f"does not fit the configured learning settings: {exc}"
+            ) from exc
+        return dataclasses.replace(migrated, iteration=single.iteration)
 
-    def with_learning_gain(self, learning_gain: float) -> tuple[LearningSettings, Learner]:
+    def adopt(self, state: RateAwareState, state_id: int | None) -> None:
+        state.check_matches(self.learner.config)
+        self.state, self.state_id = state, state_id
+
+    def with_learning_gain(
+        self, learning_gain: float
+    ) -> tuple[LearningSettings, RateAwareLearner]:
         """Settings and a learner with a new gamma (ValueError when outside the bound).
 
         Building a learner precomputes its waveform terms (milliseconds): call it through
@@ -102,14 +168,20 @@ class LearningLink:
         data = self.settings.model_dump()
         data["learning_gain"] = learning_gain
         settings = LearningSettings.model_validate(data)
-        return settings, Learner(settings.to_config())
+        return settings, RateAwareLearner(settings.to_rate_aware_config())
 
-    def use(self, settings: LearningSettings, learner: Learner) -> None:
+    def use(self, settings: LearningSettings, learner: RateAwareLearner) -> None:
         self.settings, self.learner = settings, learner
+
+    def minimum_trial_cycles(self, step_frequency_hz: float, sample_rate_hz: float) -> int:
+        """The fewest whole cycles an update may be learned from at this f and rate."""
+        if not math.isfinite(step_frequency_hz) or step_frequency_hz == 0.0:
+            raise ValueError(f"step frequency must be finite and non-zero: {step_frequency_hz}")
+        return self.learner.minimum_trial_cycles(step_frequency_hz, sample_rate_hz)
 
     def metrics_only(
         self, alpha: npt.NDArray[np.float64], position: npt.NDArray[np.float64]
     ) -> TrialMetrics:
-        """Metrics of a trial that is not learned from (the learner's error definition;
+        """Metrics of a trial that is not learned from (the one definition of the error;
         pure numpy, safe in a worker thread)."""
-        return trial_metrics(alpha, self.learner.error_of(alpha, position))
+        return trial_metrics(alpha, tracking_error(alpha, position, self.step_size))

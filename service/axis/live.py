@@ -9,7 +9,7 @@ import numpy as np
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import TelemetryPayload
 from piezo_ilc.service.axis.window import TrialRecorder
-from piezo_ilc.service.learning import Learner
+from piezo_ilc.service.learning import tracking_error
 from piezo_ilc.service.observer import DaemonObserver
 
 TELEMETRY_PERIOD_S = 0.1  # decimated telemetry payloads, at most 10 per second
@@ -22,27 +22,29 @@ class LiveValues:
     trial_progress: float = 0.0
     alpha_rad: float = 0.0
     position_m: float = 0.0
+    target_position_m: float | None = None  # operation: where the loop takes the mover
+    in_position: bool = False
 
 
 class TelemetryPublisher:
-    """Per trial: updates ``LiveValues`` on every batch, and publishes every
-    ``decimation``-th sample of the stream (no gaps between batches), gathered into one
-    payload at most every ``TELEMETRY_PERIOD_S``, with the learner's tracking error
-    relative to the trial's first sample."""
+    """Per trial (or operation run): updates ``LiveValues`` on every batch, and publishes
+    every ``decimation``-th sample of the stream (no gaps between batches), gathered into
+    one payload at most every ``TELEMETRY_PERIOD_S``, with the tracking error of those
+    samples (``service.learning.tracking_error``: offset removed)."""
 
     def __init__(
         self,
         actuator: str,
         metres_per_count: float,
-        learner: Learner,
+        step_size: float,
         decimation: int,
         live: LiveValues,
         observer: DaemonObserver,
-        recorder: TrialRecorder,
+        recorder: TrialRecorder | None,
     ) -> None:
         self._actuator = actuator
         self._metres_per_count = metres_per_count
-        self._learner = learner
+        self._step_size = step_size
         self._decimation = decimation
         self._live = live
         self._observer = observer
@@ -60,7 +62,9 @@ class TelemetryPublisher:
         live = self._live
         live.alpha_rad = float(chunk.alpha[-1])
         live.position_m = float(chunk.counts[-1]) * mpc
-        live.trial_progress = self._recorder.progress()
+        recorder = self._recorder
+        if recorder is not None:
+            live.trial_progress = recorder.progress()
         step = self._decimation
         picked = slice(self._phase, None, step)
         self._phase = (self._phase - n) % step
@@ -74,14 +78,11 @@ class TelemetryPublisher:
         self._pending.clear()
         if alpha.size == 0:
             return
-        origin = self._recorder.origin  # the trial's first sample, once it has started
-        a0, y0 = (
-            (origin[0], origin[1] * mpc)
-            if origin is not None
-            else (float(alpha[0]), float(position[0]))
+        error = (
+            tracking_error(alpha, position, self._step_size)
+            if alpha.size >= 2
+            else np.zeros_like(alpha)
         )
-        # the error is measured from the origin: prepend it, drop it from the result
-        error = self._learner.error_of(np.r_[a0, alpha], np.r_[y0, position])[1:]
         self._observer.on_telemetry(
             TelemetryPayload(
                 actuator=self._actuator,

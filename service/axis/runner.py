@@ -2,11 +2,15 @@
 
 ``CampaignRunner.run`` is the procedure of the method, one iteration per trial:
 
-1. make sure the board holds the current tables (upload to the inactive bank, activate);
-2. run the trial: stream the f_alpha profile, cut the telemetry from a cycle boundary to
-   the last whole cycle (``service.axis.window.TrialRecorder``);
-3. learn in a worker process, judge, commit once, adopt (``service.axis.books``);
+1. make sure the board holds the current tables (upload to the inactive bank, switch);
+2. run the trial: stream the f_alpha profile, cut a window of whole cycles from the
+   telemetry, from where the trial's tables took over (``service.axis.window``);
+3. learn in a worker process and judge; while the trial commits (once), the board walks
+   on, the new tables go to the inactive bank and the board switches to them at the next
+   cycle boundary, where the next trial starts (``service.axis.books``, ``switching``);
 4. on divergence (the books reverted to the best state) pause with the reason.
+
+With ``settle_s > 0`` the board stands between trials instead (stop-and-go).
 
 The runner never writes the axis's state: it reports what it does through
 ``RunnerEvents`` and the axis, the state's only owner, checks and applies it. Board
@@ -20,26 +24,39 @@ import asyncio
 import contextlib
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
 from piezo_ilc.service.api.models import SetParams
-from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
+from piezo_ilc.service.axis.board import (
+    BOARD_FAULTS,
+    AxisBoard,
+    BankSwitch,
+    BoardSession,
+    TelemetryStream,
+    bounded,
+)
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
 from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.window import TrialData, TrialRecorder
+from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
+from piezo_ilc.service.axis.tasks import cancel_and_wait
+from piezo_ilc.service.axis.window import FIRST_SAMPLE, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
-from piezo_ilc.service.learning_worker import LearningWorker
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
-from piezo_ilc.service.timeouts import HALT_TIMEOUT_S, PROBE_TIMEOUT_S, TRIAL_SLACK_S
+from piezo_ilc.service.timeouts import (
+    HALT_TIMEOUT_S,
+    PROBE_TIMEOUT_S,
+    SWITCH_SLACK_S,
+    TRIAL_SLACK_S,
+)
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +86,39 @@ class CampaignProgress:
     iteration: int
 
 
+@dataclass
+class CampaignTiming:
+    """Where a campaign's wall time went (monotonic clock): recorded trial windows, and
+    between them learning, uploads and the wait for the cycle boundary of a switch."""
+
+    started: float
+    finished: float | None = None
+    recorded_s: float = 0.0  # first to last sample of every trial window
+    learning_s: list[float] = field(default_factory=list)  # trial end -> committed, adopted
+    learn_s: list[float] = field(default_factory=list)  # of which in the learning worker
+    commit_s: list[float] = field(default_factory=list)  # of which the ledger transaction
+    uploads_s: list[float] = field(default_factory=list)
+    boundary_waits_s: list[float] = field(default_factory=list)  # upload done -> switched
+
+    @property
+    def wall_s(self) -> float:
+        end = self.finished if self.finished is not None else time.monotonic()
+        return end - self.started
+
+    def summary(self) -> dict[str, float]:
+        wall = self.wall_s
+        return {
+            "recorded_s": round(self.recorded_s, 3),
+            "wall_s": round(wall, 3),
+            "recorded_fraction": round(self.recorded_s / wall, 4) if wall > 0 else 0.0,
+            "learning_s": round(sum(self.learning_s), 3),
+            "learn_s": round(sum(self.learn_s), 3),
+            "commit_s": round(sum(self.commit_s), 3),
+            "uploads_s": round(sum(self.uploads_s), 3),
+            "boundary_waits_s": round(sum(self.boundary_waits_s), 3),
+        }
+
+
 class RunnerEvents(Protocol):
     """What a runner tells its axis; the axis owns the state these change."""
 
@@ -93,7 +143,8 @@ class CampaignRunner:
         observer: DaemonObserver,
         live: LiveValues,
         telemetry_decimation: int,
-        worker: LearningWorker,
+        learning: LearningLink,
+        books: TrialBooks,
         recovery: RecoveryPolicy | None = None,
     ) -> None:
         self.config = config
@@ -104,7 +155,7 @@ class CampaignRunner:
         self._live = live
         self._decimation = telemetry_decimation
         self._recovery = recovery or RecoveryPolicy(Backoff(), retry_on=BOARD_FAULTS)
-        self.learning = LearningLink(config.learning)
+        self.learning = learning
         self._campaign: CampaignRecord | None = None
         self._settings: CampaignSettings = config.campaign
         self._plan = Campaign(self._settings)
@@ -114,7 +165,9 @@ class CampaignRunner:
         self._waiting_for_resume = False
         self._mismatches = 0  # table mismatches in a row
         self.guard = self._new_guard()
-        self._books = TrialBooks(config, ledger, observer, self.learning, worker)
+        self._books = books
+        self._switcher = TableSwitcher(board, books, learning)
+        self.timing = CampaignTiming(time.monotonic())
 
     @property
     def has_campaign(self) -> bool:
@@ -259,7 +312,7 @@ class CampaignRunner:
     async def _pause(self, reason: str) -> None:
         self._pause_reason = None
         self._resume_event.clear()
-        self._board.commanded_hz = 0.0
+        self._board.commanded_hz = 0.0  # the board stands (the caller stopped it)
         await self.mark_campaign(CampaignStatus.PAUSED, reason)
         self._events.paused(reason)
         self._waiting_for_resume = True
@@ -275,28 +328,54 @@ class CampaignRunner:
             self._events.phase(Phase.CONNECTING)
         return await self._board.connect()
 
-    async def _ensure_tables(self, session: BoardSession) -> bool:
-        """Upload and activate the current tables unless the board already runs them."""
-        tables = self.learning.tables
-        crc = tables.crc32()
-        if crc == self._board.running_crc:
-            return True
+    @property
+    def _walking(self) -> bool:
+        return self._board.enabled and self._board.commanded_hz != 0.0
+
+    def _stand(self) -> None:
+        """Bring the walking board to a stand (f_α 0; clamped, enabled)."""
+        if self._board.session is not None:
+            self._board.set_step_frequency(0.0)
+
+    def _switch_alpha(self) -> float | None:
+        """Where a selection made now takes over: walking, at once (the latest α seen: the
+        board switches at the first sample at or beyond it, a trial is any whole-cycle
+        window, so nothing waits for a cycle boundary); standing, at once anyway."""
+        return self._live.alpha_rad if self._walking else None
+
+    async def _tables_for_trial(self, session: BoardSession, plan: TrialPlan) -> float | None:
+        """Make sure the board runs the model's tables at the trial's first step frequency;
+        the α the trial may start at (``FIRST_SAMPLE``: any sample; while walking, where
+        the new tables took over), or None when the board refused the upload (paused)."""
+        frequency = plan.profile.initial_hz
+        if not self._switcher.needed(frequency):
+            return FIRST_SAMPLE
         self._events.phase(Phase.UPLOADING)
-        self._board.set_step_frequency(0.0)
+        walking = self._walking
+        started = time.monotonic()
         try:
-            bank = await session.upload_tables(tables.to_dac_codes())
-            await session.activate_bank(bank)
+            prepared = await self._switcher.upload(session, frequency)
         except UploadRejected as exc:
+            self._stand()
             await self._pause(f"upload rejected by the board ({exc}); the previous tables stay")
-            return False
-        self._board.running_crc = crc
-        await self._books.record_tables(crc, bank)
-        return True
+            return None
+        uploaded_at = time.monotonic()
+        switch = await bounded(
+            self._switcher.switch(session, prepared, self._switch_alpha()),
+            (1.0 / abs(self._board.commanded_hz) if walking else 0.0) + SWITCH_SLACK_S,
+            "bank switch",
+        )
+        self.timing.uploads_s.append(uploaded_at - started)
+        if walking:
+            self.timing.boundary_waits_s.append(time.monotonic() - uploaded_at)
+            return switch.alpha_rad
+        return FIRST_SAMPLE
 
     async def run(self) -> bool:
         """Run the remaining trials; True when the campaign finished, False when it ended
         in a fault that needs the operator (the board's e-stop latched)."""
         self._board.check_tables()  # every campaign starts from what the board reports
+        self.timing = CampaignTiming(time.monotonic())
         while True:
             try:
                 await self._run_trials()
@@ -305,61 +384,165 @@ class CampaignRunner:
                     return False
                 continue
             await self._board.halt(HALT_TIMEOUT_S)
+            self.timing.finished = time.monotonic()
+            log.info("campaign finished", extra={"axis": self.config.name,
+                                                 **self.timing.summary()})
             self.forget_campaign()
             return True
+
+    def _between_hz(self, plan: TrialPlan, count: int) -> float:
+        """f_α while the next tables are learned and switched in: walk on, at the faster
+        of this trial's end and the next one's start (so the boundary comes soon);
+        stand when the board is to stand between trials or nothing follows."""
+        if self._settings.settle_s > 0.0 or plan.index + 1 >= count or (
+            self._pause_reason is not None
+        ):
+            return 0.0
+        following = self._plan.plan(plan.index + 1).profile.initial_hz
+        return max(plan.profile.final_hz, following)
 
     async def _run_trials(self) -> None:
         campaign = self._campaign
         assert campaign is not None
-        while self._trial_index < campaign.trial_count:
-            session = await self._connect()
-            if self._pause_reason is not None:
-                await self._pause(self._pause_reason)
-                continue
-            if not await self._ensure_tables(session):
-                continue
-            plan = self._plan.plan(self._trial_index)
-            started = time.time()
-            try:
-                data = await self._run_trial(session, plan)
-            except TableMismatch as exc:
-                await self._table_mismatch(plan, exc)
-                continue
-            self._mismatches = 0
-            self._events.phase(Phase.LEARNING)
-            closed = await self._books.close_trial(campaign, plan, data, self.guard, started)
-            self._trial_index += 1
-            self._live.trial_progress = 0.0
-            self._progressed()
-            if closed.verdict.divergence is not None:
-                self.guard.reset()
-                self.request_pause(closed.verdict.divergence)
-            if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
-                await asyncio.sleep(self._settings.settle_s)
+        # Walking through, the next trial's telemetry is subscribed to before its tables
+        # switch, and the trial starts where they took over (``start``), or, when the
+        # tables did not change, with the first sample after the last trial.
+        stream: TelemetryStream | None = None
+        start: float | None = None  # None: the tables still have to be made sure of
+        try:
+            while self._trial_index < campaign.trial_count:
+                session = await self._connect()
+                if self._pause_reason is not None:
+                    _closed(stream)
+                    stream, start = None, None
+                    self._stand()
+                    await self._pause(self._pause_reason)
+                    continue
+                plan = self._plan.plan(self._trial_index)
+                if stream is None:
+                    stream = session.telemetry()
+                if start is None:
+                    start = await self._tables_for_trial(session, plan)
+                    if start is None:  # the board refused the upload: paused
+                        _closed(stream)
+                        stream = None
+                        continue
+                started = time.time()
+                between = self._between_hz(plan, campaign.trial_count)
+                try:
+                    data = await self._run_trial(session, plan, stream, start, between)
+                except TableMismatch as exc:
+                    _closed(stream)
+                    stream, start = None, None  # the tables are made sure of again
+                    await self._table_mismatch(plan, exc)
+                    continue
+                self._mismatches = 0
+                _closed(stream)
+                stream, start = None, None
+                self.timing.recorded_s += data.duration_s
+                if between != 0.0:
+                    stream = session.telemetry()
+                start = await self._learn_and_switch(session, campaign, plan, data, started,
+                                                     walking=between != 0.0)
+                if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
+                    self._stand()
+                    await asyncio.sleep(self._settings.settle_s)
+        finally:
+            _closed(stream)
 
-    async def _run_trial(self, session: BoardSession, plan: TrialPlan) -> TrialData:
+    async def _learn_and_switch(
+        self,
+        session: BoardSession,
+        campaign: CampaignRecord,
+        plan: TrialPlan,
+        data: TrialData,
+        started_unix_s: float,
+        walking: bool,
+    ) -> float | None:
+        """Learn from the trial and commit it; walking on, the new tables are uploaded and
+        switched in at a cycle boundary while the ledger commits. Returns where the next
+        trial may start (None: its tables still have to be made sure of)."""
+        self._events.phase(Phase.LEARNING)
+        began = time.monotonic()
+        judged = await self._books.judge_trial(campaign, plan, data, self.guard,
+                                               started_unix_s)
+        commit = asyncio.ensure_future(self._books.commit(judged))
+        prepared: Prepared | None = None
+        switch: BankSwitch | None = None
+        following = self._trial_index + 1 < campaign.trial_count
+        next_hz = self._plan.plan(self._trial_index + 1).profile.initial_hz if following else 0.0
+        try:
+            state = self._books.state_of(judged) if walking else None
+            if state is not None and self._switcher.wanted_crc(next_hz, state) != (
+                self._board.running_crc
+            ):
+                self._events.phase(Phase.UPLOADING)
+                upload_began = time.monotonic()
+                with contextlib.suppress(UploadRejected):  # retried (and paused) before next
+                    prepared = await self._switcher.upload(session, next_hz, state)
+                if prepared is not None:
+                    switching = time.monotonic()
+                    self.timing.uploads_s.append(switching - upload_began)
+                    switch = await bounded(
+                        self._switcher.switch(
+                            session, prepared, self._switch_alpha(), record=False
+                        ),
+                        1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
+                        "table switch while walking",
+                    )
+                    self.timing.boundary_waits_s.append(time.monotonic() - switching)
+            closed = await commit
+        finally:
+            await cancel_and_wait(commit)
+        if prepared is not None and switch is not None:
+            await self._switcher.record(prepared, switch)  # its state is committed now
+        self.timing.learning_s.append(time.monotonic() - began)
+        self.timing.learn_s.append(closed.learn_s)
+        self.timing.commit_s.append(closed.commit_s)
+        self._trial_index += 1
+        self._live.trial_progress = 0.0
+        self._progressed()
+        if closed.verdict.divergence is not None:
+            self.guard.reset()
+            self.request_pause(closed.verdict.divergence)
+        if switch is not None:
+            return switch.alpha_rad
+        if walking and following and not self._switcher.needed(next_hz):
+            return FIRST_SAMPLE  # the same tables since the last trial: start at once
+        return None
+
+    async def _run_trial(
+        self,
+        session: BoardSession,
+        plan: TrialPlan,
+        stream: TelemetryStream,
+        start_alpha: float,
+        after_hz: float,
+    ) -> TrialData:
+        """Record the trial from ``start_alpha`` on; leave the board at ``after_hz``."""
         self._events.phase(Phase.RUNNING)
-        recorder = TrialRecorder(plan.cycles, block_size=session.telemetry_block_size)
+        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha)
         profile = plan.profile
-        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the first boundary
+        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
         board = self._board
-        board.set_step_frequency(profile.initial_hz)
+        walking = self._walking
+        if not walking:
+            board.set_step_frequency(profile.initial_hz)
         if not board.enabled:
             await session.enable()
             board.enabled = True
-        profile_t0: float | None = None
+        profile_t0: float | None = None  # board time of the trial's first sample
         publisher = TelemetryPublisher(
             self.config.name,
             self.config.metres_per_count,
-            self.learning.learner,
+            self.learning.step_size,
             self._decimation,
             self._live,
             self._observer,
             recorder,
         )
-        stream = session.telemetry()
         try:
             async with asyncio.timeout(deadline_s):
                 async for chunk in stream:
@@ -368,12 +551,13 @@ class CampaignRunner:
                     done = recorder.feed(
                         chunk.time_s, chunk.alpha, chunk.counts, seq=chunk.seq, lost=chunk.lost
                     )
-                    now = loop.time()
                     if recorder.started:
                         if profile_t0 is None:
-                            profile_t0 = now
-                        board.set_step_frequency(float(profile.frequency_at(now - profile_t0)))
-                    publisher.feed(chunk, now)
+                            first = recorder.first_time_s
+                            profile_t0 = float(chunk.time_s[0]) if first is None else first
+                        elapsed = float(chunk.time_s[-1]) - profile_t0
+                        board.set_step_frequency(float(profile.frequency_at(elapsed)))
+                    publisher.feed(chunk, loop.time())
                     if done:
                         break
         except TimeoutError as exc:
@@ -381,9 +565,9 @@ class CampaignRunner:
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
             ) from exc
         finally:
-            stream.close()
             with contextlib.suppress(*BOARD_FAULTS):
-                board.set_step_frequency(0.0)
+                # walk on while the next tables are learned (or stand, on any failure)
+                board.set_step_frequency(after_hz if recorder.done else 0.0)
         return recorder.result()
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
@@ -413,8 +597,9 @@ class CampaignRunner:
         reason = f"board fault: {type(exc).__name__}: {exc}"
         log.warning("board fault", extra={"axis": self.config.name, "reason": reason})
         if self._board.estop_latched():
-            self._events.faulted(ESTOP_LATCHED)
+            # recorded first: the state says FAULT only once nothing is left to do
             await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            self._events.faulted(ESTOP_LATCHED)
             return False
         self._events.faulted(reason)
         await self._board.halt(PROBE_TIMEOUT_S)
@@ -428,8 +613,14 @@ class CampaignRunner:
         )
         self._board.adopt(recovered.value)
         if self._board.estop_latched():
-            self._events.faulted(ESTOP_LATCHED)
             await self.mark_campaign(CampaignStatus.PAUSED, ESTOP_LATCHED)
+            self._events.faulted(ESTOP_LATCHED)
             return False
         await self._pause(f"board back after {reason}; resume to continue")
         return True
+
+
+def _closed(stream: TelemetryStream | None) -> None:
+    """Close a telemetry subscription, if any; the stream variable becomes None."""
+    if stream is not None:
+        stream.close()

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from piezo_ilc.service.axis.divergence import Divergence
-from piezo_ilc.service.learning import LearningState
+from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.service.ledger import TrialVerdict
 
 TWO_PI = 2.0 * math.pi
@@ -36,12 +36,14 @@ class WindowCounts:
 
 @dataclass(frozen=True)
 class LearnedUpdate:
-    """A learning core update: the new state, and its JSON as the ledger stores it."""
+    """A learning core update: the new state, its JSON as the ledger stores it, and what
+    the learner refused or shrank on the way (in words)."""
 
     iteration: int
     state_json: str
     limited: bool
-    state: LearningState
+    state: RateAwareState
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -109,6 +111,7 @@ def judge(
     if divergence is not None:
         note = f"divergence guard tripped ({divergence.reason}) but no stored state to revert to"
     if update is not None:
-        return Verdict(TrialVerdict.LEARNED, note, update=update)
+        said = [r for r in (note, *update.notes) if r]  # what the learner shrank or left out
+        return Verdict(TrialVerdict.LEARNED, "; ".join(said) or None, update=update)
     reasons = [r for r in (refusal, note) if r]
     return Verdict(TrialVerdict.REFUSED, "; ".join(reasons) or "refused")

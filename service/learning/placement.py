@@ -218,18 +218,22 @@ def plan_knots(
             return f"its samples cover {coverage:.2f} of a cycle, a whole cycle needed"
         return ""
 
-    if not existing_hz and not new_positions:
+    def no_knots(why: tuple[str, ...]) -> KnotPlan:
         n = x.shape[0]
         return KnotPlan(
             frequencies_hz=np.zeros(0), new=np.zeros(0, dtype=bool),
             fitted=np.zeros(0, dtype=bool), support=np.zeros(0), coverage_cycles=np.zeros(0),
             weights=np.zeros((n, 0)), used=np.zeros(n, dtype=bool), reasons=(),
-            dropped=(
-                f"no step frequency held long enough for a knot: {n} samples, "
-                f"{required_support:.0f} needed within ±{math.expm1(log_tolerance):.0%} of one "
-                "frequency",
-            ),
+            dropped=why,
         )
+
+    if not existing_hz and not new_positions:
+        n = x.shape[0]
+        return no_knots((
+            f"no step frequency held long enough for a knot: {n} samples, "
+            f"{required_support:.0f} needed within ±{math.expm1(log_tolerance):.0%} of one "
+            "frequency",
+        ))
     while True:
         knots, is_new, weights, support, coverage = evaluate(new_positions)
         weak = [
@@ -250,6 +254,8 @@ def plan_knots(
         # knots are sorted and exp is monotone: knot j is new position number j' below
         new_positions = sorted(new_positions)
         del new_positions[int(np.count_nonzero(is_new[:j]))]
+        if not existing_hz and not new_positions:  # the last candidate went
+            return no_knots(tuple(dropped))
     reasons = tuple(shortfall(support[j], coverage[j]) for j in range(knots.shape[0]))
     fitted = np.array([not r for r in reasons], dtype=bool)
     used = _used_samples(knots, weights, fitted, x, regions, log_tolerance)

@@ -183,6 +183,16 @@ class RateAwareLearner:
     def _tables(self, theta: FloatArray) -> WaveformTables:
         return limited_tables(self.nominal, self._terms, self._applied, theta)[1]
 
+    def direction_knots(self, state: RateAwareState, direction: int) -> tuple[KnotTables, ...]:
+        """The knots the board blends between while walking in ``direction`` (+1 or -1):
+        that direction's own, or the other's when it has none and ``mirror_direction``
+        is set; empty: the nominal tables."""
+        state.check_matches(self.config)
+        return tuple(
+            KnotTables(k.frequency_hz, self._tables(k.theta_u))
+            for k in self._source(state, 1 if direction > 0 else -1)
+        )
+
     def knots(self, state: RateAwareState) -> tuple[KnotTables, ...]:
         """Every knot with its tables, by signed frequency: what the board must hold."""
         state.check_matches(self.config)

@@ -26,6 +26,8 @@ from piezo_ilc.service.api.models import (
     CommandReply,
     ErrorReply,
     HistoryReply,
+    JogParams,
+    MoveParams,
     SchemaVersionMismatch,
     SetParams,
     StatusPayload,
@@ -219,7 +221,12 @@ class OperatorClient:
             raise MalformedReply(f"{where}: the reply names actuator {named!r}, not {actuator!r}")
         return payload
 
-    def command(self, actuator: str, name: str, params: SetParams | None = None) -> CommandReply:
+    def command(
+        self,
+        actuator: str,
+        name: str,
+        params: SetParams | MoveParams | JogParams | None = None,
+    ) -> CommandReply:
         """Send one operator command; the reply says ok or the daemon's reason."""
         payload = params.model_dump_json(exclude_none=True).encode() if params else None
         return self._command(actuator, name, payload)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from piezo_ilc.service.api.models import AxisState
-from piezo_ilc.service.learning import LearningState
+from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.service.ledger import StateSource, TrialVerdict
 from piezo_ilc.sim_bus.plant import load_actuator
 from tests.rig import actuator, boards, daemon_config, running_daemon, wait_state
@@ -47,7 +47,7 @@ async def test_diverging_learning_is_reverted_and_paused(tmp_path: Path) -> None
     assert rms[-1] > 1.5 * rms[best]
     assert stored is not None and stored.source is StateSource.REVERT
     assert stored.iteration == trials[best].iteration
-    assert LearningState.from_json(stored.state_json).iteration == stored.iteration
+    assert RateAwareState.from_json(stored.state_json).iteration == stored.iteration
     assert rows[-1].verdict is TrialVerdict.REVERTED
     assert rows[-1].reason is not None and rows[-1].reason.startswith("divergence guard")
     assert rows[-1].new_state_id == stored.id  # revert committed with the trial

@@ -70,7 +70,7 @@ async def test_learning_never_stalls_the_loop(
 
     position = data.position(config.metres_per_count)
     started = time.perf_counter()
-    learning.learner.learn(learning.state, data.alpha, position)  # the update on its own
+    learning.learner.learn(learning.state, data.time_s, data.alpha, position)  # on its own
     compute_s = time.perf_counter() - started
 
     lines = []

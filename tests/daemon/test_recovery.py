@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+import zlib
 from pathlib import Path
 from typing import Self
 
@@ -13,11 +14,13 @@ import numpy.typing as npt
 import pytest
 
 from piezo_ilc.drivers.errors import BoardLost
+from piezo_ilc.drivers.protocol.selection import BankContent
+from piezo_ilc.drivers.protocol.tables import knot_code
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import AxisState, SetParams
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.axis.axis import MAX_WAITING_COMMANDS
-from piezo_ilc.service.axis.board import BOARD_FAULTS, BoardSession
+from piezo_ilc.service.axis.board import BOARD_FAULTS, BankSwitch, BoardSession
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import CommandRejected
@@ -105,13 +108,34 @@ class FakeSession:
 
     def __init__(self, log: list[str]) -> None:
         self.log = log
+        self.banks: tuple[BankContent | None, ...] = (None, None, None)
+        self.selection: tuple[int, int] | None = None
 
-    async def upload_tables(self, codes: npt.NDArray[np.int16]) -> int:
-        self.log.append("upload")
-        return 1
+    def bank_contents(self) -> tuple[BankContent | None, ...]:
+        return self.banks
 
-    async def activate_bank(self, bank: int) -> None:
-        self.log.append(f"activate {bank}")
+    def running_selection(self) -> tuple[int, int] | None:
+        return self.selection
+
+    async def upload_table(
+        self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None
+    ) -> int:
+        self.log.append(f"upload {bank}")
+        crc = zlib.crc32(np.ascontiguousarray(codes, dtype="<i2").tobytes())
+        banks = list(self.banks)
+        banks[bank] = BankContent(crc, knot_code(knot_hz))
+        self.banks = tuple(banks)
+        return crc
+
+    async def select_banks(
+        self, low: int, high: int, at_alpha_rad: float | None = None
+    ) -> BankSwitch:
+        self.log.append(f"select {low} {high}")
+        self.selection = (low, high)
+        return BankSwitch((low, high), 0.0)
+
+    async def zero_position(self) -> None:
+        self.log.append("zero")
 
     async def enable(self) -> None:
         self.log.append("enable")

@@ -24,7 +24,7 @@ import pytest
 from can_remote.server import RemoteServer
 
 from piezo_ilc.drivers.protocol.constants import BoardState, frame_id, isotp_ids
-from piezo_ilc.service.learning import LearningState
+from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from tests.conftest import free_tcp_port
 
@@ -185,7 +185,7 @@ def _assert_consistent(ledger: Ledger) -> int:
     assert [t[1] for t in trials] == list(range(len(trials)))
     state_id, iteration, state_json = ledger.latest_state()
     assert iteration == len(trials)
-    assert LearningState.from_json(state_json).iteration == iteration  # decodes: not torn
+    assert RateAwareState.from_json(state_json).iteration == iteration  # decodes: not torn
     if trials:
         assert trials[-1][3] == state_id
     return len(trials)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_ilc.service.api.models import AxisState
-from piezo_ilc.service.learning import LearningState
+from piezo_ilc.service.learning import RateAwareState
 from tests.rig import actuator, boards, daemon_config, running_daemon, wait_state
 
 
@@ -46,10 +46,10 @@ async def test_two_boards_one_bus(tmp_path: Path) -> None:
     # separate learning states, each advanced by its own trials
     stored_a, stored_b = states["a"], states["b"]
     assert stored_a is not None and stored_b is not None
-    theta_a = LearningState.from_json(stored_a.state_json)
-    theta_b = LearningState.from_json(stored_b.state_json)
-    assert (theta_a.iteration, theta_b.iteration) == (4, 3)
-    assert not np.allclose(theta_a.theta_u, theta_b.theta_u)
+    state_a = RateAwareState.from_json(stored_a.state_json)
+    state_b = RateAwareState.from_json(stored_b.state_json)
+    assert (state_a.iteration, state_b.iteration) == (4, 3)
+    assert not np.allclose(state_a.knots[0].theta_u, state_b.knots[0].theta_u)
     # live telemetry of both axes, error relative to each trial's first sample
     for name in ("a", "b"):
         live = [p for p in recorder.telemetry if p.actuator == name]

@@ -10,6 +10,7 @@ import pytest
 
 from piezo_ilc.drivers.protocol.tables import blend_weight, sample_tables
 from piezo_ilc.service.learning import (
+    IncompleteCycleCoverage,
     Knot,
     Learner,
     LearningConfig,
@@ -160,6 +161,16 @@ def test_too_short_a_trial_is_refused_and_the_minimum_is_enough() -> None:
     assert learner.learn(state, *enough).knots[0].updated
     with pytest.raises(TooFewSamples):
         learner.learn(state, *plant.trial(learner, state, 21.0, 16 / 21.0, seed=3, decimation=10))
+
+
+def test_less_than_a_cycle_on_a_new_state_is_refused_as_such() -> None:
+    # the last knot candidate dropped used to leave no knot at all, and a ValueError
+    plant, learner = RatePlant(), learner_for()
+    state = learner.initial_state()
+    with pytest.raises(TooFewSamples, match="500 samples, 804 needed"):
+        learner.learn(state, *plant.trial(learner, state, 10.0, 0.05, seed=4))
+    with pytest.raises(IncompleteCycleCoverage, match="a whole cycle needed"):
+        learner.learn(state, *plant.trial(learner, state, 10.0, 0.09, seed=5))
 
 
 def test_predicted_noise_gain_is_what_an_update_adds() -> None:
