@@ -29,6 +29,7 @@ from enum import StrEnum
 from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
+from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ, TELEMETRY_CLASSIC_DECIMATION
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
@@ -280,6 +281,8 @@ class CampaignRunner:
         if params.step_frequencies_hz is not None:
             update["step_frequencies_hz"] = params.step_frequencies_hz
         settings = CampaignSettings.model_validate(self._settings.model_dump() | update)
+        if update:
+            self._check_trials_can_be_learned(settings)
         if params.learning_gain is not None:
             # off the loop: a flood of `set` must not delay the loop (an e-stop above all)
             self.learning.use(
@@ -294,6 +297,24 @@ class CampaignRunner:
                     self._campaign.id,
                     settings.model_dump_json(),
                 )
+
+    def _check_trials_can_be_learned(self, settings: CampaignSettings) -> None:
+        """ValueError when a trial of ``settings`` is too short to learn from: every
+        segment of its profile must walk the cycles an update needs at that f_alpha with
+        this board's telemetry rate (``LearningLink.minimum_trial_cycles``)."""
+        rate_hz = SAMPLE_RATE_HZ / (1 if self.config.fd else TELEMETRY_CLASSIC_DECIMATION)
+        plans = Campaign(settings)
+        for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
+            for segment in plans.plan(index).profile.segments:
+                slowest = min(segment.start_hz, segment.end_hz)
+                needed = self.learning.minimum_trial_cycles(slowest, rate_hz)
+                if segment.cycles < needed - 1e-9:
+                    raise ValueError(
+                        f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
+                        f"an update needs at least {needed} whole cycles there with "
+                        f"{rate_hz:g} Hz telemetry (its parameter noise would exceed what the "
+                        "data supports)"
+                    )
 
     # -- pausing ------------------------------------------------------------------------
     def request_pause(self, reason: str) -> None:

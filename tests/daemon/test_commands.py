@@ -174,3 +174,19 @@ async def test_stop_while_learning_then_start_repeats_nothing(tmp_path: Path) ->
             rows = daemon.ledger.trial_rows("x")
     assert [r.trial_index for r in rows] == [0, 1, 2]
     assert [r.iteration for r in rows] == [0, 1, 2]
+
+
+@pytest.mark.timeout(60)
+async def test_set_refuses_trials_too_short_to_learn_from(tmp_path: Path) -> None:
+    # The case: a 21 Hz trial of 5 cycles at classic CAN's 1 kHz telemetry is 238
+    # samples for 201 parameters per knot; such an update was applied once and the next
+    # RMS(e_td) went 1.26 -> 11.84 nm. Refused up front now, with the minimum named.
+    with boards(1, fd=False) as (channel, _):
+        config = daemon_config(tmp_path, [actuator(
+            "x", channel, fd=False, bus={"fd": False},
+            campaign={"step_frequencies_hz": [21.0], "cycles_per_trial": 20})])
+        async with running_daemon(config) as (daemon, _):
+            axis = daemon.axes["x"]
+            with pytest.raises(CommandRejected, match=r"5 cycles at 21 Hz.*at least 17 whole"):
+                await axis.set_params(SetParams(cycles_per_trial=5))
+            await axis.set_params(SetParams(cycles_per_trial=17))  # the minimum is enough
