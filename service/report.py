@@ -11,6 +11,7 @@ the nominal ones, with each group's contact region shaded.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sqlite3
 from collections.abc import Sequence
@@ -61,6 +62,7 @@ class ReportData:
     contact: npt.NDArray[np.bool_] | None
     learned_iteration: int | None
     campaign_ids: list[int] = field(default_factory=list)  # per trial, in trial order
+    notes: list[str] = field(default_factory=list)  # more results to state (e.g. moves)
 
 
 def ledger_actuators(path: Path) -> list[str]:
@@ -287,7 +289,9 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(3, 2, figsize=(13, 13.5), constrained_layout=True)
     title = f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}"
-    fig.suptitle("\n".join([title, *summary_lines(data)]), x=0.02, ha="left", fontsize=11)
+    fig.suptitle(
+        "\n".join([title, *summary_lines(data), *data.notes]), x=0.02, ha="left", fontsize=11
+    )
     nm = 1e9
     trials = np.asarray(data.trial_numbers)
 
@@ -404,9 +408,12 @@ def build_report(
     out_png: str | Path,
     actuator: str | None = None,
     trials: list[int] | None = None,
+    notes: Sequence[str] = (),
 ) -> Path:
-    """Load from the ledger and render; returns the PNG path."""
-    return render_report(load_report_data(ledger_path, actuator, trials), out_png)
+    """Load from the ledger and render; returns the PNG path (``notes``: more results to
+    state under the summary, e.g. the demo's moves)."""
+    data = load_report_data(ledger_path, actuator, trials)
+    return render_report(dataclasses.replace(data, notes=[*data.notes, *notes]), out_png)
 
 
 @dataclass(frozen=True)

@@ -109,9 +109,10 @@ def describe_window(data: TrialData) -> WindowProfile:
     cycles = data.alpha_span_rad / (2.0 * math.pi)
     mean_hz = cycles / duration if duration > 0.0 else 0.0
     # the speed over 10 ms steps (a sample-to-sample rate is mostly α quantisation)
-    marks = np.unique(np.searchsorted(
+    # (clipped: a grid point rounded past the last time would index beyond the samples)
+    marks = np.unique(np.minimum(np.searchsorted(
         data.time_s, np.arange(float(data.time_s[0]), float(data.time_s[-1]), SPEED_STEP_S)
-    )) if duration > 0.0 else np.zeros(0, dtype=np.int64)
+    ), data.time_s.size - 1)) if duration > 0.0 else np.zeros(0, dtype=np.int64)
     if marks.size > 2:
         rate = np.abs(np.diff(data.alpha[marks]) / np.diff(data.time_s[marks])) / (2.0 * math.pi)
         low, high = float(rate.min()), float(rate.max())

@@ -412,15 +412,15 @@ class CampaignRunner:
             return True
 
     def _between_hz(self, plan: TrialPlan, count: int) -> float:
-        """f_α while the next tables are learned and switched in: walk on, at the faster
-        of this trial's end and the next one's start (so the boundary comes soon);
-        stand when the board is to stand between trials or nothing follows."""
+        """f_α while the next tables are learned and switched in: walk on at the next
+        trial's first step frequency (its tables are those of that f, and it starts the
+        moment they take over); stand when the board is to stand between trials or
+        nothing follows."""
         if self._settings.settle_s > 0.0 or plan.index + 1 >= count or (
             self._pause_reason is not None
         ):
             return 0.0
-        following = self._plan.plan(plan.index + 1).profile.initial_hz
-        return max(plan.profile.final_hz, following)
+        return self._plan.plan(plan.index + 1).profile.initial_hz
 
     async def _run_trials(self) -> None:
         campaign = self._campaign
@@ -555,6 +555,7 @@ class CampaignRunner:
             await session.enable()
             board.enabled = True
         profile_t0: float | None = None  # board time of the trial's first sample
+        following: asyncio.Task[None] | None = None  # the tables following f across knots
         publisher = TelemetryPublisher(
             self.config.name,
             self.config.metres_per_count,
@@ -577,7 +578,9 @@ class CampaignRunner:
                             first = recorder.first_time_s
                             profile_t0 = float(chunk.time_s[0]) if first is None else first
                         elapsed = float(chunk.time_s[-1]) - profile_t0
-                        board.set_step_frequency(float(profile.frequency_at(elapsed)))
+                        frequency = float(profile.frequency_at(elapsed))
+                        board.set_step_frequency(frequency)
+                        following = self._follow(session, frequency, following)
                     publisher.feed(chunk, loop.time())
                     if done:
                         break
@@ -589,7 +592,29 @@ class CampaignRunner:
             with contextlib.suppress(*BOARD_FAULTS):
                 # walk on while the next tables are learned (or stand, on any failure)
                 board.set_step_frequency(after_hz if recorder.done else 0.0)
+            await cancel_and_wait(following)
         return recorder.result()
+
+    def _follow(
+        self, session: BoardSession, frequency_hz: float, pending: asyncio.Task[None] | None
+    ) -> asyncio.Task[None] | None:
+        """A trial whose f_α crosses a knot (a ramp, a stepped profile) needs the next pair
+        of knot tables: selected at once, in a held task (one at a time); its failure
+        ends the trial as a board fault."""
+        if pending is not None:
+            if not pending.done():
+                return pending
+            error = None if pending.cancelled() else pending.exception()
+            if error is not None:
+                raise error
+        if not self._switcher.needed(frequency_hz):
+            return None
+
+        async def switch() -> None:
+            prepared = await self._switcher.upload(session, frequency_hz)
+            await self._switcher.switch(session, prepared, self._live.alpha_rad)
+
+        return asyncio.create_task(switch(), name=f"axis-{self.config.name}-follow")
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
         """The board ran other tables than the ones activated: the window is discarded

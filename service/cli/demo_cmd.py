@@ -25,9 +25,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from rich.console import Console
 
     from piezo_ilc.service.api.models import HistoryEntry
+    from piezo_ilc.service.axis.positioning import MoveOutcome
     from piezo_ilc.service.cli.watch_cmd import LiveView
     from piezo_ilc.service.config import DaemonConfig
 
@@ -166,6 +169,10 @@ class DemoResult:
     malformed: int = 0
     zenoh_trials: int = 0
     signal: signal.Signals | None = None  # the signal that ended the demo early
+    recorded_s: float = 0.0  # the campaign's trials: recorded time
+    wall_s: float = 0.0  # ... of the campaign's wall time
+    moves: list[MoveOutcome] = field(default_factory=list)  # the operating phase
+    moves_error: str | None = None  # why the operating phase did not finish
 
 
 async def _follow(
@@ -293,7 +300,13 @@ async def _run_demo(
             axis = daemon.axes[DEMO_ACTUATOR]
             result.finished = await _follow(view, axis, console, live, interrupted, campaign.trials)
             result.reason = axis.reason
-        result.trials = (await asyncio.to_thread(client.history, DEMO_ACTUATOR, 1000)).trials
+            timing = axis.campaign_timing
+            result.recorded_s, result.wall_s = timing.recorded_s, timing.wall_s
+            if result.finished and not interrupted.is_set():
+                await _operate(axis, result, print_line, interrupted)
+        history = (await asyncio.to_thread(client.history, DEMO_ACTUATOR, 1000)).trials
+        # the campaign's trials (the operating phase's windows are learned from, no trials)
+        result.trials = [t for t in history if t.kind == "campaign"]
     finally:
         if client is not None:
             await asyncio.to_thread(client.close)
@@ -307,6 +320,53 @@ async def _run_demo(
     result.malformed = view.malformed
     result.zenoh_trials = len(view.trial_list(DEMO_ACTUATOR))
     return result
+
+
+async def _operate(
+    axis: Any, result: DemoResult, print_line: Callable[[str], None], interrupted: asyncio.Event
+) -> None:
+    """The operating phase: moves to targets across ±50 µm with the learned tables,
+    measured on the board's telemetry; the axis is stopped afterwards."""
+    from piezo_ilc.service.axis.positioning import DEMO_TARGETS_M, operating_phase
+
+    targets = ", ".join(f"{t * 1e6:+g}" for t in DEMO_TARGETS_M)
+    print_line(f"operating phase: moves to {targets} µm (learning in operation on)")
+    moves = asyncio.ensure_future(operating_phase(axis))
+    stop = asyncio.ensure_future(interrupted.wait())
+    try:
+        await asyncio.wait({moves, stop}, return_when=asyncio.FIRST_COMPLETED)
+        if moves.done():
+            result.moves = moves.result()
+    except (RuntimeError, TimeoutError, ValueError) as exc:  # faulted, refused, too slow
+        result.moves_error = str(exc)
+    finally:
+        for task in (moves, stop):
+            task.cancel()
+        await asyncio.gather(moves, stop, return_exceptions=True)
+        with contextlib.suppress(Exception):
+            await axis.stop()
+
+
+def _move_notes(result: DemoResult) -> list[str]:
+    """The operating phase (and the campaign's use of time) in words."""
+    notes = []
+    if result.wall_s > 0:
+        notes.append(
+            f"campaign: {result.recorded_s:.1f} s of trials recorded in {result.wall_s:.1f} s "
+            f"of walking ({result.recorded_s / result.wall_s:.0%})"
+        )
+    if result.moves:
+        worst_rms = max(m.final_rms_m for m in result.moves)
+        worst_over = max(m.overshoot_m for m in result.moves)
+        worst_settle = max(m.settle_s for m in result.moves)
+        notes.append(
+            f"{len(result.moves)} moves across ±50 µm: final error ≤ {worst_rms * 1e9:.2f} nm "
+            f"RMS over the hold, overshoot ≤ {worst_over * 1e9:.1f} nm, settled within "
+            f"{worst_settle:.3f} s of the trajectory's end"
+        )
+    elif result.moves_error:
+        notes.append(f"operating phase did not finish: {result.moves_error}")
+    return notes
 
 
 def _summary(console: Console, trials: list[HistoryEntry]) -> tuple[float, float]:
@@ -386,9 +446,19 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"piezo-ilc demo: {exc}", markup=False)
         return EXIT_USAGE
     first, last = _summary(console, result.trials)
+    if result.moves:
+        from piezo_ilc.service.axis.positioning import outcome_lines
+
+        console.print("operating phase (board telemetry):", markup=False)
+        for line in outcome_lines(result.moves):
+            console.print(f"  {line}", markup=False, highlight=False)
+    notes = _move_notes(result)
+    for line in notes:
+        console.print(line, markup=False, highlight=False)
     report_path: Path | None = run_dir / "report.png"
     try:
-        build_report(Path(config.ledger.path), run_dir / "report.png", actuator=DEMO_ACTUATOR)
+        build_report(Path(config.ledger.path), run_dir / "report.png", actuator=DEMO_ACTUATOR,
+                     notes=notes)
     except ReportError as exc:
         console.print(f"no report: {exc}", markup=False)
         report_path = None

@@ -233,6 +233,9 @@ def test_sigkill_mid_trial_and_mid_upload(tmp_path: Path) -> None:
 
         # a second bus object on the board's channel: one notifier per bus object
         notifier = can.Notifier(can.Bus(interface="virtual", channel=channel), [kill_on_upload])
+        # the board still holds the tables, which a restart would just select again (no
+        # transfer to kill): a power cycle empties its banks, so the restart must upload
+        board.reset()
         try:
             second = DaemonProcess(config, log)
             try:
