@@ -152,6 +152,9 @@ class BoardClient:
         self._bank_records: list[BankContent | None] = [None] * TABLE_BANKS
         self._expected_crc: int | None = None
         self._selecting_crc: int | None = None
+        # a selection sent whose wait was given up (cancelled, timed out): the board may
+        # still take it over at its angle, and then runs what this client activated
+        self._abandoned_crc: int | None = None
         self._select_lock = asyncio.Lock()
         self._table_mismatch: TableMismatch | None = None
         self._estop_latched = False
@@ -410,6 +413,7 @@ class BoardClient:
             shown = self._watch.arm(running)
             self._selecting_crc = expected
             started = loop.time()
+            confirmed = False
             try:
                 await self._commands.select(frame, acknowledged)
                 limit = self._switch_timeout(switch_alpha_rad) if timeout_s is None else timeout_s
@@ -421,9 +425,11 @@ class BoardClient:
                         raise
                     raise BoardTimeout(
                         f"selection {selection} not running after {limit:.1f} s") from exc
+                confirmed = True
             finally:
                 self._watch.disarm(shown)
                 self._selecting_crc = None
+                self._abandoned_crc = None if confirmed else expected
             self._expected_crc = expected
             self._table_mismatch = None
             return SelectionResult(
@@ -590,7 +596,7 @@ class BoardClient:
         log.warning("board restarted", extra={"node_id": self.node_id})
         reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")
         self._bank_records = [None] * TABLE_BANKS
-        self._expected_crc, self._table_mismatch = None, None
+        self._expected_crc, self._abandoned_crc, self._table_mismatch = None, None, None
         self._fail_pending(reset, spare_rest_commands=True)
         self._terminate_telemetry(reset)
 
@@ -610,6 +616,9 @@ class BoardClient:
         self._estop_latched = latched
 
     def _check_selection(self, status: BoardStatus) -> None:
+        if self._abandoned_crc is not None and status.selection_crc == self._abandoned_crc:
+            # the board took over a selection whose wait was given up: ours after all
+            self._expected_crc, self._abandoned_crc = self._abandoned_crc, None
         expected = self._expected_crc
         if expected is None or status.selection_crc in (expected, self._selecting_crc):
             self._table_mismatch = None

@@ -339,6 +339,10 @@ class OperationSettings(_Strict):
         1e-6, gt=0.0, le=1e-2, description="halt with a fault beyond this |y - y_ref| [m]"
     )
     learning: bool = Field(True, description="learn from operation windows (set can switch)")
+    learning_gain_fraction: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="operation windows learn with this fraction of the campaign's gamma",
+    )
     learning_window_cycles: int = Field(
         5, ge=1, le=10_000, description="whole cycles of motion in one direction per window"
     )

@@ -5,8 +5,8 @@ the blend of the two knots around |f| (``drivers.protocol.tables.blend_weight``)
 nearer one alone outside their range. ``knots_for`` says which two; ``plan_selection``
 turns "these two, please" into uploads and selections over the three banks, never
 writing a bank the board is running: when both wanted tables are new and only one bank is
-free, a one-bank selection bridges the two steps (the window learned from starts after
-the last step).
+free, or when the only bank not running holds one of them, a one-bank selection bridges
+the two steps (the window learned from starts after the last step).
 """
 
 from __future__ import annotations
@@ -81,8 +81,10 @@ def plan_selection(
     Returns
     -------
     tuple of SelectionStep
-        Empty when the board already runs them; one step, or two when both tables are
-        new and only one bank is free (the first step runs the low table alone).
+        Empty when the board already runs them; one step, or two: when both tables are
+        new and only one bank is free (the first step runs the low table alone), or when
+        one is new and the bank not running holds the other (the first step runs that
+        one alone, uploading nothing).
     """
     if len(held) != TABLE_BANKS:
         raise ValueError(f"the board has {TABLE_BANKS} banks, got {len(held)} reports")
@@ -103,6 +105,12 @@ def plan_selection(
     busy = set() if running is None else set(running)
     free = [b for b in range(TABLE_BANKS) if b not in busy and b not in banks]
     missing = [i for i, b in enumerate(banks) if b is None]
+    if missing and not free:
+        # the board runs two banks and the third holds the other wanted table: that one
+        # alone first, which frees the running pair
+        held_bank = next(b for b in banks if b is not None)
+        bridge = SelectionStep((), (held_bank, held_bank))
+        return (bridge, *plan_selection(holding, (held_bank, held_bank), low, high))
     if len(missing) > len(free):
         # both new, one free bank: the low table alone first, which frees a bank
         first_bank = free[0]

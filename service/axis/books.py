@@ -156,14 +156,18 @@ class TrialBooks:
         self._worker = worker
         self.table_crc: int | None = None  # the tables the board runs, as last confirmed
 
-    async def _learn(self, data: TrialData) -> tuple[LearnedUpdate | None, str | None,
-                                                    TrialMetricsPayload | None]:
+    async def _learn(
+        self, data: TrialData, kind: WindowKind
+    ) -> tuple[LearnedUpdate | None, str | None, TrialMetricsPayload | None]:
         """The learning core's update (or its refusal) and the trial's metrics."""
         learning = self._learning
+        settings = learning.settings
+        if kind is WindowKind.OPERATION:
+            settings = learning.scaled_gain(self.config.operation.learning_gain_fraction)
         position = data.position(self.config.metres_per_count)
         try:
             outcome = await self._worker.learn(
-                learning.settings, learning.state, data.time_s, data.alpha, position
+                settings, learning.state, data.time_s, data.alpha, position
             )
         except LearningError as exc:
             return None, f"refused by the learning core: {type(exc).__name__}: {exc}", None
@@ -257,7 +261,7 @@ class TrialBooks:
         update: LearnedUpdate | None = None
         metrics: TrialMetricsPayload | None = None
         if refusal is None:
-            update, refusal, metrics = await self._learn(data)
+            update, refusal, metrics = await self._learn(data, row.kind)
         if metrics is None:
             metrics = await self._metrics_only(data)
         ran_iteration, ran_state_id = learning.iteration, learning.state_id

@@ -50,6 +50,7 @@ class LearningLink:
 
     def __init__(self, settings: LearningSettings) -> None:
         self.settings = settings
+        self._scaled: tuple[LearningSettings, float, LearningSettings] | None = None
         self.learner = RateAwareLearner(settings.to_rate_aware_config())
         self.state: RateAwareState = self.learner.initial_state()
         self.state_id: int | None = None
@@ -169,6 +170,26 @@ class LearningLink:
         data["learning_gain"] = learning_gain
         settings = LearningSettings.model_validate(data)
         return settings, RateAwareLearner(settings.to_rate_aware_config())
+
+    def scaled_gain(self, fraction: float) -> LearningSettings:
+        """The settings with ``fraction`` of γ: an operation window's update.
+
+        Windows of normal use are short, at whatever f_α the moves need, and the axis is
+        positioning meanwhile: a smaller step averages their noise over more windows.
+        Measured on the drifting minute (tests/daemon/test_operation_acceptance.py): at
+        the campaign's γĉ = 1 a move faulted on its following error (1.06-1.28 µm over
+        the 1 µm limit); at half of it the windows held 1.02x their noise floor.
+        """
+        if fraction == 1.0:
+            return self.settings
+        cached = self._scaled
+        if cached is not None and cached[0] is self.settings and cached[1] == fraction:
+            return cached[2]
+        data = self.settings.model_dump()
+        data["learning_gain"] = fraction * self.settings.effective_learning_gain
+        scaled = LearningSettings.model_validate(data)  # validated once per settings
+        self._scaled = (self.settings, fraction, scaled)
+        return scaled
 
     def use(self, settings: LearningSettings, learner: RateAwareLearner) -> None:
         self.settings, self.learner = settings, learner

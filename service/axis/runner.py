@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -47,7 +48,7 @@ from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
 from piezo_ilc.service.axis.tasks import cancel_and_wait
-from piezo_ilc.service.axis.window import FIRST_SAMPLE, TrialData, TrialRecorder
+from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
@@ -62,6 +63,13 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
+# A trial records from one whole cycle after the board starts walking or new tables take
+# over: the hysteresis memory of standing, or of the old tables' voltage path, is wiped
+# only by a full cycle of each shear (creep and amplifier lags settle well within it).
+# Measured without it: windows starting at the switch held a transient of 2.3 nm RMS over
+# their first cycle, all of a 1 Hz window, and learning it kept RMS(e_td) at 1 Hz at
+# 1.5-1.9x its floor. The simulator's warm-up assumes the same of a bench.
+LEAD_IN_CYCLES = 1.0
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
     "not clear it: clear_fault, then start"
@@ -369,6 +377,9 @@ class CampaignRunner:
         the α the trial may start at (``FIRST_SAMPLE``: any sample; while walking, where
         the new tables took over), or None when the board refused the upload (paused)."""
         frequency = plan.profile.initial_hz
+        # a switch given up (a trial's follower cancelled at its end, a timed-out switch)
+        # may still have taken over on the board: believe only what its heartbeat says
+        self._board.check_tables()
         if not self._switcher.needed(frequency):
             return FIRST_SAMPLE
         self._events.phase(Phase.UPLOADING)
@@ -542,13 +553,20 @@ class CampaignRunner:
     ) -> TrialData:
         """Record the trial from ``start_alpha`` on; leave the board at ``after_hz``."""
         self._events.phase(Phase.RUNNING)
-        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha)
         profile = plan.profile
-        run_in_s = 1.0 / profile.initial_hz  # at most one cycle to the start
-        deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
-        loop = asyncio.get_running_loop()
         board = self._board
         walking = self._walking
+        # the window starts a lead-in after the board starts walking, or after new tables
+        # took over (at start_alpha); at once on the same tables walking on
+        lead_in_cycles = LEAD_IN_CYCLES if not walking or math.isfinite(start_alpha) else 0.0
+        lead_in_rad = TWO_PI * lead_in_cycles
+        if math.isfinite(start_alpha):  # campaigns walk forward
+            start_alpha, lead_in_rad = start_alpha + lead_in_rad, 0.0
+        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
+                                 lead_in_rad=lead_in_rad)
+        run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
+        deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
+        loop = asyncio.get_running_loop()
         if not walking:
             board.set_step_frequency(profile.initial_hz)
         if not board.enabled:

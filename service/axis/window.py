@@ -71,6 +71,9 @@ class TrialRecorder:
         stands, at the last sample before it moves); None: at the first multiple of 2π.
     direction : {1, -1}
         1: alpha rises through the window; -1: it falls.
+    lead_in_rad : float, optional
+        With ``FIRST_SAMPLE``: walk this far from where the mover stood before the window
+        starts (a lead-in, so that the window does not hold the transient of starting).
     """
 
     def __init__(
@@ -79,6 +82,7 @@ class TrialRecorder:
         block_size: int = 1,
         start_alpha: float | None = None,
         direction: int = 1,
+        lead_in_rad: float = 0.0,
     ) -> None:
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
@@ -88,6 +92,9 @@ class TrialRecorder:
             raise ValueError(f"direction must be 1 or -1, got {direction}")
         if start_alpha is not None and math.isnan(start_alpha):
             raise ValueError("start_alpha must not be NaN")
+        if not (math.isfinite(lead_in_rad) and lead_in_rad >= 0.0):
+            raise ValueError(f"lead_in_rad must be finite and >= 0, got {lead_in_rad}")
+        self.lead_in_rad = lead_in_rad
         self.cycles = cycles
         self.block_size = block_size
         self.direction = direction
@@ -169,6 +176,10 @@ class TrialRecorder:
                 # since the crossing may fall between two batches.
                 self._boundary = d * TWO_PI * math.ceil(float(walked[0]) / TWO_PI - 1e-9)
             boundary = self._boundary
+            if math.isinf(boundary) and self.lead_in_rad > 0.0:
+                # FIRST_SAMPLE with a lead-in: from where the mover stood, that much further
+                self._rest_alpha = float(a[0])
+                self._boundary = boundary = self._rest_alpha + d * self.lead_in_rad
             if math.isinf(boundary):
                 # FIRST_SAMPLE: from the last sample standing before the motion
                 if self._rest_alpha is None:

@@ -168,6 +168,7 @@ class DemoResult:
     trials: list[HistoryEntry] = field(default_factory=list)
     malformed: int = 0
     zenoh_trials: int = 0
+    zenoh_windows: int = 0  # the operating phase's learned windows, also trial messages
     signal: signal.Signals | None = None  # the signal that ended the demo early
     recorded_s: float = 0.0  # the campaign's trials: recorded time
     wall_s: float = 0.0  # ... of the campaign's wall time
@@ -318,7 +319,9 @@ async def _run_demo(
         for sig in installed:
             loop.remove_signal_handler(sig)
     result.malformed = view.malformed
-    result.zenoh_trials = len(view.trial_list(DEMO_ACTUATOR))
+    received = view.trial_list(DEMO_ACTUATOR)
+    result.zenoh_trials = sum(1 for t in received if t.kind == "campaign")
+    result.zenoh_windows = len(received) - result.zenoh_trials
     return result
 
 
@@ -472,6 +475,11 @@ def run(args: argparse.Namespace) -> int:
         console.print("RMS(e_td): no metrics")
     console.print(
         f"trial messages received over Zenoh: {result.zenoh_trials} (malformed: {result.malformed})"
+        + (
+            f", and {result.zenoh_windows} of the operating phase's learned windows"
+            if result.zenoh_windows
+            else ""
+        )
     )
     console.print(f"ledger: {config.ledger.path}", soft_wrap=True, markup=False)
     if report_path is not None:

@@ -20,12 +20,12 @@ from piezo_ilc.service.learning.design import DEFAULT_SHEAR_GAIN, TWO_PI, Wavefo
 from piezo_ilc.service.learning.errors import ConfigurationError, DesignError
 from piezo_ilc.service.learning.tables import check_table_length
 
-DEFAULT_GAIN_RATIO = 0.5  # γ·ĉ: halves the error per trial and still converges for c < 4ĉ
+DEFAULT_GAIN_RATIO = 1.0  # γ·ĉ: the paper's one-trial gain; converges for a true c < 2ĉ
 # An update may add at most this much RMS position noise per unit of measurement noise
 # (next RMS(e_td) ≈ σ·√(1 + g²): +4.4 % at 0.3); above, the update is shrunk by a ridge.
 DEFAULT_NOISE_GAIN_LIMIT = 0.3
 # Below this many samples per fitted parameter a trial is refused: even a well-spread
-# least-squares fit then has noise gain γĉ·√(m/N) > 0.25 at the default γĉ = 0.5.
+# least-squares fit then has noise gain γĉ·√(m/N) > 0.5 at the default γĉ = 1.
 DEFAULT_MIN_SAMPLES_PER_PARAMETER = 4.0
 MAX_NOISE_GAIN_LIMIT = 10.0
 
@@ -97,8 +97,8 @@ class LearningConfig:
     """Everything the learner needs, validated on construction.
 
     ``learning_gain`` is γ [V/m]; the theorem needs 0 < γ·ĉ < 2 (γ = 1/ĉ converges in one
-    trial when the true c equals ĉ). The default, 0.5/ĉ for the default ĉ, leaves margin
-    for a real c up to 4ĉ; set it explicitly when changing ``design.shear_gain``.
+    trial when the true c equals ĉ). The default, 1/ĉ for the default ĉ, converges for a
+    real c up to 2ĉ; set it explicitly when changing ``design.shear_gain``.
     ``rbf_width`` 0 means half the centre spacing (2π / rbf_count / 2).
 
     ``forgetting`` is the robustness (Q) filter of the update θ_u ← Q·(θ_u + γ·θ_e), Q

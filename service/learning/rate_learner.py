@@ -302,7 +302,11 @@ class RateAwareLearner:
             forgetting=self._forgetting_record,
             knots=tuple(new_knots),
         )
-        notes = [r.reason and f"{r.frequency_hz:g} Hz: {r.reason}" for r in reports]
+        notes = [  # as in _refuse: knots the trial did not touch at all are not news
+            f"{r.frequency_hz:.4g} Hz: {r.reason}"
+            for r in reports
+            if r.reason and (r.updated or r.samples > 0.0)
+        ]
         notes += list(plan.dropped)
         excluded = int(samples.sample_count - np.count_nonzero(plan.used))
         if excluded:
@@ -326,7 +330,7 @@ class RateAwareLearner:
     def _refuse(self, plan: KnotPlan, direction: int) -> NoReturn:
         """Raise why no knot can be updated (coverage only: IncompleteCycleCoverage)."""
         lines = [  # knots the trial did not touch at all are not news
-            f"{direction * f:g} Hz: {reason}"
+            f"{direction * f:.4g} Hz: {reason}"
             for f, reason, support in zip(
                 plan.frequencies_hz, plan.reasons, plan.support, strict=True
             )

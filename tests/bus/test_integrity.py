@@ -112,6 +112,34 @@ async def test_a_forged_accepted_verdict_is_not_believed(rig: Rig, injector: Inj
         assert result.confirm_s >= 0 and board.status.banks[1].crc32 == result.crc32
 
 
+async def test_a_selection_whose_wait_was_given_up_is_still_ours_when_it_takes_over(
+    rig: Rig,
+) -> None:
+    # A trial's table follower is cancelled at the trial's end while its switch is pending
+    # on the board: the board takes it over later, and that is not a rogue selection.
+    async with BoardClient(rig.transport, NODE) as board:
+        await start_walking(board)
+        before = board.expected_selection_crc
+        other = (await board.upload_tables(reference_codes(256) // 2)).bank
+        assert board.status is not None
+        target = board.status.alpha_rad + 3.0  # about 50 ms away at 10 Hz
+        selecting = asyncio.create_task(board.select_banks(other, other, switch_alpha_rad=target))
+        await wait_until(lambda: board.status is not None and board.status.selection_pending)
+        selecting.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await selecting
+        assert board.expected_selection_crc == before  # not confirmed (yet)
+        await wait_until(lambda: board.status is not None
+                         and board.status.selection_status.selection == (other, other)
+                         and not board.status.selection_pending)
+        telemetry = board.telemetry()
+        assert len(await telemetry.__anext__()) > 0  # no TableMismatch
+        telemetry.close()
+        assert board.stats.table_mismatches == 0 and board.table_mismatch is None
+        assert board.expected_selection_crc not in (None, before)
+        assert board.status.selection_crc == board.expected_selection_crc
+
+
 async def test_a_rogue_selection_is_reported_as_a_table_mismatch(
     rig: Rig, injector: Injector
 ) -> None:

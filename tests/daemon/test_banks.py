@@ -45,7 +45,7 @@ def _apply(held: list[BankContent | None], running: tuple[int, int] | None,
     return held, running
 
 
-@pytest.mark.parametrize("seed", range(20))
+@pytest.mark.parametrize("seed", range(300))
 def test_any_start_reaches_the_wanted_pair_without_writing_a_running_bank(seed: int) -> None:
     rng = np.random.default_rng(seed)
     tables = [K1, K10, K21, _table(0.4, 1.0), _table(0.5, None)]
@@ -78,3 +78,15 @@ def test_two_new_tables_and_one_free_bank_bridge_with_the_low_one() -> None:
     assert [b for b, _ in steps[1].uploads] in ([0], [1])
     with pytest.raises(ValueError, match="3 banks"):
         plan_selection([None, None], None, K1, K1)
+
+
+def test_one_new_table_and_the_free_bank_holding_the_other_bridge_with_that_one() -> None:
+    # after a campaign at 17/21 Hz, a trial at 5 Hz whose 1 Hz table is held but not run
+    held: list[BankContent | None] = [K10.content, K21.content, K1.content]
+    new_high = _table(0.9, 10.0)
+    steps = plan_selection(held, (0, 1), K1, new_high)
+    assert steps[0].uploads == () and steps[0].select == (2, 2)  # K1 alone: frees 0 and 1
+    assert len(steps) == 2 and steps[1].select[0] == 2
+    held_after, running = _apply(list(held), (0, 1), steps)
+    assert running is not None
+    assert (held_after[running[0]], held_after[running[1]]) == (K1.content, new_high.content)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from piezo_ilc.service.axis.window import TWO_PI, TrialRecorder
+from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialRecorder
 from piezo_ilc.service.errors import TrialDataError
 
 
@@ -128,3 +128,32 @@ def test_boundary_crossed_between_batches_starts_the_trial() -> None:
     data = recorder.result()
     assert data.start_alpha == pytest.approx(TWO_PI)
     assert data.alpha[0] - TWO_PI < TWO_PI * 10.0 / 1000.0
+
+
+@pytest.mark.parametrize("direction", [1, -1])
+def test_lead_in_starts_the_window_a_cycle_after_the_mover_stood(direction: int) -> None:
+    rest = 2.0
+    standing = np.full(300, rest)
+    _, walking, _, _ = _stream(0.0, 10.0, 6000)
+    alpha = np.concatenate((standing, rest + direction * walking))
+    t = np.arange(alpha.size) / 10_000.0
+    c = np.round(alpha * 1000).astype(np.int64)
+    q = np.arange(alpha.size, dtype=np.int64)
+    recorder = TrialRecorder(cycles=2, start_alpha=FIRST_SAMPLE, direction=direction,
+                             lead_in_rad=TWO_PI)
+    for start in range(0, alpha.size, 128):
+        s = slice(start, start + 128)
+        if recorder.feed(t[s], alpha[s], c[s], q[s]):
+            break
+    data = recorder.result()
+    assert data.start_alpha == pytest.approx(rest + direction * TWO_PI, abs=1e-12)
+    first_step = TWO_PI * 10.0 / 10_000
+    assert 0.0 <= direction * (data.alpha[0] - data.start_alpha) < first_step + 1e-12
+    assert direction * (data.alpha[-1] - data.start_alpha) == pytest.approx(
+        2 * TWO_PI, abs=first_step)
+
+
+@pytest.mark.parametrize("bad", [-1.0, math.inf, math.nan])
+def test_lead_in_must_be_finite_and_non_negative(bad: float) -> None:
+    with pytest.raises(ValueError, match="lead_in_rad"):
+        TrialRecorder(cycles=1, start_alpha=FIRST_SAMPLE, lead_in_rad=bad)

@@ -37,11 +37,12 @@ async def test_two_boards_one_bus(tmp_path: Path) -> None:
     for t in trials_a + trials_b:
         assert t.update_applied, t.reason
         assert t.samples_lost == 0  # neither board's telemetry was taken for the other's
-    # each board ran the tables uploaded for it (CRC of its own last waveform)
+    # each board runs the selection last published for it (the waveform's CRC is the
+    # selection's, as the board reports it in STATUS)
     last_a = [w for w in recorder.waveforms if w.actuator == "a"][-1]
     last_b = [w for w in recorder.waveforms if w.actuator == "b"][-1]
-    assert board_a.table_crcs[board_a.active_bank] == last_a.table_crc32
-    assert board_b.table_crcs[board_b.active_bank] == last_b.table_crc32
+    assert board_a.running_crc() == last_a.table_crc32
+    assert board_b.running_crc() == last_b.table_crc32
     assert last_a.table_crc32 != last_b.table_crc32
     # separate learning states, each advanced by its own trials
     stored_a, stored_b = states["a"], states["b"]

@@ -15,7 +15,7 @@ from tests.learning.helpers import assert_settings_refused
 def test_defaults_build_the_default_config() -> None:
     config = LearningSettings().to_learning_config()
     assert config.harmonics == 100 and config.table_length == 1024
-    assert config.gain_ratio == pytest.approx(0.5)
+    assert config.gain_ratio == pytest.approx(1.0)
     assert LearningSettings().to_config() == config
 
 
