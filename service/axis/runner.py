@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -63,12 +62,12 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
-# A trial records from one whole cycle after the board starts walking or new tables take
-# over: the hysteresis memory of standing, or of the old tables' voltage path, is wiped
-# only by a full cycle of each shear (creep and amplifier lags settle well within it).
-# Measured without it: windows starting at the switch held a transient of 2.3 nm RMS over
-# their first cycle, all of a 1 Hz window, and learning it kept RMS(e_td) at 1 Hz at
-# 1.5-1.9x its floor. The simulator's warm-up assumes the same of a bench.
+# A trial from standing records from one whole cycle after the board starts walking: the
+# hysteresis memory of standing is wiped only by a full cycle of each shear (creep and
+# amplifier lags settle well within it); the simulator's warm-up assumes the same of a
+# bench. Not after a switch while walking: the default campaign (seed 3) learned its last
+# visits to 1 Hz to 1.03/1.06 nm RMS(e_td) without and 1.02/1.05 nm with a lead-in there,
+# which cost 18 % of the campaign's wall time (recorded 92.5 % -> 75 %).
 LEAD_IN_CYCLES = 1.0
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
@@ -556,14 +555,11 @@ class CampaignRunner:
         profile = plan.profile
         board = self._board
         walking = self._walking
-        # the window starts a lead-in after the board starts walking, or after new tables
-        # took over (at start_alpha); at once on the same tables walking on
-        lead_in_cycles = LEAD_IN_CYCLES if not walking or math.isfinite(start_alpha) else 0.0
-        lead_in_rad = TWO_PI * lead_in_cycles
-        if math.isfinite(start_alpha):  # campaigns walk forward
-            start_alpha, lead_in_rad = start_alpha + lead_in_rad, 0.0
+        # from standing the window starts a lead-in after the board starts walking;
+        # walking on, where the new tables took over (start_alpha) or at once
+        lead_in_cycles = 0.0 if walking else LEAD_IN_CYCLES
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
-                                 lead_in_rad=lead_in_rad)
+                                 lead_in_rad=TWO_PI * lead_in_cycles)
         run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
