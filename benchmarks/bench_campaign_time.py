@@ -3,15 +3,14 @@
 
 Walking through (settle_s = 0, the default): every trial is a window of whole cycles
 starting where the new tables took over; the board keeps walking while the previous
-trial is learned from, committed and its tables uploaded, and switches banks at the next
-cycle boundary. For comparison the same campaign stop-and-go (settle_s = 0.2: the board
-stands between trials, as before).
+trial is learned from, committed and its tables uploaded, and switches banks at an angle
+the host names, just ahead. For comparison the same campaign stop-and-go (settle_s =
+0.2: the board stands between trials, as before).
 
 Printed: recorded time (first to last sample of every trial), wall time (start command
 to campaign finished), their ratio, and where the rest went (learning + commit, uploads,
-the wait for the cycle boundary of each switch). The boundary wait is what switching at a
-host-given α would save: the projection replaces each wait by one board tick (10 ms), and
-says so. Asserts nothing.
+the wait for each switch to take over; the first trial's lead-in from standing, half a
+cycle at 1 Hz, is part of the rest). Asserts nothing.
 
 Run: .venv/bin/python benchmarks/bench_campaign_time.py [--trials N] [--stop-and-go]
 """
@@ -30,8 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-
-SWITCH_AT_ALPHA_LATENCY_S = 0.01  # one board tick: the command lands, the bank switches
 
 
 async def run_campaign(trials: int, settle_s: float, worker: str) -> dict[str, Any]:
@@ -93,17 +90,13 @@ def report(label: str, result: dict[str, Any]) -> None:
           f"ms per trial; between trials (means): learn and judge "
           f"{_mean_ms(timing.learn_s):.0f} ms, then the ledger commit "
           f"{_mean_ms(timing.commit_s):.0f} ms while the tables upload "
-          f"{_mean_ms(timing.uploads_s):.0f} ms and the board walks to the cycle boundary "
+          f"{_mean_ms(timing.uploads_s):.0f} ms and the switch takes over on the board "
           f"{_mean_ms(timing.boundary_waits_s):.0f} ms "
           f"({len(timing.boundary_waits_s)} switches while walking)")
     print(f"  load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     waits = sum(timing.boundary_waits_s)
-    if timing.boundary_waits_s:
-        projected = wall - waits + SWITCH_AT_ALPHA_LATENCY_S * len(timing.boundary_waits_s)
-        print(f"  the 2*pi boundary costs {waits:.2f} s ({waits / wall:.1%} of the wall "
-              f"time); switching at a host-given alpha (each wait replaced by "
-              f"{SWITCH_AT_ALPHA_LATENCY_S * 1e3:.0f} ms, a projection, not measured: "
-              f"today's board switches only at 2*pi boundaries): {recorded / projected:.1%}")
+    print(f"  waiting for switches to take over: {waits:.2f} s ({waits / wall:.1%} of the wall "
+          "time)")
 
 
 async def main_async(args: argparse.Namespace) -> None:

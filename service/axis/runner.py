@@ -62,13 +62,14 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
-# A trial from standing records from one whole cycle after the board starts walking: the
-# hysteresis memory of standing is wiped only by a full cycle of each shear (creep and
-# amplifier lags settle well within it); the simulator's warm-up assumes the same of a
-# bench. Not after a switch while walking: the default campaign (seed 3) learned its last
-# visits to 1 Hz to 1.03/1.06 nm RMS(e_td) without and 1.02/1.05 nm with a lead-in there,
-# which cost 18 % of the campaign's wall time (recorded 92.5 % -> 75 %).
-LEAD_IN_CYCLES = 1.0
+# A trial from standing records from half a cycle after the board starts walking: the
+# start holds the hysteresis memory of standing. Measured at 1 Hz on learned tables:
+# RMS(e_td) over the first 0.2 cycle 15.8 nm without a lead-in, 1.01 nm after a quarter
+# cycle (the rest of the window at the floor); half a cycle for margin. Not after a
+# switch while walking: on the default campaign (seed 3) a whole-cycle lead-in there left
+# the last visits to 1 Hz where they were (1.02/1.05 against 1.03/1.06 nm RMS(e_td)) and
+# cost 18 % of the wall time (recorded 92.5 % -> 75 %).
+LEAD_IN_CYCLES = 0.5
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
     "not clear it: clear_fault, then start"
