@@ -180,7 +180,9 @@ class LedgerSettings(_Strict):
 
     path: Path = Path("piezo-ilc-ledger.sqlite3")
     raw_sample_retention_trials: int = Field(
-        50, ge=0, description="raw samples kept for the newest N trials per axis (0: none)"
+        50, ge=0,
+        description="raw samples kept for the newest N campaign trials per axis, and apart "
+        "for its newest N operation windows (0: none)",
     )
 
 

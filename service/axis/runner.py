@@ -62,14 +62,17 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
-# A trial from standing records from half a cycle after the board starts walking: the
-# start holds the hysteresis memory of standing. Measured at 1 Hz on learned tables:
-# RMS(e_td) over the first 0.2 cycle 15.8 nm without a lead-in, 1.01 nm after a quarter
-# cycle (the rest of the window at the floor); half a cycle for margin. Not after a
-# switch while walking: on the default campaign (seed 3) a whole-cycle lead-in there left
-# the last visits to 1 Hz where they were (1.02/1.05 against 1.03/1.06 nm RMS(e_td)) and
-# cost 18 % of the wall time (recorded 92.5 % -> 75 %).
-LEAD_IN_CYCLES = 0.5
+# A trial records from a lead-in after the board starts walking or new tables take over:
+# the start holds the shear piezos' memory of standing, or the voltage step between the
+# old and the new tables. Measured at 1 Hz on learned tables (RMS(e_td) over the first
+# 0.2 cycle against ~1.0 nm over the rest): from standing 15.8 nm without a lead-in, 1.01
+# nm after a quarter cycle; after a switch walking 1.3-2.4 nm in the first 0.2 cycle and
+# the floor after it; a 1 Hz window is only 2 cycles, and learning that transient at full
+# gain spoilt the 1 Hz knot in about one campaign in four (RMS(e) 7.9 nm at the next
+# visit). The lead-ins are short because they cost wall time (a whole cycle after every
+# switch: recorded 92.5 % -> 75 % of the default campaign).
+LEAD_IN_CYCLES = 0.25  # from standing
+SWITCH_LEAD_IN_CYCLES = 0.2  # after new tables took over while walking
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
     "not clear it: clear_fault, then start"
@@ -491,25 +494,41 @@ class CampaignRunner:
         started_unix_s: float,
         walking: bool,
     ) -> float | None:
-        """Learn from the trial and commit it; walking on, the new tables are uploaded and
-        switched in at a cycle boundary while the ledger commits. Returns where the next
-        trial may start (None: its tables still have to be made sure of)."""
+        """Learn from the trial and commit it; walking on, the next trial's tables are
+        switched in at once (those of the model before the update, while it is learned;
+        again after it when the update changed them, while the ledger commits). Returns
+        where the next trial may start (None: its tables still have to be made sure of)."""
         self._events.phase(Phase.LEARNING)
         began = time.monotonic()
-        judged = await self._books.judge_trial(campaign, plan, data, self.guard,
-                                               started_unix_s)
+        following = self._trial_index + 1 < campaign.trial_count
+        next_hz = self._plan.plan(self._trial_index + 1).profile.initial_hz if following else 0.0
+        # The next trial's tables as the model holds them now go in while this trial is
+        # learned from: a trial updates the knots it walked at, so they are usually the
+        # new model's too, and the next window's lead-in then runs meanwhile.
+        early: asyncio.Future[tuple[Prepared, BankSwitch] | None] | None = None
+        if walking and following and self._switcher.needed(next_hz):
+            early = asyncio.ensure_future(self._switch_early(session, next_hz))
+        try:
+            judged = await self._books.judge_trial(campaign, plan, data, self.guard,
+                                                   started_unix_s)
+        except BaseException:
+            await cancel_and_wait(early)
+            raise
         commit = asyncio.ensure_future(self._books.commit(judged))
         prepared: Prepared | None = None
         switch: BankSwitch | None = None
-        following = self._trial_index + 1 < campaign.trial_count
-        next_hz = self._plan.plan(self._trial_index + 1).profile.initial_hz if following else 0.0
         try:
+            if early is not None:
+                done = await early
+                if done is not None:
+                    prepared, switch = done
             state = self._books.state_of(judged) if walking else None
             if state is not None and self._switcher.wanted_crc(next_hz, state) != (
                 self._board.running_crc
             ):
                 self._events.phase(Phase.UPLOADING)
                 upload_began = time.monotonic()
+                prepared, switch = None, None  # the update changed them after all
                 with contextlib.suppress(UploadRejected):  # retried (and paused) before next
                     prepared = await self._switcher.upload(session, next_hz, state)
                 if prepared is not None:
@@ -525,6 +544,7 @@ class CampaignRunner:
                     self.timing.boundary_waits_s.append(time.monotonic() - switching)
             closed = await commit
         finally:
+            await cancel_and_wait(early)
             await cancel_and_wait(commit)
         if prepared is not None and switch is not None:
             await self._switcher.record(prepared, switch)  # its state is committed now
@@ -543,6 +563,27 @@ class CampaignRunner:
             return FIRST_SAMPLE  # the same tables since the last trial: start at once
         return None
 
+    async def _switch_early(
+        self, session: BoardSession, step_frequency_hz: float
+    ) -> tuple[Prepared, BankSwitch] | None:
+        """Upload and select the current model's tables for ``step_frequency_hz`` at once,
+        walking (None when the board refused the upload: retried before the next trial).
+        Recorded by the caller once the state behind them is committed."""
+        began = time.monotonic()
+        try:
+            prepared = await self._switcher.upload(session, step_frequency_hz)
+        except UploadRejected:
+            return None
+        switching = time.monotonic()
+        self.timing.uploads_s.append(switching - began)
+        switch = await bounded(
+            self._switcher.switch(session, prepared, self._switch_alpha(), record=False),
+            1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
+            "table switch while walking",
+        )
+        self.timing.boundary_waits_s.append(time.monotonic() - switching)
+        return prepared, switch
+
     async def _run_trial(
         self,
         session: BoardSession,
@@ -556,11 +597,17 @@ class CampaignRunner:
         profile = plan.profile
         board = self._board
         walking = self._walking
-        # from standing the window starts a lead-in after the board starts walking;
-        # walking on, where the new tables took over (start_alpha) or at once
-        lead_in_cycles = 0.0 if walking else LEAD_IN_CYCLES
+        # the window starts a lead-in after the board starts walking, or after the new
+        # tables took over (start_alpha; campaigns walk forward); at once on the same
+        # tables walking on
+        lead_in_cycles = LEAD_IN_CYCLES
+        if walking:
+            switched = start_alpha != FIRST_SAMPLE
+            lead_in_cycles = SWITCH_LEAD_IN_CYCLES if switched else 0.0
+            if switched:
+                start_alpha += TWO_PI * lead_in_cycles
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
-                                 lead_in_rad=TWO_PI * lead_in_cycles)
+                                 lead_in_rad=0.0 if walking else TWO_PI * lead_in_cycles)
         run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()

@@ -114,7 +114,8 @@ class Ledger:
     path : path
         The SQLite file; created (with its folder) when missing.
     raw_sample_retention_trials : int
-        Raw samples are kept for the newest N trials of each actuator (0: none).
+        Raw samples are kept for the newest N campaign trials of each actuator, and apart
+        for its newest N operation windows (0: none).
     read_only : bool
         Open for reading only (report, history): no instance lock, nothing written, and a
         ledger of an older version is refused instead of migrated.
@@ -495,13 +496,15 @@ class Ledger:
         return CommittedTrial(trial_id, state_id)
 
     def _prune_raw(self, conn: sqlite3.Connection, actuator: str) -> None:
-        # Keep only the newest N trials' raw samples of this actuator (the retention).
-        conn.execute(
-            "DELETE FROM raw_samples WHERE trial_id IN (SELECT r.trial_id FROM raw_samples r "
-            "JOIN trials t ON t.id = r.trial_id WHERE t.actuator=? ORDER BY r.trial_id DESC "
-            "LIMIT -1 OFFSET ?)",
-            (actuator, self.raw_sample_retention_trials),
-        )
+        # Keep only the newest N trials' raw samples of this actuator (the retention), per
+        # kind: a day of operation windows must not push a campaign's data out
+        for kind in WindowKind:
+            conn.execute(
+                "DELETE FROM raw_samples WHERE trial_id IN (SELECT r.trial_id FROM raw_samples "
+                "r JOIN trials t ON t.id = r.trial_id WHERE t.actuator=? AND t.kind=? "
+                "ORDER BY r.trial_id DESC LIMIT -1 OFFSET ?)",
+                (actuator, kind.value, self.raw_sample_retention_trials),
+            )
 
     def raw_samples(self, trial_id: int) -> RawSamples | None:
         """Decode a trial's raw samples (None when pruned or never stored)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sqlite3
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from piezo_ilc.service.ledger import (
     StateSource,
     TrialEntry,
     TrialVerdict,
+    WindowKind,
 )
 from piezo_ilc.service.ledger.schema import V1_TABLES_SQL
 
@@ -249,3 +251,20 @@ def test_a_version_1_ledger_is_migrated_with_nothing_lost(tmp_path: Path) -> Non
         assert version == (str(SCHEMA_VERSION),)
         assert conn.execute("PRAGMA foreign_key_check").fetchall() == []
         assert conn.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+
+
+def test_operation_windows_never_push_a_campaigns_raw_samples_out(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path / "l.db", raw_sample_retention_trials=3)
+    campaign = ledger.start_campaign("x", 4, "{}")
+    for i in range(4):
+        ledger.record_trial(_entry(campaign.id, i, i), None, _raw(), campaign_finished=i == 3)
+    for i in range(10):  # a while of normal use afterwards
+        window = dataclasses.replace(_entry(campaign.id, i, 4), campaign_id=None,
+                                     kind=WindowKind.OPERATION)
+        ledger.record_trial(window, None, _raw(), campaign_finished=False)
+    campaign_rows = ledger.trial_rows("x", kind=WindowKind.CAMPAIGN)
+    windows = ledger.trial_rows("x", kind=WindowKind.OPERATION)
+    kept = [ledger.raw_samples(r.id) is not None for r in campaign_rows]
+    assert kept == [False, True, True, True]  # the newest three campaign trials
+    assert [ledger.raw_samples(r.id) is not None for r in windows] == [False] * 7 + [True] * 3
+    ledger.close()

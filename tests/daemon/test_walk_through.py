@@ -11,6 +11,7 @@ import pytest
 
 from piezo_ilc.drivers.protocol.constants import ALPHA_SCALE_RAD
 from piezo_ilc.service.api.models import AxisState
+from piezo_ilc.service.axis.runner import SWITCH_LEAD_IN_CYCLES
 from piezo_ilc.service.ledger import Ledger
 from tests.rig import actuator, boards, daemon_config, running_daemon, wait_for
 
@@ -40,15 +41,19 @@ async def test_a_campaign_walks_through_its_trials(tmp_path: Path) -> None:
     assert all(raw is not None for raw in raws)
     starts = [float(raw.alpha[0]) for raw in raws if raw is not None]
     ends = [float(raw.alpha[-1]) for raw in raws if raw is not None]
-    # trials 2..6 start where the tables learned from the trial before took over: at
-    # once (the board switches at the angle the host names), not at a cycle boundary
+    # trials 2..6 start a lead-in after the tables learned from the trial before took
+    # over (the board switches at the angle the host names, at once)
     # (rate-aware tables: a 21 Hz trial's update leaves the 10 Hz knot bit for bit, so
     # the 10 Hz trial after it runs the tables already selected, and starts at once)
     walking_switches = [alpha for _, alpha, _ in switches[1:]]
-    assert len(walking_switches) == 4
+    # at least one per trial whose tables changed; the next trial's tables of the model
+    # before an update go in while it is learned, and again when the update changed them
+    assert len(walking_switches) >= 4
     one_sample = 21.0 * TWO_PI / 1e4 + ALPHA_SCALE_RAD  # telemetry α is rounded
+    lead_in = SWITCH_LEAD_IN_CYCLES * TWO_PI
     for start, end in zip(starts[1:], ends[:-1], strict=True):
-        after_switch = any(-ALPHA_SCALE_RAD <= start - s < one_sample for s in walking_switches)
+        after_switch = any(-ALPHA_SCALE_RAD <= start - s - lead_in < one_sample
+                           for s in walking_switches)
         # the next trial's stream is opened as the last one closes: a few ms may pass
         at_once = 0.0 < start - end < 0.02 * 21.0 * TWO_PI
         assert after_switch or at_once, (start, end)

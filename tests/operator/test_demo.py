@@ -163,5 +163,7 @@ def test_full_demo_from_the_command_line(tmp_path: Path) -> None:
     assert len(reports) == 1 and reports[0].read_bytes()[:8] == PNG_MAGIC
     data = load_report_data(reports[0].with_name("ledger.sqlite3"))
     assert len(data.trial_numbers) == 20
+    # the campaign's raw samples survive the operating phase's windows: (b)-(d) are drawn
+    assert [s.index for s in data.series] == [0, 10, 19]
     first, last = data.rms_trend_deviation[0], data.rms_trend_deviation[-4:].max()
     assert last < first / 3, (first, last)
