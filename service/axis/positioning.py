@@ -165,17 +165,17 @@ async def operating_phase(axis: Axis, targets_m: Sequence[float] = DEMO_TARGETS_
 
 
 def outcome_lines(outcomes: Sequence[MoveOutcome]) -> list[str]:
-    """A table of moves for a console, and its worst values, one line each."""
-    lines = [f"{'target [um]':>12} {'move [s]':>9} {'settle [s]':>11} {'final RMS [nm]':>15} "
-             f"{'final mean [nm]':>16} {'overshoot [nm]':>15}"]
+    """A table of moves for a console (under 80 columns), and its worst values."""
+    lines = [f"{'target [um]':>11} {'move [s]':>8} {'settle [s]':>10} {'RMS [nm]':>8} "
+             f"{'mean [nm]':>9} {'overshoot [nm]':>14}"]
     for o in outcomes:
-        lines.append(f"{o.target_m * 1e6:12.3f} {o.trajectory_s:9.2f} {o.settle_s:11.3f} "
-                     f"{o.final_rms_m * 1e9:15.2f} {o.final_mean_m * 1e9:16.2f} "
-                     f"{o.overshoot_m * 1e9:15.1f}")
+        lines.append(f"{o.target_m * 1e6:11.3f} {o.trajectory_s:8.2f} {o.settle_s:10.3f} "
+                     f"{o.final_rms_m * 1e9:8.2f} {o.final_mean_m * 1e9:9.2f} "
+                     f"{o.overshoot_m * 1e9:14.1f}")
     if outcomes:
         lines.append(
             f"worst: final RMS {max(o.final_rms_m for o in outcomes) * 1e9:.2f} nm over "
-            f"{DEFAULT_HOLD_S * 1e3:.0f} ms, settled {max(o.settle_s for o in outcomes):.3f} s "
-            f"after the trajectory, overshoot {max(o.overshoot_m for o in outcomes) * 1e9:.1f} nm"
+            f"{DEFAULT_HOLD_S * 1e3:.0f} ms, settled +{max(o.settle_s for o in outcomes):.3f} "
+            f"s, overshoot {max(o.overshoot_m for o in outcomes) * 1e9:.1f} nm"
         )
     return lines

@@ -362,10 +362,9 @@ def _move_notes(result: DemoResult) -> list[str]:
         worst_rms = max(m.final_rms_m for m in result.moves)
         worst_over = max(m.overshoot_m for m in result.moves)
         worst_settle = max(m.settle_s for m in result.moves)
-        notes.append(
-            f"{len(result.moves)} moves across ±50 µm: final error ≤ {worst_rms * 1e9:.2f} nm "
-            f"RMS over the hold, overshoot ≤ {worst_over * 1e9:.1f} nm, settled within "
-            f"{worst_settle:.3f} s of the trajectory's end"
+        notes.append(  # under 80 columns, as every line of the demo
+            f"{len(result.moves)} moves across ±50 µm: final ≤ {worst_rms * 1e9:.2f} nm RMS, "
+            f"overshoot ≤ {worst_over * 1e9:.1f} nm, settled +{worst_settle:.3f} s"
         )
     elif result.moves_error:
         notes.append(f"operating phase did not finish: {result.moves_error}")
@@ -475,11 +474,7 @@ def run(args: argparse.Namespace) -> int:
         console.print("RMS(e_td): no metrics")
     console.print(
         f"trial messages received over Zenoh: {result.zenoh_trials} (malformed: {result.malformed})"
-        + (
-            f", and {result.zenoh_windows} of the operating phase's learned windows"
-            if result.zenoh_windows
-            else ""
-        )
+        + (f"; operation windows: {result.zenoh_windows}" if result.zenoh_windows else "")
     )
     console.print(f"ledger: {config.ledger.path}", soft_wrap=True, markup=False)
     if report_path is not None:
