@@ -224,6 +224,9 @@ async def test_board_refusals_surface_as_specific_errors() -> None:
                 await board.upload_tables(reference_codes(256), bank=1)
             assert active.value.status is UploadStatus.BANK_ACTIVE
             await board.estop()
+            # the heartbeat that shows the latch fails what is pending with BoardEStopped:
+            # once it is seen, the board's own answer to enable is FAULT_ACTIVE
+            await wait_until(lambda: board.estopped)
             assert board.status is not None
             with pytest.raises(CommandNacked) as fault:
                 await board.enable()
