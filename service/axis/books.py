@@ -339,21 +339,7 @@ class TrialBooks:
     def _publish(self, entry: TrialEntry, verdict: Verdict) -> None:
         metrics = entry.metrics
         self._observer.on_trial(
-            TrialPayload(
-                actuator=entry.actuator,
-                campaign_id=entry.campaign_id,
-                kind=entry.kind.value,
-                trial_index=entry.trial_index,
-                iteration=entry.iteration,
-                profile=entry.profile,
-                mean_step_frequency_hz=entry.mean_step_frequency_hz,
-                samples_received=entry.samples_received,
-                samples_lost=entry.samples_lost,
-                metrics=metrics,
-                update_applied=entry.update_applied,
-                reason=entry.reason,
-                time_unix_s=entry.finished_unix_s,
-            )
+            TrialPayload(actuator=entry.actuator, **entry.finished_fields())
         )
         log.info(
             "trial recorded",

@@ -166,10 +166,14 @@ class LearningLink:
         Building a learner precomputes its waveform terms (milliseconds): call it through
         ``asyncio.to_thread``, then ``use`` the result on the loop.
         """
+        settings = self._settings_with_gain(learning_gain)
+        return settings, RateAwareLearner(settings.to_rate_aware_config())
+
+    def _settings_with_gain(self, learning_gain: float) -> LearningSettings:
+        """The settings with γ = ``learning_gain``, validated (ValueError outside the bound)."""
         data = self.settings.model_dump()
         data["learning_gain"] = learning_gain
-        settings = LearningSettings.model_validate(data)
-        return settings, RateAwareLearner(settings.to_rate_aware_config())
+        return LearningSettings.model_validate(data)
 
     def scaled_gain(self, fraction: float) -> LearningSettings:
         """The settings with ``fraction`` of γ: an operation window's update.
@@ -185,9 +189,8 @@ class LearningLink:
         cached = self._scaled
         if cached is not None and cached[0] is self.settings and cached[1] == fraction:
             return cached[2]
-        data = self.settings.model_dump()
-        data["learning_gain"] = fraction * self.settings.effective_learning_gain
-        scaled = LearningSettings.model_validate(data)  # validated once per settings
+        # validated once per settings
+        scaled = self._settings_with_gain(fraction * self.settings.effective_learning_gain)
         self._scaled = (self.settings, fraction, scaled)
         return scaled
 

@@ -50,6 +50,7 @@ from piezo_ilc.service.axis.tasks import cancel_and_wait
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
+from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import (
@@ -507,7 +508,7 @@ class CampaignRunner:
         # new model's too, and the next window's lead-in then runs meanwhile.
         early: asyncio.Future[tuple[Prepared, BankSwitch] | None] | None = None
         if walking and following and self._switcher.needed(next_hz):
-            early = asyncio.ensure_future(self._switch_early(session, next_hz))
+            early = asyncio.ensure_future(self._switch_walking(session, next_hz))
         try:
             judged = await self._books.judge_trial(campaign, plan, data, self.guard,
                                                    started_unix_s)
@@ -527,21 +528,10 @@ class CampaignRunner:
                 self._board.running_crc
             ):
                 self._events.phase(Phase.UPLOADING)
-                upload_began = time.monotonic()
                 prepared, switch = None, None  # the update changed them after all
-                with contextlib.suppress(UploadRejected):  # retried (and paused) before next
-                    prepared = await self._switcher.upload(session, next_hz, state)
-                if prepared is not None:
-                    switching = time.monotonic()
-                    self.timing.uploads_s.append(switching - upload_began)
-                    switch = await bounded(
-                        self._switcher.switch(
-                            session, prepared, self._switch_alpha(), record=False
-                        ),
-                        1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
-                        "table switch while walking",
-                    )
-                    self.timing.boundary_waits_s.append(time.monotonic() - switching)
+                done = await self._switch_walking(session, next_hz, state)
+                if done is not None:
+                    prepared, switch = done
             closed = await commit
         finally:
             await cancel_and_wait(early)
@@ -563,15 +553,17 @@ class CampaignRunner:
             return FIRST_SAMPLE  # the same tables since the last trial: start at once
         return None
 
-    async def _switch_early(
-        self, session: BoardSession, step_frequency_hz: float
+    async def _switch_walking(
+        self, session: BoardSession, step_frequency_hz: float,
+        state: RateAwareState | None = None,
     ) -> tuple[Prepared, BankSwitch] | None:
-        """Upload and select the current model's tables for ``step_frequency_hz`` at once,
-        walking (None when the board refused the upload: retried before the next trial).
+        """Upload and select the model's tables for ``step_frequency_hz`` (``state``: one
+        about to be committed; default the current one) at once, walking; None when the
+        board refused the upload (retried, and paused on, before the next trial).
         Recorded by the caller once the state behind them is committed."""
         began = time.monotonic()
         try:
-            prepared = await self._switcher.upload(session, step_frequency_hz)
+            prepared = await self._switcher.upload(session, step_frequency_hz, state)
         except UploadRejected:
             return None
         switching = time.monotonic()
@@ -602,12 +594,9 @@ class CampaignRunner:
         # tables walking on
         lead_in_cycles = LEAD_IN_CYCLES
         if walking:
-            switched = start_alpha != FIRST_SAMPLE
-            lead_in_cycles = SWITCH_LEAD_IN_CYCLES if switched else 0.0
-            if switched:
-                start_alpha += TWO_PI * lead_in_cycles
+            lead_in_cycles = SWITCH_LEAD_IN_CYCLES if start_alpha != FIRST_SAMPLE else 0.0
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
-                                 lead_in_rad=0.0 if walking else TWO_PI * lead_in_cycles)
+                                 lead_in_rad=TWO_PI * lead_in_cycles)
         run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()

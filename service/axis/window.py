@@ -72,8 +72,9 @@ class TrialRecorder:
     direction : {1, -1}
         1: alpha rises through the window; -1: it falls.
     lead_in_rad : float, optional
-        With ``FIRST_SAMPLE``: walk this far from where the mover stood before the window
-        starts (a lead-in, so that the window does not hold the transient of starting).
+        Walk this far past ``start_alpha`` (with ``FIRST_SAMPLE``: past where the mover
+        stood) before the window starts: a lead-in, so that the window does not hold the
+        transient of starting or of new tables. Not with ``start_alpha`` None.
     """
 
     def __init__(
@@ -94,6 +95,10 @@ class TrialRecorder:
             raise ValueError("start_alpha must not be NaN")
         if not (math.isfinite(lead_in_rad) and lead_in_rad >= 0.0):
             raise ValueError(f"lead_in_rad must be finite and >= 0, got {lead_in_rad}")
+        if start_alpha is None and lead_in_rad > 0.0:
+            raise ValueError("a lead-in needs a start_alpha (or FIRST_SAMPLE)")
+        if start_alpha is not None and math.isfinite(start_alpha):
+            start_alpha += direction * lead_in_rad
         self.lead_in_rad = lead_in_rad
         self.cycles = cycles
         self.block_size = block_size

@@ -557,19 +557,5 @@ class Ledger:
         if limit < 1:
             raise ValueError(f"limit must be >= 1, got {limit}")
         return [
-            HistoryEntry(
-                campaign_id=row.campaign_id,
-                kind=row.kind.value,
-                trial_index=row.trial_index,
-                iteration=row.iteration,
-                profile=row.profile,
-                mean_step_frequency_hz=row.mean_step_frequency_hz,
-                samples_received=row.samples_received,
-                samples_lost=row.samples_lost,
-                metrics=row.metrics,
-                update_applied=row.update_applied,
-                reason=row.reason,
-                time_unix_s=row.finished_unix_s,
-            )
-            for row in self.trial_rows(actuator, limit)
+            HistoryEntry(**row.finished_fields()) for row in self.trial_rows(actuator, limit)
         ]

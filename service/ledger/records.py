@@ -11,6 +11,7 @@ import io
 import zipfile
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -157,6 +158,24 @@ class TrialEntry:
     @property
     def update_applied(self) -> bool:
         return self.verdict is TrialVerdict.LEARNED
+
+    def finished_fields(self) -> dict[str, Any]:
+        """The fields of a finished trial as the payloads state them (``TrialPayload`` live,
+        ``HistoryEntry`` from the ledger): one mapping for both."""
+        return {
+            "campaign_id": self.campaign_id,
+            "kind": self.kind.value,
+            "trial_index": self.trial_index,
+            "iteration": self.iteration,
+            "profile": self.profile,
+            "mean_step_frequency_hz": self.mean_step_frequency_hz,
+            "samples_received": self.samples_received,
+            "samples_lost": self.samples_lost,
+            "metrics": self.metrics,
+            "update_applied": self.update_applied,
+            "reason": self.reason,
+            "time_unix_s": self.finished_unix_s,
+        }
 
 
 @dataclass(frozen=True, kw_only=True)
