@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from piezo_ilc.drivers.protocol.constants import BoardState, FaultFlag
+from piezo_ilc.drivers.protocol.constants import BoardState, FaultFlag, HoldMode, SegmentRefusal
 from piezo_ilc.drivers.protocol.selection import BankContent
 from piezo_ilc.drivers.protocol.tables import knot_hz
 
@@ -46,6 +46,21 @@ class SelectionStatus:
 
 
 @dataclass(frozen=True)
+class QueueStatus:
+    """The heartbeat's QUEUE_STATUS: the board's motion queue (counters modulo 256)."""
+
+    protocol_version: int
+    depth: int  # segments queued, the running one included
+    hold_mode: HoldMode
+    last_refusal: SegmentRefusal
+    lead_s: float  # board now .. the end of its queue (0: empty)
+    segments_accepted: int
+    segments_refused: int
+    underruns: int
+    host_timeouts: int
+
+
+@dataclass(frozen=True)
 class BoardStatus:
     """The board's latest heartbeat (STATUS with its motion, position, bank and selection
     parts)."""
@@ -62,6 +77,7 @@ class BoardStatus:
     position_counts: int
     time: float  # board clock [s]
     malformed_frames: int  # as counted by the board, modulo 256
+    queue: QueueStatus | None = None  # None: the board sent no QUEUE_STATUS (version 2)
 
     @property
     def banks_valid(self) -> tuple[bool, ...]:
@@ -109,7 +125,7 @@ class ClientStats:
     resyncs: int = 0
     board_resets: int = 0
     batches_dropped: int = 0
-    setpoints_sent: int = 0
+    segments_sent: int = 0
     bus_errors: int = 0
     isotp_errors: int = 0
     foreign_upload_results: int = 0  # verdicts not matching the transfer in flight

@@ -25,12 +25,16 @@ import can
 from piezo_ilc.drivers.errors import BusError, BusOff, ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
+    HOLD_ID,
+    HOST_ALIVE_ID,
     ISOTP_BOARD_TO_HOST_ID,
     ISOTP_FD_BOARD_TO_HOST_ID,
     ISOTP_FD_HOST_TO_BOARD_ID,
     ISOTP_HOST_TO_BOARD_ID,
+    MOTION_CONFIG_ID,
+    RETIRED_SETPOINT_ID,
+    SEGMENT_ID,
     SELECT_ID,
-    SETPOINT_ID,
     frame_id,
     isotp_ids,
     split_id,
@@ -52,7 +56,8 @@ NOTIFIER_POLL_S = 0.05
 # dead interface does not spin a core.
 RECV_ERROR_BACKOFF_S = 0.1
 # Frames the host sends; received copies of them (another host, an echo) are not routed.
-_HOST_BASES = frozenset({COMMAND_ID, SELECT_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
+_HOST_BASES = frozenset({COMMAND_ID, SELECT_ID, SEGMENT_ID, HOLD_ID, MOTION_CONFIG_ID,
+                         HOST_ALIVE_ID, RETIRED_SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
                          ISOTP_FD_HOST_TO_BOARD_ID})
 # The board's ISO-TP frames go to the ISO-TP stacks, which listen on the notifier directly.
 _ISOTP_BOARD_BASES = frozenset({ISOTP_BOARD_TO_HOST_ID, ISOTP_FD_BOARD_TO_HOST_ID})

@@ -1,15 +1,17 @@
 """Asyncio client of one board: connect, upload tables into banks, select the banks the
-board blends, commands, the f_alpha set-point stream, status updates and telemetry.
+board blends, commands, timed motion (the board's queue), status updates and telemetry.
 
 The client owns the lifecycle, the public API and the reactions to heartbeats (connected,
 lost, restarted, e-stopped, running a selection it did not activate); its parts:
 :mod:`drivers.receiver` decodes what the board sends (frames handed over by python-can's
 notifier thread, decoded on the loop), :mod:`drivers.control` sends commands, selections
-and the set-point stream, :mod:`drivers.upload` transfers tables over ISO-TP,
+(:mod:`drivers.motion_feed` keeps the board's motion queue ahead of its clock),
+:mod:`drivers.upload` transfers tables over ISO-TP,
 :mod:`drivers.heartbeat_watch` waits for the heartbeats that confirm uploads and
 selections, :mod:`drivers.timeouts` names every timeout. All state changes happen on the
-loop. Tasks owned by the client: the set-point stream and the silence supervisor, both
-cancelled and awaited by :meth:`BoardClient.close`.
+loop. Tasks owned by the client: the motion feeder and the silence supervisor, both
+cancelled and awaited by :meth:`BoardClient.close`. A board of another protocol version is
+refused at connect (:class:`BoardProtocolMismatch`).
 
 Integrity (PROTOCOL.md, "Integrity"): an upload counts once a heartbeat shows the bank
 holding it; a selection once a heartbeat shows it running with the selection CRC the
@@ -40,11 +42,12 @@ from piezo_ilc.drivers.board_status import (
     UploadResult,
 )
 from piezo_ilc.drivers.bus import CanTransport
-from piezo_ilc.drivers.control import CommandChannel, SetpointStream
+from piezo_ilc.drivers.control import CommandChannel
 from piezo_ilc.drivers.errors import (
     BoardError,
     BoardEStopped,
     BoardLost,
+    BoardProtocolMismatch,
     BoardReset,
     BoardTimeout,
     BusError,
@@ -54,12 +57,20 @@ from piezo_ilc.drivers.errors import (
     TableMismatch,
 )
 from piezo_ilc.drivers.heartbeat_watch import HeartbeatWatch
+from piezo_ilc.drivers.motion_feed import DEFAULT_LEAD_S, FeedStats, MotionFeeder, TimedSegment
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
+    COMMAND_ID,
+    DEFAULT_DECELERATION_HZ_PER_S,
+    HOLD_ID,
+    MOTION_CONFIG_ID,
+    PROTOCOL_VERSION,
+    SAMPLE_RATE_HZ,
     TABLE_BANKS,
     Command,
     CommandResult,
+    HoldMode,
     frame_id,
 )
 from piezo_ilc.drivers.protocol.selection import (
@@ -85,7 +96,6 @@ from piezo_ilc.drivers.timeouts import (
     CONNECT_TIMEOUT_S,
     ISOTP_IDLE_TIMEOUT_S,
     RESET_DETECTION_S,
-    SETPOINT_PERIOD_S,
     SUPERVISOR_PERIOD_S,
     UPLOAD_BASE_TIMEOUT_S,
     UPLOAD_CONFIRM_TIMEOUT_S,
@@ -96,7 +106,7 @@ from piezo_ilc.drivers.upload import PlannedUpload, TableUploader
 
 __all__ = [  # the named timeouts (drivers.timeouts) are re-exported, as before the split
     "ACTIVATION_TIMEOUT_S", "BOARD_SILENT_TIMEOUT_S", "COMMAND_ACK_TIMEOUT_S",
-    "CONNECT_TIMEOUT_S", "ISOTP_IDLE_TIMEOUT_S", "RESET_DETECTION_S", "SETPOINT_PERIOD_S",
+    "CONNECT_TIMEOUT_S", "ISOTP_IDLE_TIMEOUT_S", "RESET_DETECTION_S",
     "SUPERVISOR_PERIOD_S", "UPLOAD_BASE_TIMEOUT_S", "UPLOAD_CONFIRM_TIMEOUT_S",
     "UPLOAD_PER_FRAME_TIMEOUT_S",
     "BoardClient", "BoardStatus", "ClientState", "ClientStats", "ClientTimeouts",
@@ -119,15 +129,17 @@ class BoardClient:
     """Host side of one board on a :class:`~drivers.bus.CanTransport`."""
 
     def __init__(self, transport: CanTransport, node_id: int, *, fd: bool = False,
-                 setpoint_period_s: float = SETPOINT_PERIOD_S,
+                 lead_s: float = DEFAULT_LEAD_S,
+                 motion_config: codec.MotionConfigFrame | None = None,
                  timeouts: ClientTimeouts | None = None) -> None:
+        """``lead_s``: how far ahead of the board's clock motion is queued;
+        ``motion_config``: the board's controlled-stop deceleration and host liveness
+        timeout, sent at connect (None: the board keeps its own)."""
         frame_id(0, node_id)
-        if not setpoint_period_s > 0:
-            raise ProtocolError("setpoint_period_s must be positive")
         self.transport = transport
         self.node_id = node_id
         self.fd = fd
-        self.setpoint_period_s = setpoint_period_s
+        self.motion_config = motion_config
         self.timeouts = timeouts or ClientTimeouts()
         self.state = ClientState.CREATED
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -142,8 +154,8 @@ class BoardClient:
             self._counters, fd=fd, on_status=self._on_status, on_telemetry=self._on_telemetry,
             on_ack=self._commands.on_ack, on_upload_result=self._on_upload_result,
         )
-        self._setpoints = SetpointStream(self._send, self._counters, period_s=setpoint_period_s,
-                                         on_bus_error=self._handle_bus_error)
+        self._feeder = MotionFeeder(self._send, self._receiver.clock, lead_s=lead_s,
+                                    on_bus_error=self._handle_bus_error)
         self._tasks: list[asyncio.Task[None]] = []
         self._last_heartbeat = 0.0
         self._bus_fault: BusError | None = None
@@ -174,7 +186,6 @@ class BoardClient:
         self.state = ClientState.CONNECTING
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._setpoints.start()
         self._connected = loop.create_future()
         self._receiver.start(loop)
         self.transport.attach(self.node_id, self._receiver.on_frame,
@@ -192,7 +203,7 @@ class BoardClient:
             require_connected=self._require_connected,
         )
         self._tasks = [
-            asyncio.create_task(self._setpoints.run(), name=f"board{self.node_id}-setpoint"),
+            asyncio.create_task(self._feeder.run(), name=f"board{self.node_id}-motion"),
             asyncio.create_task(self._supervise(), name=f"board{self.node_id}-supervisor"),
         ]
         try:
@@ -208,19 +219,20 @@ class BoardClient:
             raise
 
     async def close(self) -> None:
-        """Stop the stream and tasks, detach from the bus (idempotent).
+        """Stop the tasks, detach from the bus (idempotent).
 
-        The set-point stream stops with the client: the board's watchdog then halts it.
+        A board still walking is sent STOP (its controlled stop); otherwise the board's
+        liveness timeout would stop it.
         """
         if self.state is ClientState.CLOSED:
             return
         was_attached = self.state is not ClientState.CREATED
         self.state = ClientState.CLOSED
         self._receiver.close()
-        if was_attached:
-            self._setpoints.frequency_hz = 0.0
-            with contextlib.suppress(BusError):
-                self._setpoints.send_now()  # leave the board commanded to stand still
+        if was_attached and (self._feeder.walk_hz is not None or len(self._feeder.plan)):
+            self._feeder.forget()
+            with contextlib.suppress(BusError, ProtocolError):  # leave the board at rest
+                self._send(COMMAND_ID, codec.encode_command(codec.make_command(Command.STOP, 0)))
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -258,7 +270,29 @@ class BoardClient:
 
     @property
     def step_frequency_hz(self) -> float:
-        return self._setpoints.frequency_hz
+        """f_alpha the host commanded (a walk's f, or where the queued motion ends)."""
+        return self._feeder.commanded_hz()
+
+    @property
+    def motion_stats(self) -> FeedStats:
+        """What the motion feeder saw: segments sent, smallest lead, largest host gap."""
+        return self._feeder.stats
+
+    @property
+    def lead_s(self) -> float:
+        return self._feeder.lead_s
+
+    def board_time_now(self) -> float:
+        """The board's clock now [s], estimated from telemetry (ProtocolError before)."""
+        return self._receiver.clock.now() / SAMPLE_RATE_HZ
+
+    def queue_lead_s(self) -> float:
+        """How far ahead of the board's clock the queued motion reaches (host's mirror)."""
+        return self._feeder.lead_now_s()
+
+    def planned_frequency_at(self, board_time_s: float) -> float:
+        """f_alpha the queued motion runs at ``board_time_s`` (host's mirror)."""
+        return self._feeder.plan.frequency_at(board_time_s * SAMPLE_RATE_HZ)
 
     @property
     def expected_selection_crc(self) -> int | None:
@@ -295,21 +329,48 @@ class BoardClient:
         return sub
 
     def set_step_frequency(self, hz: float) -> None:
-        """Set f_alpha [Hz]; the client's stream sends it now and every period."""
-        codec.make_setpoint(hz, 0)  # validation: finite, within range (ProtocolError)
+        """Walk at f_alpha ``hz`` from ``lead_s`` ahead of the board's clock on (0: stand
+        there); the queue is kept topped up while the walk goes on."""
+        codec.make_segment(0, 1, hz)  # validation: finite, within range (ProtocolError)
         self._require_open()
-        self._setpoints.set(hz)
+        if hz == 0.0 and not self._receiver.clock.known:
+            self._feeder.forget()  # nothing can be queued yet, so nothing walks
+            return
+        self._feeder.walk(hz)
+
+    def queue_motion(self, segments: list[TimedSegment],
+                     start_time_s: float | None = None) -> float:
+        """Queue a finite motion (f linear in each segment, from the plan's f at its
+        start) from ``start_time_s`` on the board's clock (None: ``lead_s`` ahead); the
+        board time it starts. It replaces what was queued from that time on."""
+        self._require_connected()
+        start = None if start_time_s is None else round(start_time_s * SAMPLE_RATE_HZ)
+        return self._feeder.queue(segments, start) / SAMPLE_RATE_HZ
+
+    def set_hold(self, target_counts: int, counts_per_cycle: int, *, mode: HoldMode,
+                 gain_per_s: int, max_correction_hz: float) -> None:
+        """The board's position hold on its encoder (PROTOCOL.md, "Position hold")."""
+        frame = codec.make_hold(target_counts, counts_per_cycle, gain_per_s, mode,
+                                max_correction_hz)
+        self._require_connected()
+        self._send(HOLD_ID, codec.encode_hold(frame))
+
+    def hold_off(self) -> None:
+        self.set_hold(0, 1, mode=HoldMode.OFF, gain_per_s=0, max_correction_hz=0.0)
 
     async def enable(self) -> None:
         await self._command(Command.ENABLE)
 
     async def disable(self) -> None:
-        self.set_step_frequency(0.0)
+        self._feeder.forget()
         await self._command(Command.DISABLE)
 
     async def stop(self) -> None:
-        """f_alpha -> 0 now (stream and board), clamps held."""
-        self.set_step_frequency(0.0)
+        """A controlled stop now: the board replaces its queue by a ramp of f_alpha to 0
+        at its deceleration, clamps held, the position hold off."""
+        decel = (DEFAULT_DECELERATION_HZ_PER_S if self.motion_config is None
+                 else self.motion_config.deceleration_hz_per_s)
+        self._feeder.stopping(decel)
         await self._command(Command.STOP)
 
     def estop_now(self) -> asyncio.Future[codec.CommandAck]:
@@ -319,11 +380,13 @@ class BoardClient:
         Call it on the client's event loop; nothing is awaited. The set-point stream is
         set to 0 as well. Returns the future of the board's COMMAND_ACK (BoardTimeout after
         the acknowledgement timeout); awaiting it is optional. Works on a silent board too.
+        The board clears its motion queue; so does the client's mirror of it.
         """
         if self._loop is None or self.state is ClientState.CLOSED:
             raise NotConnected(f"e-stop in client state {self.state.value}")
-        self._setpoints.frequency_hz = 0.0
-        return self._commands.send_now(Command.ESTOP)
+        future = self._commands.send_now(Command.ESTOP)
+        self._feeder.forget()
+        return future
 
     async def estop(self) -> None:
         """Emergency stop (:meth:`estop_now`) and wait for the board's acknowledgement."""
@@ -581,7 +644,12 @@ class BoardClient:
         self._bus_fault = None
         if restarted:
             self._on_restart()
+        if status.queue is None or status.queue.protocol_version != PROTOCOL_VERSION:
+            self._protocol_mismatch(status)
+            return
         if self.state in (ClientState.CONNECTING, ClientState.LOST):
+            if self.state is ClientState.CONNECTING and self.motion_config is not None:
+                self._send(MOTION_CONFIG_ID, codec.encode_motion_config(self.motion_config))
             self.state = ClientState.CONNECTED
             if self._connected is not None and not self._connected.done():
                 self._connected.set_result(None)
@@ -591,9 +659,24 @@ class BoardClient:
         for sub in list(self._status_subs):
             sub.put(status)
 
+    def _protocol_mismatch(self, status: BoardStatus) -> None:
+        version = 2 if status.queue is None else status.queue.protocol_version
+        error = BoardProtocolMismatch(
+            f"board {self.node_id} speaks protocol version {version} (its heartbeat "
+            + ("has no QUEUE_STATUS" if status.queue is None else "says so")
+            + f"); this host speaks version {PROTOCOL_VERSION}: update the board's firmware "
+            "or use a piezo-ilc release for that version")
+        if self._connected is not None and not self._connected.done():
+            self._connected.set_exception(error)
+            self._connected.exception()
+
     def _on_restart(self) -> None:
-        """The board restarted: its tables, selection and state are gone."""
+        """The board restarted: its tables, selection, state and queue are gone."""
         log.warning("board restarted", extra={"node_id": self.node_id})
+        self._feeder.forget()
+        if self.motion_config is not None:
+            with contextlib.suppress(BusError):
+                self._send(MOTION_CONFIG_ID, codec.encode_motion_config(self.motion_config))
         reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")
         self._bank_records = [None] * TABLE_BANKS
         self._expected_crc, self._abandoned_crc, self._table_mismatch = None, None, None

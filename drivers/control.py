@@ -4,11 +4,7 @@
   answered by the COMMAND_ACK that echoes it (BoardTimeout after COMMAND_ACK_TIMEOUT_S,
   CommandNacked on a refusal); :meth:`CommandChannel.send_now` sends a command
   synchronously (the e-stop path) and hands back the acknowledgement as a future.
-- :class:`SetpointStream`: the f_alpha set-point stream that feeds the board's watchdog.
-  A frame goes out at once on every change and then every period (SETPOINT_PERIOD_S: five
-  per 100 ms watchdog window), each with the next sequence number (the board latches
-  SETPOINT_SEQUENCE on a gap). :class:`drivers.client.BoardClient` runs
-  :meth:`SetpointStream.run` as a task from ``connect()`` to ``close()``.
+  (Motion is queued ahead on the board by :mod:`drivers.motion_feed`.)
 
 Both send through the client (``send(base_id, payload)``); the client decides when a
 request is allowed (connected, or an e-stop to a silent board).
@@ -19,13 +15,11 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 
-from piezo_ilc.drivers.board_status import Counters
-from piezo_ilc.drivers.errors import BoardError, BoardTimeout, BusError, CommandNacked
+from piezo_ilc.drivers.errors import BoardError, BoardTimeout, CommandNacked
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
     SELECT_ID,
-    SETPOINT_ID,
     Command,
     CommandResult,
 )
@@ -136,50 +130,3 @@ class CommandChannel:
             if not future.done():
                 future.set_exception(error)
                 future.exception()  # retrieved here: an abandoned waiter is no warning
-
-
-class SetpointStream:
-    """Sends the current f_alpha with ``send(base_id, payload)`` now and every period."""
-
-    def __init__(self, send: Callable[[int, bytes], None], counters: Counters, *,
-                 period_s: float, on_bus_error: Callable[[BusError], None]) -> None:
-        self.frequency_hz = 0.0
-        """f_alpha [Hz] of the next frame; assign to change it without waking the stream."""
-        self._send = send
-        self._counters = counters
-        self._period_s = period_s
-        self._on_bus_error = on_bus_error
-        self._sequence = 0
-        self._wake: asyncio.Event | None = None
-
-    def start(self) -> None:
-        """Called on the loop before :meth:`run` is scheduled."""
-        self._wake = asyncio.Event()
-
-    def set(self, hz: float) -> None:
-        """Send ``hz`` now (validated by the caller) and from then on every period."""
-        self.frequency_hz = float(hz)
-        if self._wake is not None:
-            self._wake.set()
-
-    def send_now(self) -> None:
-        """One frame with the current f_alpha (BusError if the bus refuses it)."""
-        frame = codec.make_setpoint(self.frequency_hz, self._sequence)
-        self._send(SETPOINT_ID, codec.encode_setpoint(frame))
-        self._sequence = (self._sequence + 1) & 0xFF
-        self._counters.add("setpoints_sent")
-
-    async def run(self) -> None:
-        wake = self._wake
-        assert wake is not None, "start() first"
-        while True:
-            try:
-                self.send_now()
-            except BusError as exc:
-                self._on_bus_error(exc)
-            wake.clear()
-            try:
-                async with asyncio.timeout(self._period_s):
-                    await wake.wait()
-            except TimeoutError:
-                pass

@@ -94,6 +94,11 @@ class CommandNacked(BoardError):
         super().__init__(f"{command} refused by the board: {reason.name}")
 
 
+class BoardProtocolMismatch(BoardError, ConnectionError):
+    """The board speaks another protocol version than this host (a version-2 board sends
+    no QUEUE_STATUS and walks only while a 50 Hz set-point stream feeds it)."""
+
+
 class BusError(BoardError, OSError):
     """The CAN bus failed (send error, interface down, error frame)."""
 

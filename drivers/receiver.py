@@ -16,19 +16,29 @@ import asyncio
 import collections
 import contextlib
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 import can
 
-from piezo_ilc.drivers.board_status import BankStatus, BoardStatus, Counters, SelectionStatus
+from piezo_ilc.drivers.board_status import (
+    BankStatus,
+    BoardStatus,
+    Counters,
+    QueueStatus,
+    SelectionStatus,
+)
 from piezo_ilc.drivers.errors import ProtocolError
+from piezo_ilc.drivers.motion_feed import BoardClock
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol import telemetry as telemetry_codec
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     BANK_STATUS_ID,
     COMMAND_ACK_ID,
+    QUEUE_STATUS_ID,
+    SAMPLE_RATE_HZ,
     SELECTION_STATUS_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
@@ -44,7 +54,9 @@ from piezo_ilc.drivers.stream import TelemetryBatch, TelemetryUnwrapper
 from piezo_ilc.drivers.timeouts import RESET_DETECTION_S
 
 _HEARTBEAT_IDS = frozenset(
-    {STATUS_POSITION_ID, STATUS_MOTION_ID, BANK_STATUS_ID, SELECTION_STATUS_ID, STATUS_ID})
+    {STATUS_POSITION_ID, STATUS_MOTION_ID, BANK_STATUS_ID, SELECTION_STATUS_ID,
+     QUEUE_STATUS_ID, STATUS_ID})
+_TELEMETRY_IDS = frozenset({TELEMETRY_ID, TELEMETRY_FD_ID})
 # what one heartbeat consists of besides STATUS (bank frames counted per bank)
 _HEARTBEAT_PARTS: frozenset[object] = frozenset(
     {STATUS_POSITION_ID, STATUS_MOTION_ID, SELECTION_STATUS_ID}
@@ -84,6 +96,10 @@ class FrameReceiver:
         self._position: codec.StatusPositionFrame | None = None
         self._banks: list[BankStatus | None] = [None] * TABLE_BANKS
         self._selection: codec.SelectionStatusFrame | None = None
+        self._queue: codec.QueueStatusFrame | None = None
+        self.clock = BoardClock()
+        """The board's sample clock as this host sees it (from telemetry arrivals)."""
+        self._telemetry_arrived = 0.0  # host monotonic time of the latest telemetry frame
         # parts of the heartbeat in progress received since the previous STATUS
         self._fresh: set[object] = set()
         self.status: BoardStatus | None = None
@@ -101,6 +117,8 @@ class FrameReceiver:
 
     # ------------------------------------------------ thread side (notifier)
     def on_frame(self, msg: can.Message) -> None:
+        if split_id(msg.arbitration_id)[0] in _TELEMETRY_IDS:
+            self._telemetry_arrived = time.monotonic()  # stamped here, not when drained
         self._inbox.append(msg)
         with self._wake_lock:
             if self._drain_scheduled:
@@ -145,6 +163,9 @@ class FrameReceiver:
                 elif base == SELECTION_STATUS_ID:
                     self._selection = codec.decode_selection_status(msg.data)
                     self._fresh.add(SELECTION_STATUS_ID)
+                elif base == QUEUE_STATUS_ID:
+                    self._queue = codec.decode_queue_status(msg.data)
+                    self._fresh.add(QUEUE_STATUS_ID)
                 elif base == STATUS_ID:
                     self._on_status(codec.decode_status(msg.data))
                 elif base == COMMAND_ACK_ID:
@@ -171,6 +192,8 @@ class FrameReceiver:
         self._counters.add("resyncs", self._unwrapper.resyncs - resyncs)
         if batch is None:
             return
+        if len(batch):
+            self.clock.note(int(batch.seq[-1]), self._telemetry_arrived)
         self._counters.add("samples_received", len(batch))
         self._counters.add("samples_lost", batch.lost)
         self._on_telemetry_cb(batch)
@@ -184,6 +207,11 @@ class FrameReceiver:
         if not fresh >= _HEARTBEAT_PARTS:
             self._counters.add("incomplete_heartbeats")  # a part lost: its last report stays
         self.fresh_banks = frozenset(b for b in range(TABLE_BANKS) if ("bank", b) in fresh)
+        queue_frame = self._queue if QUEUE_STATUS_ID in fresh else None
+        queue = None if queue_frame is None else QueueStatus(
+            queue_frame.protocol_version, queue_frame.queue_depth, queue_frame.hold_mode,
+            queue_frame.last_refusal, queue_frame.queue_lead_s, queue_frame.segments_accepted,
+            queue_frame.segments_refused, queue_frame.underruns, queue_frame.host_timeouts)
         status = BoardStatus(
             state=frame.state, fault_flags=frame.fault_flags, selection=frame.selection,
             selection_crc=frame.selection_crc, selection_pending=frame.selection_pending,
@@ -193,7 +221,7 @@ class FrameReceiver:
                 selection.alpha_raw * ALPHA_SCALE_RAD, selection.switch_count),
             alpha_rad=motion.alpha_rad, step_frequency_hz=motion.step_frequency_hz,
             position_counts=position.position_counts, time=position.board_time_s,
-            malformed_frames=frame.malformed_frames,
+            malformed_frames=frame.malformed_frames, queue=queue,
         )
         previous = self.status
         self.status = status
@@ -206,5 +234,8 @@ class FrameReceiver:
         if restarted:
             self._counters.add("board_resets")
             self._unwrapper.reset()
+            self.clock.reset()
+        if not self.clock.known:  # no telemetry yet: the heartbeat's board time (ms)
+            self.clock.note(round(status.time * SAMPLE_RATE_HZ), time.monotonic())
         self._unwrapper.note_status(status.time, status.alpha_rad, status.position_counts)
         self._on_status_cb(status, restarted)

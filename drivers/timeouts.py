@@ -30,8 +30,6 @@ ISOTP_IDLE_TIMEOUT_S = 5.0
 ACTIVATION_TIMEOUT_S = 10.0
 # After ACCEPTED, a heartbeat showing the bank must follow: 10 heartbeat periods.
 UPLOAD_CONFIRM_TIMEOUT_S = 0.5
-# Set-point period: five frames per 100 ms board watchdog, so one late frame never trips it.
-SETPOINT_PERIOD_S = 0.02
 # How often the supervisor looks for a silent board.
 SUPERVISOR_PERIOD_S = 0.05
 # A STATUS whose board time is this much earlier than the previous one means a restart.

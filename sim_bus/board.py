@@ -1,8 +1,11 @@
 """Simulated amplifier board on any python-can bus: the board's side of the protocol.
 
 Runs in its own thread, paced to real time in ticks of ``tick_s`` (default 10 ms = 100
-samples at 10 kHz). Each tick: apply received commands, selections and set-points, enforce
-the watchdog, integrate alpha from f_alpha, output the running selection's blend of two
+samples at 10 kHz). Each tick: apply received commands, selections, motion segments and
+holds, enforce the host liveness timeout and stop a queue that runs dry (both controlled
+stops at the configured deceleration), take f_alpha per sample from the motion queue
+(``drivers.protocol.motion``) plus the position hold's correction on the encoder,
+integrate alpha, output the running selection's blend of two
 banks at alpha (a pending selection takes over, on all channels, at the first sample at or
 beyond its switch angle), clamp to the voltage range, step the plant, stream telemetry,
 and heartbeat at 20 Hz. Uploads arrive over ISO-TP into one of three banks and are verified
@@ -35,11 +38,19 @@ from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ACK_ID,
     COMMAND_ID,
     DAC_CODE_MAX,
+    DEFAULT_DECELERATION_HZ_PER_S,
+    DEFAULT_HOST_TIMEOUT_S,
     HEARTBEAT_RATE_HZ,
+    HOLD_ID,
+    HOST_ALIVE_ID,
+    MOTION_CONFIG_ID,
+    PROTOCOL_VERSION,
+    QUEUE_STATUS_ID,
+    RETIRED_SETPOINT_ID,
     SAMPLE_RATE_HZ,
+    SEGMENT_ID,
     SELECT_ID,
     SELECTION_STATUS_ID,
-    SETPOINT_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
     STATUS_POSITION_ID,
@@ -54,6 +65,8 @@ from piezo_ilc.drivers.protocol.constants import (
     Command,
     CommandResult,
     FaultFlag,
+    HoldMode,
+    SegmentRefusal,
     UploadStatus,
     frame_id,
     isotp_ids,
@@ -61,6 +74,7 @@ from piezo_ilc.drivers.protocol.constants import (
 )
 from piezo_ilc.drivers.protocol.errors import ProtocolError
 from piezo_ilc.drivers.protocol.isotp_stack import ISOTP_TIMEOUT_S, FilteredNotifierStack
+from piezo_ilc.drivers.protocol.motion import MotionPlan, unwrap_start
 from piezo_ilc.drivers.protocol.selection import (
     BankContent,
     blend_output,
@@ -132,6 +146,10 @@ class PendingSelection:
     switch_alpha_raw: int
 
 
+# Host -> board frames this board takes (the retired SETPOINT is counted malformed).
+_HOST_FRAMES = frozenset({COMMAND_ID, SELECT_ID, SEGMENT_ID, HOLD_ID, MOTION_CONFIG_ID,
+                          HOST_ALIVE_ID, RETIRED_SETPOINT_ID})
+
 # ISO-TP reception errors after which the board has lost the transfer in progress: it
 # answers INCOMPLETE (a reception interrupted by a new first frame gets no answer: the new
 # transfer's verdict would be taken for it).
@@ -166,12 +184,14 @@ class SimulatedBoard:
     """One simulated board (node id 0..15) on a python-can bus or a transport's bus."""
 
     def __init__(self, bus_or_transport: Any, node_id: int, plant: Any = None, *,
-                 seed: int = 0, fd: bool = False, watchdog_s: float = 0.1,
+                 seed: int = 0, fd: bool = False, watchdog_s: float = DEFAULT_HOST_TIMEOUT_S,
+                 deceleration_hz_per_s: float = DEFAULT_DECELERATION_HZ_PER_S,
                  tick_s: float = 0.01, keep_truth: bool = False,
                  isotp_timeout_s: float = ISOTP_TIMEOUT_S) -> None:
         frame_id(0, node_id)
-        if not (watchdog_s > 0 and 0.001 <= tick_s <= 0.05):
-            raise ValueError("watchdog_s must be > 0 and tick_s within 1..50 ms")
+        if not (watchdog_s >= 0 and deceleration_hz_per_s >= 0 and 0.001 <= tick_s <= 0.05):
+            raise ValueError("watchdog_s and deceleration must be >= 0 and tick_s within "
+                             "1..50 ms")
         if hasattr(bus_or_transport, "notifier") and hasattr(bus_or_transport, "bus"):
             self.bus: can.BusABC = bus_or_transport.bus
             self._notifier: can.Notifier = bus_or_transport.notifier
@@ -185,7 +205,9 @@ class SimulatedBoard:
         self.node_id = node_id
         self.fd = fd
         self.seed = seed
-        self.watchdog_s = watchdog_s
+        # power-up motion configuration (MOTION_CONFIG changes it until the next reset)
+        self.default_watchdog_s = watchdog_s
+        self.default_deceleration_hz_per_s = deceleration_hz_per_s
         self.tick_s = tick_s
         self.keep_truth = keep_truth
         self.isotp_timeout_s = isotp_timeout_s
@@ -210,15 +232,20 @@ class SimulatedBoard:
         self.frames_sent = 0
         self.telemetry_frames_dropped = 0
         self.telemetry_samples_dropped = 0
-        self.watchdog_trips = 0
-        self.last_watchdog_delay_s: float | None = None  # set-point age when it tripped
+        self.watchdog_trips = 0  # host liveness timeouts (controlled stops)
+        self.last_watchdog_delay_s: float | None = None  # host silence when it tripped
+        self.underruns = 0
+        self.segments_accepted = 0
+        self.segments_refused = 0
+        self.last_refusal = SegmentRefusal.NONE
+        # (board sample index, cause) of every controlled stop: "underrun", "host timeout"
+        self.controlled_stops: list[tuple[int, str]] = []
         # (selection, alpha of its first sample, token) of every selection that took over
         self.bank_switches: list[tuple[tuple[int, int], float, int]] = []
         # (first sample index, selection CRC) of every selection that took over
         self.selection_log: list[tuple[int, int]] = []
         self.send_errors = 0
         self.overruns = 0
-        self.setpoint_gaps = 0
         self.uploads_accepted = 0
         self.uploads_rejected = 0
         self.uploads_cut_off = 0
@@ -294,8 +321,11 @@ class SimulatedBoard:
         self.zero_offset = 0
         self.position_counts = 0
         self._raw_counts = 0
-        self._last_setpoint_sequence: int | None = None
-        self._last_setpoint_at: float | None = None
+        self.plan = MotionPlan()
+        self.hold: codec.HoldFrame | None = None
+        self.watchdog_s = self.default_watchdog_s
+        self.deceleration_hz_per_s = self.default_deceleration_hz_per_s
+        self._last_host_tick = 0  # board sample index of the last host frame to this node
         self._status_counter = 0
         self._plant = self._plant_factory(self.seed)
 
@@ -339,7 +369,7 @@ class SimulatedBoard:
         if self.silent or msg.is_error_frame or msg.is_extended_id:
             return
         base, node = split_id(msg.arbitration_id)
-        if node == self.node_id and base in (COMMAND_ID, SELECT_ID, SETPOINT_ID):
+        if node == self.node_id and base in _HOST_FRAMES:
             self._inbox.put(msg)
 
     def _send(self, base: int, data: bytes, *, fd: bool = False) -> None:
@@ -403,9 +433,8 @@ class SimulatedBoard:
                     self._inbox.get_nowait()
                 self._start_isotp()
             try:
-                self._handle_inbox(now)
+                self._handle_inbox()
                 self._handle_uploads()
-                self._watchdog(now)
                 self._advance()
             except Exception as exc:
                 # a real board that crashes stops talking; the host sees BoardLost
@@ -417,42 +446,86 @@ class SimulatedBoard:
                 next_heartbeat = max(next_heartbeat + heartbeat_period, now)
             next_tick += self.tick_s
 
-    def _handle_inbox(self, now: float) -> None:
+    def _handle_inbox(self) -> None:
         while not self._inbox.empty():
             msg = self._inbox.get_nowait()
             base, _ = split_id(msg.arbitration_id)
+            self._last_host_tick = self.sample_index  # any host frame shows the host alive
             try:
-                if base == SETPOINT_ID:
-                    self._on_setpoint(codec.decode_setpoint(msg.data), now)
+                if base == SEGMENT_ID:
+                    self._on_segment(codec.decode_segment(msg.data))
+                elif base == HOLD_ID:
+                    self._on_hold(codec.decode_hold(msg.data))
+                elif base == MOTION_CONFIG_ID:
+                    config = codec.decode_motion_config(msg.data)
+                    self.deceleration_hz_per_s = config.deceleration_hz_per_s
+                    self.watchdog_s = config.host_timeout_s
+                elif base == HOST_ALIVE_ID:
+                    codec.decode_host_alive(msg.data)
                 elif base == SELECT_ID:
                     self._on_select(codec.decode_select(msg.data))
-                else:
+                elif base == COMMAND_ID:
                     self._on_command(codec.decode_command(msg.data))
+                else:  # the retired SETPOINT of protocol version 2
+                    raise ProtocolError(f"retired frame id {msg.arbitration_id:#x}")
             except ProtocolError:
                 self.malformed_frames += 1
                 self.fault_flags |= FaultFlag.MALFORMED_FRAME
 
-    def _on_setpoint(self, frame: codec.SetpointFrame, now: float) -> None:
-        last = self._last_setpoint_sequence
-        if last is not None and frame.sequence != (last + 1) & 0xFF:
-            self.setpoint_gaps += 1
-            self.fault_flags |= FaultFlag.SETPOINT_SEQUENCE
-        self._last_setpoint_sequence = frame.sequence
-        self._last_setpoint_at = now
-        if self.enabled:
-            self.step_frequency_hz = frame.step_frequency_hz
-            self.state = BoardState.WALKING if frame.step_frequency_hz else BoardState.READY
+    def _on_segment(self, frame: codec.SegmentFrame) -> None:
+        if not self.enabled:
+            refusal = SegmentRefusal.NOT_ENABLED
+        else:
+            start = unwrap_start(frame.start_tick, self.sample_index)
+            refusal = self.plan.insert(start, frame.duration_ticks, frame.end_hz,
+                                       self.sample_index)
+        if refusal is SegmentRefusal.NONE:
+            self.segments_accepted += 1
+        else:
+            self.segments_refused += 1
+            self.last_refusal = refusal
+            self.fault_flags |= FaultFlag.SEGMENT_REFUSED
 
-    def _watchdog(self, now: float) -> None:
-        # the set-point stream feeds the watchdog; silence halts a walking board
-        last = self._last_setpoint_at
-        if self.step_frequency_hz != 0.0 and (last is None or now - last > self.watchdog_s):
+    def _on_hold(self, frame: codec.HoldFrame) -> None:
+        self.hold = None if frame.mode is HoldMode.OFF or not self.enabled else frame
+
+    def _controlled_stop(self, tick: int, cause: str, flag: FaultFlag) -> None:
+        """Ramp f_alpha to 0 from ``tick`` at the configured deceleration; latch ``flag``."""
+        self.plan.stop_at(tick, self.deceleration_hz_per_s)
+        self.hold = None
+        self.fault_flags |= flag
+        self.controlled_stops.append((tick, cause))
+
+    def _moving(self) -> bool:
+        return bool(len(self.plan)) or self.step_frequency_hz != 0.0 or self.hold is not None
+
+    def _supervise_motion(self, n: int) -> None:
+        """Host liveness and queue underrun, checked once per tick before it runs."""
+        now = self.sample_index
+        silent_s = (now - self._last_host_tick) / SAMPLE_RATE_HZ
+        if self.watchdog_s > 0.0 and silent_s > self.watchdog_s and self._moving():
             self.watchdog_trips += 1
-            self.last_watchdog_delay_s = None if last is None else now - last
-            self.step_frequency_hz = 0.0
-            self.fault_flags |= FaultFlag.WATCHDOG
-            if self.enabled:
-                self.state = BoardState.READY
+            self.last_watchdog_delay_s = silent_s
+            self._controlled_stop(now, "host timeout", FaultFlag.WATCHDOG)
+            self._last_host_tick = now  # one trip per silence: the stop is under way
+        end = self.plan.end_tick
+        if end is not None and end < now + n and self.plan.end_hz != 0.0:
+            self.underruns += 1
+            self._controlled_stop(max(end, now), "underrun", FaultFlag.UNDERRUN)
+
+    def _correction_hz(self) -> float:
+        """The position hold's f_alpha correction for this tick (0 without a hold)."""
+        hold = self.hold
+        if hold is None:
+            return 0.0
+        remaining = self.plan.remaining_cycles(self.sample_index)
+        if hold.mode is HoldMode.AT_END and len(self.plan):
+            return 0.0  # AT_END: only once the queue has ended
+        reference = hold.target_counts - hold.counts_per_cycle * remaining
+        error = reference - self.position_counts
+        correction = hold.gain_per_s * error / hold.counts_per_cycle  # Hz = cycles/s
+        limit = hold.max_correction_hz
+        return max(-limit, min(limit, correction))
 
     def _on_command(self, frame: codec.CommandFrame) -> None:
         result = CommandResult.OK
@@ -465,20 +538,21 @@ class SimulatedBoard:
             elif not self.enabled:
                 self.state = BoardState.READY
         elif command is Command.DISABLE:
-            self.step_frequency_hz = 0.0
+            self._halt_now()
             if self.state is not BoardState.FAULT:
                 self.state = BoardState.IDLE
         elif command is Command.STOP:
-            self.step_frequency_hz = 0.0
-            if self.enabled:
-                self.state = BoardState.READY
+            # a controlled stop: the queue is replaced by a ramp to 0 at the deceleration
+            self.plan.stop_at(self.sample_index, self.deceleration_hz_per_s)
+            self.hold = None
         elif command is Command.ESTOP:
-            self.step_frequency_hz = 0.0
+            self._halt_now()  # at once: outputs 0 V, ahead of everything queued
             self.state = BoardState.FAULT
             self.fault_flags |= FaultFlag.ESTOP
         elif command is Command.ZERO_POSITION:
             self.zero_offset = self._raw_counts
             self.position_counts = 0
+            self.hold = None  # its target was in the old frame
         elif command is Command.CLEAR_FAULT:
             self.fault_flags = FaultFlag.NONE
             if self.state is BoardState.FAULT:
@@ -486,6 +560,11 @@ class SimulatedBoard:
         else:  # SELECT_BANKS has its own frame
             result = CommandResult.UNKNOWN_COMMAND
         self._ack(command, frame.token, result)
+
+    def _halt_now(self) -> None:
+        self.plan.clear()
+        self.hold = None
+        self.step_frequency_hz = 0.0
 
     def _ack(self, command: Command, token: int, result: CommandResult) -> None:
         self._send(COMMAND_ACK_ID, codec.encode_command_ack(
@@ -575,9 +654,17 @@ class SimulatedBoard:
     def _advance(self) -> None:
         n = self.samples_per_tick
         dt = 1.0 / SAMPLE_RATE_HZ
-        alpha: npt.NDArray[np.float64] = self.alpha_rad + (
-            TWO_PI * self.step_frequency_hz * dt
-        ) * np.arange(1, n + 1, dtype=np.float64)
+        if self.enabled:
+            self._supervise_motion(n)
+            frequencies = self.plan.frequencies(self.sample_index, n) + self._correction_hz()
+        else:
+            frequencies = np.zeros(n)
+        self.plan.drop_done(self.sample_index + n)
+        # f in use over this tick: the blend weight, the direction of a pending switch
+        self.step_frequency_hz = float(np.mean(frequencies))
+        if self.enabled:
+            self.state = BoardState.WALKING if np.any(frequencies != 0.0) else BoardState.READY
+        alpha: npt.NDArray[np.float64] = self.alpha_rad + (TWO_PI * dt) * np.cumsum(frequencies)
         alpha_raw = np.rint(alpha / ALPHA_SCALE_RAD).astype(np.int64)
         switched = False
         pending = self.pending
@@ -607,6 +694,7 @@ class SimulatedBoard:
         counts = raw_counts - self.zero_offset
         seq = self.sample_index + np.arange(n, dtype=np.int64)
         self.alpha_rad = float(alpha[-1])
+        self.step_frequency_hz = float(frequencies[-1])
         self.sample_index += n
         self._raw_counts = int(raw_counts[-1])
         self.position_counts = int(counts[-1])
@@ -656,6 +744,13 @@ class SimulatedBoard:
             codec.SelectionStatusFrame(False, self.selection, self.selection_token,
                                        self.selection_alpha_raw, self.switch_count))
         self._send(SELECTION_STATUS_ID, codec.encode_selection_status(selection_frame))
+        end = self.plan.end_tick
+        lead_s = 0.0 if end is None else max(0, end - self.sample_index) / SAMPLE_RATE_HZ
+        self._send(QUEUE_STATUS_ID, codec.encode_queue_status(codec.QueueStatusFrame(
+            PROTOCOL_VERSION, len(self.plan),
+            HoldMode.OFF if self.hold is None else self.hold.mode, self.last_refusal, lead_s,
+            self.segments_accepted, self.segments_refused, self.underruns,
+            self.watchdog_trips)))
         self._send(STATUS_ID, codec.encode_status(codec.StatusFrame(
             state=self.state, selection=self.selection, selection_pending=pending is not None,
             fault_flags=self.fault_flags, selection_crc=self.running_crc(),

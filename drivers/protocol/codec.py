@@ -20,9 +20,16 @@ import cantools.database
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
     BANK_NONE,
+    DECELERATION_SCALE_HZ_PER_S,
     FAULT_FLAGS_DEFINED,
+    HOLD_CORRECTION_MAX_HZ,
+    HOLD_CORRECTION_SCALE_HZ,
     KNOT_CODE_MAX,
     MAX_STEP_FREQUENCY_HZ,
+    SEGMENT_FREQUENCY_SCALE_HZ,
+    SEGMENT_MAX_TICKS,
+    SEGMENT_QUEUE_CAPACITY,
+    SEGMENT_START_MODULUS,
     TABLE_BANKS,
     TABLE_MAX_LENGTH,
     UPLOAD_BANK_UNKNOWN,
@@ -30,20 +37,23 @@ from piezo_ilc.drivers.protocol.constants import (
     Command,
     CommandResult,
     FaultFlag,
+    HoldMode,
+    SegmentRefusal,
     UploadStatus,
 )
 from piezo_ilc.drivers.protocol.errors import ProtocolError
 
 DBC_NAME = "piezo_board.dbc"
-_E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus)
+_E = TypeVar("_E", BoardState, Command, CommandResult, UploadStatus, HoldMode, SegmentRefusal)
 # STATUS carries the fault bits as one signal each (named for the tools), in bit order.
 FAULT_SIGNALS: tuple[tuple[str, FaultFlag], ...] = (
     ("fault_estop", FaultFlag.ESTOP),
     ("fault_watchdog", FaultFlag.WATCHDOG),
     ("fault_voltage_clamped", FaultFlag.VOLTAGE_CLAMPED),
     ("fault_malformed_frame", FaultFlag.MALFORMED_FRAME),
-    ("fault_setpoint_sequence", FaultFlag.SETPOINT_SEQUENCE),
+    ("fault_segment_refused", FaultFlag.SEGMENT_REFUSED),
     ("fault_power_on", FaultFlag.POWER_ON),
+    ("fault_underrun", FaultFlag.UNDERRUN),
 )
 assert sum(int(flag) for _, flag in FAULT_SIGNALS) == int(FAULT_FLAGS_DEFINED)
 
@@ -129,11 +139,52 @@ class SelectFrame:
 
 
 @dataclass(frozen=True)
-class SetpointFrame:
-    """Host -> board step frequency set-point with its rolling sequence counter."""
+class SegmentFrame:
+    """Host -> board timed motion segment (queued; PROTOCOL.md, "Motion queue").
 
-    step_frequency_hz: float
-    sequence: int
+    ``start_tick``: board sample index (100 µs ticks) modulo 2^24 where it starts;
+    ``duration_ticks`` 1..65535; f_alpha ramps linearly from the plan's value at the start
+    to ``end_hz`` (a multiple of 1e-4 Hz).
+    """
+
+    start_tick: int
+    duration_ticks: int
+    end_hz: float
+
+
+@dataclass(frozen=True)
+class HoldFrame:
+    """Host -> board position hold or tracking on the board's encoder."""
+
+    target_counts: int
+    counts_per_cycle: int
+    gain_per_s: int
+    mode: HoldMode
+    max_correction_hz: float
+
+
+@dataclass(frozen=True)
+class MotionConfigFrame:
+    """Host -> board: controlled-stop deceleration [Hz/s] and host liveness timeout [s]
+    (0: off)."""
+
+    deceleration_hz_per_s: float
+    host_timeout_s: float
+
+
+@dataclass(frozen=True)
+class QueueStatusFrame:
+    """Board heartbeat, motion-queue part (protocol version 3 on)."""
+
+    protocol_version: int
+    queue_depth: int
+    hold_mode: HoldMode
+    last_refusal: SegmentRefusal
+    queue_lead_s: float  # now .. the end of the queue (0: empty), saturating at 65.535 s
+    segments_accepted: int  # modulo 256, as all the counters
+    segments_refused: int
+    underruns: int
+    host_timeouts: int
 
 
 @dataclass(frozen=True)
@@ -233,13 +284,50 @@ def make_select(low: int, high: int, token: int,
     return SelectFrame(low, high, token, raw)
 
 
-def make_setpoint(step_frequency_hz: float, sequence: int) -> SetpointFrame:
-    """Build a validated set-point frame (finite, within the protocol's range)."""
-    if not math.isfinite(step_frequency_hz) or abs(step_frequency_hz) > MAX_STEP_FREQUENCY_HZ:
-        raise ProtocolError(
-            f"step frequency {step_frequency_hz!r} Hz outside ±{MAX_STEP_FREQUENCY_HZ} Hz"
-        )
-    return SetpointFrame(float(step_frequency_hz), sequence & 0xFF)
+def quantize_step_frequency(hz: float) -> float:
+    """``hz`` as a SEGMENT carries it (a multiple of 1e-4 Hz): plan with what the board runs."""
+    return round(hz / SEGMENT_FREQUENCY_SCALE_HZ) * SEGMENT_FREQUENCY_SCALE_HZ
+
+
+def make_segment(start_tick: int, duration_ticks: int, end_hz: float) -> SegmentFrame:
+    """Build a validated SEGMENT (start wrapped to 24 bits, 1..65535 ticks, |f| <= 200 Hz)."""
+    if not (math.isfinite(end_hz) and abs(end_hz) <= MAX_STEP_FREQUENCY_HZ):
+        raise ProtocolError(f"segment end frequency {end_hz!r} Hz outside ±"
+                            f"{MAX_STEP_FREQUENCY_HZ} Hz")
+    if not 1 <= duration_ticks <= SEGMENT_MAX_TICKS:
+        raise ProtocolError(f"segment duration {duration_ticks} ticks outside 1.."
+                            f"{SEGMENT_MAX_TICKS}")
+    return SegmentFrame(int(start_tick) % SEGMENT_START_MODULUS, int(duration_ticks),
+                        quantize_step_frequency(float(end_hz)))
+
+
+def make_hold(target_counts: int, counts_per_cycle: int, gain_per_s: int, mode: HoldMode,
+              max_correction_hz: float) -> HoldFrame:
+    """Build a validated HOLD frame (the correction limit rounded down to 0.25 Hz)."""
+    if not -(1 << 31) <= target_counts < (1 << 31):
+        raise ProtocolError(f"hold target {target_counts} counts outside 32 bits")
+    if not 1 <= counts_per_cycle <= 0xFFFF:
+        raise ProtocolError(f"counts per cycle {counts_per_cycle} outside 1..65535")
+    if not 0 <= gain_per_s <= 0xFF:
+        raise ProtocolError(f"hold gain {gain_per_s} 1/s outside 0..255")
+    if not (math.isfinite(max_correction_hz) and max_correction_hz >= 0.0):
+        raise ProtocolError(f"hold correction limit {max_correction_hz!r} Hz must be >= 0")
+    limit = min(max_correction_hz, HOLD_CORRECTION_MAX_HZ)
+    limit = math.floor(limit / HOLD_CORRECTION_SCALE_HZ) * HOLD_CORRECTION_SCALE_HZ
+    return HoldFrame(int(target_counts), int(counts_per_cycle), int(gain_per_s),
+                     HoldMode(mode), limit)
+
+
+def make_motion_config(deceleration_hz_per_s: float, host_timeout_s: float) -> MotionConfigFrame:
+    """Build a validated MOTION_CONFIG (0.1 Hz/s and 1 ms resolution)."""
+    if not (math.isfinite(deceleration_hz_per_s)
+            and 0.0 <= deceleration_hz_per_s <= 0xFFFF * DECELERATION_SCALE_HZ_PER_S):
+        raise ProtocolError(f"deceleration {deceleration_hz_per_s!r} Hz/s outside 0..6553.5")
+    if not (math.isfinite(host_timeout_s) and 0.0 <= host_timeout_s <= 65.535):
+        raise ProtocolError(f"host timeout {host_timeout_s!r} s outside 0..65.535 s")
+    return MotionConfigFrame(
+        round(deceleration_hz_per_s / DECELERATION_SCALE_HZ_PER_S) * DECELERATION_SCALE_HZ_PER_S,
+        round(host_timeout_s * 1000.0) / 1000.0)
 
 
 def encode_command(frame: CommandFrame) -> bytes:
@@ -251,10 +339,10 @@ def encode_command(frame: CommandFrame) -> bytes:
 
 def decode_command(data: bytes | bytearray) -> CommandFrame:
     raw = _decode("COMMAND", data)
-    return CommandFrame(
-        _enum(Command, raw["command"], "COMMAND.command"), int(raw["token"]),
-        int(raw["argument"]),
-    )
+    command = _enum(Command, raw["command"], "COMMAND.command")
+    if command is Command.SELECT_BANKS:  # only ever echoed in COMMAND_ACK (DBC range 1..7)
+        raise ProtocolError("COMMAND.command: 8 (SELECT_BANKS) travels in SELECT")
+    return CommandFrame(command, int(raw["token"]), int(raw["argument"]))
 
 
 def encode_command_ack(frame: CommandAck) -> bytes:
@@ -275,18 +363,80 @@ def decode_command_ack(data: bytes | bytearray) -> CommandAck:
     )
 
 
-def encode_setpoint(frame: SetpointFrame) -> bytes:
-    return _encode(
-        "SETPOINT", {"step_frequency": frame.step_frequency_hz, "sequence": frame.sequence}
-    )
+def encode_segment(frame: SegmentFrame) -> bytes:
+    code = round(frame.end_hz / SEGMENT_FREQUENCY_SCALE_HZ)
+    return _encode_raw("SEGMENT", {"start_time": frame.start_tick,
+                                   "duration": frame.duration_ticks, "end_frequency": code})
 
 
-def decode_setpoint(data: bytes | bytearray) -> SetpointFrame:
-    raw = _decode("SETPOINT", data)
-    frequency = float(raw["step_frequency"])
-    if abs(frequency) > MAX_STEP_FREQUENCY_HZ:
-        raise ProtocolError(f"SETPOINT: {frequency} Hz outside ±{MAX_STEP_FREQUENCY_HZ} Hz")
-    return SetpointFrame(frequency, int(raw["sequence"]))
+def decode_segment(data: bytes | bytearray) -> SegmentFrame:
+    raw = _decode("SEGMENT", data, scaling=False)
+    end_hz = int(raw["end_frequency"]) * SEGMENT_FREQUENCY_SCALE_HZ
+    if abs(end_hz) > MAX_STEP_FREQUENCY_HZ:
+        raise ProtocolError(f"SEGMENT: {end_hz} Hz outside ±{MAX_STEP_FREQUENCY_HZ} Hz")
+    if int(raw["duration"]) == 0:
+        raise ProtocolError("SEGMENT: duration 0")
+    return SegmentFrame(int(raw["start_time"]), int(raw["duration"]), end_hz)
+
+
+def encode_hold(frame: HoldFrame) -> bytes:
+    return _encode_raw("HOLD", {
+        "target_counts": frame.target_counts, "counts_per_cycle": frame.counts_per_cycle,
+        "gain": frame.gain_per_s, "mode": int(frame.mode),
+        "max_correction": round(frame.max_correction_hz / HOLD_CORRECTION_SCALE_HZ)})
+
+
+def decode_hold(data: bytes | bytearray) -> HoldFrame:
+    raw = _decode("HOLD", data, scaling=False)
+    mode = _enum(HoldMode, raw["mode"], "HOLD.mode")
+    if mode is not HoldMode.OFF and int(raw["counts_per_cycle"]) == 0:
+        raise ProtocolError("HOLD: counts_per_cycle 0 with the hold on")
+    return HoldFrame(int(raw["target_counts"]), int(raw["counts_per_cycle"]), int(raw["gain"]),
+                     mode, int(raw["max_correction"]) * HOLD_CORRECTION_SCALE_HZ)
+
+
+def encode_motion_config(frame: MotionConfigFrame) -> bytes:
+    return _encode_raw("MOTION_CONFIG", {
+        "deceleration": round(frame.deceleration_hz_per_s / DECELERATION_SCALE_HZ_PER_S),
+        "host_timeout": round(frame.host_timeout_s * 1000.0)})
+
+
+def decode_motion_config(data: bytes | bytearray) -> MotionConfigFrame:
+    raw = _decode("MOTION_CONFIG", data, scaling=False)
+    return MotionConfigFrame(int(raw["deceleration"]) * DECELERATION_SCALE_HZ_PER_S,
+                             int(raw["host_timeout"]) / 1000.0)
+
+
+def encode_host_alive(counter: int) -> bytes:
+    return _encode_raw("HOST_ALIVE", {"counter": counter & 0xFF})
+
+
+def decode_host_alive(data: bytes | bytearray) -> int:
+    return int(_decode("HOST_ALIVE", data, scaling=False)["counter"])
+
+
+def encode_queue_status(frame: QueueStatusFrame) -> bytes:
+    if not 0 <= frame.queue_depth <= SEGMENT_QUEUE_CAPACITY:
+        raise ProtocolError(f"cannot encode QUEUE_STATUS: depth {frame.queue_depth}")
+    lead_ms = min(0xFFFF, max(0, round(frame.queue_lead_s * 1000.0)))
+    return _encode_raw("QUEUE_STATUS", {
+        "protocol_version": frame.protocol_version, "queue_depth": frame.queue_depth,
+        "hold_mode": int(frame.hold_mode), "last_refusal": int(frame.last_refusal),
+        "queue_lead": lead_ms, "segments_accepted": frame.segments_accepted & 0xFF,
+        "segments_refused": frame.segments_refused & 0xFF, "underruns": frame.underruns & 0xFF,
+        "host_timeouts": frame.host_timeouts & 0xFF})
+
+
+def decode_queue_status(data: bytes | bytearray) -> QueueStatusFrame:
+    raw = _decode("QUEUE_STATUS", data, scaling=False)
+    depth = int(raw["queue_depth"])
+    if depth > SEGMENT_QUEUE_CAPACITY:
+        raise ProtocolError(f"QUEUE_STATUS: depth {depth} above {SEGMENT_QUEUE_CAPACITY}")
+    return QueueStatusFrame(
+        int(raw["protocol_version"]), depth, _enum(HoldMode, raw["hold_mode"], "QUEUE_STATUS"),
+        _enum(SegmentRefusal, raw["last_refusal"], "QUEUE_STATUS.last_refusal"),
+        int(raw["queue_lead"]) / 1000.0, int(raw["segments_accepted"]),
+        int(raw["segments_refused"]), int(raw["underruns"]), int(raw["host_timeouts"]))
 
 
 def _bank_pair(low: int, high: int, name: str) -> tuple[int, int] | None:
@@ -386,9 +536,8 @@ def encode_select(frame: SelectFrame) -> bytes:
 
 def decode_select(data: bytes | bytearray) -> SelectFrame:
     raw = _decode("SELECT", data, scaling=False)
+    # a bank outside 0..2 (the 2-bit field's 3) decodes: the board refuses it BAD_BANK
     low, high = int(raw["low"]), int(raw["high"])
-    if not (0 <= low < TABLE_BANKS and 0 <= high < TABLE_BANKS):
-        raise ProtocolError(f"SELECT: banks ({low}, {high})")
     at_alpha = bool(raw["at_alpha"])
     if not at_alpha and raw["switch_alpha"] != 0:
         raise ProtocolError("SELECT: an angle without at_alpha")

@@ -10,6 +10,10 @@ from __future__ import annotations
 import math
 from enum import IntEnum, IntFlag
 
+# The protocol this package speaks (QUEUE_STATUS.protocol_version; version 2 boards send no
+# QUEUE_STATUS at all).
+PROTOCOL_VERSION = 3
+
 NODE_COUNT = 16
 NODE_MASK = 0x00F
 
@@ -17,12 +21,19 @@ NODE_MASK = 0x00F
 COMMAND_ID = 0x100
 COMMAND_ACK_ID = 0x110
 SELECT_ID = 0x120
-SETPOINT_ID = 0x200
+# 0x200 carried SETPOINT (the 50 Hz f_alpha stream) in protocol version 2; retired in
+# version 3: a frame there is malformed to a version-3 board.
+RETIRED_SETPOINT_ID = 0x200
+SEGMENT_ID = 0x210
+HOLD_ID = 0x220
+MOTION_CONFIG_ID = 0x230
+HOST_ALIVE_ID = 0x240
 STATUS_ID = 0x300
 STATUS_MOTION_ID = 0x310
 STATUS_POSITION_ID = 0x320
 BANK_STATUS_ID = 0x330
 SELECTION_STATUS_ID = 0x340
+QUEUE_STATUS_ID = 0x350
 TELEMETRY_ID = 0x400
 TELEMETRY_FD_ID = 0x410
 UPLOAD_RESULT_ID = 0x500
@@ -44,15 +55,31 @@ TELEMETRY_CLASSIC_DECIMATION = 10
 # Samples in one 64-byte CAN FD telemetry frame (8-byte header + 7 x 8 bytes).
 TELEMETRY_FD_SAMPLES = 7
 # Heartbeat rate of the board: STATUS_POSITION, STATUS_MOTION, one BANK_STATUS per bank,
-# SELECTION_STATUS, then STATUS (which completes it), every period.
+# SELECTION_STATUS, QUEUE_STATUS, then STATUS (which completes it), every period.
 HEARTBEAT_RATE_HZ = 20.0
-HEARTBEAT_FRAMES = 7
+HEARTBEAT_FRAMES = 8
 
 # Angle scaling shared by status and telemetry: 2^16 units per cycle.
 ALPHA_UNITS_PER_CYCLE = 65536
 ALPHA_SCALE_RAD = 2.0 * math.pi / ALPHA_UNITS_PER_CYCLE
-SETPOINT_SCALE_HZ = 1e-6
 STATUS_FREQUENCY_SCALE_HZ = 1e-3
+
+# Motion segments (SEGMENT): start on the board's sample clock modulo 2^24 ticks (1677.7 s:
+# the board takes the representative nearest its own clock), duration in ticks, the end
+# f_alpha in units of 1e-4 Hz (0.2 nm of travel per second of error at kappa = 0.3 um/rad).
+SEGMENT_START_MODULUS = 1 << 24
+SEGMENT_MAX_TICKS = (1 << 16) - 1  # 6.55 s
+SEGMENT_FREQUENCY_SCALE_HZ = 1e-4
+# Segments the board queues (each up to 6.55 s: far more than a second of any motion).
+SEGMENT_QUEUE_CAPACITY = 32
+# HOLD: the correction limit in units of 0.25 Hz (6 bits: up to 15.75 Hz).
+HOLD_CORRECTION_SCALE_HZ = 0.25
+HOLD_CORRECTION_MAX_HZ = 63 * HOLD_CORRECTION_SCALE_HZ
+# MOTION_CONFIG: deceleration of a controlled stop in units of 0.1 Hz/s; the host liveness
+# timeout in ms. A board starts with these (and falls back to them after a reset).
+DECELERATION_SCALE_HZ_PER_S = 0.1
+DEFAULT_DECELERATION_HZ_PER_S = 200.0
+DEFAULT_HOST_TIMEOUT_S = 1.0
 
 # Wrap moduli of the compact telemetry fields (raw units).
 CLASSIC_SEQUENCE_MODULUS = 1 << 16
@@ -107,15 +134,16 @@ class FaultFlag(IntFlag):
 
     NONE = 0
     ESTOP = 1
-    WATCHDOG = 2  # the set-point stream was silent longer than the watchdog
+    WATCHDOG = 2  # the host fell silent longer than its liveness timeout: controlled stop
     VOLTAGE_CLAMPED = 4  # a table value was outside the voltage range and was clamped
     MALFORMED_FRAME = 8
-    SETPOINT_SEQUENCE = 16  # a gap in the set-point sequence counter
+    SEGMENT_REFUSED = 16  # a motion segment was refused (late, queue full, not enabled)
     POWER_ON = 32  # set at power-up: tells the host the board (re)started
+    UNDERRUN = 64  # the motion queue ran dry while walking: controlled stop
 
 
 # Every fault bit the protocol defines (the STATUS bits above them are reserved, 0).
-FAULT_FLAGS_DEFINED = FaultFlag(0b111111)
+FAULT_FLAGS_DEFINED = FaultFlag(0b1111111)
 
 
 class Command(IntEnum):
@@ -129,6 +157,23 @@ class Command(IntEnum):
     ZERO_POSITION = 5
     CLEAR_FAULT = 7
     SELECT_BANKS = 8
+
+
+class HoldMode(IntEnum):
+    """HOLD.mode: what the board does with its encoder and the position target."""
+
+    OFF = 0  # no position correction: f_alpha is the queue's alone
+    AT_END = 1  # once the queue has ended at rest, servo the encoder onto the target
+    TRACK = 2  # also track the queued motion's reference on the way (see PROTOCOL.md)
+
+
+class SegmentRefusal(IntEnum):
+    """QUEUE_STATUS.last_refusal: why the last refused SEGMENT was refused."""
+
+    NONE = 0
+    LATE = 1  # its start had passed when it arrived
+    QUEUE_FULL = 2
+    NOT_ENABLED = 3  # IDLE or FAULT: only an enabled board walks
 
 
 class CommandResult(IntEnum):

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from piezo_ilc.drivers.protocol.constants import SETPOINT_SCALE_HZ
+from piezo_ilc.drivers.protocol.constants import SEGMENT_FREQUENCY_SCALE_HZ
 from piezo_ilc.service.learning.design import TWO_PI
 from piezo_ilc.service.learning.fit import COVERAGE_TOLERANCE
 from piezo_ilc.service.learning.knots import knot_weights
@@ -45,9 +45,9 @@ BoolArray = npt.NDArray[np.bool_]
 
 MIN_KNOT_HZ = 0.01  # knots (and the frequencies samples are placed by) stay in this band
 MAX_KNOT_HZ = 5000.0
-# New knots are placed on the board's set-point grid (1e-6 Hz), so a trial at 10 Hz whose
+# New knots are placed on the board's f_alpha grid (1e-4 Hz), so a trial at 10 Hz whose
 # estimated f_α is 9.999999999996 Hz makes a knot at 10 Hz.
-KNOT_RESOLUTION_HZ = SETPOINT_SCALE_HZ
+KNOT_RESOLUTION_HZ = SEGMENT_FREQUENCY_SCALE_HZ
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,8 @@ from piezo_ilc.drivers.protocol.constants import (
     Command,
     CommandResult,
     FaultFlag,
+    HoldMode,
+    SegmentRefusal,
     UploadStatus,
     frame_id,
     split_id,
@@ -38,9 +40,11 @@ def test_dbc_lists_every_message_with_node_zero_ids() -> None:
     db = codec.database()
     names = {m.name: m.frame_id for m in db.messages}
     assert names == {
-        "COMMAND": 0x100, "COMMAND_ACK": 0x110, "SELECT": 0x120, "SETPOINT": 0x200,
+        "COMMAND": 0x100, "COMMAND_ACK": 0x110, "SELECT": 0x120, "SEGMENT": 0x210,
+        "HOLD": 0x220, "MOTION_CONFIG": 0x230, "HOST_ALIVE": 0x240,
         "STATUS": 0x300, "STATUS_MOTION": 0x310, "STATUS_POSITION": 0x320,
-        "BANK_STATUS": 0x330, "SELECTION_STATUS": 0x340, "TELEMETRY": 0x400,
+        "BANK_STATUS": 0x330, "SELECTION_STATUS": 0x340, "QUEUE_STATUS": 0x350,
+        "TELEMETRY": 0x400,
         "TELEMETRY_FD": 0x410, "UPLOAD_RESULT": 0x500, "ISOTP_HOST": 0x600,
         "ISOTP_BOARD": 0x610, "ISOTP_HOST_FD": 0x620, "ISOTP_BOARD_FD": 0x630,
     }
@@ -60,9 +64,11 @@ def test_dbc_is_complete_for_the_tools() -> None:
             assert signal.receivers and "Vector__XXX" not in signal.receivers, signal.name
         assert message.senders in (["HOST"], ["BOARD"])
     cycle = {m.name: m.cycle_time for m in db.messages}
-    assert cycle["SETPOINT"] == 20 and cycle["TELEMETRY"] == 1
+    assert cycle["HOST_ALIVE"] == 100 and cycle["TELEMETRY"] == 1
+    assert cycle["SEGMENT"] is None  # queued ahead, on demand
     assert all(cycle[name] == 50 for name in (
-        "STATUS", "STATUS_MOTION", "STATUS_POSITION", "BANK_STATUS", "SELECTION_STATUS"))
+        "STATUS", "STATUS_MOTION", "STATUS_POSITION", "BANK_STATUS", "SELECTION_STATUS",
+        "QUEUE_STATUS"))
     assert cycle["COMMAND"] is None  # on demand
     status = db.get_message_by_name("STATUS")
     bits = {s.name: s.start for s in status.signals if s.name.startswith("fault_")}
@@ -124,9 +130,19 @@ def test_low_rate_messages_round_trip() -> None:
     ]
     for encode, decode, frame in frames:
         assert decode(encode(frame)) == frame  # type: ignore[operator]
-    setpoint = codec.decode_setpoint(codec.encode_setpoint(codec.make_setpoint(-12.345678, 258)))
-    assert setpoint.sequence == 2
-    np.testing.assert_allclose(setpoint.step_frequency_hz, -12.345678, atol=1e-6)
+    segment = codec.decode_segment(codec.encode_segment(
+        codec.make_segment(2**24 + 5, 65535, -12.345678)))
+    assert (segment.start_tick, segment.duration_ticks) == (5, 65535)  # start modulo 2^24
+    np.testing.assert_allclose(segment.end_hz, -12.3457, atol=1e-9)  # on the 1e-4 Hz grid
+    hold = codec.make_hold(-123456, 15442, 40, HoldMode.TRACK, 3.3)
+    assert hold.max_correction_hz == 3.25  # rounded down to the 0.25 Hz grid
+    assert codec.decode_hold(codec.encode_hold(hold)) == hold
+    config = codec.make_motion_config(123.4, 0.25)
+    assert codec.decode_motion_config(codec.encode_motion_config(config)) == config
+    assert codec.decode_host_alive(codec.encode_host_alive(300)) == 300 % 256
+    queue = codec.QueueStatusFrame(3, 32, HoldMode.AT_END, SegmentRefusal.LATE, 1.234,
+                                   255, 1, 2, 3)
+    assert codec.decode_queue_status(codec.encode_queue_status(queue)) == queue
     motion = codec.decode_status_motion(codec.encode_status_motion(
         codec.StatusMotionFrame(1e6, 21.0)))
     np.testing.assert_allclose(motion.alpha_rad, 1e6, atol=ALPHA_SCALE_RAD)
@@ -147,7 +163,13 @@ def test_decoders_reject_wrong_length_and_unknown_enums() -> None:
     with pytest.raises(ProtocolError):
         codec.decode_status(bytes([0x30, 0, 0, 0, 0, 0, 0, 0]))  # low bank NONE, high 0
     with pytest.raises(ProtocolError):
-        codec.decode_select(bytes([0x03, 0, 0, 0, 0, 0, 0, 0]))  # bank 3
+        codec.decode_command(bytes([8, 0, 0, 0]))  # SELECT_BANKS travels in SELECT
+    # bank 3 decodes: the board answers BAD_BANK (a documented refusal, not a malformed frame)
+    assert codec.decode_select(bytes([0x03, 0, 0, 0, 0, 0, 0, 0])).low == 3
+    with pytest.raises(ProtocolError):
+        codec.decode_segment(bytes(8))  # duration 0
+    with pytest.raises(ProtocolError):
+        codec.decode_hold(bytes([0, 0, 0, 0, 0, 0, 0, 2]))  # TRACK without counts per cycle
     with pytest.raises(ProtocolError):
         codec.decode_bank_status(bytes([0x04, 0, 0, 0, 0, 0, 0, 0]))  # valid, no length
     with pytest.raises(ProtocolError):
@@ -156,10 +178,15 @@ def test_decoders_reject_wrong_length_and_unknown_enums() -> None:
         codec.make_select(0, 3, 1)
     with pytest.raises(ProtocolError):
         codec.make_select(0, 1, 1, float("nan"))
+    for bad in (float("nan"), float("inf"), 1e4, -200.01):
+        with pytest.raises(ProtocolError):
+            codec.make_segment(0, 1, bad)
     with pytest.raises(ProtocolError):
-        codec.make_setpoint(float("nan"), 0)
+        codec.make_segment(0, 0, 1.0)
     with pytest.raises(ProtocolError):
-        codec.make_setpoint(1e4, 0)
+        codec.make_hold(0, 0, 10, HoldMode.AT_END, 1.0)
+    with pytest.raises(ProtocolError):
+        codec.make_motion_config(float("nan"), 1.0)
 
 
 @settings(max_examples=200, deadline=None)

@@ -18,7 +18,8 @@ from piezo_ilc.drivers.protocol.constants import (
     NODE_COUNT,
     SELECT_ID,
     SELECTION_STATUS_ID,
-    SETPOINT_ID,
+    QUEUE_STATUS_ID,
+    SEGMENT_ID,
     STATUS_ID,
     STATUS_MOTION_ID,
     STATUS_POSITION_ID,
@@ -29,6 +30,8 @@ from piezo_ilc.drivers.protocol.constants import (
     Command,
     CommandResult,
     FaultFlag,
+    HoldMode,
+    SegmentRefusal,
     UploadStatus,
     frame_id,
 )
@@ -52,7 +55,9 @@ def _frames() -> list[tuple[int, bytes]]:
         (COMMAND_ACK_ID, codec.encode_command_ack(
             codec.CommandAck(Command.ENABLE, 7, CommandResult.NO_TABLE, BoardState.IDLE))),
         (SELECT_ID, codec.encode_select(codec.make_select(0, 2, 9, 1e5))),
-        (SETPOINT_ID, codec.encode_setpoint(codec.make_setpoint(-12.345678, 42))),
+        (SEGMENT_ID, codec.encode_segment(codec.make_segment(123_456, 2500, -12.345678))),
+        (QUEUE_STATUS_ID, codec.encode_queue_status(codec.QueueStatusFrame(
+            3, 4, HoldMode.TRACK, SegmentRefusal.QUEUE_FULL, 0.25, 10, 1, 0, 0))),
         (STATUS_ID, codec.encode_status(codec.StatusFrame(
             BoardState.WALKING, (1, 2), True, FaultFlag.WATCHDOG | FaultFlag.ESTOP,
             0xDEADBEEF, 255, 3))),

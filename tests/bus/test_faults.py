@@ -127,29 +127,6 @@ async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds()
             assert result.bank == 1 and sim.uploads_accepted == 1
 
 
-async def test_silent_setpoint_stream_halts_the_board_within_the_watchdog() -> None:
-    with open_virtual_rig(False, plant=IDEAL) as rig:
-        sim = rig.board
-        assert sim is not None
-        # a set-point period far beyond the 100 ms watchdog: the stream falls silent
-        async with BoardClient(rig.transport, rig.node_id, setpoint_period_s=30.0) as board:
-            await board.upload_tables(reference_codes(256))
-            await board.activate_bank(1)
-            await board.enable()
-            board.set_step_frequency(10.0)
-            await wait_until(lambda: sim.watchdog_trips > 0)
-            assert sim.step_frequency_hz == 0.0 and sim.state is BoardState.READY
-            assert sim.last_watchdog_delay_s is not None
-            # halted at the first 10 ms tick after the 100 ms watchdog (loaded-machine slack)
-            assert sim.watchdog_s < sim.last_watchdog_delay_s < sim.watchdog_s + 0.15
-            await wait_until(lambda: board.status is not None
-                         and FaultFlag.WATCHDOG in board.status.fault_flags
-                         and board.status.step_frequency_hz == 0.0)
-            alpha = sim.alpha_rad
-            await asyncio.sleep(0.1)
-            assert sim.alpha_rad == alpha  # stands still, clamps held at the current alpha
-
-
 async def test_bus_off_is_reported_as_bus_off() -> None:
     with open_virtual_rig(False, plant=IDEAL) as rig:
         async with BoardClient(rig.transport, rig.node_id) as board:
@@ -277,7 +254,7 @@ async def test_bank_switch_waits_for_the_cycle_boundary_while_walking() -> None:
 async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
     with open_virtual_rig(False, plant=IDEAL) as rig:
         async with BoardClient(rig.transport, rig.node_id) as board:
-            sent = board.stats.setpoints_sent
+            sent = board.motion_stats.segments_sent
             for bad in (float("nan"), float("inf"), 1e6):
                 with pytest.raises(ValueError):
                     board.set_step_frequency(bad)
@@ -287,7 +264,7 @@ async def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
             with pytest.raises(ValueError):
                 await board.activate_bank(3)
             assert board.isotp_frames_sent == 0
-            assert board.stats.setpoints_sent >= sent  # the stream itself carries on
+            assert board.motion_stats.segments_sent == sent  # nothing was queued
 
 
 async def test_connect_to_an_absent_board_times_out() -> None:

@@ -26,7 +26,8 @@ from piezo_ilc.drivers.protocol.constants import (
     ISOTP_FD_HOST_TO_BOARD_ID,
     ISOTP_HOST_TO_BOARD_ID,
     SELECT_ID,
-    SETPOINT_ID,
+    HOST_ALIVE_ID,
+    SEGMENT_ID,
     STATUS_ID,
     split_id,
 )
@@ -37,7 +38,7 @@ from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
 from tests.bus.conftest import REPO, start_walking
 from tests.conftest import free_tcp_port
 
-HOST_BASES = {COMMAND_ID, SELECT_ID, SETPOINT_ID, ISOTP_HOST_TO_BOARD_ID,
+HOST_BASES = {COMMAND_ID, SELECT_ID, SEGMENT_ID, HOST_ALIVE_ID, ISOTP_HOST_TO_BOARD_ID,
               ISOTP_FD_HOST_TO_BOARD_ID}
 # formats whose reader gives the direction back (CSV has no such column)
 KEEPS_DIRECTION = {".blf", ".asc", ".log", ".trc", ".asc.gz", ".log.gz"}
@@ -77,7 +78,7 @@ def _check_recording(frames: list[can.Message], suffix: str) -> None:
     assert all(b >= a for a, b in itertools.pairwise(stamps)), "time went back"
     assert stamps[-1] - stamps[0] < 30.0  # the run's span, not the 1970 or log-start epoch
     bases = {split_id(m.arbitration_id)[0] for m in frames}
-    assert SETPOINT_ID in bases and STATUS_ID in bases  # both directions are in the log
+    assert SEGMENT_ID in bases and STATUS_ID in bases  # both directions are in the log
     assert bases & {ISOTP_HOST_TO_BOARD_ID, ISOTP_FD_HOST_TO_BOARD_ID}  # the upload
     if suffix in KEEPS_DIRECTION:
         for msg in frames:

@@ -82,7 +82,7 @@ async def test_candump_of_a_walk_decodes_every_line_with_cantools(fd: bool) -> N
     kinds = {line.split(" :: ")[1].split("(")[0] for line in decoded}
     isotp = "ISOTP_HOST_FD" if fd else "ISOTP_HOST"
     assert {f"{isotp}_N{NODE}", f"STATUS_N{NODE}", f"BANK_STATUS_N{NODE}",
-            f"SETPOINT_N{NODE}"} <= kinds
+            f"SEGMENT_N{NODE}"} <= kinds
 
 
 @pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
