@@ -48,6 +48,9 @@ WALK_CHUNK_S = 0.25
 # Default lead: how far ahead of the board's clock a change takes effect and the queue is
 # kept. Larger than the stalls of a loaded 2-core lab PC (see benchmarks/bench_board_timed.py).
 DEFAULT_LEAD_S = 0.25
+# A long motion (a slow jog across the travel) has more pieces than the board queues: the
+# rest waits on the host and goes out as the queue drains, this many slots kept free.
+QUEUE_SLOTS_KEPT = 2
 # Telemetry arrivals the clock estimate keeps (about 2 s of frames' worth of batches).
 CLOCK_NOTES = 64
 
@@ -96,6 +99,7 @@ class FeedStats:
     segments_sent: int = 0
     min_lead_s: float | None = None  # smallest lead left when a walk was topped up
     max_gap_s: float = 0.0  # largest gap between two runs of the feed task
+    pieces_dropped: int = 0  # pieces of a long motion whose start passed before they went out
     leads: deque[float] | None = None  # recent leads at top-ups (median for the bench)
 
     def __post_init__(self) -> None:
@@ -129,6 +133,8 @@ class MotionFeeder:
         self._on_bus_error = on_bus_error
         self.plan = MotionPlan(SEGMENT_QUEUE_CAPACITY)  # the mirror of the board's queue
         self.walk_hz: float | None = None  # a walk that goes on: top it up
+        # pieces of a queued motion the board has no room for yet (start tick, ticks, end f)
+        self._waiting: deque[tuple[int, int, float]] = deque()
         self.stats = FeedStats()
         self._alive_counter = 0
         self._last_alive = -math.inf
@@ -165,17 +171,27 @@ class MotionFeeder:
             pieces.extend(_split(ticks, f, segment.end_hz))
             f = segment.end_hz
         self.walk_hz = None
-        self._queue_at(start, pieces)
+        self._waiting.clear()
+        tick = start
+        timed: list[tuple[int, int, float]] = []
+        for duration, end_hz in pieces:
+            timed.append((tick, duration, end_hz))
+            tick += duration
+        room = max(1, SEGMENT_QUEUE_CAPACITY - QUEUE_SLOTS_KEPT - self._kept_before(start))
+        now_pieces, self._waiting = timed[:room], deque(timed[room:])
+        self._queue_at(start, [(d, f) for _, d, f in now_pieces])
         return start
 
     def forget(self) -> None:
         """The board's queue was cleared (STOP, e-stop, disable, reset): so is the mirror."""
         self.plan.clear()
         self.walk_hz = None
+        self._waiting.clear()
 
     def stopping(self, deceleration_hz_per_s: float) -> None:
         """A STOP went out: mirror the board's ramp to 0 from now."""
         self.walk_hz = None
+        self._waiting.clear()
         if self.clock.known:
             self.plan.stop_at(self.clock.now(), deceleration_hz_per_s)
         else:
@@ -203,11 +219,29 @@ class MotionFeeder:
                     self._last_alive = now
                 if self.walk_hz is not None and self.clock.known:
                     self._top_up(self.clock.now())
+                if self._waiting and self.clock.known:
+                    self._send_waiting()
             except BusError as exc:
                 self._on_bus_error(exc)
+            except ProtocolError:
+                # a waiting piece whose start passed while the host stalled: the board's
+                # queue ran dry before it (an underrun, which the board reports); the rest
+                # of that motion is void
+                self.stats.pieces_dropped += len(self._waiting) + 1
+                self._waiting.clear()
             await asyncio.sleep(FEED_PERIOD_S)
 
     # -- internals ---------------------------------------------------------------------
+    def _kept_before(self, start: int) -> int:
+        """Queued segments that a new motion from ``start`` keeps (those starting before)."""
+        return sum(1 for segment in self.plan.segments if segment.start_tick < start)
+
+    def _send_waiting(self) -> None:
+        self.plan.drop_done(self.clock.now())
+        while self._waiting and len(self.plan) < SEGMENT_QUEUE_CAPACITY - QUEUE_SLOTS_KEPT:
+            tick, duration, end_hz = self._waiting.popleft()
+            self._queue_at(tick, [(duration, end_hz)])
+
     def _top_up(self, now: int) -> None:
         """Keep a walk queued at least lead + one feed period ahead of ``now``."""
         if self.walk_hz is None:

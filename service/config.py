@@ -322,16 +322,12 @@ class OperationSettings(_Strict):
         10.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| of the landing"
     )
     position_gain_per_s: float = Field(
-        25.0, gt=0.0, le=200.0, description="K_p of the position loop (its crossover) [1/s]"
+        40.0, ge=1.0, le=255.0,
+        description="bandwidth of the board's position loop on its encoder (HOLD gain) [1/s]",
     )
-    integral_gain_per_s2: float = Field(0.0, ge=0.0, le=10_000.0, description="K_i [1/s^2]")
-    setpoint_lead_s: float = Field(
-        0.005, ge=0.0, le=0.1,
-        description="feed-forward this far ahead: the latency plus half a set-point period",
-    )
-    setpoint_latency_s: float = Field(
-        0.0, ge=0.0, le=0.1,
-        description="from the telemetry a set-point answers to its effect on the board",
+    position_correction_hz: float = Field(
+        2.0, ge=0.25, le=15.75,
+        description="largest |f_alpha| the board's position loop adds to the planned motion",
     )
     position_tolerance_m: float = Field(
         5e-9, gt=0.0, le=1e-3, description="in position: |y - target| within this ..."
@@ -367,6 +363,24 @@ class OperationSettings(_Strict):
         return self
 
 
+class MotionSettings(_Strict):
+    """Board-timed motion (protocol v3): how far ahead the host queues, how the board stops
+    on its own when the queue runs dry or the host falls silent."""
+
+    lead_s: float = Field(
+        0.25, ge=0.05, le=2.0,
+        description="motion is queued on the board this far ahead of its clock [s]",
+    )
+    deceleration_hz_per_s: float = Field(
+        200.0, gt=0.0, le=6553.5,
+        description="|df_alpha/dt| of the board's controlled stop (underrun, host timeout)",
+    )
+    host_timeout_s: float = Field(
+        1.0, ge=0.1, le=60.0,
+        description="the board stops (controlled) when the host is silent this long [s]",
+    )
+
+
 class ActuatorConfig(_Strict):
     """One actuator axis: which board, how to learn and what to run."""
 
@@ -378,6 +392,7 @@ class ActuatorConfig(_Strict):
     learning: LearningSettings = Field(default_factory=LearningSettings)
     campaign: CampaignSettings = Field(default_factory=CampaignSettings)
     operation: OperationSettings = Field(default_factory=OperationSettings)
+    motion: MotionSettings = Field(default_factory=MotionSettings)
     autostart: bool = Field(False, description="start (or resume) the campaign at daemon start")
     divergence: DivergenceSettings = Field(default_factory=DivergenceSettings)
     min_alpha_coverage_cycles: float = Field(

@@ -22,11 +22,13 @@ import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BoardError
+from piezo_ilc.drivers.motion_feed import TimedSegment
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     TABLE_BANKS,
     TELEMETRY_CLASSIC_DECIMATION,
     FaultFlag,
+    HoldMode,
 )
 from piezo_ilc.drivers.protocol.selection import BankContent
 from piezo_ilc.drivers.stream import TelemetryBatch
@@ -148,6 +150,26 @@ class BoardSession(Protocol):
 
     def set_step_frequency(self, frequency_hz: float) -> None: ...
 
+    def queue_motion(self, segments: list[TimedSegment], start_time_s: float) -> float:
+        """Queue a planned motion from ``start_time_s`` (board clock); its start."""
+        ...
+
+    def set_hold(self, target_counts: int, counts_per_cycle: int, *, gain_per_s: int,
+                 max_correction_hz: float) -> None:
+        """The board tracks the queued motion to ``target_counts`` on its encoder."""
+        ...
+
+    def board_time_now(self) -> float:
+        """The board's clock now [s] (estimated)."""
+        ...
+
+    @property
+    def lead_s(self) -> float: ...
+
+    def motion_counters(self) -> tuple[int, int]:
+        """(underruns, host timeouts) the board counted, modulo 256."""
+        ...
+
     def telemetry(self) -> TelemetryStream: ...
 
     def board_faults(self) -> list[str]:
@@ -220,6 +242,27 @@ class ClientSession:
     def set_step_frequency(self, frequency_hz: float) -> None:
         self.client.set_step_frequency(frequency_hz)
 
+    def queue_motion(self, segments: list[TimedSegment], start_time_s: float) -> float:
+        return self.client.queue_motion(segments, start_time_s)
+
+    def set_hold(self, target_counts: int, counts_per_cycle: int, *, gain_per_s: int,
+                 max_correction_hz: float) -> None:
+        self.client.set_hold(target_counts, counts_per_cycle, mode=HoldMode.TRACK,
+                             gain_per_s=gain_per_s, max_correction_hz=max_correction_hz)
+
+    def board_time_now(self) -> float:
+        return self.client.board_time_now()
+
+    @property
+    def lead_s(self) -> float:
+        return self.client.lead_s
+
+    def motion_counters(self) -> tuple[int, int]:
+        """(underruns, host timeouts) since power-up, modulo 256 (0, 0 before a heartbeat)."""
+        status = self.client.status
+        queue = None if status is None else status.queue
+        return (0, 0) if queue is None else (queue.underruns, queue.host_timeouts)
+
     def telemetry(self) -> TelemetryStream:
         return self.client.telemetry()
 
@@ -238,7 +281,11 @@ class ClientSession:
 async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
     """Connect to the board of ``config`` on its shared bus (BoardTimeout if silent)."""
     transport = await pool.acquire(config.bus)
-    client = BoardClient(transport, config.node_id, fd=config.fd)
+    motion = config.motion
+    client = BoardClient(
+        transport, config.node_id, fd=config.fd, lead_s=motion.lead_s,
+        motion_config=codec.make_motion_config(motion.deceleration_hz_per_s,
+                                               motion.host_timeout_s))
     await client.connect()
     return ClientSession(client)
 

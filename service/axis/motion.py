@@ -1,22 +1,21 @@
-"""Positioning with the learned waveforms: α → y map, position loop, settle. Pure.
+"""Positioning with the learned waveforms: α → y map, board-timed moves, settle. Pure.
 
 The learned waveforms make the mover position linear in the commutation angle,
 y ≈ y_ref + κ·(α − α_ref) (``AlphaMap``), so a position target is an α target and a
-trajectory in α (``service.axis.trajectory``) is a trajectory in position. The board
-integrates α from the step frequency exactly; what the map leaves (a rate-dependent
-slope, creep after a stop, the residual of the learned waveform) is corrected by an
-outer loop on the encoder (``MotionController``):
+trajectory in α (``service.axis.trajectory``) is a trajectory in position. A goal becomes
+a ``MotionCommand``: the trajectory's segments (piecewise-linear f_α in time), queued on
+the board whole, ``lead`` ahead of its clock (protocol v3), and the position target the
+board's own loop tracks on its encoder (HOLD, mode TRACK):
 
-    f = f_ff(t + lead) + K_p·e/(2πκ) + K_i·∫e dt/(2πκ),   e = y_ref(t) − y,
+    f = f_plan(t) + g·(y_ref(t) − y)/(2πκ),   y_ref(t) = y_target − 2πκ·(cycles still to walk),
 
-with the reference y_ref(t) = y₀ + 2πκ·(s(t) − s₀) of the planned trajectory s(t)
-[cycles] and the feed-forward f_ff = ds/dt evaluated ``lead`` ahead (the set-point takes
-effect about one board tick after the telemetry it answers). The plant from f to y is an
-integrator (2πκ), so the loop is type 1 with K_p its crossover [rad/s]; the measured
-delay of about 20 ms bounds K_p near 25 1/s for a phase margin of 60°.
+limited to a few Hz. That loop runs on the board, at its tick, with no host latency in it:
+the approach and the settling are the same whether the host answers in 1 ms or 250 ms
+(PROTOCOL.md, "Position hold"; docs/daemon.md has the measurement behind the choice).
 
-Everything runs on the board's clock (telemetry time), so a move's timing, its settling
-and its errors are all measured on the board's own samples.
+The host judges every batch against the reference it was walked by (the following-error
+limit and the soft limits, NaN-safe: a NaN is a fault, never a pass) and the settling, all
+on the board's clock (telemetry time).
 """
 
 from __future__ import annotations
@@ -41,8 +40,6 @@ TWO_PI = 2.0 * math.pi
 KAPPA_TRUST_FRACTION = 0.2
 # Weight of a new window's slope in the map's running estimate.
 KAPPA_SMOOTHING = 0.3
-# The loop may command this much more than the trajectory bound, to correct.
-LOOP_AUTHORITY = 1.25
 PLANS_KEPT = 100  # recent plans kept for the record
 
 
@@ -124,10 +121,21 @@ class Goal:
 
 
 @dataclass(frozen=True)
+class MotionCommand:
+    """A motion for the board: ``segments`` (duration [s], end f [Hz]) from ``start_s`` on
+    its clock, the position its loop tracks them onto, and the κ of the plan."""
+
+    start_s: float
+    segments: tuple[tuple[float, float], ...]
+    target_m: float
+    kappa: float
+
+
+@dataclass(frozen=True)
 class ControlOutput:
     """The controller's answer to one batch."""
 
-    step_frequency_hz: float
+    step_frequency_hz: float  # what the plan runs at the batch's last sample
     mode: MotionMode
     in_position: bool
     target_m: float
@@ -135,6 +143,7 @@ class ControlOutput:
     trajectory_done: bool
     fault: str | None = None  # set: halt the board now, with this reason
     fault_time_s: float | None = None  # board time of the first sample at fault
+    motion: MotionCommand | None = None  # set: queue this on the board now
 
 
 @dataclass(frozen=True)
@@ -172,6 +181,10 @@ class _Reference:
 
     def done(self, time_s: float) -> bool:
         return time_s - self.start_s >= self.trajectory.duration_s
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.trajectory.duration_s
 
 
 @dataclass
@@ -214,11 +227,11 @@ class MotionController:
         self.map = AlphaMap(design_kappa)
         self.settle = SettleDetector(settings.position_tolerance_m, settings.settle_hold_s)
         self._reference: _Reference | None = None
+        # the reference a new plan replaces: still what the board walks until its start
+        self._previous: _Reference | None = None
         self._mode = MotionMode.HOLDING
         self._pending: Goal | None = None
-        self._integral = 0.0
         self._last_time: float | None = None
-        self._last_f = 0.0
         self.plans: deque[PlanRecord] = deque(maxlen=PLANS_KEPT)
 
     @property
@@ -239,9 +252,9 @@ class MotionController:
 
     def forget(self) -> None:
         """Drop the reference (a new run anchors afresh; a goal not yet taken stays)."""
-        self._reference = None
+        self._reference, self._previous = None, None
         self._mode = MotionMode.HOLDING
-        self._integral, self._last_f, self._last_time = 0.0, 0.0, None
+        self._last_time = None
         self.settle.reset()
 
     def command(self, goal: Goal) -> None:
@@ -278,16 +291,17 @@ class MotionController:
         limit = s.max_position_m if velocity_m_per_s > 0.0 else s.min_position_m
         return Goal(MotionMode.JOGGING, limit, hz)
 
-    def _plan(self, goal: Goal, batch: Batch) -> None:
-        now = batch.now_s
+    def _plan(self, goal: Goal, batch: Batch, start_s: float) -> MotionCommand:
+        """Plan ``goal`` from ``start_s`` (the board's clock, lead included) on."""
         reference = self._reference
         if reference is None:
-            # first goal: start from the measurement, at rest
+            # first goal: from the measurement, at rest (telemetry taken after ENABLE)
             cycles = float(batch.alpha[-1]) / TWO_PI
             f0 = 0.0
             y0 = float(np.mean(batch.position_m))
+            start_s = max(start_s, batch.now_s)
         else:
-            cycles, f0, y0 = reference.state_at(now)
+            cycles, f0, y0 = reference.state_at(start_s)
         kappa = self.map.kappa
         settings = self.settings
         bound = goal.max_hz if goal.max_hz is not None else settings.max_step_frequency_hz
@@ -295,91 +309,93 @@ class MotionController:
                         settings.landing_step_frequency_hz, settings.landing_rate_hz_per_s)
         if goal.mode is MotionMode.HOLDING:
             trajectory = plan_stop(cycles, f0, bounds)
-            _, _, target = _Reference(trajectory, now, cycles, y0, kappa, 0.0).state_at(
-                now + trajectory.duration_s)
+            _, _, target = _Reference(trajectory, start_s, cycles, y0, kappa, 0.0).state_at(
+                start_s + trajectory.duration_s)
         else:
             assert goal.target_m is not None
             target = goal.target_m
             target_cycles = cycles + (target - y0) / (TWO_PI * kappa)
             trajectory = plan_move(cycles, f0, target_cycles, bounds)
-        self._reference = _Reference(trajectory, now, cycles, y0, kappa, target)
+        self._previous = reference
+        self._reference = _Reference(trajectory, start_s, cycles, y0, kappa, target)
         self._mode = goal.mode if trajectory.segments else MotionMode.HOLDING
         self.settle.reset()
         self.plans.append(
-            PlanRecord(goal.mode, target, y0, now, now + trajectory.duration_s)
+            PlanRecord(goal.mode, target, y0, start_s, start_s + trajectory.duration_s)
         )
+        segments = tuple((seg.duration_s, seg.end_hz) for seg in trajectory.segments)
+        return MotionCommand(start_s, segments, target, kappa)
+
+    def _reference_at(self, times: FloatArray) -> FloatArray:
+        """y_ref at board times: the previous plan before the current one starts."""
+        reference = self._reference
+        assert reference is not None
+        y_ref, _ = reference.at(times)
+        previous = self._previous
+        if previous is not None:
+            before = times < reference.start_s
+            if np.any(before):
+                y_ref[before], _ = previous.at(times[before])
+            else:
+                self._previous = None  # the board walks the current plan now
+        return y_ref
 
     # -- the loop -------------------------------------------------------------------------
-    def step(self, batch: Batch) -> ControlOutput:
-        """The step frequency to send after ``batch`` (and whether to halt, and why)."""
+    def step(self, batch: Batch, plan_start_s: float | None = None) -> ControlOutput:
+        """Judge ``batch``; plan a goal given since (from ``plan_start_s`` on the board's
+        clock: its time now plus the lead; default the batch's last sample)."""
         s = self.settings
+        start_s = batch.now_s if plan_start_s is None else plan_start_s
+        motion: MotionCommand | None = None
         if self._reference is None:  # no goal yet: hold where the mover is
-            self._plan(Goal(MotionMode.HOLDING), batch)
+            motion = self._plan(Goal(MotionMode.HOLDING), batch, start_s)
         reference = self._reference
         assert reference is not None
         # the batch is judged against the reference it was walked by, before a new goal
-        y_ref, _ = reference.at(batch.time_s)
+        y_ref = self._reference_at(batch.time_s)
         errors = np.abs(y_ref - batch.position_m)
         following = float(np.max(errors))
-        if following > s.following_error_limit_m:
-            over = int(np.argmax(errors > s.following_error_limit_m))
+        limit = s.following_error_limit_m
+        if not following <= limit:  # NaN-safe: a NaN error is a fault
+            over = int(np.argmax(~(errors <= limit)))
             return self._fault(
                 f"following error {following * 1e9:.0f} nm exceeds following_error_limit_m "
-                f"= {s.following_error_limit_m * 1e9:.0f} nm (position "
-                f"{float(batch.position_m[-1]):.9g} m, reference {float(y_ref[-1]):.9g} m)",
+                f"= {limit * 1e9:.0f} nm (position {float(batch.position_m[over]):.9g} m, "
+                f"reference {float(y_ref[over]):.9g} m)",
                 batch, following, float(batch.time_s[over]))
         y = float(batch.position_m[-1])
-        margin = s.following_error_limit_m
-        if not (s.min_position_m - margin <= y <= s.max_position_m + margin):
+        if not (s.min_position_m - limit <= y <= s.max_position_m + limit):
             return self._fault(
                 f"position {y:.9g} m is outside the soft limits [{s.min_position_m:.9g}, "
                 f"{s.max_position_m:.9g}] m", batch, following, batch.now_s)
         if self._pending is not None:
             goal, self._pending = self._pending, None
             try:
-                self._plan(goal, batch)
+                motion = self._plan(goal, batch, start_s)
             except TrajectoryError as exc:
                 return self._fault(f"cannot plan the motion: {exc}", batch)
             reference = self._reference
             assert reference is not None
         now = batch.now_s
+        self._last_time = now
         done = reference.done(now)
         if done and self._mode is not MotionMode.HOLDING:
             self._mode = MotionMode.HOLDING
-        dt = 0.0 if self._last_time is None else max(0.0, now - self._last_time)
-        self._last_time = now
-        # Smith-style prediction: what the mover will do until this answer takes effect
-        # is the set-point already sent; the loop compares the reference there with the
-        # measurement carried forward in α (exact) and by that set-point.
-        latency = s.setpoint_latency_s
-        kappa = self.map.kappa
-        y_now = float(np.mean(batch.position_m)) + kappa * float(
-            batch.alpha[-1] - np.mean(batch.alpha))
-        y_pred = y_now + TWO_PI * kappa * self._last_f * latency
-        y_ahead, f_ff = reference.at(np.array([now + latency, now + s.setpoint_lead_s]))
-        error = float(y_ahead[0]) - y_pred
-        to_hz = 1.0 / (TWO_PI * kappa)
-        f = float(f_ff[1]) + to_hz * (s.position_gain_per_s * error
-                                       + s.integral_gain_per_s2 * self._integral)
-        limit = LOOP_AUTHORITY * s.max_step_frequency_hz
-        if abs(f) < limit:
-            self._integral += error * dt  # no integration while saturated (anti-windup)
-        f = max(-limit, min(limit, f))
-        self._last_f = f
+        _, f_now, _ = reference.state_at(now)
         if done:
             in_position = self.settle.feed(now, float(np.mean(batch.position_m))
                                            - reference.target_m)
         else:
             in_position = False
-        return ControlOutput(f, self._mode, in_position, reference.target_m, following, done)
+        return ControlOutput(f_now, self._mode, in_position, reference.target_m, following,
+                             done, motion=motion)
 
     def _fault(self, reason: str, batch: Batch, following: float = 0.0,
                at_s: float | None = None) -> ControlOutput:
         target = self._reference.target_m if self._reference is not None else float(
             batch.position_m[-1])
-        self._reference = None
+        self._reference, self._previous = None, None
         self._pending = None
-        self._integral = 0.0
         self.settle.reset()
         return ControlOutput(0.0, self._mode, False, target, following, True, fault=reason,
                              fault_time_s=batch.now_s if at_s is None else at_s)

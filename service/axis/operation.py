@@ -3,8 +3,10 @@
 ``OperationRunner.run`` is the operation task (one per axis, owned by ``Axis``, which
 hands it goals: move, jog, hold). Per telemetry batch:
 
-1. the motion controller (``service.axis.motion``, pure) answers with a step frequency,
-   which is streamed at once; a following error or a position beyond the soft limits
+1. the motion controller (``service.axis.motion``, pure) judges the batch against the
+   plan the board walks; a new goal becomes a motion queued on the board whole, ``lead``
+   ahead of its clock, with the position target its own loop tracks (board-timed motion:
+   host latency is in no loop); a following error or a position beyond the soft limits
    halts the board and ends the task with a fault;
 2. the batch goes to the window cutter (``service.axis.motion_windows``): a stretch of
    whole cycles walked in one direction, any speed profile, is handed to the update
@@ -29,6 +31,7 @@ from typing import Protocol
 
 import numpy as np
 
+from piezo_ilc.drivers.motion_feed import TimedSegment
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
@@ -41,7 +44,15 @@ from piezo_ilc.service.axis.books import TrialBooks, describe_window
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
-from piezo_ilc.service.axis.motion import Batch, ControlOutput, Goal, MotionController, MotionMode
+from piezo_ilc.service.axis.motion import (
+    TWO_PI,
+    Batch,
+    ControlOutput,
+    Goal,
+    MotionCommand,
+    MotionController,
+    MotionMode,
+)
 from piezo_ilc.service.axis.motion_windows import MotionWindows
 from piezo_ilc.service.axis.switching import TableSwitcher
 from piezo_ilc.service.axis.tasks import cancel_and_wait
@@ -66,6 +77,9 @@ GUARDED_SPEED_RATIO = 1.2
 # Below this |f_alpha| the tables do not follow f: the position loop dithers around zero
 # there, and a new selection at a stand would jump the held output for nothing.
 FOLLOW_MIN_HZ = 0.5
+# ENABLE moves the mover a little (the clamps take hold): the loop anchors on telemetry
+# taken this long after the board acknowledged it.
+ENABLE_SETTLE_S = 0.02
 
 
 class OperationEvents(Protocol):
@@ -121,6 +135,7 @@ class OperationRunner:
         self.last_fault_time_s: float | None = None  # board time of the last halt's cause
         self.updates_applied = 0  # tables switched in while walking, since construction
         self.switches: list[BankSwitch] = []  # where each update took over, walking
+        self.planned_hz = 0.0  # f the plan runs at the latest batch
 
     # -- commands (from the axis, on the loop) ------------------------------------------
     def command(self, goal: Goal) -> None:
@@ -170,10 +185,12 @@ class OperationRunner:
             self.config.name, self.config.metres_per_count, self._learning.step_size,
             self._decimation, self._live, self._observer, None,
         )
-        stream = session.telemetry()  # before enable: the first batch anchors the loop
         if not self._board.enabled:
             await session.enable()
             self._board.enabled = True
+        # the loop anchors on telemetry taken after ENABLE (enabling moves the mover)
+        enabled_at = session.board_time_now() + ENABLE_SETTLE_S
+        stream = session.telemetry()
         loop = asyncio.get_running_loop()
         mode: MotionMode | None = None
         in_position = False
@@ -189,7 +206,9 @@ class OperationRunner:
                     ) from exc
                 if self._board.estop_latched():
                     raise EStopLatched("the board's e-stop is latched (from any node)")
-                out = self._control(chunk)
+                if chunk.time_s.size == 0 or chunk.time_s[0] < enabled_at:
+                    continue
+                out = self._control(session, chunk)
                 if out is None:
                     continue
                 if out.fault is not None:
@@ -221,13 +240,28 @@ class OperationRunner:
             with contextlib.suppress(*BOARD_FAULTS):
                 self._board.set_step_frequency(0.0)
 
-    def _control(self, chunk: TelemetryBatch) -> ControlOutput | None:
+    def _control(self, session: BoardSession, chunk: TelemetryBatch) -> ControlOutput | None:
         if chunk.alpha.size == 0:
             return None
         position = chunk.counts.astype(np.float64) * self.config.metres_per_count
-        out = self.controller.step(Batch(chunk.time_s, chunk.alpha, position))
-        self._board.set_step_frequency(out.step_frequency_hz)  # sent at once
+        start_s = session.board_time_now() + session.lead_s
+        out = self.controller.step(Batch(chunk.time_s, chunk.alpha, position), start_s)
+        self.planned_hz = out.step_frequency_hz
+        if out.motion is not None and out.fault is None:
+            self._execute(session, out.motion)
         return out
+
+    def _execute(self, session: BoardSession, motion: MotionCommand) -> None:
+        """Queue ``motion`` on the board and have its loop track it onto the target."""
+        if motion.segments:
+            session.queue_motion([TimedSegment(d, f) for d, f in motion.segments],
+                                 motion.start_s)
+        s = self.settings
+        metres_per_count = self.config.metres_per_count
+        session.set_hold(round(motion.target_m / metres_per_count),
+                         round(TWO_PI * motion.kappa / metres_per_count),
+                         gain_per_s=round(s.position_gain_per_s),
+                         max_correction_hz=s.position_correction_hz)
 
     async def _halt_with(self, reason: str) -> None:
         """Following error or soft limit: f_α 0 is already out; stop, disable, fault."""
@@ -285,7 +319,7 @@ class OperationRunner:
         if verdict.kind is TrialVerdict.REVERTED:
             self.guard.reset()
             self._learning_off(verdict.reason or "divergence guard")
-        frequency = self._board.commanded_hz
+        frequency = self.planned_hz
         if closed.committed.state_id is None or not self._switcher.needed(frequency):
             windows.resume()  # same tables: the next window starts now
             return
@@ -296,7 +330,7 @@ class OperationRunner:
         try:
             await self._room_to_switch.wait()
             # an update goes in at a cycle boundary, where the windows of the learner start
-            switch = await self._switch_to(session, self._board.commanded_hz, at_boundary=True)
+            switch = await self._switch_to(session, self.planned_hz, at_boundary=True)
         finally:
             self._updating = False
         if switch is not None:

@@ -7,11 +7,14 @@ import math
 import numpy as np
 import pytest
 
+from piezo_ilc.drivers.protocol.constants import SegmentRefusal
+from piezo_ilc.drivers.protocol.motion import MotionPlan
 from piezo_ilc.service.axis.motion import (
     AlphaMap,
     Batch,
     ControlOutput,
     Goal,
+    MotionCommand,
     MotionController,
     MotionMode,
     SettleDetector,
@@ -25,13 +28,22 @@ TICK = 100  # samples per batch, 10 kHz
 
 
 class ModelActuator:
-    """y = κ_true·α + a periodic residual + noise; f takes effect at the next batch."""
+    """y = κ_true·α + a periodic residual + noise, driven as the board drives it (protocol
+    v3): a queued plan (``drivers.protocol.motion``) and the HOLD loop on the encoder."""
 
-    def __init__(self, kappa_true: float = KAPPA * 1.01, seed: int = 0) -> None:
+    def __init__(self, kappa_true: float = KAPPA * 1.01, seed: int = 0,
+                 lead_s: float = 0.25) -> None:
         self.kappa_true = kappa_true
         self.alpha = 0.0
         self.f = 0.0
         self.t = 0.0
+        self.tick = 0
+        self.lead_s = lead_s
+        self.plan = MotionPlan()
+        self.hold: MotionCommand | None = None
+        self.gain = 40.0
+        self.max_correction_hz = 2.0
+        self.y_last = 0.0
         self.jammed_at: float | None = None  # position frozen from then on
         self._y_jam = 0.0
         self.rng = np.random.default_rng(seed)
@@ -40,25 +52,48 @@ class ModelActuator:
         return self.kappa_true * alpha + 2e-9 * np.sin(alpha) + self.rng.normal(0, 1e-9,
                                                                                alpha.size)
 
+    def execute(self, motion: MotionCommand) -> None:
+        tick = round(motion.start_s * 1e4)
+        for duration_s, end_hz in motion.segments:
+            ticks = max(1, round(duration_s * 1e4))
+            assert self.plan.insert(tick, ticks, end_hz, self.tick) is SegmentRefusal.NONE
+            tick += ticks
+        self.hold = motion
+
+    def _correction_hz(self) -> float:
+        if self.hold is None:
+            return 0.0
+        per_cycle = TWO_PI * self.hold.kappa
+        reference = self.hold.target_m - per_cycle * self.plan.remaining_cycles(self.tick)
+        correction = self.gain * (reference - self.y_last) / per_cycle
+        return max(-self.max_correction_hz, min(self.max_correction_hz, correction))
+
     def batch(self) -> Batch:
-        n = np.arange(1, TICK + 1)
-        alpha = self.alpha + TWO_PI * self.f * n / 1e4
-        time_s = self.t + n / 1e4
+        f = self.plan.frequencies(self.tick, TICK) + self._correction_hz()
+        self.plan.drop_done(self.tick + TICK)
+        alpha = self.alpha + TWO_PI * np.cumsum(f) / 1e4
+        time_s = self.t + np.arange(1, TICK + 1) / 1e4
         y = self.position(alpha)
         if self.jammed_at is not None:
             y = np.where(time_s >= self.jammed_at, self._y_jam, y)
         elif self.jammed_at is None:
             self._y_jam = float(y[-1])
-        self.alpha, self.t = float(alpha[-1]), float(time_s[-1])
+        self.alpha, self.t, self.f = float(alpha[-1]), float(time_s[-1]), float(f[-1])
+        self.tick += TICK
+        self.y_last = float(y[-1])
+        self.peak_hz = max(getattr(self, "peak_hz", 0.0), float(np.max(np.abs(f))))
         return Batch(time_s, alpha, y)
 
     def run(self, controller: MotionController, seconds: float) -> list[ControlOutput]:
         outputs = []
         for _ in range(round(seconds / (TICK / 1e4))):
-            out = controller.step(self.batch())
+            out = controller.step(self.batch(), self.t + self.lead_s)
             outputs.append(out)
-            self.f = out.step_frequency_hz
+            if out.motion is not None and out.fault is None:
+                self.execute(out.motion)
             if out.fault is not None:
+                self.plan.clear()
+                self.hold = None
                 break
         return outputs
 
@@ -75,11 +110,11 @@ def test_a_move_lands_on_target_and_holds(target: float) -> None:
     controller.command(Goal(MotionMode.MOVING, target))
     outputs = plant.run(controller, 3.0)
     modes = [o.mode for o in outputs]
-    assert modes[0] is MotionMode.MOVING and modes[-1] is MotionMode.HOLDING
+    assert MotionMode.MOVING in modes and modes[-1] is MotionMode.HOLDING
     assert outputs[-1].in_position and outputs[-1].fault is None
     final = np.mean(plant.batch().position_m) - target
     assert abs(final) < 3e-9
-    assert max(abs(o.step_frequency_hz) for o in outputs) <= 21.0 * 1.25
+    assert plant.peak_hz <= 21.0 + 2.0  # the bound plus the board loop's correction limit
     done = next(i for i, o in enumerate(outputs) if o.trajectory_done)
     settled = next(i for i, o in enumerate(outputs) if o.in_position)
     assert (settled - done) * TICK / 1e4 < 0.3
