@@ -152,6 +152,9 @@ class MotionFeeder:
     def walk(self, hz: float) -> int:
         """Walk at ``hz`` from ``lead`` ahead on (0: stop there); the tick it takes effect."""
         start = self.clock.now() + self.lead_ticks
+        if self.walk_hz is not None and codec.quantize_step_frequency(hz) == self.walk_hz:
+            return start  # walking at it already (a caller repeating itself queues nothing)
+        hz = codec.quantize_step_frequency(hz)
         self._queue_at(start, [(1, hz)])
         self.walk_hz = hz if hz != 0.0 else None
         self._top_up(start)

@@ -330,6 +330,7 @@ class OperationRunner:
         try:
             await self._room_to_switch.wait()
             # an update goes in at a cycle boundary, where the windows of the learner start
+            # (_switch_to waits for room again once the tables are uploaded)
             switch = await self._switch_to(session, self.planned_hz, at_boundary=True)
         finally:
             self._updating = False
@@ -371,6 +372,11 @@ class OperationRunner:
             if not self._switcher.needed(step_frequency_hz):
                 return None
             prepared = await self._switcher.upload(session, step_frequency_hz)
+            if at_boundary:
+                # the upload took time: select only while the board walks with cycles still
+                # ahead, so a boundary comes before the motion ends (a board at rest would
+                # take the selection over at once, not at a boundary)
+                await self._room_to_switch.wait()
             at_alpha = None if at_boundary else self._live.alpha_rad
             return await bounded(
                 self._switcher.switch(session, prepared, at_alpha),
