@@ -61,6 +61,16 @@ class QueueStatus:
 
 
 @dataclass(frozen=True)
+class ControlledStop:
+    """A stop the board made on its own, seen in its heartbeat counters: between board
+    times ``since_s`` (the previous heartbeat) and ``seen_s`` (the one that showed it)."""
+
+    cause: str  # "underrun" or "host timeout"
+    since_s: float
+    seen_s: float
+
+
+@dataclass(frozen=True)
 class BoardStatus:
     """The board's latest heartbeat (STATUS with its motion, position, bank and selection
     parts)."""

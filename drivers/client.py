@@ -24,6 +24,7 @@ it on its own.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import enum
 import logging
@@ -37,6 +38,7 @@ import numpy.typing as npt
 from piezo_ilc.drivers.board_status import (
     BoardStatus,
     ClientStats,
+    ControlledStop,
     Counters,
     SelectionResult,
     UploadResult,
@@ -57,7 +59,13 @@ from piezo_ilc.drivers.errors import (
     TableMismatch,
 )
 from piezo_ilc.drivers.heartbeat_watch import HeartbeatWatch
-from piezo_ilc.drivers.motion_feed import DEFAULT_LEAD_S, FeedStats, MotionFeeder, TimedSegment
+from piezo_ilc.drivers.motion_feed import (
+    DEFAULT_LEAD_S,
+    FeedStats,
+    MotionFeeder,
+    TimedSegment,
+    TrackedTarget,
+)
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     ALPHA_SCALE_RAD,
@@ -115,6 +123,8 @@ __all__ = [  # the named timeouts (drivers.timeouts) are re-exported, as before 
 
 log = logging.getLogger(__name__)
 TWO_PI = 2.0 * math.pi
+# Controlled stops remembered (a window is judged against those of its own span).
+CONTROLLED_STOPS_KEPT = 64
 
 
 class ClientState(enum.Enum):
@@ -170,6 +180,10 @@ class BoardClient:
         self._select_lock = asyncio.Lock()
         self._table_mismatch: TableMismatch | None = None
         self._estop_latched = False
+        self._previous_status: BoardStatus | None = None
+        self.controlled_stops: collections.deque[ControlledStop] = collections.deque(
+            maxlen=CONTROLLED_STOPS_KEPT)
+        """Stops the board made on its own (underrun, host timeout), newest last."""
 
     # ---------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> Self:
@@ -339,13 +353,17 @@ class BoardClient:
         self._feeder.walk(hz)
 
     def queue_motion(self, segments: list[TimedSegment],
-                     start_time_s: float | None = None) -> float:
+                     start_time_s: float | None = None, *, streamed: bool = False,
+                     track: TrackedTarget | None = None) -> float:
         """Queue a finite motion (f linear in each segment, from the plan's f at its
         start) from ``start_time_s`` on the board's clock (None: ``lead_s`` ahead); the
-        board time it starts. It replaces what was queued from that time on."""
+        board time it starts. It replaces what was queued from that time on.
+        ``streamed``: sent ``lead`` ahead as it goes (a jog), not whole (a move);
+        ``track``: the board's own loop tracks it onto that target (HOLD, mode TRACK)."""
         self._require_connected()
         start = None if start_time_s is None else round(start_time_s * SAMPLE_RATE_HZ)
-        return self._feeder.queue(segments, start) / SAMPLE_RATE_HZ
+        return self._feeder.queue(segments, start, streamed=streamed,
+                                  track=track) / SAMPLE_RATE_HZ
 
     def set_hold(self, target_counts: int, counts_per_cycle: int, *, mode: HoldMode,
                  gain_per_s: int, max_correction_hz: float) -> None:
@@ -639,7 +657,21 @@ class BoardClient:
         for sub in list(self._telemetry_subs):
             sub.put(batch)
 
+    def _check_queue(self, previous: BoardStatus | None, status: BoardStatus) -> None:
+        """Note the controlled stops the board's queue counters show since ``previous``."""
+        if previous is None or previous.queue is None or status.queue is None:
+            return
+        for cause, before, now in (
+                ("underrun", previous.queue.underruns, status.queue.underruns),
+                ("host timeout", previous.queue.host_timeouts, status.queue.host_timeouts)):
+            if (now - before) % 256:
+                self.controlled_stops.append(ControlledStop(cause, previous.time, status.time))
+                log.warning("board made a controlled stop", extra={
+                    "node_id": self.node_id, "cause": cause, "board_time_s": status.time})
+
     def _on_status(self, status: BoardStatus, restarted: bool) -> None:
+        previous = self._previous_status
+        self._previous_status = status
         self._last_heartbeat = self._running_loop().time()
         self._bus_fault = None
         if restarted:
@@ -655,6 +687,7 @@ class BoardClient:
                 self._connected.set_result(None)
         self._check_estop(status)
         self._check_selection(status)
+        self._check_queue(previous, status)
         self._watch.feed(status, self._receiver.fresh_banks)
         for sub in list(self._status_subs):
             sub.put(status)

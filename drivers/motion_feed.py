@@ -28,11 +28,13 @@ from dataclasses import dataclass
 from piezo_ilc.drivers.errors import BusError, ProtocolError
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
+    HOLD_ID,
     HOST_ALIVE_ID,
     SAMPLE_RATE_HZ,
     SEGMENT_ID,
     SEGMENT_MAX_TICKS,
     SEGMENT_QUEUE_CAPACITY,
+    HoldMode,
     SegmentRefusal,
 )
 from piezo_ilc.drivers.protocol.motion import MotionPlan
@@ -51,6 +53,9 @@ DEFAULT_LEAD_S = 0.25
 # A long motion (a slow jog across the travel) has more pieces than the board queues: the
 # rest waits on the host and goes out as the queue drains, this many slots kept free.
 QUEUE_SLOTS_KEPT = 2
+# A top-up whose queue end is closer than this to the board's clock (or past it: the
+# host stalled and the board stopped on its own) starts afresh ``lead`` ahead instead.
+MIN_SEND_MARGIN_S = 0.02
 # Telemetry arrivals the clock estimate keeps (about 2 s of frames' worth of batches).
 CLOCK_NOTES = 64
 
@@ -92,6 +97,17 @@ class TimedSegment:
     end_hz: float
 
 
+@dataclass(frozen=True)
+class TrackedTarget:
+    """Where the board's own loop (HOLD, mode TRACK) takes a queued motion: the encoder
+    counts at its end, the counts per cycle of α, the loop's gain and correction limit."""
+
+    target_counts: int
+    counts_per_cycle: int
+    gain_per_s: int
+    max_correction_hz: float
+
+
 @dataclass
 class FeedStats:
     """What the feeder saw (for the status, the benchmarks and the tests)."""
@@ -100,10 +116,12 @@ class FeedStats:
     min_lead_s: float | None = None  # smallest lead left when a walk was topped up
     max_gap_s: float = 0.0  # largest gap between two runs of the feed task
     pieces_dropped: int = 0  # pieces of a long motion whose start passed before they went out
+    margins: deque[float] | None = None  # segment start - board clock, when each was sent
     leads: deque[float] | None = None  # recent leads at top-ups (median for the bench)
 
     def __post_init__(self) -> None:
         self.leads = deque(maxlen=4096)
+        self.margins = deque(maxlen=4096)
 
     def note_lead(self, lead_s: float) -> None:
         assert self.leads is not None
@@ -113,8 +131,9 @@ class FeedStats:
 
     def reset_window(self) -> None:
         """Start a new measurement window (the bench measures per phase)."""
-        assert self.leads is not None
+        assert self.leads is not None and self.margins is not None
         self.leads.clear()
+        self.margins.clear()
         self.min_lead_s = None
         self.max_gap_s = 0.0
 
@@ -135,6 +154,8 @@ class MotionFeeder:
         self.walk_hz: float | None = None  # a walk that goes on: top it up
         # pieces of a queued motion the board has no room for yet (start tick, ticks, end f)
         self._waiting: deque[tuple[int, int, float]] = deque()
+        self._streamed = False
+        self._track: TrackedTarget | None = None
         self.stats = FeedStats()
         self._alive_counter = 0
         self._last_alive = -math.inf
@@ -151,18 +172,32 @@ class MotionFeeder:
 
     def walk(self, hz: float) -> int:
         """Walk at ``hz`` from ``lead`` ahead on (0: stop there); the tick it takes effect."""
-        start = self.clock.now() + self.lead_ticks
+        now = self.clock.now()
+        start = now + self.lead_ticks
         if self.walk_hz is not None and codec.quantize_step_frequency(hz) == self.walk_hz:
             return start  # walking at it already (a caller repeating itself queues nothing)
+        end = self.plan.end_tick
+        if hz == 0.0 and self.walk_hz is None and (end is None or end <= now):
+            return now  # standing already: nothing to queue (nor to refuse on an idle board)
         hz = codec.quantize_step_frequency(hz)
+        self._waiting.clear()
+        self._track = None
         self._queue_at(start, [(1, hz)])
         self.walk_hz = hz if hz != 0.0 else None
         self._top_up(start)
         return start
 
-    def queue(self, segments: Sequence[TimedSegment], start_tick: int | None = None) -> int:
+    def queue(self, segments: Sequence[TimedSegment], start_tick: int | None = None, *,
+              streamed: bool = False, track: TrackedTarget | None = None) -> int:
         """Queue a finite motion from ``start_tick`` (default: ``lead`` ahead); it ends
-        where its last segment ends (the walk, if any, is over). The start tick."""
+        where its last segment ends (the walk, if any, is over). The start tick.
+
+        ``streamed``: send it only ``lead`` ahead as the board walks it (a jog: a host
+        stall longer than the lead then stops the board, as a walk's does), instead of
+        whole at once (a move: a stall during it changes nothing). ``track``: the board's
+        loop tracks the motion onto that target; sent after the segments, and for a
+        streamed motion again with each piece, aimed at where the queued part ends (the
+        board knows only what it holds)."""
         now = self.clock.now()
         start = now + self.lead_ticks if start_tick is None else start_tick
         pieces: list[tuple[int, float]] = []
@@ -171,18 +206,25 @@ class MotionFeeder:
             if not (math.isfinite(segment.duration_s) and segment.duration_s >= 0.0):
                 raise ProtocolError(f"segment duration {segment.duration_s!r} s")
             ticks = max(1, round(segment.duration_s * SAMPLE_RATE_HZ))
-            pieces.extend(_split(ticks, f, segment.end_hz))
+            longest = round(WALK_CHUNK_S * SAMPLE_RATE_HZ) if streamed else SEGMENT_MAX_TICKS
+            pieces.extend(_split(ticks, f, segment.end_hz, longest))
             f = segment.end_hz
         self.walk_hz = None
         self._waiting.clear()
+        self._streamed = streamed
+        self._track = track
         tick = start
         timed: list[tuple[int, int, float]] = []
         for duration, end_hz in pieces:
             timed.append((tick, duration, end_hz))
             tick += duration
         room = max(1, SEGMENT_QUEUE_CAPACITY - QUEUE_SLOTS_KEPT - self._kept_before(start))
+        if streamed:  # what starts within lead + two feed periods goes out now
+            horizon = now + self.lead_ticks + round(2 * FEED_PERIOD_S * SAMPLE_RATE_HZ)
+            room = min(room, max(1, sum(1 for t, _, _ in timed if t < horizon)))
         now_pieces, self._waiting = timed[:room], deque(timed[room:])
         self._queue_at(start, [(d, f) for _, d, f in now_pieces])
+        self._send_track()
         return start
 
     def forget(self) -> None:
@@ -190,11 +232,13 @@ class MotionFeeder:
         self.plan.clear()
         self.walk_hz = None
         self._waiting.clear()
+        self._track = None
 
     def stopping(self, deceleration_hz_per_s: float) -> None:
         """A STOP went out: mirror the board's ramp to 0 from now."""
         self.walk_hz = None
         self._waiting.clear()
+        self._track = None
         if self.clock.known:
             self.plan.stop_at(self.clock.now(), deceleration_hz_per_s)
         else:
@@ -240,10 +284,33 @@ class MotionFeeder:
         return sum(1 for segment in self.plan.segments if segment.start_tick < start)
 
     def _send_waiting(self) -> None:
-        self.plan.drop_done(self.clock.now())
+        now = self.clock.now()
+        self.plan.drop_done(now)
+        horizon = now + self.lead_ticks + round(2 * FEED_PERIOD_S * SAMPLE_RATE_HZ)
+        sent = False
         while self._waiting and len(self.plan) < SEGMENT_QUEUE_CAPACITY - QUEUE_SLOTS_KEPT:
+            if self._streamed and self._waiting[0][0] >= horizon:
+                break
             tick, duration, end_hz = self._waiting.popleft()
             self._queue_at(tick, [(duration, end_hz)])
+            sent = True
+        if sent:
+            self._send_track()
+
+    def _send_track(self) -> None:
+        """HOLD TRACK aimed at the end of what the board holds of the tracked motion."""
+        track = self._track
+        if track is None:
+            return
+        f = self.plan.end_hz
+        waiting_cycles = 0.0
+        for _, duration, end_hz in self._waiting:
+            waiting_cycles += 0.5 * (f + end_hz) * duration / SAMPLE_RATE_HZ
+            f = end_hz
+        target = track.target_counts - round(track.counts_per_cycle * waiting_cycles)
+        frame = codec.make_hold(target, track.counts_per_cycle, track.gain_per_s,
+                                HoldMode.TRACK, track.max_correction_hz)
+        self._send(HOLD_ID, codec.encode_hold(frame))
 
     def _top_up(self, now: int) -> None:
         """Keep a walk queued at least lead + one feed period ahead of ``now``."""
@@ -254,8 +321,11 @@ class MotionFeeder:
             self.stats.note_lead(max(0, end - now) / SAMPLE_RATE_HZ)
         horizon = now + self.lead_ticks + round(2 * FEED_PERIOD_S * SAMPLE_RATE_HZ)
         chunk = round(WALK_CHUNK_S * SAMPLE_RATE_HZ)
+        margin = round(MIN_SEND_MARGIN_S * SAMPLE_RATE_HZ)
         while (self.plan.end_tick or now) < horizon and len(self.plan) < SEGMENT_QUEUE_CAPACITY:
-            start = max(self.plan.end_tick or now, now + 1)
+            end = self.plan.end_tick
+            # a queue that ran dry (the host stalled) starts again lead ahead, from rest
+            start = end if end is not None and end >= now + margin else now + self.lead_ticks
             self._queue_at(start, [(chunk, self.walk_hz)])
 
     def _queue_at(self, start: int, pieces: Sequence[tuple[int, float]]) -> None:
@@ -269,15 +339,18 @@ class MotionFeeder:
                 raise ProtocolError(f"segment at tick {tick} not queued: {refusal.name}")
             self._send(SEGMENT_ID, codec.encode_segment(frame))
             self.stats.segments_sent += 1
+            assert self.stats.margins is not None
+            self.stats.margins.append((tick - now) / SAMPLE_RATE_HZ)
             tick += duration
 
 
-def _split(ticks: int, start_hz: float, end_hz: float) -> list[tuple[int, float]]:
-    """A linear segment of ``ticks`` as pieces of at most SEGMENT_MAX_TICKS each."""
+def _split(ticks: int, start_hz: float, end_hz: float,
+           longest: int = SEGMENT_MAX_TICKS) -> list[tuple[int, float]]:
+    """A linear segment of ``ticks`` as pieces of at most ``longest`` ticks each."""
     pieces: list[tuple[int, float]] = []
     done = 0
     while done < ticks:
-        step = min(SEGMENT_MAX_TICKS, ticks - done)
+        step = min(longest, ticks - done)
         done += step
         pieces.append((step, start_hz + (end_hz - start_hz) * done / ticks))
     return pieces

@@ -126,6 +126,7 @@ class Axis:
         # without a daemon-owned worker, learn in the loop's thread pool
         books = TrialBooks(config, ledger, observer, self.learning,
                            worker if worker is not None else LearningWorker(WorkerKind.THREAD))
+        books.interruption = self.board.interruption_between
         self._runner = CampaignRunner(
             config=config,
             ledger=ledger,
@@ -206,7 +207,7 @@ class Axis:
         operating = self._state in OPERATING
         reason = self._reason
         if reason is None and operating:
-            reason = self.operation.learning_note
+            reason = self.operation.motion_note or self.operation.learning_note
         return StatusPayload(
             actuator=self.name,
             state=self._state,

@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import BoardError
-from piezo_ilc.drivers.motion_feed import TimedSegment
+from piezo_ilc.drivers.motion_feed import TimedSegment, TrackedTarget
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     TABLE_BANKS,
@@ -150,8 +150,18 @@ class BoardSession(Protocol):
 
     def set_step_frequency(self, frequency_hz: float) -> None: ...
 
-    def queue_motion(self, segments: list[TimedSegment], start_time_s: float) -> float:
-        """Queue a planned motion from ``start_time_s`` (board clock); its start."""
+    def queue_motion(self, segments: list[TimedSegment], start_time_s: float, *,
+                     streamed: bool = False, track: TrackedTarget | None = None) -> float:
+        """Queue a planned motion from ``start_time_s`` (board clock), tracked onto
+        ``track`` by the board's own loop; its start."""
+        ...
+
+    def controlled_stops(self) -> int:
+        """Stops the board made on its own (underrun, host timeout) seen so far."""
+        ...
+
+    def last_controlled_stop(self) -> str | None:
+        """The latest of them, in words (None: none)."""
         ...
 
     def set_hold(self, target_counts: int, counts_per_cycle: int, *, gain_per_s: int,
@@ -168,6 +178,10 @@ class BoardSession(Protocol):
 
     def motion_counters(self) -> tuple[int, int]:
         """(underruns, host timeouts) the board counted, modulo 256."""
+        ...
+
+    def interruption_between(self, start_s: float, end_s: float) -> str | None:
+        """Why the board did not walk [start_s, end_s] as queued (None: it did)."""
         ...
 
     def telemetry(self) -> TelemetryStream: ...
@@ -242,8 +256,18 @@ class ClientSession:
     def set_step_frequency(self, frequency_hz: float) -> None:
         self.client.set_step_frequency(frequency_hz)
 
-    def queue_motion(self, segments: list[TimedSegment], start_time_s: float) -> float:
-        return self.client.queue_motion(segments, start_time_s)
+    def queue_motion(self, segments: list[TimedSegment], start_time_s: float, *,
+                     streamed: bool = False, track: TrackedTarget | None = None) -> float:
+        return self.client.queue_motion(segments, start_time_s, streamed=streamed,
+                                        track=track)
+
+    def controlled_stops(self) -> int:
+        return len(self.client.controlled_stops)
+
+    def last_controlled_stop(self) -> str | None:
+        stops = self.client.controlled_stops
+        return None if not stops else (f"{stops[-1].cause} at board time "
+                                       f"{stops[-1].seen_s:.3f} s")
 
     def set_hold(self, target_counts: int, counts_per_cycle: int, *, gain_per_s: int,
                  max_correction_hz: float) -> None:
@@ -262,6 +286,14 @@ class ClientSession:
         status = self.client.status
         queue = None if status is None else status.queue
         return (0, 0) if queue is None else (queue.underruns, queue.host_timeouts)
+
+    def interruption_between(self, start_s: float, end_s: float) -> str | None:
+        for stop in self.client.controlled_stops:
+            if stop.seen_s >= start_s and stop.since_s <= end_s:
+                return (f"refused: the board stopped on its own ({stop.cause}) during the "
+                        f"window, between board times {stop.since_s:.3f} and "
+                        f"{stop.seen_s:.3f} s: it did not walk what was queued")
+        return None
 
     def telemetry(self) -> TelemetryStream:
         return self.client.telemetry()
@@ -337,6 +369,12 @@ class AxisBoard:
         self.commanded_hz = frequency_hz
         if self.session is not None:
             self.session.set_step_frequency(frequency_hz)
+
+    def interruption_between(self, start_s: float, end_s: float) -> str | None:
+        """Why the board did not walk [start_s, end_s] (board clock) as queued: a
+        controlled stop of its own in that span (None: there was none)."""
+        return None if self.session is None else self.session.interruption_between(
+            start_s, end_s)
 
     def faults(self) -> list[str]:
         """Fault bits latched on the board, as its latest heartbeat reports them."""

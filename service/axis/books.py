@@ -13,7 +13,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,6 +155,10 @@ class TrialBooks:
         self._learning = learning
         self._worker = worker
         self.table_crc: int | None = None  # the tables the board runs, as last confirmed
+        # why the board did not run a window as planned (a controlled stop of its own:
+        # queue underrun, host timeout) between two board times; None: it did
+        self.interruption: Callable[[float, float], str | None] | None = None
+        self.interrupted_windows = 0  # windows refused for it, since construction
 
     async def _learn(
         self, data: TrialData, kind: WindowKind
@@ -256,6 +260,9 @@ class TrialBooks:
         learning = self._learning
         began = time.monotonic()
         counts = WindowCounts(data.samples_received, data.samples_lost, data.alpha_span_rad)
+        if refusal is None and self.interruption is not None and data.time_s.size:
+            refusal = self.interruption(float(data.time_s[0]), float(data.time_s[-1]))
+            self.interrupted_windows += refusal is not None
         if refusal is None:
             refusal = screen(counts, self.limits)
         update: LearnedUpdate | None = None

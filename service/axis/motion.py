@@ -129,6 +129,7 @@ class MotionCommand:
     segments: tuple[tuple[float, float], ...]
     target_m: float
     kappa: float
+    streamed: bool = False  # a jog: queued lead ahead as it goes, not whole
 
 
 @dataclass(frozen=True)
@@ -324,7 +325,8 @@ class MotionController:
             PlanRecord(goal.mode, target, y0, start_s, start_s + trajectory.duration_s)
         )
         segments = tuple((seg.duration_s, seg.end_hz) for seg in trajectory.segments)
-        return MotionCommand(start_s, segments, target, kappa)
+        return MotionCommand(start_s, segments, target, kappa,
+                             streamed=goal.mode is MotionMode.JOGGING)
 
     def _reference_at(self, times: FloatArray) -> FloatArray:
         """y_ref at board times: the previous plan before the current one starts."""

@@ -26,18 +26,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from typing import Protocol
 
 import numpy as np
 
-from piezo_ilc.drivers.motion_feed import TimedSegment
+from piezo_ilc.drivers.motion_feed import TimedSegment, TrackedTarget
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
     AxisBoard,
     BankSwitch,
     BoardSession,
+    TelemetryStream,
     bounded,
 )
 from piezo_ilc.service.axis.books import TrialBooks, describe_window
@@ -80,6 +82,12 @@ FOLLOW_MIN_HZ = 0.5
 # ENABLE moves the mover a little (the clamps take hold): the loop anchors on telemetry
 # taken this long after the board acknowledged it.
 ENABLE_SETTLE_S = 0.02
+# A stop the board makes on its own shows in its next heartbeat: a following error is
+# judged after waiting this long for it (one heartbeat period and a margin).
+STOP_REPORT_WAIT_S = 0.08
+# After a stop of the board's own, the loop re-anchors on telemetry this close to the
+# board's clock (a batch takes one board tick, 10 ms, plus the bus to arrive).
+STALE_MARGIN_S = 0.03
 
 
 class OperationEvents(Protocol):
@@ -136,9 +144,13 @@ class OperationRunner:
         self.updates_applied = 0  # tables switched in while walking, since construction
         self.switches: list[BankSwitch] = []  # where each update took over, walking
         self.planned_hz = 0.0  # f the plan runs at the latest batch
+        self._stale_before_s = -math.inf  # batches ending earlier are not judged
+        self.motion_note: str | None = None  # the board's latest stop of its own, in words
+        self.controlled_stops = 0  # stops the board made on its own during this operation
 
     # -- commands (from the axis, on the loop) ------------------------------------------
     def command(self, goal: Goal) -> None:
+        self.motion_note = None  # a new goal: the last stop of the board's own is history
         self.controller.command(goal)
 
     def refusal(self, target_m: float, max_hz: float | None) -> str | None:
@@ -194,24 +206,29 @@ class OperationRunner:
         loop = asyncio.get_running_loop()
         mode: MotionMode | None = None
         in_position = False
+        seen_stops = session.controlled_stops()
         try:
             while True:
-                try:
-                    async with asyncio.timeout(TELEMETRY_SILENCE_S):
-                        chunk = await anext(stream)
-                except TimeoutError as exc:
-                    raise TelemetryStalled(
-                        f"no telemetry for {TELEMETRY_SILENCE_S:g} s while holding the "
-                        "position loop"
-                    ) from exc
+                chunk = await self._next_batch(stream, loop)
                 if self._board.estop_latched():
                     raise EStopLatched("the board's e-stop is latched (from any node)")
                 if chunk.time_s.size == 0 or chunk.time_s[0] < enabled_at:
+                    continue  # before ENABLE took hold, or from before a stop of the board's
+                if chunk.time_s[-1] < self._stale_before_s:
+                    continue
+                if session.controlled_stops() > seen_stops:
+                    seen_stops = self._board_stopped(session)
                     continue
                 out = self._control(session, chunk)
                 if out is None:
                     continue
                 if out.fault is not None:
+                    # a stop the board made on its own shows in the next heartbeat (50 ms):
+                    # the mover left its reference because of it, not a jam
+                    await asyncio.sleep(STOP_REPORT_WAIT_S)
+                    if session.controlled_stops() > seen_stops:
+                        seen_stops = self._board_stopped(session)
+                        continue
                     self.last_fault_time_s = out.fault_time_s
                     await self._halt_with(out.fault)
                     return
@@ -240,6 +257,25 @@ class OperationRunner:
             with contextlib.suppress(*BOARD_FAULTS):
                 self._board.set_step_frequency(0.0)
 
+    async def _next_batch(self, stream: TelemetryStream,
+                          loop: asyncio.AbstractEventLoop) -> TelemetryBatch:
+        """The next telemetry batch; TelemetryStalled after TELEMETRY_SILENCE_S without one.
+        A wait the host itself overran (its loop stalled: the timer fired late) is no
+        silence of the board: the batches that came meanwhile are read first."""
+        while True:
+            began = loop.time()
+            try:
+                async with asyncio.timeout(TELEMETRY_SILENCE_S):
+                    return await anext(stream)
+            except TimeoutError as exc:
+                if loop.time() - began > 2 * TELEMETRY_SILENCE_S:
+                    await asyncio.sleep(0)  # let the receiver's pending drain run
+                    continue
+                raise TelemetryStalled(
+                    f"no telemetry for {TELEMETRY_SILENCE_S:g} s while holding the "
+                    "position loop"
+                ) from exc
+
     def _control(self, session: BoardSession, chunk: TelemetryBatch) -> ControlOutput | None:
         if chunk.alpha.size == 0:
             return None
@@ -247,21 +283,41 @@ class OperationRunner:
         start_s = session.board_time_now() + session.lead_s
         out = self.controller.step(Batch(chunk.time_s, chunk.alpha, position), start_s)
         self.planned_hz = out.step_frequency_hz
+        self._board.commanded_hz = out.step_frequency_hz  # the status shows the plan's f
         if out.motion is not None and out.fault is None:
             self._execute(session, out.motion)
         return out
 
     def _execute(self, session: BoardSession, motion: MotionCommand) -> None:
         """Queue ``motion`` on the board and have its loop track it onto the target."""
-        if motion.segments:
-            session.queue_motion([TimedSegment(d, f) for d, f in motion.segments],
-                                 motion.start_s)
         s = self.settings
         metres_per_count = self.config.metres_per_count
-        session.set_hold(round(motion.target_m / metres_per_count),
-                         round(TWO_PI * motion.kappa / metres_per_count),
-                         gain_per_s=round(s.position_gain_per_s),
-                         max_correction_hz=s.position_correction_hz)
+        track = TrackedTarget(round(motion.target_m / metres_per_count),
+                              round(TWO_PI * motion.kappa / metres_per_count),
+                              round(s.position_gain_per_s), s.position_correction_hz)
+        if motion.segments:
+            session.queue_motion([TimedSegment(d, f) for d, f in motion.segments],
+                                 motion.start_s, streamed=motion.streamed, track=track)
+        else:
+            session.set_hold(track.target_counts, track.counts_per_cycle,
+                             gain_per_s=track.gain_per_s,
+                             max_correction_hz=track.max_correction_hz)
+
+    def _board_stopped(self, session: BoardSession) -> int:
+        """The board stopped on its own (its queue ran dry, or the host was silent too
+        long): hold where it stands, say why; the operation goes on. The stops seen."""
+        what = session.last_controlled_stop()
+        self.controlled_stops += 1
+        self.motion_note = (f"the board stopped on its own ({what}): the host was late by "
+                            f"more than the lead of {session.lead_s:g} s; holding where it "
+                            "stopped, the next command walks again")
+        log.warning("board stopped on its own", extra={"axis": self.config.name,
+                                                       "reason": self.motion_note})
+        self.controller.forget()  # re-anchored on the next batch, where the mover stands
+        # batches still queued from before (the host stalled) show where it was, not is
+        self._stale_before_s = session.board_time_now() - STALE_MARGIN_S
+        self._events.changed()
+        return session.controlled_stops()
 
     async def _halt_with(self, reason: str) -> None:
         """Following error or soft limit: f_α 0 is already out; stop, disable, fault."""
