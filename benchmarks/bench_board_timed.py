@@ -12,7 +12,11 @@ daemon, from learned tables:
 2. A host stall longer than the lead: the daemon's event loop blocked for 1 s mid-jog;
    the board's controlled stop (its cause, the deceleration measured on its telemetry, the
    largest α step across it: no jump), the axis status, and a move after it.
-3. E-stop mid-move: the query's time to the ESTOP frame on the bus (the virtual bus's own
+3. The paper's 20-trial campaign (1, 10, 21, 17 Hz), walking through: RMS(e) and
+   RMS(e_td) over their noise floors at each f at the end, the board's controlled stops,
+   windows refused for them and windows learned across one (from the ledger's raw samples
+   against the board's own record of its stops), duty (recorded / wall).
+4. E-stop mid-move: the query's time to the ESTOP frame on the bus (the virtual bus's own
    time stamp of the frame, taken as it is sent: a listener thread's wake-up is not in it).
 
 Run: .venv/bin/python benchmarks/bench_board_timed.py [--moves N] [--load N|0] [--quiet-only]
@@ -109,6 +113,54 @@ async def stall(label: str) -> None:
 
 
 
+async def campaign(label: str) -> None:
+    from piezo_ilc.service.api.models import AxisState
+    from piezo_ilc.service.experiments.analysis import noise_floors
+    from piezo_ilc.service.ledger import Ledger, WindowKind
+    from piezo_ilc.sim_bus.plant import load_actuator
+    from tests.rig import boards, daemon_config, running_daemon, wait_state
+
+    with tempfile.TemporaryDirectory() as tmp, boards(1, seed=3) as (channel, (b,)):
+        config = daemon_config(Path(tmp), [{
+            "name": "x", "node_id": 1, "fd": True, "autostart": True,
+            "bus": {"interface": "virtual", "channel": channel, "fd": True}}])
+        async with running_daemon(config) as (daemon, recorder):
+            axis = daemon.axes["x"]
+            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED,
+                             timeout_s=600.0)
+            state, reason = axis.state.value, axis.reason
+            timing = axis.campaign_timing
+            refused_for_stops = axis.operation._books.interrupted_windows
+        stops = [tick / 1e4 for tick, _ in b.controlled_stops]
+        ledger = Ledger(Path(tmp) / "ledger.sqlite3", read_only=True)
+        try:
+            rows = ledger.trial_rows("x", 100, WindowKind.CAMPAIGN)
+            across = 0
+            for row in rows:
+                raw = ledger.raw_samples(row.id)
+                if raw is None or not row.update_applied:
+                    continue
+                t0, t1 = float(raw.time_s[0]), float(raw.time_s[-1])
+                across += any(t0 <= t <= t1 for t in stops)
+        finally:
+            ledger.close()
+    trials = recorder.trials_of("x")
+    params = load_actuator("default")
+    print(f"3. [{label}] the 20-trial campaign: ended {state} ({reason}); duty "
+          f"{timing.recorded_s:.1f} s recorded in {timing.wall_s:.1f} s = "
+          f"{timing.recorded_s / timing.wall_s:.1%}")
+    print(f"   board's own stops {len(stops)}, windows refused for them "
+          f"{refused_for_stops}, windows learned across one {across}")
+    print("   f[Hz]  RMS(e)/floor  RMS(e_td)/floor  (the last visit of each)")
+    for t in trials[-4:]:
+        if t.metrics is None:
+            continue
+        floors = noise_floors(params, t.mean_step_frequency_hz, t.samples_received / 1e4,
+                              seed=11)
+        print(f"   {t.mean_step_frequency_hz:5.1f}  {t.metrics.rms_error_m / floors.error:12.2f}"
+              f"  {t.metrics.rms_trend_deviation_m / floors.trend_deviation:15.3f}")
+
+
 async def estop(label: str, count: int) -> None:
     import can
 
@@ -144,7 +196,7 @@ async def estop(label: str, count: int) -> None:
             finally:
                 notifier.stop()
                 listener.shutdown()
-    print(f"3. [{label}] e-stop mid-move, query -> ESTOP frame on the bus ({count} runs): "
+    print(f"4. [{label}] e-stop mid-move, query -> ESTOP frame on the bus ({count} runs): "
           f"median {1e3 * statistics.median(latencies):.2f} ms, max "
           f"{1e3 * max(latencies):.2f} ms (requirement 20 ms)")
 
@@ -152,6 +204,8 @@ async def estop(label: str, count: int) -> None:
 async def condition(args: argparse.Namespace, label: str) -> None:
     await moves(args.moves, label)
     await stall(label)
+    if not args.no_campaign:
+        await campaign(label)
     await estop(label, args.estops)
 
 
@@ -166,6 +220,7 @@ def main() -> int:
     parser.add_argument("--load", type=int, default=default_processes(),
                         help="busy processes of the loaded run (default 2 x cores)")
     parser.add_argument("--quiet-only", action="store_true")
+    parser.add_argument("--no-campaign", action="store_true")
     parser.add_argument("--loaded-only", action="store_true")
     args = parser.parse_args()
     if not args.loaded_only:

@@ -342,15 +342,18 @@ class BoardClient:
             sub.put(self._table_mismatch)
         return sub
 
-    def set_step_frequency(self, hz: float) -> None:
+    def set_step_frequency(self, hz: float, at_time_s: float | None = None) -> float | None:
         """Walk at f_alpha ``hz`` from ``lead_s`` ahead of the board's clock on (0: stand
-        there); the queue is kept topped up while the walk goes on."""
+        there), or from board time ``at_time_s`` if that is still ahead; the queue is kept
+        topped up while the walk goes on. The board time [s] it takes effect (None:
+        nothing was queued, the board's clock is not known yet)."""
         codec.make_segment(0, 1, hz)  # validation: finite, within range (ProtocolError)
         self._require_open()
         if hz == 0.0 and not self._receiver.clock.known:
             self._feeder.forget()  # nothing can be queued yet, so nothing walks
-            return
-        self._feeder.walk(hz)
+            return None
+        at_tick = None if at_time_s is None else round(at_time_s * SAMPLE_RATE_HZ)
+        return self._feeder.walk(hz, at_tick) / SAMPLE_RATE_HZ
 
     def queue_motion(self, segments: list[TimedSegment],
                      start_time_s: float | None = None, *, streamed: bool = False,
@@ -666,6 +669,9 @@ class BoardClient:
                 ("host timeout", previous.queue.host_timeouts, status.queue.host_timeouts)):
             if (now - before) % 256:
                 self.controlled_stops.append(ControlledStop(cause, previous.time, status.time))
+                decel = (DEFAULT_DECELERATION_HZ_PER_S if self.motion_config is None
+                         else self.motion_config.deceleration_hz_per_s)
+                self._feeder.board_stopped(round(previous.time * SAMPLE_RATE_HZ), decel)
                 log.warning("board made a controlled stop", extra={
                     "node_id": self.node_id, "cause": cause, "board_time_s": status.time})
 

@@ -156,6 +156,7 @@ class MotionFeeder:
         self._waiting: deque[tuple[int, int, float]] = deque()
         self._streamed = False
         self._track: TrackedTarget | None = None
+        self._walk_since = 0  # the tick the current walk's f took effect
         self.stats = FeedStats()
         self._alive_counter = 0
         self._last_alive = -math.inf
@@ -170,15 +171,22 @@ class MotionFeeder:
         """f the queue runs at the far end of what it holds (what the host asked for)."""
         return self.walk_hz if self.walk_hz is not None else self.plan.end_hz
 
-    def walk(self, hz: float) -> int:
-        """Walk at ``hz`` from ``lead`` ahead on (0: stop there); the tick it takes effect."""
+    def walk(self, hz: float, at_tick: int | None = None) -> int:
+        """Walk at ``hz`` from ``lead`` ahead on (0: stop there), or from ``at_tick`` when
+        that is later (a change scheduled ahead: the end of a trial); the tick it takes
+        effect."""
         now = self.clock.now()
         start = now + self.lead_ticks
+        if at_tick is not None and at_tick > now + round(MIN_SEND_MARGIN_S * SAMPLE_RATE_HZ):
+            start = at_tick
         if self.walk_hz is not None and codec.quantize_step_frequency(hz) == self.walk_hz:
-            return start  # walking at it already (a caller repeating itself queues nothing)
+            return self._walk_since  # walking at it already: a repeat queues nothing
         end = self.plan.end_tick
         if hz == 0.0 and self.walk_hz is None and (end is None or end <= now):
             return now  # standing already: nothing to queue (nor to refuse on an idle board)
+        self._walk_since = start
+        if self.walk_hz is not None:  # the walk goes on at its f up to the change
+            self._extend_walk(start, now)
         hz = codec.quantize_step_frequency(hz)
         self._waiting.clear()
         self._track = None
@@ -243,6 +251,14 @@ class MotionFeeder:
             self.plan.stop_at(self.clock.now(), deceleration_hz_per_s)
         else:
             self.plan.clear()
+
+    def board_stopped(self, tick: int, deceleration_hz_per_s: float) -> None:
+        """The board stopped on its own by ``tick`` (underrun, host timeout): the mirror
+        ramps down there too; a finite motion is void, a walk starts again lead ahead
+        (its next top-up finds the queue dry)."""
+        self._waiting.clear()
+        self._track = None
+        self.plan.stop_at(min(tick, self.clock.now()), deceleration_hz_per_s)
 
     def lead_now_s(self) -> float:
         """How far ahead of the board's clock the queue reaches now (0: empty)."""
@@ -311,6 +327,15 @@ class MotionFeeder:
         frame = codec.make_hold(target, track.counts_per_cycle, track.gain_per_s,
                                 HoldMode.TRACK, track.max_correction_hz)
         self._send(HOLD_ID, codec.encode_hold(frame))
+
+    def _extend_walk(self, until: int, now: int) -> None:
+        """Queue the current walk's f up to ``until`` (a change scheduled beyond the end)."""
+        assert self.walk_hz is not None
+        chunk = round(WALK_CHUNK_S * SAMPLE_RATE_HZ)
+        while (self.plan.end_tick or now) < until and len(self.plan) < SEGMENT_QUEUE_CAPACITY - 1:
+            end = self.plan.end_tick
+            start = end if end is not None and end > now else now + self.lead_ticks
+            self._queue_at(start, [(chunk, self.walk_hz)])
 
     def _top_up(self, now: int) -> None:
         """Keep a walk queued at least lead + one feed period ahead of ``now``."""

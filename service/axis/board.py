@@ -148,7 +148,11 @@ class BoardSession(Protocol):
 
     async def clear_fault(self) -> None: ...
 
-    def set_step_frequency(self, frequency_hz: float) -> None: ...
+    def set_step_frequency(self, frequency_hz: float,
+                           at_time_s: float | None = None) -> float | None:
+        """Walk at ``frequency_hz`` (queued lead ahead, or from ``at_time_s`` on the board's
+        clock when that is later); the board time it takes effect."""
+        ...
 
     def queue_motion(self, segments: list[TimedSegment], start_time_s: float, *,
                      streamed: bool = False, track: TrackedTarget | None = None) -> float:
@@ -253,8 +257,9 @@ class ClientSession:
     async def clear_fault(self) -> None:
         await self.client.clear_fault()
 
-    def set_step_frequency(self, frequency_hz: float) -> None:
-        self.client.set_step_frequency(frequency_hz)
+    def set_step_frequency(self, frequency_hz: float,
+                           at_time_s: float | None = None) -> float | None:
+        return self.client.set_step_frequency(frequency_hz, at_time_s)
 
     def queue_motion(self, segments: list[TimedSegment], start_time_s: float, *,
                      streamed: bool = False, track: TrackedTarget | None = None) -> float:
@@ -338,6 +343,8 @@ class AxisBoard:
         self.enabled = False
         self.running_crc: int | None = None  # CRC of the tables the board runs, as confirmed
         self.commanded_hz = 0.0  # the step frequency last sent
+        # board time the commanded step frequency takes effect (queued lead ahead)
+        self.frequency_effective_s = -math.inf
 
     async def connect(self) -> BoardSession:
         """The open session, opened now if there is none (BOARD_FAULTS when away)."""
@@ -364,17 +371,29 @@ class AxisBoard:
             raise
         return session
 
-    def set_step_frequency(self, frequency_hz: float) -> None:
-        """Stream ``frequency_hz`` from now on (kept as the commanded value without a session)."""
+    def set_step_frequency(self, frequency_hz: float, at_time_s: float | None = None) -> None:
+        """Walk at ``frequency_hz`` from now (lead ahead) or from board time ``at_time_s``
+        (kept as the commanded value without a session)."""
         self.commanded_hz = frequency_hz
         if self.session is not None:
-            self.session.set_step_frequency(frequency_hz)
+            effective = self.session.set_step_frequency(frequency_hz, at_time_s)
+            if effective is not None:
+                self.frequency_effective_s = effective
 
     def interruption_between(self, start_s: float, end_s: float) -> str | None:
         """Why the board did not walk [start_s, end_s] (board clock) as queued: a
         controlled stop of its own in that span (None: there was none)."""
         return None if self.session is None else self.session.interruption_between(
             start_s, end_s)
+
+    def board_time_now(self) -> float | None:
+        """The board's clock now [s] (None without a session or before its telemetry)."""
+        if self.session is None:
+            return None
+        try:
+            return self.session.board_time_now()
+        except BoardError:
+            return None
 
     def faults(self) -> list[str]:
         """Fault bits latched on the board, as its latest heartbeat reports them."""

@@ -30,6 +30,7 @@ from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
 from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ, TELEMETRY_CLASSIC_DECIMATION
+from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
@@ -73,6 +74,9 @@ MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the 
 # visit). The lead-ins are short because they cost wall time (a whole cycle after every
 # switch: recorded 92.5 % -> 75 % of the default campaign).
 LEAD_IN_CYCLES = 0.25  # from standing
+# The next trial's f is queued for the board time the current one ends once that is this
+# close: inside the motion lead's reach, early enough for a loaded host (0.5 s).
+SCHEDULE_AHEAD_S = 0.5
 SWITCH_LEAD_IN_CYCLES = 0.2  # after new tables took over while walking
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
@@ -595,17 +599,22 @@ class CampaignRunner:
         lead_in_cycles = LEAD_IN_CYCLES
         if walking:
             lead_in_cycles = SWITCH_LEAD_IN_CYCLES if start_alpha != FIRST_SAMPLE else 0.0
-        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
-                                 lead_in_rad=TWO_PI * lead_in_cycles)
         run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
-        if not walking:
-            board.set_step_frequency(profile.initial_hz)
         if not board.enabled:
             await session.enable()
             board.enabled = True
+        if not walking:  # queued once enabled: a board not enabled refuses motion
+            board.set_step_frequency(profile.initial_hz)
+        # the trial's f is queued on the board lead ahead: no sample before it is the trial's
+        recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
+                                 lead_in_rad=TWO_PI * lead_in_cycles,
+                                 not_before_s=board.frequency_effective_s)
         profile_t0: float | None = None  # board time of the trial's first sample
+        # a steady trial's end is known ahead: the next f is queued for that board time
+        steady = profile.initial_hz == profile.final_hz and len(profile.segments) == 1
+        scheduled = False
         following: asyncio.Task[None] | None = None  # the tables following f across knots
         publisher = TelemetryPublisher(
             self.config.name,
@@ -630,7 +639,11 @@ class CampaignRunner:
                             profile_t0 = float(chunk.time_s[0]) if first is None else first
                         elapsed = float(chunk.time_s[-1]) - profile_t0
                         frequency = float(profile.frequency_at(elapsed))
-                        board.set_step_frequency(frequency)
+                        if not scheduled:
+                            board.set_step_frequency(frequency)
+                            if steady and after_hz != 0.0:  # the last trial walks on
+                                scheduled = self._schedule_after(recorder, chunk, frequency,
+                                                                 after_hz)
                         following = self._follow(session, frequency, following)
                     publisher.feed(chunk, loop.time())
                     if done:
@@ -641,10 +654,27 @@ class CampaignRunner:
             ) from exc
         finally:
             with contextlib.suppress(*BOARD_FAULTS):
-                # walk on while the next tables are learned (or stand, on any failure)
-                board.set_step_frequency(after_hz if recorder.done else 0.0)
+                # walk on while the next tables are learned (or stand, on any failure);
+                # a change already queued for the trial's end is not repeated
+                if not (scheduled and recorder.done):
+                    board.set_step_frequency(after_hz if recorder.done else 0.0)
             await cancel_and_wait(following)
         return recorder.result()
+
+    def _schedule_after(self, recorder: TrialRecorder, chunk: TelemetryBatch,
+                        frequency_hz: float, after_hz: float) -> bool:
+        """Queue ``after_hz`` for the board time the steady trial's window ends, once that
+        is within the lead (walking through: the board changes f exactly there, no time
+        at the old f is lost); True once queued."""
+        end_alpha, now = recorder.end_alpha, self._board.board_time_now()
+        if end_alpha is None or now is None or frequency_hz == 0.0:
+            return False
+        to_go = (end_alpha - float(chunk.alpha[-1])) / (TWO_PI * frequency_hz)
+        end_s = float(chunk.time_s[-1]) + max(0.0, to_go)
+        if end_s - now > SCHEDULE_AHEAD_S:
+            return False
+        self._board.set_step_frequency(after_hz, at_time_s=end_s)
+        return True
 
     def _follow(
         self, session: BoardSession, frequency_hz: float, pending: asyncio.Task[None] | None

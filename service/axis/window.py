@@ -75,6 +75,10 @@ class TrialRecorder:
         Walk this far past ``start_alpha`` (with ``FIRST_SAMPLE``: past where the mover
         stood) before the window starts: a lead-in, so that the window does not hold the
         transient of starting or of new tables. Not with ``start_alpha`` None.
+    not_before_s : float, optional
+        Board time before which no sample is in the window: where the trial's step
+        frequency takes effect on the board (its motion is queued ahead, protocol v3).
+        A start angle already passed by then moves to a lead-in after it.
     """
 
     def __init__(
@@ -84,6 +88,7 @@ class TrialRecorder:
         start_alpha: float | None = None,
         direction: int = 1,
         lead_in_rad: float = 0.0,
+        not_before_s: float = -math.inf,
     ) -> None:
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
@@ -99,7 +104,10 @@ class TrialRecorder:
             raise ValueError("a lead-in needs a start_alpha (or FIRST_SAMPLE)")
         if start_alpha is not None and math.isfinite(start_alpha):
             start_alpha += direction * lead_in_rad
+        if math.isnan(not_before_s):
+            raise ValueError("not_before_s must not be NaN")
         self.lead_in_rad = lead_in_rad
+        self.not_before_s = not_before_s
         self.cycles = cycles
         self.block_size = block_size
         self.direction = direction
@@ -121,6 +129,11 @@ class TrialRecorder:
     @property
     def start_alpha(self) -> float | None:
         return self._start_alpha
+
+    @property
+    def end_alpha(self) -> float | None:
+        """α [rad] where the window ends, once started."""
+        return self._end_alpha
 
     @property
     def first_time_s(self) -> float | None:
@@ -175,6 +188,16 @@ class TrialRecorder:
         if walked[0] < self._last_alpha - 1e-9 or np.any(np.diff(walked) < -1e-9):
             raise TrialDataError("alpha ran backwards inside a trial (unwrapped alpha expected)")
         self._last_alpha = float(walked[-1])
+        if self._start_alpha is None and t[-1] < self.not_before_s:
+            return False  # the trial's f is not on the board yet
+        if self._start_alpha is None and t[0] < self.not_before_s:
+            keep = int(np.searchsorted(t, self.not_before_s))
+            t, a, c, walked = t[keep:], a[keep:], c[keep:], walked[keep:]
+            q = None if q is None else q[keep:]
+            boundary = self._boundary
+            if boundary is not None and math.isfinite(boundary) and walked[0] > d * boundary:
+                # the start angle passed before the f took effect: a lead-in from there
+                self._boundary = float(a[0]) + d * self.lead_in_rad
         if self._start_alpha is None:
             if self._boundary is None:
                 # The first multiple of 2π at or beyond the first sample seen; fixed once,

@@ -158,8 +158,8 @@ class FakeSession:
     async def clear_fault(self) -> None:
         self.log.append("clear_fault")
 
-    def set_step_frequency(self, frequency_hz: float) -> None:
-        pass
+    def set_step_frequency(self, frequency_hz: float) -> float | None:
+        return None
 
     def telemetry(self) -> _Stream:
         return _Stream(BoardLost("no heartbeat for 1 s"))
