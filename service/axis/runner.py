@@ -23,12 +23,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
+from piezo_ilc.drivers.motion_feed import TimedSegment
 from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ, TELEMETRY_CLASSIC_DECIMATION
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import SetParams
@@ -41,7 +43,7 @@ from piezo_ilc.service.axis.board import (
     bounded,
 )
 from piezo_ilc.service.axis.books import TrialBooks, replay_guard
-from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
+from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
@@ -605,15 +607,20 @@ class CampaignRunner:
         if not board.enabled:
             await session.enable()
             board.enabled = True
-        if not walking:  # queued once enabled: a board not enabled refuses motion
+        steady = profile.initial_hz == profile.final_hz and len(profile.segments) == 1
+        profile_start_s: float | None = None
+        if not steady:
+            # a varying profile is queued on the board whole, from lead ahead: it runs on
+            # the board's clock, and the window is cut from what it ran
+            profile_start_s = self._queue_profile(session, profile)
+        elif not walking:  # queued once enabled: a board not enabled refuses motion
             board.set_step_frequency(profile.initial_hz)
         # the trial's f is queued on the board lead ahead: no sample before it is the trial's
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
                                  lead_in_rad=TWO_PI * lead_in_cycles,
                                  not_before_s=board.frequency_effective_s)
-        profile_t0: float | None = None  # board time of the trial's first sample
+        profile_t0 = profile_start_s  # board time of the profile's t = 0
         # a steady trial's end is known ahead: the next f is queued for that board time
-        steady = profile.initial_hz == profile.final_hz and len(profile.segments) == 1
         scheduled = False
         following: asyncio.Task[None] | None = None  # the tables following f across knots
         publisher = TelemetryPublisher(
@@ -639,7 +646,7 @@ class CampaignRunner:
                             profile_t0 = float(chunk.time_s[0]) if first is None else first
                         elapsed = float(chunk.time_s[-1]) - profile_t0
                         frequency = float(profile.frequency_at(elapsed))
-                        if not scheduled:
+                        if steady and not scheduled:
                             board.set_step_frequency(frequency)
                             if steady and after_hz != 0.0:  # the last trial walks on
                                 scheduled = self._schedule_after(recorder, chunk, frequency,
@@ -660,6 +667,22 @@ class CampaignRunner:
                     board.set_step_frequency(after_hz if recorder.done else 0.0)
             await cancel_and_wait(following)
         return recorder.result()
+
+    def _queue_profile(self, session: BoardSession, profile: FAlphaProfile) -> float:
+        """Queue a varying f_α profile from ``lead`` ahead, then walk on at its last f
+        (until the window is complete); the board time the profile starts."""
+        segments: list[TimedSegment] = []
+        f = math.nan
+        for segment in profile.segments:
+            if segment.start_hz != f:  # a jump: one board tick
+                segments.append(TimedSegment(1.0 / SAMPLE_RATE_HZ, segment.start_hz))
+            segments.append(TimedSegment(segment.duration_s, segment.end_hz))
+            f = segment.end_hz
+        start_s = session.queue_motion(segments, session.board_time_now() + session.lead_s)
+        self._board.frequency_effective_s = start_s
+        self._board.set_step_frequency(profile.final_hz, at_time_s=start_s + profile.duration_s)
+        self._board.frequency_effective_s = start_s
+        return start_s
 
     def _schedule_after(self, recorder: TrialRecorder, chunk: TelemetryBatch,
                         frequency_hz: float, after_hz: float) -> bool:

@@ -19,6 +19,7 @@ from piezo_ilc.service.config import (
     DaemonConfig,
     DivergenceSettings,
     LedgerSettings,
+    MotionSettings,
     OperationSettings,
     load_config,
 )
@@ -34,6 +35,7 @@ SECTIONS: dict[str, type[BaseModel]] = {
     "actuators.bus": BusSettings,
     "actuators.campaign": CampaignSettings,
     "actuators.divergence": DivergenceSettings,
+    "actuators.motion": MotionSettings,
     "actuators.operation": OperationSettings,
     "actuators.learning": LearningSettings,
 }
