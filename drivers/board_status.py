@@ -140,6 +140,7 @@ class ClientStats:
     isotp_errors: int = 0
     foreign_upload_results: int = 0  # verdicts not matching the transfer in flight
     uploads_unconfirmed: int = 0
+    upload_retries: int = 0  # transfers sent again after a late flow control
     table_mismatches: int = 0  # heartbeats starting a run of a selection CRC not activated
     estops_seen: int = 0  # e-stop latches seen set (from any node)
 

@@ -599,7 +599,13 @@ class BoardClient:
     async def _supervise(self) -> None:
         loop = self._running_loop()
         while True:
+            asleep = loop.time()
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
+            if loop.time() - asleep > 2 * SUPERVISOR_PERIOD_S:
+                # the host's own loop stalled: what the board sent meanwhile waits in the
+                # receiver's inbox; judge the silence once that has been read
+                await asyncio.sleep(0)
+                continue
             silent_s = loop.time() - self._last_heartbeat
             if self.state is ClientState.CONNECTED and silent_s > self.timeouts.board_silent_s:
                 self.state = ClientState.LOST

@@ -35,9 +35,19 @@ from piezo_ilc.drivers.timeouts import ISOTP_IDLE_TIMEOUT_S, SUPERVISOR_PERIOD_S
 # How often a new upload looks whether a cut-short transfer has ended (a fifth of the
 # supervisor period: short against the 1 s ISO-TP timeout it waits out).
 LINK_IDLE_POLL_S = SUPERVISOR_PERIOD_S / 5
+# A transfer whose flow control came late (a slow or loaded peer: can-isotp gives up after
+# the flow-control timeout) is sent again, this many times in all (PROTOCOL.md, "Table
+# transfer"): the board answers the cut-off one INCOMPLETE once its own consecutive-frame
+# timeout has passed, so the host waits that long (plus a margin) before it sends again.
+UPLOAD_ATTEMPTS = 3
+RETRY_MARGIN_S = 0.5
 # Heartbeats with a fresh report of the bank that may still show the old content after
 # ACCEPTED (a board may assemble a heartbeat before storing): more means not confirmed.
 CONFIRM_HEARTBEATS = 3
+
+
+class _LateFlowControl(BoardTimeout):
+    """The board's flow control did not come within the ISO-TP timeout (retried)."""
 
 
 @dataclass(frozen=True)
@@ -88,11 +98,27 @@ class TableUploader:
 
     async def transfer(self, payload: bytes, planned: PlannedUpload) -> UploadResult:
         """Send one transfer payload (``drivers.protocol.tables``); return once the board
-        accepted it and a heartbeat shows ``planned`` in its bank.
+        accepted it and a heartbeat shows ``planned`` in its bank. A transfer whose flow
+        control came too late is sent again (UPLOAD_ATTEMPTS in all).
 
         Raises UploadRejected with the board's status and CRC, UploadNotConfirmed,
         BoardTimeout, BoardReset, BoardLost.
         """
+        for attempt in range(1, UPLOAD_ATTEMPTS + 1):
+            try:
+                return await self._transfer_once(payload, planned)
+            except _LateFlowControl as late:
+                self._counters.add("upload_retries")
+                if attempt == UPLOAD_ATTEMPTS:
+                    raise BoardTimeout(
+                        f"table upload: no flow control in time, {UPLOAD_ATTEMPTS} attempts "
+                        f"({late})") from late
+                # the board's reception of the cut-off transfer ends with its own timeout;
+                # its INCOMPLETE verdict arrives while nothing is pending and is dropped
+                await asyncio.sleep(self._isotp_timeout_s + RETRY_MARGIN_S)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    async def _transfer_once(self, payload: bytes, planned: PlannedUpload) -> UploadResult:
         async with self._lock:
             self._require_connected()
             link = self.link
@@ -202,7 +228,7 @@ class TableUploader:
         if isinstance(error, isotp.FlowControlTimeoutError) and future is not None and (
             not future.done()
         ):
-            future.set_exception(BoardTimeout(f"table upload: board stopped answering ({error})"))
+            future.set_exception(_LateFlowControl(f"board stopped answering ({error})"))
 
     def fail(self, error: BoardError) -> None:
         """End the transfer in flight, if any, with ``error``."""

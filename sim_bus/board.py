@@ -163,6 +163,7 @@ class BoardIsoTpStack(FilteredNotifierStack):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._header = bytearray()
+        self.first_frames_to_ignore = 0  # fault injection: a peer too slow to answer
 
     def received_header(self) -> bytes:
         """The first bytes of the payload of the current (or last) reception."""
@@ -172,6 +173,9 @@ class BoardIsoTpStack(FilteredNotifierStack):
         if msg.arbitration_id == self._rxid and not msg.is_extended_id and msg.data:
             data = bytes(msg.data)
             kind = data[0] >> 4
+            if kind == 1 and self.first_frames_to_ignore > 0:
+                self.first_frames_to_ignore -= 1  # no flow control: the sender times out
+                return
             if kind == 1 and len(data) >= 2:  # first frame: 12-bit length, 0 = 32-bit escape
                 escaped = (data[0] & 0x0F) == 0 and data[1] == 0
                 self._header = bytearray(data[6 if escaped else 2:])

@@ -228,3 +228,19 @@ async def test_a_version_2_board_is_refused_with_a_clear_message() -> None:
         with pytest.raises(BoardProtocolMismatch, match="protocol version 2"):
             async with BoardClient(rig.transport, rig.node_id, fd=True):
                 pass
+
+
+async def test_a_transfer_whose_flow_control_comes_late_is_sent_again() -> None:
+    from piezo_ilc.drivers.client import ClientTimeouts
+
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        await wait_until(lambda: sim._isotp is not None)
+        assert sim._isotp is not None
+        sim._isotp.first_frames_to_ignore = 1  # the first transfer gets no flow control
+        timeouts = ClientTimeouts(isotp_s=0.3)
+        async with BoardClient(rig.transport, rig.node_id, timeouts=timeouts) as board:
+            result = await board.upload_tables(reference_codes(256))
+            assert board.stats.upload_retries == 1
+            assert sim.uploads_accepted == 1 and sim.banks[result.bank] is not None
