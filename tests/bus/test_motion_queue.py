@@ -126,7 +126,7 @@ async def test_an_underrun_is_a_controlled_stop_at_the_deceleration() -> None:
             with pytest.raises(asyncio.CancelledError):
                 await feeder
             await wait_until(lambda: sim.underruns == 1 and sim.step_frequency_hz == 0.0)
-            (tick, cause), = sim.controlled_stops
+            (_tick, cause), = sim.controlled_stops
             assert cause == "underrun"
             await wait_until(lambda: board.status is not None and board.status.queue is not None
                              and board.status.queue.underruns == 1)

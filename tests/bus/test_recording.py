@@ -23,11 +23,11 @@ from piezo_ilc.drivers.client import BoardClient
 from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
+    HOST_ALIVE_ID,
     ISOTP_FD_HOST_TO_BOARD_ID,
     ISOTP_HOST_TO_BOARD_ID,
-    SELECT_ID,
-    HOST_ALIVE_ID,
     SEGMENT_ID,
+    SELECT_ID,
     STATUS_ID,
     split_id,
 )
