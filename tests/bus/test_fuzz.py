@@ -16,7 +16,7 @@ from piezo_ilc.drivers.stream import TelemetryUnwrapper
 
 _DECODERS = (
     codec.decode_command, codec.decode_command_ack, codec.decode_segment, codec.decode_hold,
-    codec.decode_motion_config,    codec.decode_queue_status, codec.decode_host_alive,
+    codec.decode_motion_config, codec.decode_queue_status, codec.decode_host_alive,
     codec.decode_status, codec.decode_status_motion, codec.decode_status_position,
     codec.decode_upload_result, codec.decode_select, codec.decode_bank_status,
     codec.decode_selection_status,
