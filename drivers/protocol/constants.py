@@ -101,7 +101,8 @@ ENCODER_PERIOD_M = 0.5e-6
 ENCODER_COUNTS_PER_PERIOD = 4096
 METRES_PER_COUNT = ENCODER_PERIOD_M / ENCODER_COUNTS_PER_PERIOD
 
-# Table transfers (ISO-TP payload = 16-byte header + 4 x L int16 little-endian).
+# Table transfers (ISO-TP payload = 20-byte header of format version 2 + 4 x L int16
+# little-endian; the 16-byte header of version 1 is still accepted).
 TABLE_CHANNELS = 4
 TABLE_MIN_LENGTH = 256
 TABLE_MAX_LENGTH = 4096
