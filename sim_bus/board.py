@@ -564,6 +564,8 @@ class SimulatedBoard:
         else:  # SELECT_BANKS has its own frame
             result = CommandResult.UNKNOWN_COMMAND
         self._ack(command, frame.token, result)
+        if command is Command.ESTOP:
+            self._heartbeat()  # the latch is reported at once, not at the next period
 
     def _halt_now(self) -> None:
         self.plan.clear()

@@ -158,7 +158,8 @@ class FakeSession:
     async def clear_fault(self) -> None:
         self.log.append("clear_fault")
 
-    def set_step_frequency(self, frequency_hz: float) -> float | None:
+    def set_step_frequency(self, frequency_hz: float,
+                           at_time_s: float | None = None) -> float | None:
         return None
 
     def telemetry(self) -> _Stream:
