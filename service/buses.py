@@ -42,6 +42,11 @@ class BusPool:
                 self._transports[settings.key()] = transport
             return transport
 
+    def opened(self, settings: BusSettings) -> CanTransport | None:
+        """The open transport of this bus, or None (no await, no lock: the e-stop's path)."""
+        transport = self._transports.get(settings.key())
+        return None if transport is None or transport.closed else transport
+
     async def close_all(self) -> None:
         """Close every transport (idempotent)."""
         async with self._lock:

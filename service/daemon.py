@@ -19,7 +19,7 @@ from enum import StrEnum
 from types import MappingProxyType
 
 from piezo_ilc.service.axis import Axis
-from piezo_ilc.service.axis.board import BoardSession, open_session
+from piezo_ilc.service.axis.board import BoardSession, open_session, send_sessionless_estop
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
 from piezo_ilc.service.errors import CommandRejected, DaemonError, LedgerError, StartupError
@@ -77,6 +77,9 @@ class Daemon:
     async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
         return await open_session(self._pool, actuator)
 
+    def _send_estop(self, actuator: ActuatorConfig) -> None:
+        send_sessionless_estop(self._pool, actuator)
+
     async def start(self) -> None:
         """Open ledger and buses, load every axis, start autostart campaigns."""
         if self.state is not DaemonState.CREATED:
@@ -98,6 +101,7 @@ class Daemon:
                     self._fanout,
                     telemetry_decimation=self.config.telemetry_decimation,
                     worker=self._worker,
+                    send_estop=self._send_estop,
                 )
                 try:
                     await axis.load()

@@ -58,10 +58,13 @@ from piezo_ilc.service.timeouts import ESTOP_TIMEOUT_S, HALT_TIMEOUT_S
 log = logging.getLogger(__name__)
 
 SessionOpener = Callable[[ActuatorConfig], Awaitable[BoardSession]]
+# Puts the ESTOP frame of an actuator's board on its bus without a session (BOARD_FAULTS)
+EStopSender = Callable[[ActuatorConfig], None]
 
 # Commands that may wait for the one before them to finish; more are refused at once, so
 # a flood of commands (any peer can send them) never builds a queue in front of anything.
 MAX_WAITING_COMMANDS = 8
+AXIS_ESTOP_FAULT = "e-stop latched (the axis's; clear_fault releases it)"
 
 
 class _RunnerEvents:
@@ -111,6 +114,7 @@ class Axis:
         telemetry_decimation: int = 100,
         worker: LearningWorker | None = None,
         recovery: RecoveryPolicy | None = None,
+        send_estop: EStopSender | None = None,
     ) -> None:
         self.config = config
         self.name = config.name
@@ -121,7 +125,14 @@ class Axis:
         self._faults: list[str] = []
         self._progress = CampaignProgress(None, None, None, 0)
         self.live = LiveValues()
-        self.board = AxisBoard(config.name, lambda: open_session(config))
+        self.board = AxisBoard(
+            config.name,
+            lambda: open_session(config),
+            None if send_estop is None else lambda: send_estop(config),
+        )
+        # Set the moment an e-stop arrives, cleared only by clear_fault: motion is refused
+        # before the board's heartbeat (up to 50 ms later, or never without a session) says so.
+        self._estop_latched = False
         self.learning = LearningLink(config.learning)
         # without a daemon-owned worker, learn in the loop's thread pool
         books = TrialBooks(config, ledger, observer, self.learning,
@@ -180,7 +191,13 @@ class Axis:
             has_campaign=self._runner.has_campaign,
             shut_down=self._closed,
             operating=self._operating and self.task_running,
+            estop_latched=self.estop_latched,
         )
+
+    @property
+    def estop_latched(self) -> bool:
+        """The axis's own e-stop latch or the board's (its latest heartbeat)."""
+        return self._estop_latched or self.board.estop_latched()
 
     def _enter(self, state: AxisState, reason: str | None = None) -> None:
         """The one place the state changes (checked against the transition table)."""
@@ -220,7 +237,11 @@ class Axis:
             position_m=self.live.position_m,
             target_position_m=self.live.target_position_m if operating else None,
             in_position=self.live.in_position and operating,
-            faults=[*self._faults, *(f"board: {name}" for name in self.board.faults())],
+            faults=[
+                *self._faults,
+                *([AXIS_ESTOP_FAULT] if self._estop_latched else []),
+                *(f"board: {name}" for name in self.board.faults()),
+            ],
             reason=reason,
             time_unix_s=time.time(),
         )
@@ -259,12 +280,10 @@ class Axis:
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
         async with self._turn(CommandName.START):
-            if self.board.estop_latched():
-                raise CommandRejected(
-                    f"start refused: the e-stop of {self.name}'s board is latched; "
-                    "clear_fault first"
-                )
             await self._runner.prepare_campaign()
+            # an e-stop may have come in while the campaign was prepared (it waits for the
+            # lock, not for us): nothing is awaited between this check and the spawn
+            check_command(CommandName.START, self._facts(), self.name)
             self._enter(AxisState.CONNECTING)
             self._spawn(self._run(), operating=False)
 
@@ -312,7 +331,7 @@ class Axis:
             if reason is not None:
                 raise CommandRejected(f"move refused: {reason}")
             goal = Goal(MotionMode.MOVING, params.position_m, params.max_step_frequency_hz)
-            self._command_motion("move", goal, AxisState.MOVING)
+            self._command_motion(CommandName.MOVE, goal, AxisState.MOVING)
 
     async def jog(self, params: JogParams) -> None:
         """Walk at ``params.velocity_m_per_s`` until hold, stop or the soft limit ahead."""
@@ -321,19 +340,17 @@ class Axis:
                 goal = self.operation.controller.jog_goal(params.velocity_m_per_s)
             except ValueError as exc:
                 raise CommandRejected(f"jog refused: {exc}") from exc
-            self._command_motion("jog", goal, AxisState.JOGGING)
+            self._command_motion(CommandName.JOG, goal, AxisState.JOGGING)
 
     async def hold(self) -> None:
         """Hold the position (a move or jog brakes to rest first)."""
         async with self._turn(CommandName.HOLD):
-            self._command_motion("hold", Goal(MotionMode.HOLDING), AxisState.HOLDING)
+            self._command_motion(CommandName.HOLD, Goal(MotionMode.HOLDING), AxisState.HOLDING)
 
-    def _command_motion(self, what: str, goal: Goal, state: AxisState) -> None:
-        if self.board.estop_latched():
-            raise CommandRejected(
-                f"{what} refused: the e-stop of {self.name}'s board is latched; clear_fault "
-                "first"
-            )
+    def _command_motion(self, command: CommandName, goal: Goal, state: AxisState) -> None:
+        # _turn checked the rules already; checked again right here, with nothing awaited
+        # before the goal is handed over, so no e-stop can slip in between
+        check_command(command, self._facts(), self.name)
         self.operation.command(goal)
         if not self.task_running:
             self._spawn(self._operate(), operating=True)
@@ -387,6 +404,7 @@ class Axis:
         (no lock, no queue of commands in front of it), the campaign task is cancelled at
         once; then, in turn with other commands, the acknowledgement and the state."""
         check_command(CommandName.ESTOP, self._facts(), self.name)
+        self._estop_latched = True  # before anything else: the next command sees it
         self.board.estop_now()
         if self._task is not None:
             self._task.cancel()
@@ -404,6 +422,7 @@ class Axis:
                 await self.board.clear_faults()
             except BOARD_FAULTS as exc:
                 raise CommandRejected(f"clear_fault failed: {type(exc).__name__}: {exc}") from exc
+            self._estop_latched = False  # the board acknowledged and no longer reports it
             after = AxisState.STOPPED if self._runner.has_campaign else AxisState.IDLE
             self._enter(after, "board faults cleared by operator")
 

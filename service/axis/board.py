@@ -21,7 +21,8 @@ import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
-from piezo_ilc.drivers.errors import BoardError
+from piezo_ilc.drivers.errors import BoardError, BusError
+from piezo_ilc.drivers.estop import send_estop
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     TABLE_BANKS,
@@ -243,6 +244,15 @@ async def open_session(pool: BusPool, config: ActuatorConfig) -> BoardSession:
     return ClientSession(client)
 
 
+def send_sessionless_estop(pool: BusPool, config: ActuatorConfig) -> None:
+    """The ESTOP frame for ``config``'s board straight on its bus, no session needed
+    (BusError when the daemon holds no open transport of that bus)."""
+    transport = pool.opened(config.bus)
+    if transport is None:
+        raise BusError(f"e-stop: the bus {config.bus.channel!r} is not open")
+    send_estop(transport, config.node_id)
+
+
 def _log_failed_estop(future: asyncio.Future[codec.CommandAck]) -> None:
     if not future.cancelled() and future.exception() is not None:
         log.warning("e-stop not acknowledged", extra={"error": str(future.exception())})
@@ -252,9 +262,16 @@ class AxisBoard:
     """One axis's board: the session (opened, lost, reopened), what the daemon last told
     it (step frequency, enabled, the tables it runs) and the commands that stop it."""
 
-    def __init__(self, name: str, open_session: Callable[[], Awaitable[BoardSession]]) -> None:
+    def __init__(
+        self,
+        name: str,
+        open_session: Callable[[], Awaitable[BoardSession]],
+        send_estop: Callable[[], None] | None = None,
+    ) -> None:
         self.name = name
         self._open = open_session
+        # the e-stop of a board no session is open to (fresh daemon, after a board loss)
+        self._send_sessionless_estop = send_estop
         self.session: BoardSession | None = None
         self.enabled = False
         self.running_crc: int | None = None  # CRC of the tables the board runs, as confirmed
@@ -323,18 +340,26 @@ class AxisBoard:
         )
 
     def estop_now(self) -> None:
-        """The ESTOP frame on the bus now: no lock, no queue, nothing awaited first."""
+        """The ESTOP frame on the bus now: no lock, no queue, nothing awaited first; with
+        no session open, straight on the bus (a board nobody is connected to may walk)."""
         self.commanded_hz = 0.0
         session = self.session
-        if session is None:
-            return
         try:
-            session.estop_now()
+            if session is not None:
+                session.estop_now()
+            elif self._send_sessionless_estop is not None:
+                self._send_sessionless_estop()
+                log.info("e-stop sent without a session", extra={"axis": self.name})
+            else:
+                log.warning("e-stop frame not sent: no session and no bus",
+                            extra={"axis": self.name})
         except BOARD_FAULTS as exc:
             log.warning("e-stop frame not sent", extra={"axis": self.name, "error": str(exc)})
 
     async def estop(self, timeout_s: float) -> None:
-        """Best effort: f_alpha to 0, then the board's emergency stop (acknowledged)."""
+        """Best effort: f_alpha to 0, then the board's emergency stop (acknowledged).
+        Without a session there is nothing to acknowledge: ``estop_now`` put the frame on
+        the bus already."""
         await self._bring_to_rest(timeout_s, "e-stop not acknowledged", lambda board: board.estop())
 
     async def _bring_to_rest(

@@ -45,6 +45,9 @@ class AxisFacts:
     has_campaign: bool
     shut_down: bool = False
     operating: bool = False  # the running task is the operation (move, jog, hold)
+    # the axis's own e-stop latch (set the moment the e-stop command arrives) or the board's
+    # (its latest heartbeat); either refuses motion and campaigns until clear_fault
+    estop_latched: bool = False
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,7 @@ class CommandRule:
     task: TaskCondition
     effect: str
     allowed_hint: str
+    refused_while_estopped: bool = False  # motion and campaign commands
 
     def task_allows(self, facts: AxisFacts) -> bool:
         if self.task is TaskCondition.RUNNING:
@@ -68,8 +72,11 @@ class CommandRule:
             return facts.operating or not facts.task_running
         return True
 
+    def estop_allows(self, facts: AxisFacts) -> bool:
+        return not (self.refused_while_estopped and facts.estop_latched)
+
     def allows(self, facts: AxisFacts) -> bool:
-        return facts.state in self.states and self.task_allows(facts)
+        return facts.state in self.states and self.task_allows(facts) and self.estop_allows(facts)
 
 
 def _rule(
@@ -78,8 +85,19 @@ def _rule(
     task: TaskCondition,
     effect: str,
     allowed_hint: str,
+    *,
+    motion: bool = False,
 ) -> tuple[CommandName, CommandRule]:
-    return command, CommandRule(command, states, task, effect, allowed_hint)
+    """A rule; ``motion``: the command makes the board walk (refused while an e-stop is
+    latched, and its effect says so)."""
+    if motion:
+        effect = f"{effect}; {ESTOP_REFUSAL}"
+    return command, CommandRule(command, states, task, effect, allowed_hint, motion)
+
+
+# Whatever the last heartbeat said: the axis latches its own e-stop before any reply, so a
+# move a millisecond after an e-stop (before the board's heartbeat shows it) is refused too.
+ESTOP_REFUSAL = "refused while an e-stop is latched, the axis's or the board's (clear_fault first)"
 
 
 COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
@@ -89,9 +107,9 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.START,
                 frozenset({IDLE, STOPPED, FAULT}),
                 TaskCondition.NOT_RUNNING,
-                "continue the unfinished campaign, or open a new one; refused while the "
-                "board's e-stop is latched (clear_fault first)",
+                "continue the unfinished campaign, or open a new one",
                 "allowed when idle, stopped or faulted",
+                motion=True,
             ),
             _rule(
                 CommandName.PAUSE,
@@ -106,6 +124,7 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 TaskCondition.RUNNING,
                 "continue the paused campaign",
                 "allowed when paused",
+                motion=True,
             ),
             _rule(
                 CommandName.STOP,
@@ -126,16 +145,17 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.ESTOP,
                 ALL_STATES,
                 TaskCondition.ANY,
-                "the ESTOP frame goes out at once, bypassing every queue and lock; then the "
-                "task is cancelled → fault",
+                "the axis latches its e-stop and the ESTOP frame goes out at once (on the bus "
+                "without a session too), bypassing every queue and lock; then the task is "
+                "cancelled → fault",
                 "always allowed",
             ),
             _rule(
                 CommandName.CLEAR_FAULT,
                 frozenset({FAULT, STOPPED, IDLE}),
                 TaskCondition.NOT_RUNNING,
-                "clear the fault bits latched on the board (an e-stop among them): the daemon "
-                "never clears an e-stop on its own",
+                "clear the fault bits latched on the board (an e-stop among them) and the "
+                "axis's e-stop latch: the daemon never clears an e-stop on its own",
                 "allowed when faulted, stopped or idle with nothing running",
             ),
             _rule(
@@ -152,9 +172,9 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 AT_REST | OPERATING,
                 TaskCondition.NO_CAMPAIGN,
                 "walk to an absolute position [m] (optional lower f_α bound) on a planned "
-                "trajectory, then hold it → moving, holding; refused beyond the soft limits "
-                "and while the board's e-stop is latched",
+                "trajectory, then hold it → moving, holding; refused beyond the soft limits",
                 "allowed when idle, stopped, faulted or operating (not during a campaign)",
+                motion=True,
             ),
             _rule(
                 CommandName.JOG,
@@ -163,6 +183,7 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 "walk at a velocity [m/s] until hold or stop; it brakes to rest at the soft "
                 "limit ahead → jogging, holding",
                 "allowed when idle, stopped, faulted or operating (not during a campaign)",
+                motion=True,
             ),
             _rule(
                 CommandName.HOLD,
@@ -171,6 +192,7 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 "hold the position: a move or jog brakes to rest and the loop holds where it "
                 "stopped; at rest, hold the current position → holding",
                 "allowed when idle, stopped, faulted or operating (not during a campaign)",
+                motion=True,
             ),
             _rule(
                 CommandName.ZERO,
@@ -179,6 +201,7 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 "make the current position the zero of the position reference (the board's "
                 "ZERO_POSITION); soft limits and targets refer to it",
                 "allowed at rest (idle, stopped or faulted, nothing running)",
+                motion=True,
             ),
         ]
     )
@@ -190,6 +213,11 @@ def check_command(command: CommandName, facts: AxisFacts, axis_name: str) -> Non
     if facts.shut_down and command is not CommandName.ESTOP:
         raise CommandRejected(f"{axis_name} is shut down")
     rule = COMMAND_RULES[command]
+    if not rule.estop_allows(facts):
+        raise CommandRejected(
+            f"{command.value} refused: an e-stop of {axis_name} (the axis's or the board's) "
+            "is latched; clear_fault first"
+        )
     if not rule.allows(facts):
         hint = rule.allowed_hint
         if not rule.task_allows(facts) and rule.task is TaskCondition.NOT_RUNNING:

@@ -71,8 +71,10 @@ class FakeAxis:
         self.calls.append(command.value)
         check_command(command, self._facts, self.name)
 
-    def _become(self, state: AxisState, task_running: bool, has_campaign: bool) -> None:
-        self._facts = AxisFacts(state, task_running, has_campaign)
+    def _become(self, state: AxisState, task_running: bool, has_campaign: bool,
+                estop_latched: bool | None = None) -> None:
+        latched = self._facts.estop_latched if estop_latched is None else estop_latched
+        self._facts = AxisFacts(state, task_running, has_campaign, estop_latched=latched)
 
     async def start(self) -> None:
         self._command(CommandName.START)
@@ -98,12 +100,14 @@ class FakeAxis:
 
     async def estop(self) -> None:
         self._command(CommandName.ESTOP)
-        self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign)
+        self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign,
+                     estop_latched=True)
 
     async def clear_fault(self) -> None:
         self._command(CommandName.CLEAR_FAULT)
         after = AxisState.STOPPED if self._facts.has_campaign else AxisState.IDLE
-        self._become(after, task_running=False, has_campaign=self._facts.has_campaign)
+        self._become(after, task_running=False, has_campaign=self._facts.has_campaign,
+                     estop_latched=False)
 
     async def set_params(self, params: SetParams) -> None:
         self._command(CommandName.SET)
@@ -117,7 +121,8 @@ class FakeAxis:
     def _operate(self, command: CommandName, state: AxisState) -> None:
         self._command(command)
         self._facts = AxisFacts(state, task_running=True,
-                                has_campaign=self._facts.has_campaign, operating=True)
+                                has_campaign=self._facts.has_campaign, operating=True,
+                                estop_latched=self._facts.estop_latched)
 
     async def move(self, params: MoveParams) -> None:
         self._operate(CommandName.MOVE, AxisState.MOVING)
