@@ -41,7 +41,11 @@ from piezo_ilc.drivers.protocol.constants import (
     NODE_COUNT,
 )
 from piezo_ilc.drivers.recording import check_rotation, recording_format
-from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
+from piezo_ilc.service.api.models import (
+    MAX_STEP_FREQUENCY_HZ,
+    MIN_MOTION_STEP_FREQUENCY_HZ,
+    MIN_STEP_RATE_HZ_PER_S,
+)
 from piezo_ilc.service.config_files import (
     SettingsFileError,
     describe_validation_error,
@@ -308,18 +312,21 @@ class OperationSettings(_Strict):
 
     min_position_m: float = Field(-1e-3, description="soft limit: no move or jog below this")
     max_position_m: float = Field(1e-3, description="soft limit: no move or jog above this")
+    # lower bounds: a move must end in bounded time (the planner refuses slower bounds)
     max_step_frequency_hz: float = Field(
-        21.0, gt=0.0, le=MAX_STEP_FREQUENCY_HZ, description="|f_alpha| bound of trajectories"
+        21.0, ge=MIN_MOTION_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ,
+        description="|f_alpha| bound of trajectories",
     )
     max_step_rate_hz_per_s: float = Field(
-        200.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| bound of trajectories"
+        200.0, ge=MIN_STEP_RATE_HZ_PER_S, le=100_000.0,
+        description="|df_alpha/dt| bound of trajectories",
     )
     landing_step_frequency_hz: float = Field(
         1.0, ge=0.0, le=MAX_STEP_FREQUENCY_HZ,
         description="every stop ends from this |f_alpha| at the landing rate (0: none)",
     )
     landing_rate_hz_per_s: float = Field(
-        10.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| of the landing"
+        10.0, ge=MIN_STEP_RATE_HZ_PER_S, le=100_000.0, description="|df_alpha/dt| of the landing"
     )
     position_gain_per_s: float = Field(
         25.0, gt=0.0, le=200.0, description="K_p of the position loop (its crossover) [1/s]"

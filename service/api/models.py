@@ -25,6 +25,22 @@ SCHEMA_VERSION: Final = 2
 MAX_STEP_FREQUENCY_HZ = 100.0
 """Upper bound of a commanded f_alpha [Hz]; the paper's experiments stay within 1…21 Hz."""
 
+MIN_MOTION_STEP_FREQUENCY_HZ = 1.0
+"""Lower bound of a motion's |f_alpha| bound [Hz] (a move's ``max_step_frequency_hz``, a
+jog's speed in cycles per second): the paper's slowest, where the learned tables hold, and
+fast enough that a move across any travel ends in bounded time (1 mm ≈ 530 cycles ≈ 9 min
+at 1 Hz). Below it a subnormal bound (5e-324 Hz) planned a cruise of infinite duration."""
+
+MIN_STEP_RATE_HZ_PER_S = 1.0
+"""Lower bound of a trajectory's |df_alpha/dt| bounds (the ramp's and the landing's)
+[Hz/s]: a brake from the protocol's 100 Hz ends within 100 s."""
+
+MIN_JOG_SPEED_M_PER_S = 1e-9
+MAX_JOG_SPEED_M_PER_S = 1.0
+"""|velocity| range a jog payload may carry [m/s]: finite and physical whatever the
+actuator's step size; the axis checks the speed's step frequency against
+[MIN_MOTION_STEP_FREQUENCY_HZ, operation.max_step_frequency_hz] with its κ."""
+
 SchemaVersion = Annotated[
     Literal[2],
     Field(
@@ -252,6 +268,9 @@ class CommandReply(_Payload):
 
 
 StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
+MotionStepFrequency = Annotated[
+    float, Field(ge=MIN_MOTION_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ)
+]
 
 
 class ErrorReply(_Payload):
@@ -307,8 +326,10 @@ class MoveParams(_Payload):
 
     schema_version: SchemaVersion = SCHEMA_VERSION
     position_m: float = Field(description="target position [m] in the board's reference")
-    max_step_frequency_hz: StepFrequency | None = Field(
-        None, description="|f_alpha| bound of this move [Hz]; default the configured one"
+    max_step_frequency_hz: MotionStepFrequency | None = Field(
+        None,
+        description="|f_alpha| bound of this move [Hz], at least 1 Hz (a move must end) and "
+        "at most the configured one; default the configured one",
     )
 
 
@@ -318,12 +339,21 @@ class JogParams(_Payload):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
     schema_version: SchemaVersion = SCHEMA_VERSION
-    velocity_m_per_s: float = Field(description="signed velocity [m/s], not zero")
+    velocity_m_per_s: float = Field(
+        description="signed velocity [m/s], not zero; its step frequency |v|/(2πκ) must lie "
+        "within 1 Hz and the configured max_step_frequency_hz",
+    )
 
     @model_validator(mode="after")
     def _moving(self) -> JogParams:
-        if self.velocity_m_per_s == 0.0:
+        speed = abs(self.velocity_m_per_s)
+        if speed == 0.0:
             raise ValueError("jog needs a non-zero velocity_m_per_s (use hold to stand still)")
+        if not (MIN_JOG_SPEED_M_PER_S <= speed <= MAX_JOG_SPEED_M_PER_S):
+            raise ValueError(
+                f"jog velocity_m_per_s {self.velocity_m_per_s:g} outside "
+                f"±[{MIN_JOG_SPEED_M_PER_S:g}, {MAX_JOG_SPEED_M_PER_S:g}] m/s"
+            )
         return self
 
 

@@ -15,11 +15,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from typing import Any
 
 from piezo_ilc.service.api.models import (
+    MIN_MOTION_STEP_FREQUENCY_HZ,
     AxisState,
     CommandName,
     HistoryEntry,
@@ -64,6 +66,7 @@ EStopSender = Callable[[ActuatorConfig], None]
 # Commands that may wait for the one before them to finish; more are refused at once, so
 # a flood of commands (any peer can send them) never builds a queue in front of anything.
 MAX_WAITING_COMMANDS = 8
+TWO_PI = 2.0 * math.pi
 AXIS_ESTOP_FAULT = "e-stop latched (the axis's; clear_fault releases it)"
 
 
@@ -336,6 +339,14 @@ class Axis:
     async def jog(self, params: JogParams) -> None:
         """Walk at ``params.velocity_m_per_s`` until hold, stop or the soft limit ahead."""
         async with self._turn(CommandName.JOG):
+            kappa = self.operation.controller.map.kappa
+            hz = abs(params.velocity_m_per_s) / (TWO_PI * kappa)
+            if not hz >= MIN_MOTION_STEP_FREQUENCY_HZ:  # NaN-safe: a NaN is refused too
+                raise CommandRejected(
+                    f"jog refused: {params.velocity_m_per_s:g} m/s is f_alpha {hz:.4g} Hz, "
+                    f"below the {MIN_MOTION_STEP_FREQUENCY_HZ:g} Hz a jog walks at least "
+                    f"(κ = {kappa:.4g} m/rad)"
+                )
             try:
                 goal = self.operation.controller.jog_goal(params.velocity_m_per_s)
             except ValueError as exc:

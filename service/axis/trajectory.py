@@ -7,6 +7,13 @@ initial (s₀, f₀) to a stop at s₁: accelerate (or brake) to a peak frequenc
 brake to zero at the target; a start moving away from the target, or too fast to stop
 before it, brakes first and comes back. Piecewise constant df/dt, so sampling is exact.
 
+Every guard is NaN-safe (written ``not (x <= bound)``, so a NaN fails it) and every
+input is bounded (the f and df/dt bounds between a minimum that ends a move in bounded
+time and the protocol's maximum, positions and the start speed within physical ranges):
+a plan is finite, never faster than its bound (but while braking down from a faster
+start), never accelerates away from its target, and ends at rest on the target; anything
+else is a TrajectoryError naming the value, never a plan.
+
 No jerk limit: the board applies f_α as a staircase at its control tick anyway, and the
 mover of a stepper has no inertia that a step in df/dt would excite; what a bounded df/dt
 buys (a rate change slow against the creep time constant, so the learned α → y map holds
@@ -21,6 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from piezo_ilc.service.api.models import (
+    MAX_STEP_FREQUENCY_HZ,
+    MIN_MOTION_STEP_FREQUENCY_HZ,
+    MIN_STEP_RATE_HZ_PER_S,
+)
 from piezo_ilc.service.errors import TrajectoryError
 
 FloatArray = npt.NDArray[np.float64]
@@ -28,6 +40,14 @@ FloatArray = npt.NDArray[np.float64]
 # A distance or a duration below this is nothing to plan (0.1 ppm of a cycle; 1 ns).
 DISTANCE_EPS_CYCLES = 1e-7
 DURATION_EPS_S = 1e-9
+# The end point is exact to this (a rounding left over is shifted into the last segment).
+END_TOLERANCE_CYCLES = 1e-6
+# Where a plan may start or end [cycles]: 1e8 cycles is 190 m at κ = 3e-7 m/rad, far beyond
+# any travel, and keeps float rounding (1e8 · 2.2e-16) far below END_TOLERANCE_CYCLES.
+MAX_POSITION_CYCLES = 1e8
+# The fastest start a plan brakes down from [Hz]: twice what the protocol can command.
+MAX_START_HZ = 2.0 * MAX_STEP_FREQUENCY_HZ
+MAX_RATE_HZ_PER_S = 100_000.0  # the configuration's bound of df/dt
 
 
 @dataclass(frozen=True)
@@ -104,13 +124,11 @@ class Trajectory:
         return s, f
 
 
-def _check_bounds(max_hz: float, max_rate_hz_per_s: float) -> None:
-    if not (math.isfinite(max_hz) and max_hz > 0.0):
-        raise TrajectoryError(f"the step frequency bound must be finite and > 0, got {max_hz}")
-    if not (math.isfinite(max_rate_hz_per_s) and max_rate_hz_per_s > 0.0):
+def _check_range(what: str, value: float, low: float, high: float, unit: str) -> None:
+    """TrajectoryError unless low <= value <= high (a NaN is outside every range)."""
+    if not (low <= value <= high):
         raise TrajectoryError(
-            f"the df/dt bound must be finite and > 0, got {max_rate_hz_per_s}"
-        )
+            f"{what} must be finite and within [{low:g}, {high:g}] {unit}, got {value!r}")
 
 
 def _ramp(start_cycles: float, start_hz: float, end_hz: float, rate: float) -> Segment:
@@ -136,10 +154,14 @@ class Bounds:
     landing_rate_hz_per_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _check_bounds(self.max_hz, self.max_rate_hz_per_s)
-        _check_bounds(max(self.landing_hz, 1.0), self.landing_rate_hz_per_s)
-        if not self.landing_hz >= 0.0:
-            raise TrajectoryError(f"the landing frequency must be >= 0, got {self.landing_hz}")
+        # minimums that end every ramp and cruise in bounded time; maximums of the protocol
+        _check_range("the step frequency bound", self.max_hz, MIN_MOTION_STEP_FREQUENCY_HZ,
+                     MAX_STEP_FREQUENCY_HZ, "Hz")
+        _check_range("the df/dt bound", self.max_rate_hz_per_s, MIN_STEP_RATE_HZ_PER_S,
+                     MAX_RATE_HZ_PER_S, "Hz/s")
+        _check_range("the landing frequency", self.landing_hz, 0.0, MAX_STEP_FREQUENCY_HZ, "Hz")
+        _check_range("the landing df/dt", self.landing_rate_hz_per_s, MIN_STEP_RATE_HZ_PER_S,
+                     MAX_RATE_HZ_PER_S, "Hz/s")
 
     def stopping_cycles(self, speed_hz: float) -> float:
         """Distance [cycles] a stop from |f| = ``speed_hz`` needs (>= 0)."""
@@ -177,9 +199,15 @@ class Bounds:
 def plan_stop(start_cycles: float, start_hz: float, bounds: Bounds) -> Trajectory:
     """Brake from ``start_hz`` to rest as fast as the bounds allow (where it stops is
     where the trajectory ends)."""
-    if not (math.isfinite(start_cycles) and math.isfinite(start_hz)):
-        raise TrajectoryError(f"trajectory start must be finite, got {start_cycles}, {start_hz}")
-    return Trajectory(tuple(bounds.stop_segments(start_cycles, start_hz)), start_cycles)
+    _check_start(start_cycles, start_hz)
+    return _checked(Trajectory(tuple(bounds.stop_segments(start_cycles, start_hz)),
+                               start_cycles), bounds, start_hz, None)
+
+
+def _check_start(start_cycles: float, start_hz: float) -> None:
+    _check_range("the trajectory's start", start_cycles, -MAX_POSITION_CYCLES,
+                 MAX_POSITION_CYCLES, "cycles")
+    _check_range("the trajectory's start speed", start_hz, -MAX_START_HZ, MAX_START_HZ, "Hz")
 
 
 def plan_move(
@@ -203,9 +231,9 @@ def plan_move(
         A brake to rest (only when moving away from the target, or too fast to stop
         before it), a ramp to the peak, a cruise, a brake and the landing.
     """
-    values = (start_cycles, start_hz, target_cycles)
-    if not all(math.isfinite(v) for v in values):
-        raise TrajectoryError(f"trajectory end points must be finite, got {values}")
+    _check_start(start_cycles, start_hz)
+    _check_range("the trajectory's target", target_cycles, -MAX_POSITION_CYCLES,
+                 MAX_POSITION_CYCLES, "cycles")
     a = bounds.max_rate_hz_per_s
     segments: list[Segment] = []
     s, f = start_cycles, start_hz
@@ -234,7 +262,7 @@ def plan_move(
         segments.append(up)
     s = up.end_cycles
     cruise_cycles = distance - abs(up.end_cycles - up.start_cycles) - bounds.stopping_cycles(peak)
-    cruise_s = max(0.0, cruise_cycles) / peak if peak > 0.0 else 0.0
+    cruise_s = cruise_cycles / peak if cruise_cycles > 0.0 and peak > 0.0 else 0.0
     if cruise_s > DURATION_EPS_S:
         cruise = Segment(cruise_s, s, direction * peak, 0.0)
         segments.append(cruise)
@@ -242,15 +270,51 @@ def plan_move(
     segments += bounds.stop_segments(s, direction * peak)
     if not segments:
         return Trajectory((), start_cycles)
-    return _ending_at(segments, start_cycles, target_cycles)
+    return _checked(_ending_at(segments, start_cycles, target_cycles), bounds, start_hz,
+                    target_cycles)
 
 
 def _ending_at(segments: list[Segment], start: float, target: float) -> Trajectory:
     """The plan with its last segment's start shifted by the rounding left (sub-nm)."""
     trajectory = Trajectory(tuple(segments), start)
     error = target - trajectory.end_cycles
-    if abs(error) > 1e-6:
+    if not abs(error) <= END_TOLERANCE_CYCLES:
         raise TrajectoryError(f"planner missed the target by {error:.3g} cycles (a bug)")
     last = segments[-1]
     fixed = Segment(last.duration_s, last.start_cycles + error, last.start_hz, last.rate_hz_per_s)
     return Trajectory((*segments[:-1], fixed), start)
+
+
+def _checked(
+    trajectory: Trajectory, bounds: Bounds, start_hz: float, target_cycles: float | None
+) -> Trajectory:
+    """``trajectory`` if it keeps the promises of the module docstring, else
+    TrajectoryError (a bug of the planner; never a plan that walks on a NaN).
+
+    Per segment: finite numbers, |df/dt| within the bounds, |f| within the bound or (while
+    braking from a faster start) within the start speed, and f accelerating or cruising
+    only towards the target. The whole: ends at rest (on the target of a move).
+    """
+    allowed_hz = max(bounds.max_hz, abs(start_hz)) * (1.0 + 1e-12)
+    allowed_rate = max(bounds.max_rate_hz_per_s, bounds.landing_rate_hz_per_s) * (1.0 + 1e-12)
+    for segment in trajectory.segments:
+        numbers = (segment.duration_s, segment.start_cycles, segment.start_hz,
+                   segment.rate_hz_per_s, segment.end_hz, segment.end_cycles)
+        if not all(math.isfinite(value) for value in numbers):
+            raise TrajectoryError(f"planned a segment with a non-finite value: {segment}")
+        if not (segment.duration_s >= 0.0 and abs(segment.rate_hz_per_s) <= allowed_rate):
+            raise TrajectoryError(f"planned a segment beyond the df/dt bound: {segment}")
+        if not max(abs(segment.start_hz), abs(segment.end_hz)) <= allowed_hz:
+            raise TrajectoryError(f"planned a segment beyond the f bound: {segment}")
+        speeding_up = abs(segment.end_hz) > abs(segment.start_hz) or (
+            segment.rate_hz_per_s == 0.0 and segment.start_hz != 0.0)
+        if speeding_up and target_cycles is not None:
+            towards = target_cycles - segment.start_cycles
+            f = segment.end_hz if segment.end_hz != 0.0 else segment.start_hz
+            if not f * towards > 0.0:
+                raise TrajectoryError(f"planned a segment walking away from the target "
+                                      f"{target_cycles} cycles: {segment}")
+    last = trajectory.segments[-1] if trajectory.segments else None
+    if last is not None and not abs(last.end_hz) <= DISTANCE_EPS_CYCLES:
+        raise TrajectoryError(f"planned a trajectory that does not end at rest: {last}")
+    return trajectory

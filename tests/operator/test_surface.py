@@ -143,7 +143,9 @@ async def test_move_jog_hold_zero_reach_the_axis_with_their_arguments(stack: Sta
     bad = {
         ("move", b"{}"): "position_m: Field required",
         ("move", b'{"position_m": NaN}'): "invalid arguments for move",
-        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 0}'): "greater than 0",
+        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 0}'): "greater than or equal",
+        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 5e-324}'): "greater than or",
+        ("jog", b'{"velocity_m_per_s": -5e-324}'): "outside",
         ("jog", b'{"velocity_m_per_s": 0}'): "non-zero velocity",
         ("hold", b'{"now": true}'): "hold takes no arguments",
     }
