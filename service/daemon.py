@@ -20,6 +20,7 @@ from types import MappingProxyType
 
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.axis.board import BoardSession, open_session, send_sessionless_estop
+from piezo_ilc.service.axis.tasks import cancel_and_wait, spawn
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
 from piezo_ilc.service.errors import CommandRejected, DaemonError, LedgerError, StartupError
@@ -118,7 +119,8 @@ class Daemon:
         # of the collector's sight, a full collection pauses the loop for milliseconds, not
         # the hundreds that starve a board's 100 ms set-point watchdog (measured in tests/bus).
         gc.freeze()
-        self._status_task = asyncio.create_task(self._publish_status(), name="daemon-status")
+        self._status_task = spawn(self._publish_status(), "daemon-status",
+                                  "the daemon's periodic status")
         for actuator in self.config.actuators:
             if actuator.autostart:
                 try:
@@ -159,10 +161,7 @@ class Daemon:
 
     async def _close_resources(self) -> None:
         task, self._status_task = self._status_task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(task, "the daemon's periodic status")  # a failure is logged
         await self._pool.close_all()
         await self._worker.close()
         if self._ledger is not None:
@@ -171,9 +170,7 @@ class Daemon:
     def request_stop(self) -> None:
         """Ask for a clean stop from a signal handler (the stop runs as an owned task)."""
         if self._stop_task is None and self.state is DaemonState.RUNNING:
-            self._stop_task = asyncio.get_running_loop().create_task(
-                self.stop(), name="daemon-stop"
-            )
+            self._stop_task = spawn(self.stop(), "daemon-stop", "the daemon's stop on a signal")
 
     async def run_until_stopped(self) -> None:
         """Start if needed, then wait for SIGTERM/SIGINT or ``stop()``; clean up."""

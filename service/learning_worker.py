@@ -37,7 +37,16 @@ from piezo_ilc.service.timeouts import LEARNING_SHUTDOWN_TIMEOUT_S, ORPHAN_POLL_
 
 log = logging.getLogger(__name__)
 
-
+# A dead learning process is replaced by a fresh one, but not at once after a death: a
+# child that dies at start-up (a script without the __main__ guard re-runs itself in every
+# spawned child) would be respawned per trial. The wait doubles per death in a row, up to
+# the maximum, and resets after an update that came back.
+RESTART_BACKOFF_S = 1.0
+MAX_RESTART_BACKOFF_S = 60.0
+EMBEDDING_HINT = (
+    "a script that embeds the daemon needs the `if __name__ == '__main__':` guard, or "
+    "learning_worker = 'thread'"
+)
 
 class WorkerKind(StrEnum):
     PROCESS = "process"
@@ -103,14 +112,34 @@ def _ready() -> None:
     """No-op task: its submission starts the pool's processes."""
 
 
+def _exit_codes(pool: Executor | None) -> list[int]:
+    """Exit codes of a broken pool's dead children, as far as the pool still knows them
+    (``_processes`` is the executor's own record; absent, nothing is said)."""
+    processes = getattr(pool, "_processes", None) or {}
+    codes = [getattr(process, "exitcode", None) for process in list(processes.values())]
+    return [int(code) for code in codes if code is not None]
+
+
 class LearningWorker:
     """Runs ``learn_once`` off the event loop; ``close()`` is idempotent."""
 
-    def __init__(self, kind: WorkerKind = WorkerKind.PROCESS, max_workers: int = 2) -> None:
+    def __init__(
+        self,
+        kind: WorkerKind = WorkerKind.PROCESS,
+        max_workers: int = 2,
+        restart_backoff_s: float = RESTART_BACKOFF_S,
+        max_restart_backoff_s: float = MAX_RESTART_BACKOFF_S,
+    ) -> None:
         self.kind = kind
         self.max_workers = max(1, max_workers)
         self._pool: Executor | None = None
         self._closed = False
+        self._restart_backoff_s = restart_backoff_s
+        self._max_restart_backoff_s = max_restart_backoff_s
+        self.deaths = 0  # of the learning process, in a row (0 after an update came back)
+        self.restarts = 0  # pools started again after a death, in all
+        self._restart_at = 0.0  # time.monotonic() from which a new pool may start
+        self._last_death: str | None = None
 
     def _executor(self) -> Executor | None:
         if self.kind is WorkerKind.THREAD:
@@ -143,9 +172,7 @@ class LearningWorker:
                 except BrokenProcessPool as exc:
                     self._pool = None
                     raise LearningWorkerError(
-                        f"the learning process did not start: {exc} (a script that embeds "
-                        "the daemon needs the `if __name__ == '__main__':` guard, or "
-                        "learning_worker = 'thread')"
+                        f"the learning process did not start: {exc} ({EMBEDDING_HINT})"
                     ) from exc
 
     async def learn(
@@ -161,11 +188,52 @@ class LearningWorker:
             raise LearningWorkerError("the learning worker is closed")
         loop = asyncio.get_running_loop()
         args = (settings.model_dump_json(), state.to_json(), time_s, alpha, position)
+        executor = self._restarted_executor()
         try:
-            return await loop.run_in_executor(self._executor(), learn_once, *args)
+            outcome = await loop.run_in_executor(executor, learn_once, *args)
         except BrokenProcessPool as exc:
-            self._pool = None  # a fresh pool for the next trial
-            raise LearningWorkerError(f"the learning process died: {exc}") from exc
+            raise self._died(exc) from exc
+        self.deaths = 0
+        return outcome
+
+    def _restarted_executor(self) -> Executor | None:
+        """The executor, a new pool after a death once its backoff has passed
+        (LearningWorkerError, naming the death, until then)."""
+        if self.kind is WorkerKind.PROCESS and self._pool is None and self.deaths > 0:
+            wait_s = self._restart_at - time.monotonic()
+            if wait_s > 0.0:
+                raise LearningWorkerError(
+                    f"the learning process died ({self.deaths} in a row, last: "
+                    f"{self._last_death}); it is restarted in {wait_s:.1f} s"
+                )
+            self.restarts += 1
+            log.warning("learning process restarted",
+                        extra={"deaths_in_a_row": self.deaths, "restarts": self.restarts})
+        return self._executor()
+
+    def _died(self, exc: BrokenProcessPool) -> LearningWorkerError:
+        """Log a child's death with its cause, drop the pool, set the backoff."""
+        pool, self._pool = self._pool, None  # a fresh pool once the backoff has passed
+        self.deaths += 1
+        backoff_s = min(self._max_restart_backoff_s,
+                        self._restart_backoff_s * 2.0 ** (self.deaths - 1))
+        self._restart_at = time.monotonic() + backoff_s
+        exit_codes = _exit_codes(pool)
+        cause = f"{exc}" + (f" (exit codes {exit_codes})" if exit_codes else "")
+        if exc.__cause__ is not None:
+            cause += f"; in the child: {str(exc.__cause__).strip()[-500:]}"
+        self._last_death = cause
+        log.error(
+            "learning process died",
+            extra={"cause": cause, "deaths_in_a_row": self.deaths,
+                   "restart_in_s": backoff_s, "hint": EMBEDDING_HINT},
+        )
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+        return LearningWorkerError(
+            f"the learning process died: {cause} ({self.deaths} in a row; restarted in "
+            f"{backoff_s:g} s; {EMBEDDING_HINT})"
+        )
 
     async def close(self) -> None:
         """Shut the pool down (waits briefly for a child still learning)."""

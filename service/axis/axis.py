@@ -49,7 +49,7 @@ from piezo_ilc.service.axis.runner import (
     CampaignTiming,
     Phase,
 )
-from piezo_ilc.service.axis.tasks import cancel_and_wait
+from piezo_ilc.service.axis.tasks import cancel_and_wait, spawn
 from piezo_ilc.service.config import ActuatorConfig
 from piezo_ilc.service.errors import CommandRejected, InvalidTransition, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
@@ -293,7 +293,7 @@ class Axis:
     def _spawn(self, work: Coroutine[Any, Any, None], operating: bool) -> None:
         self._operating = operating
         kind = "operation" if operating else "campaign"
-        self._task = asyncio.create_task(work, name=f"axis-{self.name}-{kind}")
+        self._task = spawn(work, f"axis-{self.name}-{kind}", f"{self.name}: the {kind} task")
 
     async def _run(self) -> None:
         if await self._guarded(self._runner.run(), "campaign task failed"):

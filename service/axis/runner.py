@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -39,19 +40,20 @@ from piezo_ilc.service.axis.board import (
     TelemetryStream,
     bounded,
 )
-from piezo_ilc.service.axis.books import TrialBooks, replay_guard
+from piezo_ilc.service.axis.books import JudgedTrial, TrialBooks, replay_guard
 from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
 from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
-from piezo_ilc.service.axis.tasks import cancel_and_wait
+from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of, spawn
+from piezo_ilc.service.axis.verdict import Verdict
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
 from piezo_ilc.service.learning import RateAwareState
-from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
+from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger, TrialVerdict
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import (
     HALT_TIMEOUT_S,
@@ -63,6 +65,9 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
+# Trials in a row from which no update could be computed (the learning process dead, every
+# window refused): then pause with the reason, rather than walk on for nothing.
+MAX_TRIALS_WITHOUT_UPDATE = 3
 # A trial records from a lead-in after the board starts walking or new tables take over:
 # the start holds the shear piezos' memory of standing, or the voltage step between the
 # old and the new tables. Measured at 1 Hz on learned tables (RMS(e_td) over the first
@@ -177,6 +182,9 @@ class CampaignRunner:
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
         self._mismatches = 0  # table mismatches in a row
+        self._updates = 0  # trials of the campaign learned from (counted in the ledger)
+        self._without_update = 0  # trials in a row refused an update (since a pause)
+        self._no_update_reason: str | None = None
         self.guard = self._new_guard()
         self._books = books
         self._switcher = TableSwitcher(board, books, learning)
@@ -344,6 +352,7 @@ class CampaignRunner:
 
     async def _pause(self, reason: str) -> None:
         self._pause_reason = None
+        self._without_update = 0  # the operator's resume gives the learning a new chance
         self._resume_event.clear()
         self._board.commanded_hz = 0.0  # the board stands (the caller stopped it)
         await self.mark_campaign(CampaignStatus.PAUSED, reason)
@@ -412,6 +421,9 @@ class CampaignRunner:
         in a fault that needs the operator (the board's e-stop latched)."""
         self._board.check_tables()  # every campaign starts from what the board reports
         self.timing = CampaignTiming(time.monotonic())
+        if self._campaign is not None:
+            self._updates = await asyncio.to_thread(
+                self._ledger.learned_trials, self._campaign.id)
         while True:
             try:
                 await self._run_trials()
@@ -421,10 +433,53 @@ class CampaignRunner:
                 continue
             await self._board.halt(HALT_TIMEOUT_S)
             self.timing.finished = time.monotonic()
+            if self._updates == 0:
+                await self._end_without_update()
+                return False
             log.info("campaign finished", extra={"axis": self.config.name,
                                                  **self.timing.summary()})
             self.forget_campaign()
             return True
+
+    async def _end_without_update(self) -> None:
+        """Every trial walked, none learned from: not a finished campaign. It is closed
+        (aborted, with the reason; a new start opens a new one) and the axis faults."""
+        reason = (
+            "campaign ended without a single update: no trial could be learned from "
+            f"(last: {self._no_update_reason})"
+        )
+        log.error("campaign without an update", extra={"axis": self.config.name,
+                                                         "reason": reason})
+        await self.mark_campaign(CampaignStatus.ABORTED, reason)
+        self.forget_campaign()
+        self._events.faulted(reason)
+
+    def _finishes_campaign(self, judged: JudgedTrial) -> JudgedTrial:
+        """``judged`` as it is committed: the last trial finishes the campaign in the
+        ledger only when the campaign learned at least once (else run() closes it)."""
+        if (judged.campaign_finished and self._updates == 0
+                and judged.verdict.kind is not TrialVerdict.LEARNED):
+            return dataclasses.replace(judged, campaign_finished=False)
+        return judged
+
+    def _count_update(self, verdict: Verdict, trial_count: int) -> None:
+        """Count the committed trial's update; pause after too many trials in a row
+        without one (the reason names the last refusal)."""
+        if verdict.kind is TrialVerdict.LEARNED:
+            self._updates += 1
+            self._without_update = 0
+            return
+        if verdict.kind is not TrialVerdict.REFUSED:
+            return  # a revert is the guard's decision, not a missing update
+        self._without_update += 1
+        self._no_update_reason = verdict.reason
+        if self._without_update >= MAX_TRIALS_WITHOUT_UPDATE and (
+            self._trial_index < trial_count
+        ):
+            self.request_pause(
+                f"no update could be computed in {self._without_update} trials in a row "
+                f"(last: {verdict.reason}); resume to try again"
+            )
 
     def _between_hz(self, plan: TrialPlan, count: int) -> float:
         """f_α while the next tables are learned and switched in: walk on at the next
@@ -508,14 +563,18 @@ class CampaignRunner:
         # new model's too, and the next window's lead-in then runs meanwhile.
         early: asyncio.Future[tuple[Prepared, BankSwitch] | None] | None = None
         if walking and following and self._switcher.needed(next_hz):
-            early = asyncio.ensure_future(self._switch_walking(session, next_hz))
+            early = spawn(self._switch_walking(session, next_hz),
+                          f"axis-{self.config.name}-early-switch",
+                          f"{self.config.name}: early switch to the tables of {next_hz:g} Hz")
         try:
             judged = await self._books.judge_trial(campaign, plan, data, self.guard,
                                                    started_unix_s)
         except BaseException:
             await cancel_and_wait(early)
             raise
-        commit = asyncio.ensure_future(self._books.commit(judged))
+        judged = self._finishes_campaign(judged)
+        commit = spawn(self._books.commit(judged), f"axis-{self.config.name}-commit",
+                       f"{self.config.name}: commit of trial {self._trial_index}")
         prepared: Prepared | None = None
         switch: BankSwitch | None = None
         try:
@@ -544,6 +603,7 @@ class CampaignRunner:
         self._trial_index += 1
         self._live.trial_progress = 0.0
         self._progressed()
+        self._count_update(closed.verdict, campaign.trial_count)
         if closed.verdict.divergence is not None:
             self.guard.reset()
             self.request_pause(closed.verdict.divergence)
@@ -635,6 +695,10 @@ class CampaignRunner:
                     publisher.feed(chunk, loop.time())
                     if done:
                         break
+            # a knot switch that failed as the trial ended still ends it as a board fault
+            failed = None if following is None else failure_of(following)
+            if failed is not None:
+                raise failed
         except TimeoutError as exc:
             raise TrialTimeout(
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
@@ -643,7 +707,8 @@ class CampaignRunner:
             with contextlib.suppress(*BOARD_FAULTS):
                 # walk on while the next tables are learned (or stand, on any failure)
                 board.set_step_frequency(after_hz if recorder.done else 0.0)
-            await cancel_and_wait(following)
+            await cancel_and_wait(following, f"{self.config.name}: knot switch of trial "
+                                             f"{plan.index}")
         return recorder.result()
 
     def _follow(
@@ -665,7 +730,8 @@ class CampaignRunner:
             prepared = await self._switcher.upload(session, frequency_hz)
             await self._switcher.switch(session, prepared, self._live.alpha_rad)
 
-        return asyncio.create_task(switch(), name=f"axis-{self.config.name}-follow")
+        return spawn(switch(), f"axis-{self.config.name}-follow",
+                     f"{self.config.name}: knot switch to {frequency_hz:g} Hz")
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
         """The board ran other tables than the ones activated: the window is discarded

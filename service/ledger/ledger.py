@@ -430,6 +430,15 @@ class Ledger:
         return [TableSetRow(int(a), b, int(c), int(d), e) for a, b, c, d, e in rows]
 
     # -- trials -------------------------------------------------------------------------
+    def learned_trials(self, campaign_id: int) -> int:
+        """How many trials of the campaign were learned from (an update was computed)."""
+        with self._locked() as conn:
+            row = conn.execute(
+                "SELECT COUNT(*) FROM trials WHERE campaign_id=? AND verdict=?",
+                (campaign_id, TrialVerdict.LEARNED.value),
+            ).fetchone()
+        return int(row[0])
+
     def record_trial(
         self,
         entry: TrialEntry,

@@ -135,7 +135,10 @@ async def test_too_much_loss_is_refused_with_reason(tmp_path: Path) -> None:
         async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
             await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
-            assert axis.state is AxisState.IDLE
+            # every window refused: not a finished campaign (issue 18), a fault with the why
+            assert axis.state is AxisState.FAULT
+            assert axis.reason is not None and "without a single update" in axis.reason
+            assert "samples lost" in axis.reason
     assert len(recorder.trials) == 2
     for t in recorder.trials:
         assert not t.update_applied
