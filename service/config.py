@@ -39,6 +39,8 @@ from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     DAC_FULL_SCALE_V,
     NODE_COUNT,
+    SAMPLE_RATE_HZ,
+    TELEMETRY_CLASSIC_DECIMATION,
 )
 from piezo_ilc.drivers.recording import check_rotation, recording_format
 from piezo_ilc.service.api.models import (
@@ -374,6 +376,11 @@ class OperationSettings(_Strict):
         return self
 
 
+def telemetry_rate_hz(fd: bool) -> float:
+    """Samples per second the board's telemetry carries (one per block on classic CAN)."""
+    return SAMPLE_RATE_HZ / (1 if fd else TELEMETRY_CLASSIC_DECIMATION)
+
+
 class ActuatorConfig(_Strict):
     """One actuator axis: which board, how to learn and what to run."""
 
@@ -403,6 +410,18 @@ class ActuatorConfig(_Strict):
                 "(the low four bits of every CAN identifier)"
             )
         return value
+
+    @model_validator(mode="after")
+    def _trials_can_be_learned(self) -> ActuatorConfig:
+        # imported here: service.axis imports this module (the rule is the campaign's,
+        # the one `set` applies; the configuration must not accept what `set` refuses)
+        from piezo_ilc.service.axis.campaign import trial_length_problem
+
+        problem = trial_length_problem(
+            self.campaign, self.learning.to_rate_aware_config(), telemetry_rate_hz(self.fd))
+        if problem is not None:
+            raise ValueError(f"campaign: {problem}")
+        return self
 
     @field_validator("learning")
     @classmethod

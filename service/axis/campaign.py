@@ -17,6 +17,8 @@ import numpy.typing as npt
 
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
 from piezo_ilc.service.errors import ProfileError
+from piezo_ilc.service.learning.rate_learner import minimum_trial_cycles
+from piezo_ilc.service.learning.rate_model import RateAwareConfig
 
 
 @dataclass(frozen=True)
@@ -178,3 +180,27 @@ class Campaign:
             # Whole cycles covering at least min_duration_s (1e-9: 10 Hz x 1 s is 10, not 11).
             cycles = max(self.settings.min_cycles, math.ceil(shape.cycles - 1e-9))
         return TrialPlan(index=index, cycles=cycles, profile=shape.scaled_to_cycles(cycles))
+
+
+def trial_length_problem(
+    settings: CampaignSettings, learner: RateAwareConfig, telemetry_rate_hz: float
+) -> str | None:
+    """Why a trial of ``settings`` is too short to learn from (None: every trial can be).
+
+    Every segment of every distinct trial profile must walk the whole cycles an update
+    needs at its slowest f_alpha with ``telemetry_rate_hz`` samples per second
+    (:func:`minimum_trial_cycles`); the one rule of ``set`` and of the configuration.
+    """
+    plans = Campaign(settings)
+    for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
+        for segment in plans.plan(index).profile.segments:
+            slowest = min(segment.start_hz, segment.end_hz)
+            needed = minimum_trial_cycles(learner, slowest, telemetry_rate_hz)
+            if segment.cycles < needed - 1e-9:
+                return (
+                    f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
+                    f"an update needs at least {needed} whole cycles there with "
+                    f"{telemetry_rate_hz:g} Hz telemetry (its parameter noise would exceed "
+                    "what the data supports)"
+                )
+    return None

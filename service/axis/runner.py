@@ -30,7 +30,6 @@ from enum import StrEnum
 from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
-from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ, TELEMETRY_CLASSIC_DECIMATION
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
@@ -41,7 +40,7 @@ from piezo_ilc.service.axis.board import (
     bounded,
 )
 from piezo_ilc.service.axis.books import JudgedTrial, TrialBooks, replay_guard
-from piezo_ilc.service.axis.campaign import Campaign, TrialPlan
+from piezo_ilc.service.axis.campaign import Campaign, TrialPlan, trial_length_problem
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
@@ -50,7 +49,7 @@ from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
 from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of, spawn
 from piezo_ilc.service.axis.verdict import Verdict
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
-from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
+from piezo_ilc.service.config import ActuatorConfig, CampaignSettings, telemetry_rate_hz
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
 from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger, TrialVerdict
@@ -319,22 +318,13 @@ class CampaignRunner:
                 )
 
     def _check_trials_can_be_learned(self, settings: CampaignSettings) -> None:
-        """ValueError when a trial of ``settings`` is too short to learn from: every
-        segment of its profile must walk the cycles an update needs at that f_alpha with
-        this board's telemetry rate (``LearningLink.minimum_trial_cycles``)."""
-        rate_hz = SAMPLE_RATE_HZ / (1 if self.config.fd else TELEMETRY_CLASSIC_DECIMATION)
-        plans = Campaign(settings)
-        for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
-            for segment in plans.plan(index).profile.segments:
-                slowest = min(segment.start_hz, segment.end_hz)
-                needed = self.learning.minimum_trial_cycles(slowest, rate_hz)
-                if segment.cycles < needed - 1e-9:
-                    raise ValueError(
-                        f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
-                        f"an update needs at least {needed} whole cycles there with "
-                        f"{rate_hz:g} Hz telemetry (its parameter noise would exceed what the "
-                        "data supports)"
-                    )
+        """ValueError when a trial of ``settings`` is too short to learn from with this
+        board's telemetry rate (``campaign.trial_length_problem``, the configuration's
+        rule too)."""
+        problem = trial_length_problem(settings, self.learning.learner.config,
+                                       telemetry_rate_hz(self.config.fd))
+        if problem is not None:
+            raise ValueError(problem)
 
     # -- pausing ------------------------------------------------------------------------
     def request_pause(self, reason: str) -> None:

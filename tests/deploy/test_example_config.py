@@ -125,7 +125,7 @@ def test_example_values_are_valid(commented: bool, tmp_path: Path) -> None:
         zenoh.write_text("{}", encoding="utf-8")
         path.write_text(text.replace("/etc/piezo-ilc/zenoh.json5", str(zenoh)), "utf-8")
         config = load_config(path)
-        assert config.actuators[0].campaign.cycles_per_trial == 10
+        assert config.actuators[0].campaign.cycles_per_trial == 20
         assert config.actuators[0].bus.log_path == Path("/var/log/piezo-ilc/can0.blf")
         assert config.actuators[0].bus.log_max_bytes == 100_000_000
     else:
