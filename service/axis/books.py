@@ -241,10 +241,13 @@ class TrialBooks:
         data: TrialData,
         guard: DivergenceGuard,
         started_unix_s: float,
+        table_crc: int | None = None,
     ) -> JudgedTrial:
         """The first half of ``close_trial``: learn and judge, nothing committed yet (the
-        caller may put the new tables on the board while ``commit`` runs)."""
-        return await self._judge(data, guard, _campaign_row(campaign, plan, started_unix_s))
+        caller may put the new tables on the board while ``commit`` runs). ``table_crc``:
+        the selection the board ran during the trial (default: the last recorded)."""
+        return await self._judge(data, guard, _campaign_row(campaign, plan, started_unix_s),
+                                 table_crc=table_crc)
 
     async def _judge(
         self,
@@ -252,6 +255,7 @@ class TrialBooks:
         guard: DivergenceGuard | None,
         row: _Row,
         refusal: str | None = None,
+        table_crc: int | None = None,
     ) -> JudgedTrial:
         learning = self._learning
         began = time.monotonic()
@@ -278,7 +282,7 @@ class TrialBooks:
             trial_index=row.index,
             iteration=ran_iteration,
             ran_state_id=ran_state_id,
-            table_crc32=self.table_crc,
+            table_crc32=self.table_crc if table_crc is None else table_crc,
             profile=row.profile,
             profile_json=row.profile_json,
             mean_step_frequency_hz=row.mean_hz,
@@ -359,18 +363,19 @@ class TrialBooks:
         self,
         selection_crc: int,
         selection: tuple[int, int],
-        uploads: Sequence[tuple[int, BoardTable]],
+        uploads: Sequence[tuple[int, BoardTable, int | None]],
         step_frequency_hz: float,
     ) -> None:
-        """Record the tables the board confirmed holding (one row per uploaded bank) and
-        running (the selection, as the board reported it); publish the waveform."""
+        """Record the tables the board confirmed holding and ran (one row per uploaded
+        bank, with the learned state it came from; None: the current one) and the
+        selection running, as the board reported it; publish the waveform."""
         learning = self._learning
         self.table_crc = selection_crc
-        for bank, table in uploads:
+        for bank, table, state_id in uploads:
             await asyncio.to_thread(
                 self._ledger.record_table_set,
                 self.config.name,
-                learning.state_id,
+                learning.state_id if state_id is None else state_id,
                 table.tables.crc32(),
                 table.tables.length,
                 bank,

@@ -34,7 +34,6 @@ from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
     AxisBoard,
-    BankSwitch,
     BoardSession,
     TelemetryStream,
     bounded,
@@ -45,13 +44,12 @@ from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
-from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of, spawn
+from piezo_ilc.service.axis.switching import TableSwitcher, TrialSwitching
+from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of
 from piezo_ilc.service.axis.verdict import Verdict
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
 from piezo_ilc.service.config import ActuatorConfig, CampaignSettings, telemetry_rate_hz
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
-from piezo_ilc.service.learning import RateAwareState
 from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger, TrialVerdict
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import (
@@ -188,6 +186,12 @@ class CampaignRunner:
         self._books = books
         self._switcher = TableSwitcher(board, books, learning)
         self.timing = CampaignTiming(time.monotonic())
+        self._switching = TrialSwitching(
+            config.name, board, books, self._switcher, live,
+            timing=lambda: self.timing,
+            switch_alpha=self._switch_alpha,
+            on_uploading=lambda: self._events.phase(Phase.UPLOADING),
+        )
 
     @property
     def has_campaign(self) -> bool:
@@ -518,13 +522,14 @@ class CampaignRunner:
                     await self._table_mismatch(plan, exc)
                     continue
                 self._mismatches = 0
+                ran_crc = self._board.running_crc  # checked against the heartbeat at the end
                 _closed(stream)
                 stream, start = None, None
                 self.timing.recorded_s += data.duration_s
                 if between != 0.0:
                     stream = session.telemetry()
                 start = await self._learn_and_switch(session, campaign, plan, data, started,
-                                                     walking=between != 0.0)
+                                                     walking=between != 0.0, ran_crc=ran_crc)
                 if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
                     self._stand()
                     await asyncio.sleep(self._settings.settle_s)
@@ -539,54 +544,27 @@ class CampaignRunner:
         data: TrialData,
         started_unix_s: float,
         walking: bool,
+        ran_crc: int | None,
     ) -> float | None:
-        """Learn from the trial and commit it; walking on, the next trial's tables are
-        switched in at once (those of the model before the update, while it is learned;
-        again after it when the update changed them, while the ledger commits). Returns
-        where the next trial may start (None: its tables still have to be made sure of)."""
+        """Learn from the trial and commit it, walking on while the next trial's tables go
+        in (``switching.TrialSwitching``); count it. Returns where the next trial may start
+        (None: its tables still have to be made sure of). A board fault while switching
+        is raised only after the committed trial was counted: recovery continues with
+        the next trial, never the committed one again."""
         self._events.phase(Phase.LEARNING)
         began = time.monotonic()
-        following = self._trial_index + 1 < campaign.trial_count
-        next_hz = self._plan.plan(self._trial_index + 1).profile.initial_hz if following else 0.0
-        # The next trial's tables as the model holds them now go in while this trial is
-        # learned from: a trial updates the knots it walked at, so they are usually the
-        # new model's too, and the next window's lead-in then runs meanwhile.
-        early: asyncio.Future[tuple[Prepared, BankSwitch] | None] | None = None
-        if walking and following and self._switcher.needed(next_hz):
-            early = spawn(self._switch_walking(session, next_hz),
-                          f"axis-{self.config.name}-early-switch",
-                          f"{self.config.name}: early switch to the tables of {next_hz:g} Hz")
-        try:
+        index = self._trial_index
+        following = index + 1 < campaign.trial_count
+        next_hz = self._plan.plan(index + 1).profile.initial_hz if following else None
+
+        async def judge() -> JudgedTrial:
             judged = await self._books.judge_trial(campaign, plan, data, self.guard,
-                                                   started_unix_s)
-        except BaseException:
-            await cancel_and_wait(early)
-            raise
-        judged = self._finishes_campaign(judged)
-        commit = spawn(self._books.commit(judged), f"axis-{self.config.name}-commit",
-                       f"{self.config.name}: commit of trial {self._trial_index}")
-        prepared: Prepared | None = None
-        switch: BankSwitch | None = None
-        try:
-            if early is not None:
-                done = await early
-                if done is not None:
-                    prepared, switch = done
-            state = self._books.state_of(judged) if walking else None
-            if state is not None and self._switcher.wanted_crc(next_hz, state) != (
-                self._board.running_crc
-            ):
-                self._events.phase(Phase.UPLOADING)
-                prepared, switch = None, None  # the update changed them after all
-                done = await self._switch_walking(session, next_hz, state)
-                if done is not None:
-                    prepared, switch = done
-            closed = await commit
-        finally:
-            await cancel_and_wait(early)
-            await cancel_and_wait(commit)
-        if prepared is not None and switch is not None:
-            await self._switcher.record(prepared, switch)  # its state is committed now
+                                                   started_unix_s, table_crc=ran_crc)
+            return self._finishes_campaign(judged)
+
+        between = await self._switching.learn_and_switch(session, judge, walking, next_hz,
+                                                         index)
+        closed = between.closed
         self.timing.learning_s.append(time.monotonic() - began)
         self.timing.learn_s.append(closed.learn_s)
         self.timing.commit_s.append(closed.commit_s)
@@ -597,34 +575,9 @@ class CampaignRunner:
         if closed.verdict.divergence is not None:
             self.guard.reset()
             self.request_pause(closed.verdict.divergence)
-        if switch is not None:
-            return switch.alpha_rad
-        if walking and following and not self._switcher.needed(next_hz):
-            return FIRST_SAMPLE  # the same tables since the last trial: start at once
-        return None
-
-    async def _switch_walking(
-        self, session: BoardSession, step_frequency_hz: float,
-        state: RateAwareState | None = None,
-    ) -> tuple[Prepared, BankSwitch] | None:
-        """Upload and select the model's tables for ``step_frequency_hz`` (``state``: one
-        about to be committed; default the current one) at once, walking; None when the
-        board refused the upload (retried, and paused on, before the next trial).
-        Recorded by the caller once the state behind them is committed."""
-        began = time.monotonic()
-        try:
-            prepared = await self._switcher.upload(session, step_frequency_hz, state)
-        except UploadRejected:
-            return None
-        switching = time.monotonic()
-        self.timing.uploads_s.append(switching - began)
-        switch = await bounded(
-            self._switcher.switch(session, prepared, self._switch_alpha(), record=False),
-            1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
-            "table switch while walking",
-        )
-        self.timing.boundary_waits_s.append(time.monotonic() - switching)
-        return prepared, switch
+        if between.board_error is not None:
+            raise between.board_error
+        return between.start_alpha
 
     async def _run_trial(
         self,
@@ -681,7 +634,7 @@ class CampaignRunner:
                         elapsed = float(chunk.time_s[-1]) - profile_t0
                         frequency = float(profile.frequency_at(elapsed))
                         board.set_step_frequency(frequency)
-                        following = self._follow(session, frequency, following)
+                        following = self._switching.follow(session, frequency, following)
                     publisher.feed(chunk, loop.time())
                     if done:
                         break
@@ -689,6 +642,12 @@ class CampaignRunner:
             failed = None if following is None else failure_of(following)
             if failed is not None:
                 raise failed
+            # the row will name the selection last confirmed; the heartbeat must agree
+            # (a switch given up as the trial ended may have taken over after all)
+            reported = session.reported_crc()
+            if reported != board.running_crc:
+                raise TableMismatch(board.running_crc or 0, reported or 0,
+                                    session.running_selection())
         except TimeoutError as exc:
             raise TrialTimeout(
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
@@ -700,28 +659,6 @@ class CampaignRunner:
             await cancel_and_wait(following, f"{self.config.name}: knot switch of trial "
                                              f"{plan.index}")
         return recorder.result()
-
-    def _follow(
-        self, session: BoardSession, frequency_hz: float, pending: asyncio.Task[None] | None
-    ) -> asyncio.Task[None] | None:
-        """A trial whose f_α crosses a knot (a ramp, a stepped profile) needs the next pair
-        of knot tables: selected at once, in a held task (one at a time); its failure
-        ends the trial as a board fault."""
-        if pending is not None:
-            if not pending.done():
-                return pending
-            error = None if pending.cancelled() else pending.exception()
-            if error is not None:
-                raise error
-        if not self._switcher.needed(frequency_hz):
-            return None
-
-        async def switch() -> None:
-            prepared = await self._switcher.upload(session, frequency_hz)
-            await self._switcher.switch(session, prepared, self._live.alpha_rad)
-
-        return spawn(switch(), f"axis-{self.config.name}-follow",
-                     f"{self.config.name}: knot switch to {frequency_hz:g} Hz")
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
         """The board ran other tables than the ones activated: the window is discarded
