@@ -56,6 +56,7 @@ from piezo_ilc.service.config_files import (
 )
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
+from piezo_ilc.service.ledger.ledger import DEFAULT_STATE_RETENTION, DEFAULT_TRIAL_RETENTION
 from piezo_ilc.service.logs import LogFormat
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
@@ -189,6 +190,16 @@ class LedgerSettings(_Strict):
         50, ge=0,
         description="raw samples kept for the newest N campaign trials per axis, and apart "
         "for its newest N operation windows (0: none)",
+    )
+    trial_retention: int = Field(
+        DEFAULT_TRIAL_RETENTION, ge=1,
+        description="trial rows kept per axis and kind: the newest N, and every trial of an "
+        "unfinished campaign",
+    )
+    state_retention: int = Field(
+        DEFAULT_STATE_RETENTION, ge=1,
+        description="learned states kept per axis: the newest N, the current, the best, and "
+        "every state a kept trial names",
     )
 
 

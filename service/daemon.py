@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import signal
@@ -89,7 +90,11 @@ class Daemon:
         try:
             settings = self.config.ledger
             self._ledger = await asyncio.to_thread(
-                Ledger, settings.path, settings.raw_sample_retention_trials
+                functools.partial(
+                    Ledger, settings.path, settings.raw_sample_retention_trials,
+                    trial_retention=settings.trial_retention,
+                    state_retention=settings.state_retention,
+                )
             )
             for actuator in self.config.actuators:
                 await self._pool.acquire(actuator.bus)

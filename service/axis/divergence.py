@@ -15,6 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+# Observations a guard keeps: at the default campaign's 4 frequencies, 250 visits of each.
+DEFAULT_MAX_HISTORY = 1000
+
 
 @dataclass(frozen=True)
 class Divergence:
@@ -52,6 +55,11 @@ class DivergenceGuard:
     absolute_tolerance : float
         Absolute margin in metres added to the threshold, so fluctuations at the noise
         floor (where the relative test is meaningless) are not counted.
+    max_history : int
+        Observations kept: the newest ``max_history``, and the best one ever (the state a
+        trip reverts to). A daemon running for months observes every trial and
+        operation window; each observation scans the history once, so both its memory
+        and its time per window stay bounded.
 
     Notes
     -----
@@ -66,6 +74,7 @@ class DivergenceGuard:
         window: int = 2,
         frequency_match: float = 0.2,
         absolute_tolerance: float = 0.0,
+        max_history: int = DEFAULT_MAX_HISTORY,
     ) -> None:
         if not (math.isfinite(growth_tolerance) and growth_tolerance > 0.0):
             raise ValueError(f"growth_tolerance must be finite and > 0, got {growth_tolerance}")
@@ -77,15 +86,29 @@ class DivergenceGuard:
             raise ValueError(
                 f"absolute_tolerance must be finite and >= 0, got {absolute_tolerance}"
             )
+        if max_history < window + 1:
+            raise ValueError(f"max_history must be > window ({window}), got {max_history}")
+        self.max_history = max_history
         self.growth_tolerance = growth_tolerance
         self.window = window
         self.frequency_match = frequency_match
         self.absolute_tolerance = absolute_tolerance
         self._history: list[_Observation] = []
+        self._best: _Observation | None = None  # the lowest RMS(e_td) since the reset
 
     def reset(self) -> None:
         """Forget every observation (after a revert, growth is measured afresh)."""
         self._history.clear()
+        self._best = None
+
+    def _remember(self, observation: _Observation) -> None:
+        """Append ``observation``; beyond ``max_history`` drop the oldest but the best."""
+        self._history.append(observation)
+        if self._best is None or observation.rms_trend_deviation < self._best.rms_trend_deviation:
+            self._best = observation
+        if len(self._history) > self.max_history:
+            oldest = 1 if self._history[0] is self._best else 0
+            del self._history[oldest]
 
     @property
     def observation_count(self) -> int:
@@ -97,9 +120,7 @@ class DivergenceGuard:
 
     def best_iteration(self) -> int | None:
         """Iteration with the lowest RMS(e_td) seen so far (any frequency), or None."""
-        if not self._history:
-            return None
-        return min(self._history, key=lambda o: o.rms_trend_deviation).iteration
+        return None if self._best is None else self._best.iteration
 
     def observe(
         self,
@@ -134,7 +155,7 @@ class DivergenceGuard:
                 f"rms_trend_deviation must be finite and >= 0, got {rms_trend_deviation}"
             )
         current = _Observation(iteration, step_frequency_hz, rms_trend_deviation, state_id)
-        self._history.append(current)
+        self._remember(current)
         comparable = [
             o for o in self._history if self._comparable(o.step_frequency_hz, step_frequency_hz)
         ]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import math
 import os
 import sqlite3
 import threading
@@ -106,6 +107,15 @@ def _instance_lock(path: Path) -> IO[str]:
     return handle
 
 
+# Retention defaults: a trial row is ~1 KiB, a learned state ~10 KiB (its knots' θ as JSON).
+DEFAULT_TRIAL_RETENTION = 20_000  # per actuator and kind: months of campaigns
+DEFAULT_STATE_RETENTION = 2_000
+# The retention is applied every this many commits of an actuator (amortised: a prune
+# scans the actuator's trial rows once).
+PRUNE_EVERY_COMMITS = 64
+BEST_STATE_KEY = "best_state:"  # meta key prefix: "<state id> <RMS(e_td) [m]>"
+
+
 class Ledger:
     """The daemon's persistent record (one SQLite file, shared by all axes).
 
@@ -116,6 +126,13 @@ class Ledger:
     raw_sample_retention_trials : int
         Raw samples are kept for the newest N campaign trials of each actuator, and apart
         for its newest N operation windows (0: none).
+    trial_retention : int
+        Trial rows kept per actuator and kind (campaign trials, operation windows): the
+        newest N, and every trial of an unfinished campaign (its continuation needs them).
+    state_retention : int
+        Learned states kept per actuator: the newest N, the current one, the best one (the
+        lowest RMS(e_td) a trial measured with it) and every state a kept trial names;
+        the table_sets rows of a state go with it.
     read_only : bool
         Open for reading only (report, history): no instance lock, nothing written, and a
         ledger of an older version is refused instead of migrated.
@@ -126,12 +143,19 @@ class Ledger:
         path: str | Path,
         raw_sample_retention_trials: int = 50,
         *,
+        trial_retention: int = DEFAULT_TRIAL_RETENTION,
+        state_retention: int = DEFAULT_STATE_RETENTION,
         read_only: bool = False,
     ) -> None:
         if raw_sample_retention_trials < 0:
             raise ValueError("raw_sample_retention_trials must be >= 0")
+        if trial_retention < 1 or state_retention < 1:
+            raise ValueError("trial_retention and state_retention must be >= 1")
         self.path = Path(path)
         self.raw_sample_retention_trials = raw_sample_retention_trials
+        self.trial_retention = trial_retention
+        self.state_retention = state_retention
+        self._commits_since_prune: dict[str, int] = {}
         self.read_only = read_only
         self._lock = threading.Lock()
         self._conn: sqlite3.Connection | None = None
@@ -493,6 +517,7 @@ class Ledger:
                     "INSERT INTO raw_samples VALUES (?, ?, ?)", (trial_id, raw.alpha.size, blob)
                 )
                 self._prune_raw(conn, entry.actuator)
+            self._note_best(conn, entry)
             if entry.campaign_id is not None:
                 conn.execute(
                     "UPDATE campaigns SET next_trial_index=?, status=? WHERE id=?",
@@ -502,7 +527,77 @@ class Ledger:
                         entry.campaign_id,
                     ),
                 )
+            count = self._commits_since_prune.get(entry.actuator, 0) + 1
+            self._commits_since_prune[entry.actuator] = count
+            if count >= PRUNE_EVERY_COMMITS:
+                self._prune(conn, entry.actuator)
+                self._commits_since_prune[entry.actuator] = 0
         return CommittedTrial(trial_id, state_id)
+
+    @staticmethod
+    def _note_best(conn: sqlite3.Connection, entry: TrialEntry) -> None:
+        """Remember the state with the lowest RMS(e_td) any trial measured (kept by the
+        retention whatever its age: the state a revert goes back to)."""
+        metrics = entry.metrics
+        if metrics is None or entry.ran_state_id is None:
+            return
+        rms = metrics.rms_trend_deviation_m
+        if not (math.isfinite(rms) and rms >= 0.0):
+            return
+        key = f"{BEST_STATE_KEY}{entry.actuator}"
+        row = conn.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+        if row is not None:
+            try:
+                best_rms = float(str(row[0]).split()[1])
+            except (IndexError, ValueError):
+                best_rms = math.inf  # unreadable: replaced by this one
+            if not rms < best_rms:
+                return
+        conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                     (key, f"{entry.ran_state_id} {rms!r}"))
+
+    def best_state_id(self, actuator: str) -> int | None:
+        """The state with the lowest RMS(e_td) a trial of ``actuator`` measured."""
+        with self._locked() as conn:
+            row = conn.execute("SELECT value FROM meta WHERE key=?",
+                               (f"{BEST_STATE_KEY}{actuator}",)).fetchone()
+        try:
+            return None if row is None else int(str(row[0]).split()[0])
+        except (IndexError, ValueError):
+            return None
+
+    def prune(self, actuator: str) -> None:
+        """Apply the trial and state retention to ``actuator`` now (it runs on its own
+        every PRUNE_EVERY_COMMITS trials)."""
+        with self._locked() as conn:
+            self._prune(conn, actuator)
+
+    def _prune(self, conn: sqlite3.Connection, actuator: str) -> None:
+        for kind in WindowKind:
+            # raw samples go with their trial (ON DELETE CASCADE)
+            conn.execute(
+                "DELETE FROM trials WHERE id IN (SELECT id FROM trials WHERE actuator=? AND "
+                "kind=? AND (campaign_id IS NULL OR campaign_id NOT IN (SELECT id FROM "
+                "campaigns WHERE status IN ('running', 'paused'))) ORDER BY id DESC "
+                "LIMIT -1 OFFSET ?)",
+                (actuator, kind.value, self.trial_retention),
+            )
+        best = conn.execute("SELECT value FROM meta WHERE key=?",
+                            (f"{BEST_STATE_KEY}{actuator}",)).fetchone()
+        best_id = -1
+        if best is not None:
+            with contextlib.suppress(IndexError, ValueError):
+                best_id = int(str(best[0]).split()[0])
+        doomed = (
+            "SELECT id FROM learned_states WHERE actuator=:a AND id NOT IN (SELECT id FROM "
+            "learned_states WHERE actuator=:a ORDER BY id DESC LIMIT :keep) AND id != :best "
+            "AND id NOT IN (SELECT ran_state_id FROM trials WHERE actuator=:a AND ran_state_id "
+            "IS NOT NULL) AND id NOT IN (SELECT new_state_id FROM trials WHERE actuator=:a AND "
+            "new_state_id IS NOT NULL)"
+        )
+        args = {"a": actuator, "keep": self.state_retention, "best": best_id}
+        conn.execute(f"DELETE FROM table_sets WHERE learned_state_id IN ({doomed})", args)
+        conn.execute(f"DELETE FROM learned_states WHERE id IN ({doomed})", args)
 
     def _prune_raw(self, conn: sqlite3.Connection, actuator: str) -> None:
         # Keep only the newest N trials' raw samples of this actuator (the retention), per

@@ -90,3 +90,23 @@ def test_bad_observations_are_refused_and_not_recorded(f: float, rms: float) -> 
 def test_bad_parameters(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         DivergenceGuard(**kwargs)  # type: ignore[arg-type]
+
+
+def test_the_history_is_bounded_and_keeps_the_best() -> None:
+    """Months of trials and operation windows: memory and the scan per window stay
+    bounded (issue 18), the best state (the revert target) is never dropped."""
+    guard = DivergenceGuard(growth_tolerance=0.5, window=2, max_history=50)
+    assert guard.observe(0, 10.0, 1e-10, state_id=7) is None  # the best, first of all
+    for j in range(1, 5000):
+        assert guard.observe(j, SCHEDULE[j % 4], 1.2e-10 * (1.0 + 0.01 * (j % 5))) is None
+        assert guard.observation_count <= 51
+    assert guard.best_iteration() == 0
+    tripped = None
+    for j in range(5000, 5003):  # then it grows at 10 Hz
+        tripped = tripped or guard.observe(j, 10.0, 1e-8)
+    assert tripped is not None and tripped.best_state_id == 7
+
+
+def test_max_history_must_leave_a_reference() -> None:
+    with pytest.raises(ValueError, match="max_history"):
+        DivergenceGuard(window=2, max_history=2)
