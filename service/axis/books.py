@@ -155,6 +155,8 @@ class TrialBooks:
         self._learning = learning
         self._worker = worker
         self.table_crc: int | None = None  # the tables the board runs, as last confirmed
+        self._recorded_tables: set[int] | None = None  # table CRCs with a table_sets row
+        self._recorded_at_prune = 0
 
     async def _learn(
         self, data: TrialData, kind: WindowKind
@@ -366,17 +368,26 @@ class TrialBooks:
         uploads: Sequence[tuple[int, BoardTable, int | None]],
         step_frequency_hz: float,
     ) -> None:
-        """Record the tables the board confirmed holding and ran (one row per uploaded
-        bank, with the learned state it came from; None: the current one) and the
-        selection running, as the board reported it; publish the waveform."""
+        """Record the tables the board ran (one row per table, with the learned state it
+        came from; None: the current one) unless recorded before, and the selection
+        running, as the board reported it; publish the waveform."""
         learning = self._learning
         self.table_crc = selection_crc
+        if self._recorded_tables is None or self._recorded_at_prune != self._ledger.prunes:
+            # (again after a retention pass: the rows of pruned states are gone)
+            self._recorded_at_prune = self._ledger.prunes
+            rows = await asyncio.to_thread(self._ledger.table_sets, self.config.name)
+            self._recorded_tables = {row.crc32 for row in rows}
         for bank, table, state_id in uploads:
+            crc = table.tables.crc32()
+            if crc in self._recorded_tables:
+                continue
+            self._recorded_tables.add(crc)
             await asyncio.to_thread(
                 self._ledger.record_table_set,
                 self.config.name,
                 learning.state_id if state_id is None else state_id,
-                table.tables.crc32(),
+                crc,
                 table.tables.length,
                 bank,
                 learning.limited,

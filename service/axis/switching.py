@@ -12,9 +12,9 @@ the operation.
 
 Bookkeeping that follows the board (issue 18):
 
-- a table is recorded (``table_sets``) when a selection that holds it took over, whichever
-  switch uploaded it: an upload that a later selection uses is recorded then, with the
-  learned state it came from;
+- a table is recorded (``table_sets``) when a selection that holds it took over, unless
+  it has its row already: whichever switch (or session, before a board fault) uploaded
+  it, a table the board ran has its row;
 - a bank whose upload did not complete (cancelled by a halt or a stop, failed) is one this
   host no longer knows: the driver keeps the content it last confirmed there while the
   board may hold the new one, so a selection of it would be checked against a stale CRC
@@ -55,9 +55,6 @@ class SessionBanks:
     """What this host knows of one session's banks beyond the board's heartbeat."""
 
     unsure: set[int] = field(default_factory=set)  # an upload there did not complete
-    # uploads confirmed but not recorded yet (no selection holding them took over):
-    # bank -> (table, the learned state it came from; None: one about to be committed)
-    unrecorded: dict[int, tuple[BoardTable, int | None]] = field(default_factory=dict)
 
 
 # Per session (the runner's and the operation's switchers share an axis's session): a new
@@ -139,14 +136,12 @@ class TableSwitcher:
         banks = session_banks(session)
         for bank, table in step.uploads:
             banks.unsure.add(bank)  # until the board confirmed it: cancelled, it stays
-            banks.unrecorded.pop(bank, None)
             await bounded(
                 session.upload_table(table.tables.to_dac_codes(), bank, table.knot_hz),
                 UPLOAD_TIMEOUT_S,
                 f"table upload to bank {bank}",
             )
             banks.unsure.discard(bank)
-            banks.unrecorded[bank] = (table, prepared.state_id)
 
     async def switch(
         self,
@@ -178,19 +173,19 @@ class TableSwitcher:
         self, session: BoardSession, prepared: Prepared, switch: BankSwitch,
         state_id: int | None,
     ) -> None:
-        """The tables took over: every table of theirs this session uploaded and has not
-        recorded yet goes into the ledger (with the state it came from; ``state_id`` for
-        those of a state that was about to be committed), the waveform to the observers."""
-        banks = session_banks(session)
-        ran = set(switch.selection) | {b for step in prepared.steps for b in step.select}
-        uploads = []
-        for bank in sorted(ran):
-            entry = banks.unrecorded.pop(bank, None)
-            if entry is not None:
-                table, from_state = entry
-                uploads.append((bank, table, from_state if from_state is not None else state_id))
+        """The tables took over: every table of the selections that ran goes into the
+        ledger unless it has its row already (whichever switch, or session, uploaded it),
+        with ``state_id`` (the state the tables come from), the waveform to the
+        observers."""
+        ran: dict[int, BoardTable] = {}
+        for step in prepared.steps[:-1]:  # bridging steps: what they uploaded ran alone
+            ran.update((bank, table) for bank, table in step.uploads if bank in step.select)
+        low_bank, high_bank = switch.selection
+        ran[low_bank], ran[high_bank] = prepared.low, prepared.high
         await self._books.record_tables(
-            prepared.crc, switch.selection, uploads, prepared.step_frequency_hz
+            prepared.crc, switch.selection,
+            [(bank, table, state_id) for bank, table in sorted(ran.items(), key=lambda e: e[0])],
+            prepared.step_frequency_hz,
         )
 
     async def install(

@@ -156,6 +156,7 @@ class Ledger:
         self.trial_retention = trial_retention
         self.state_retention = state_retention
         self._commits_since_prune: dict[str, int] = {}
+        self.prunes = 0  # retention passes so far: a reader's cache of rows is stale after one
         self.read_only = read_only
         self._lock = threading.Lock()
         self._conn: sqlite3.Connection | None = None
@@ -598,6 +599,7 @@ class Ledger:
         args = {"a": actuator, "keep": self.state_retention, "best": best_id}
         conn.execute(f"DELETE FROM table_sets WHERE learned_state_id IN ({doomed})", args)
         conn.execute(f"DELETE FROM learned_states WHERE id IN ({doomed})", args)
+        self.prunes += 1
 
     def _prune_raw(self, conn: sqlite3.Connection, actuator: str) -> None:
         # Keep only the newest N trials' raw samples of this actuator (the retention), per

@@ -18,8 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 
+from piezo_ilc.drivers.protocol import codec
+from piezo_ilc.drivers.protocol.constants import SELECT_ID, split_id
 from piezo_ilc.service.api.models import AxisState
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.sim_bus.board import SimulatedBoard
@@ -29,6 +32,33 @@ from tests.rig import actuator, boards, daemon_config, running_daemon
 CAMPAIGNS = 10
 TRIALS = 6
 CAMPAIGN_TIMEOUT_S = 240.0
+SNIPES_PER_CAMPAIGN = 3  # rogue selections right after one of the daemon's
+
+
+class WalkThroughAttacker(Attacker):
+    """The stop-and-go attacker, and: when the daemon selects tables (walking, between
+    trials, while it learns and commits), a rogue selection of other banks right after,
+    so the daemon's switch fails after its trial was judged (TableMismatch, a timeout)."""
+
+    def __init__(self, channel: str, board: SimulatedBoard, rng: random.Random,
+                 snipes: int) -> None:
+        super().__init__(channel, fd=True)
+        self.board, self.rng, self.snipes_left, self.sniped = board, rng, snipes, 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        super().on_message_received(msg)
+        base, node = split_id(msg.arbitration_id)
+        if node != NODE or base != SELECT_ID or self.snipes_left <= 0:
+            return
+        frame = codec.decode_select(msg.data)
+        if frame.token >= 200 or self.rng.random() < 0.5:  # ours, or let this one be
+            return
+        others = [b for b in range(3) if self.board.banks[b] is not None
+                  and b not in (frame.low, frame.high)]
+        if others:
+            self.snipes_left -= 1
+            self.sniped += 1
+            self.select(others[0], others[0])
 
 
 @dataclass
@@ -41,6 +71,7 @@ class Tally:
     faults: list[str] = field(default_factory=list)
     forged: int = 0
     rogue_selects: int = 0
+    sniped: int = 0
 
 
 def _log_tables(board: SimulatedBoard) -> dict[int, set[int]]:
@@ -65,16 +96,19 @@ async def _run_campaign(axis: Axis, tally: Tally, attack: Any) -> None:
     loop = asyncio.get_running_loop()
     deadline = loop.time() + CAMPAIGN_TIMEOUT_S
     attacks = asyncio.create_task(attack()) if attack is not None else None
+    last_fault: str | None = None
     try:
         while loop.time() < deadline:
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.05)
             if axis.state is AxisState.IDLE and not axis.task_running:
                 return
+            if axis.state is AxisState.FAULT and axis.reason != last_fault:
+                last_fault = axis.reason
+                tally.faults.append(axis.reason or "?")
             if axis.state is AxisState.PAUSED:
                 with contextlib.suppress(Exception):
                     await axis.resume()
             elif axis.state is AxisState.FAULT and not axis.task_running:
-                tally.faults.append(axis.reason or "?")
                 with contextlib.suppress(Exception):
                     await axis.start()
         raise AssertionError(f"campaign not finished: {axis.state.value} ({axis.reason})")
@@ -98,7 +132,8 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
         async with running_daemon(config) as (daemon, _):
             axis = daemon.axes["x"]
             for number in range(CAMPAIGNS):
-                attacker = Attacker(channel, fd=True) if attacked else None
+                attacker = (WalkThroughAttacker(channel, board, rng, SNIPES_PER_CAMPAIGN)
+                            if attacked else None)
 
                 async def attack(attacker: Attacker | None = attacker) -> None:
                     assert attacker is not None
@@ -116,6 +151,7 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
                     if attacker is not None:
                         tally.forged += attacker.forged
                         tally.rogue_selects += attacker.selects
+                        tally.sniped += attacker.sniped
                         attacker.close()
                 tally.campaigns += 1
                 print(f"campaign {number}: {len(tally.faults)} faults so far", flush=True)
@@ -142,7 +178,8 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
 
 def _report(tally: Tally, what: str) -> None:
     print(f"\n{what}: {tally.campaigns} campaigns, {tally.trials} trials recorded; "
-          f"{tally.forged} forged verdicts, {tally.rogue_selects} rogue selections; "
+          f"{tally.forged} forged verdicts, {tally.rogue_selects} rogue selections "
+          f"({tally.sniped} right after the daemon's own); "
           f"{len(tally.wrong_selection)} rows naming another selection than ran, "
           f"{len(tally.missing_tables)} ran tables missing from table_sets, "
           f"{len(tally.index_problems)} duplicate-index problems, "
