@@ -111,7 +111,7 @@ def _instance_lock(path: Path) -> IO[str]:
 DEFAULT_TRIAL_RETENTION = 20_000  # per actuator and kind: months of campaigns
 DEFAULT_STATE_RETENTION = 2_000
 # The retention is applied every this many commits of an actuator (amortised: a prune
-# scans the actuator's trial rows once).
+# scans the actuator's trial rows once), or every quarter of a smaller trial retention.
 PRUNE_EVERY_COMMITS = 64
 BEST_STATE_KEY = "best_state:"  # meta key prefix: "<state id> <RMS(e_td) [m]>"
 
@@ -156,6 +156,8 @@ class Ledger:
         self.trial_retention = trial_retention
         self.state_retention = state_retention
         self._commits_since_prune: dict[str, int] = {}
+        # a small retention is held closely, a large one pruned in batches
+        self._prune_every = max(1, min(PRUNE_EVERY_COMMITS, trial_retention // 4))
         self.prunes = 0  # retention passes so far: a reader's cache of rows is stale after one
         self.read_only = read_only
         self._lock = threading.Lock()
@@ -530,7 +532,7 @@ class Ledger:
                 )
             count = self._commits_since_prune.get(entry.actuator, 0) + 1
             self._commits_since_prune[entry.actuator] = count
-            if count >= PRUNE_EVERY_COMMITS:
+            if count >= self._prune_every:
                 self._prune(conn, entry.actuator)
                 self._commits_since_prune[entry.actuator] = 0
         return CommittedTrial(trial_id, state_id)

@@ -98,7 +98,7 @@ def test_retention_bounds_rows_and_keeps_what_is_needed(tmp_path: Path) -> None:
     print(f"\nrows after each campaign (first, last): {sizes[0]} {sizes[-1]}; at the end "
           f"{counts} (file {os.path.getsize(path) / 1024:.0f} KiB)")
     # bounded: finished campaigns' trials to the retention, states to theirs + named ones
-    assert sizes[-1]["trials"] <= TRIALS_KEPT + PRUNE_EVERY_COMMITS
+    assert sizes[-1]["trials"] <= TRIALS_KEPT + min(PRUNE_EVERY_COMMITS, TRIALS_KEPT // 4)
     campaign_rows = [r for r in rows if r.kind is WindowKind.CAMPAIGN]
     open_rows = [r for r in campaign_rows if r.campaign_id == open_campaign.id]
     assert [r.trial_index for r in open_rows] == list(range(3 * TRIALS_KEPT))
