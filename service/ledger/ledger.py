@@ -113,6 +113,8 @@ DEFAULT_STATE_RETENTION = 2_000
 # The retention is applied every this many commits of an actuator (amortised: a prune
 # scans the actuator's trial rows once), or every quarter of a smaller trial retention.
 PRUNE_EVERY_COMMITS = 64
+WAL_SIZE_LIMIT_BYTES = 4 * 2**20
+PAGE_CACHE_KIB = 2000
 BEST_STATE_KEY = "best_state:"  # meta key prefix: "<state id> <RMS(e_td) [m]>"
 
 
@@ -182,6 +184,11 @@ class Ledger:
                 self._check(self._conn, migrate=True)
                 self._conn.execute("PRAGMA journal_mode=WAL")
                 self._conn.execute("PRAGMA synchronous=FULL")
+                # bounded on disk and in memory for a daemon that runs for months: the WAL
+                # is truncated to this after each checkpoint (else it keeps its largest
+                # size), and the page cache is held at SQLite's default, explicitly
+                self._conn.execute(f"PRAGMA journal_size_limit={WAL_SIZE_LIMIT_BYTES}")
+                self._conn.execute(f"PRAGMA cache_size=-{PAGE_CACHE_KIB}")
             self._conn.execute("PRAGMA foreign_keys=ON")
         except sqlite3.Error as exc:
             self.close()

@@ -114,3 +114,28 @@ def test_operation_beside_campaigns() -> None:
         assert not transition_allowed(state, AxisState.RUNNING)
         assert not transition_allowed(state, AxisState.CONNECTING)
         assert not transition_allowed(AxisState.PAUSED, state)
+
+
+@pytest.mark.parametrize("state", list(AxisState))
+def test_an_estop_latch_refuses_motion_and_campaigns_whatever_the_state(
+    state: AxisState,
+) -> None:
+    """Issue 18: the axis's own latch (or the board's) refuses move, jog, hold, zero,
+    start and resume, also in FAULT, where move was allowed; stop, abort, estop, set and
+    clear_fault stay as the state allows them."""
+    latched = AxisFacts(state, task_running=False, has_campaign=True, estop_latched=True)
+    free = AxisFacts(state, task_running=False, has_campaign=True)
+    motion = {CommandName.MOVE, CommandName.JOG, CommandName.HOLD, CommandName.ZERO,
+              CommandName.START, CommandName.RESUME}
+    for command in CommandName:
+        rule = COMMAND_RULES[command]
+        assert rule.refused_while_estopped is (command in motion)
+        if command in motion:
+            assert not rule.allows(latched)
+            with pytest.raises(CommandRejected, match="e-stop .* is latched; clear_fault"):
+                check_command(command, latched, "x")
+        else:
+            assert rule.allows(latched) is rule.allows(free)
+    fake = FakeAxis("x")
+    fake.force(latched)
+    assert all(not fake.would_accept(c) for c in motion)

@@ -1,0 +1,31 @@
+"""A short soak (benchmarks/bench_soak.py, 2.5 minutes): the ledger stays within its
+retention and the process's RSS growth is printed as a rate per hour, extrapolated from
+the samples after warm-up. The RSS bound asserted here only catches a gross leak (a
+short run's slope is dominated by noise: allocator steps, SQLite's page cache filling);
+the 1 MiB/h target of issue 18 is judged on the 30-minute benchmark run."""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmarks.bench_soak import STATE_RETENTION, TRIAL_RETENTION, soak
+
+DURATION_S = 150.0
+WARMUP_S = 60.0
+GROSS_LEAK_MIB_PER_HOUR = 256.0  # e.g. a payload kept per telemetry batch
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+async def test_a_short_soak_keeps_the_ledger_within_its_retention() -> None:
+    figures = await soak(DURATION_S, WARMUP_S)
+    print("\n" + "\n".join(figures.lines()))
+    last = figures.samples[-1]
+    assert figures.commands > 50  # it did walk
+    prune_slack = max(1, TRIAL_RETENTION // 4)
+    assert last.rows["trials"] <= TRIAL_RETENTION + prune_slack
+    assert last.rows["raw_samples"] <= last.rows["trials"]
+    # states: the newest, the current, the best and those the kept trials name
+    assert last.rows["learned_states"] <= STATE_RETENTION + 2 * last.rows["trials"] + 2
+    assert last.rows["table_sets"] <= 4 * last.rows["learned_states"]
+    assert figures.rss_mib_per_hour <= GROSS_LEAK_MIB_PER_HOUR
