@@ -39,9 +39,15 @@ from piezo_ilc.drivers.errors import ProtocolError
 from piezo_ilc.drivers.protocol.constants import (
     DAC_FULL_SCALE_V,
     NODE_COUNT,
+    SAMPLE_RATE_HZ,
+    TELEMETRY_CLASSIC_DECIMATION,
 )
 from piezo_ilc.drivers.recording import check_rotation, recording_format
-from piezo_ilc.service.api.models import MAX_STEP_FREQUENCY_HZ
+from piezo_ilc.service.api.models import (
+    MAX_STEP_FREQUENCY_HZ,
+    MIN_MOTION_STEP_FREQUENCY_HZ,
+    MIN_STEP_RATE_HZ_PER_S,
+)
 from piezo_ilc.service.config_files import (
     SettingsFileError,
     describe_validation_error,
@@ -50,6 +56,7 @@ from piezo_ilc.service.config_files import (
 )
 from piezo_ilc.service.learning_config import LearningSettings
 from piezo_ilc.service.learning_worker import WorkerKind
+from piezo_ilc.service.ledger.ledger import DEFAULT_STATE_RETENTION, DEFAULT_TRIAL_RETENTION
 from piezo_ilc.service.logs import LogFormat
 from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 
@@ -184,6 +191,16 @@ class LedgerSettings(_Strict):
         description="raw samples kept for the newest N campaign trials per axis, and apart "
         "for its newest N operation windows (0: none)",
     )
+    trial_retention: int = Field(
+        DEFAULT_TRIAL_RETENTION, ge=1,
+        description="trial rows kept per axis and kind: the newest N, and every trial of an "
+        "unfinished campaign",
+    )
+    state_retention: int = Field(
+        DEFAULT_STATE_RETENTION, ge=1,
+        description="learned states kept per axis: the newest N, the current, the best, and "
+        "every state a kept trial names",
+    )
 
 
 class BusSettings(_Strict):
@@ -308,18 +325,21 @@ class OperationSettings(_Strict):
 
     min_position_m: float = Field(-1e-3, description="soft limit: no move or jog below this")
     max_position_m: float = Field(1e-3, description="soft limit: no move or jog above this")
+    # lower bounds: a move must end in bounded time (the planner refuses slower bounds)
     max_step_frequency_hz: float = Field(
-        21.0, gt=0.0, le=MAX_STEP_FREQUENCY_HZ, description="|f_alpha| bound of trajectories"
+        21.0, ge=MIN_MOTION_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ,
+        description="|f_alpha| bound of trajectories",
     )
     max_step_rate_hz_per_s: float = Field(
-        200.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| bound of trajectories"
+        200.0, ge=MIN_STEP_RATE_HZ_PER_S, le=100_000.0,
+        description="|df_alpha/dt| bound of trajectories",
     )
     landing_step_frequency_hz: float = Field(
         1.0, ge=0.0, le=MAX_STEP_FREQUENCY_HZ,
         description="every stop ends from this |f_alpha| at the landing rate (0: none)",
     )
     landing_rate_hz_per_s: float = Field(
-        10.0, gt=0.0, le=100_000.0, description="|df_alpha/dt| of the landing"
+        10.0, ge=MIN_STEP_RATE_HZ_PER_S, le=100_000.0, description="|df_alpha/dt| of the landing"
     )
     position_gain_per_s: float = Field(
         40.0, ge=1.0, le=255.0,
@@ -381,6 +401,11 @@ class MotionSettings(_Strict):
     )
 
 
+def telemetry_rate_hz(fd: bool) -> float:
+    """Samples per second the board's telemetry carries (one per block on classic CAN)."""
+    return SAMPLE_RATE_HZ / (1 if fd else TELEMETRY_CLASSIC_DECIMATION)
+
+
 class ActuatorConfig(_Strict):
     """One actuator axis: which board, how to learn and what to run."""
 
@@ -411,6 +436,18 @@ class ActuatorConfig(_Strict):
                 "(the low four bits of every CAN identifier)"
             )
         return value
+
+    @model_validator(mode="after")
+    def _trials_can_be_learned(self) -> ActuatorConfig:
+        # imported here: service.axis imports this module (the rule is the campaign's,
+        # the one `set` applies; the configuration must not accept what `set` refuses)
+        from piezo_ilc.service.axis.campaign import trial_length_problem
+
+        problem = trial_length_problem(
+            self.campaign, self.learning.to_rate_aware_config(), telemetry_rate_hz(self.fd))
+        if problem is not None:
+            raise ValueError(f"campaign: {problem}")
+        return self
 
     @field_validator("learning")
     @classmethod

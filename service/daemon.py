@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import signal
@@ -19,7 +20,8 @@ from enum import StrEnum
 from types import MappingProxyType
 
 from piezo_ilc.service.axis import Axis
-from piezo_ilc.service.axis.board import BoardSession, open_session
+from piezo_ilc.service.axis.board import BoardSession, open_session, send_sessionless_estop
+from piezo_ilc.service.axis.tasks import cancel_and_wait, spawn
 from piezo_ilc.service.buses import BusPool
 from piezo_ilc.service.config import ActuatorConfig, DaemonConfig
 from piezo_ilc.service.errors import CommandRejected, DaemonError, LedgerError, StartupError
@@ -77,6 +79,9 @@ class Daemon:
     async def _open_session(self, actuator: ActuatorConfig) -> BoardSession:
         return await open_session(self._pool, actuator)
 
+    def _send_estop(self, actuator: ActuatorConfig) -> None:
+        send_sessionless_estop(self._pool, actuator)
+
     async def start(self) -> None:
         """Open ledger and buses, load every axis, start autostart campaigns."""
         if self.state is not DaemonState.CREATED:
@@ -85,7 +90,11 @@ class Daemon:
         try:
             settings = self.config.ledger
             self._ledger = await asyncio.to_thread(
-                Ledger, settings.path, settings.raw_sample_retention_trials
+                functools.partial(
+                    Ledger, settings.path, settings.raw_sample_retention_trials,
+                    trial_retention=settings.trial_retention,
+                    state_retention=settings.state_retention,
+                )
             )
             for actuator in self.config.actuators:
                 await self._pool.acquire(actuator.bus)
@@ -98,6 +107,7 @@ class Daemon:
                     self._fanout,
                     telemetry_decimation=self.config.telemetry_decimation,
                     worker=self._worker,
+                    send_estop=self._send_estop,
                 )
                 try:
                     await axis.load()
@@ -114,7 +124,8 @@ class Daemon:
         # of the collector's sight, a full collection pauses the loop for milliseconds, not
         # the hundreds that starve a board's 100 ms set-point watchdog (measured in tests/bus).
         gc.freeze()
-        self._status_task = asyncio.create_task(self._publish_status(), name="daemon-status")
+        self._status_task = spawn(self._publish_status(), "daemon-status",
+                                  "the daemon's periodic status")
         for actuator in self.config.actuators:
             if actuator.autostart:
                 try:
@@ -155,10 +166,7 @@ class Daemon:
 
     async def _close_resources(self) -> None:
         task, self._status_task = self._status_task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(task, "the daemon's periodic status")  # a failure is logged
         await self._pool.close_all()
         await self._worker.close()
         if self._ledger is not None:
@@ -167,9 +175,7 @@ class Daemon:
     def request_stop(self) -> None:
         """Ask for a clean stop from a signal handler (the stop runs as an owned task)."""
         if self._stop_task is None and self.state is DaemonState.RUNNING:
-            self._stop_task = asyncio.get_running_loop().create_task(
-                self.stop(), name="daemon-stop"
-            )
+            self._stop_task = spawn(self.stop(), "daemon-stop", "the daemon's stop on a signal")
 
     async def run_until_stopped(self) -> None:
         """Start if needed, then wait for SIGTERM/SIGINT or ``stop()``; clean up."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import time
@@ -31,30 +32,34 @@ from typing import Protocol
 
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
 from piezo_ilc.drivers.motion_feed import TimedSegment
-from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ, TELEMETRY_CLASSIC_DECIMATION
+from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
     AxisBoard,
-    BankSwitch,
     BoardSession,
     TelemetryStream,
     bounded,
 )
-from piezo_ilc.service.axis.books import TrialBooks, replay_guard
-from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, TrialPlan
+from piezo_ilc.service.axis.books import JudgedTrial, TrialBooks, replay_guard
+from piezo_ilc.service.axis.campaign import (
+    Campaign,
+    FAlphaProfile,
+    TrialPlan,
+    trial_length_problem,
+)
 from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.switching import Prepared, TableSwitcher
-from piezo_ilc.service.axis.tasks import cancel_and_wait
+from piezo_ilc.service.axis.switching import TableSwitcher, TrialSwitching
+from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of
+from piezo_ilc.service.axis.verdict import Verdict
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
-from piezo_ilc.service.config import ActuatorConfig, CampaignSettings
+from piezo_ilc.service.config import ActuatorConfig, CampaignSettings, telemetry_rate_hz
 from piezo_ilc.service.errors import EStopLatched, LedgerCorruptError, TrialTimeout
-from piezo_ilc.service.learning import RateAwareState
-from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger
+from piezo_ilc.service.ledger import CampaignRecord, CampaignStatus, Ledger, TrialVerdict
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import (
     HALT_TIMEOUT_S,
@@ -66,6 +71,9 @@ from piezo_ilc.service.timeouts import (
 log = logging.getLogger(__name__)
 
 MAX_TABLE_MISMATCHES = 3  # in a row: then pause, someone else is switching the tables
+# Trials in a row from which no update could be computed (the learning process dead, every
+# window refused): then pause with the reason, rather than walk on for nothing.
+MAX_TRIALS_WITHOUT_UPDATE = 3
 # A trial records from a lead-in after the board starts walking or new tables take over:
 # the start holds the shear piezos' memory of standing, or the voltage step between the
 # old and the new tables. Measured at 1 Hz on learned tables (RMS(e_td) over the first
@@ -183,10 +191,19 @@ class CampaignRunner:
         self._resume_event = asyncio.Event()
         self._waiting_for_resume = False
         self._mismatches = 0  # table mismatches in a row
+        self._updates = 0  # trials of the campaign learned from (counted in the ledger)
+        self._without_update = 0  # trials in a row refused an update (since a pause)
+        self._no_update_reason: str | None = None
         self.guard = self._new_guard()
         self._books = books
         self._switcher = TableSwitcher(board, books, learning)
         self.timing = CampaignTiming(time.monotonic())
+        self._switching = TrialSwitching(
+            config.name, board, books, self._switcher, live,
+            timing=lambda: self.timing,
+            switch_alpha=self._switch_alpha,
+            on_uploading=lambda: self._events.phase(Phase.UPLOADING),
+        )
 
     @property
     def has_campaign(self) -> bool:
@@ -317,22 +334,13 @@ class CampaignRunner:
                 )
 
     def _check_trials_can_be_learned(self, settings: CampaignSettings) -> None:
-        """ValueError when a trial of ``settings`` is too short to learn from: every
-        segment of its profile must walk the cycles an update needs at that f_alpha with
-        this board's telemetry rate (``LearningLink.minimum_trial_cycles``)."""
-        rate_hz = SAMPLE_RATE_HZ / (1 if self.config.fd else TELEMETRY_CLASSIC_DECIMATION)
-        plans = Campaign(settings)
-        for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
-            for segment in plans.plan(index).profile.segments:
-                slowest = min(segment.start_hz, segment.end_hz)
-                needed = self.learning.minimum_trial_cycles(slowest, rate_hz)
-                if segment.cycles < needed - 1e-9:
-                    raise ValueError(
-                        f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
-                        f"an update needs at least {needed} whole cycles there with "
-                        f"{rate_hz:g} Hz telemetry (its parameter noise would exceed what the "
-                        "data supports)"
-                    )
+        """ValueError when a trial of ``settings`` is too short to learn from with this
+        board's telemetry rate (``campaign.trial_length_problem``, the configuration's
+        rule too)."""
+        problem = trial_length_problem(settings, self.learning.learner.config,
+                                       telemetry_rate_hz(self.config.fd))
+        if problem is not None:
+            raise ValueError(problem)
 
     # -- pausing ------------------------------------------------------------------------
     def request_pause(self, reason: str) -> None:
@@ -350,6 +358,7 @@ class CampaignRunner:
 
     async def _pause(self, reason: str) -> None:
         self._pause_reason = None
+        self._without_update = 0  # the operator's resume gives the learning a new chance
         self._resume_event.clear()
         self._board.commanded_hz = 0.0  # the board stands (the caller stopped it)
         await self.mark_campaign(CampaignStatus.PAUSED, reason)
@@ -418,6 +427,9 @@ class CampaignRunner:
         in a fault that needs the operator (the board's e-stop latched)."""
         self._board.check_tables()  # every campaign starts from what the board reports
         self.timing = CampaignTiming(time.monotonic())
+        if self._campaign is not None:
+            self._updates = await asyncio.to_thread(
+                self._ledger.learned_trials, self._campaign.id)
         while True:
             try:
                 await self._run_trials()
@@ -427,10 +439,53 @@ class CampaignRunner:
                 continue
             await self._board.halt(HALT_TIMEOUT_S)
             self.timing.finished = time.monotonic()
+            if self._updates == 0:
+                await self._end_without_update()
+                return False
             log.info("campaign finished", extra={"axis": self.config.name,
                                                  **self.timing.summary()})
             self.forget_campaign()
             return True
+
+    async def _end_without_update(self) -> None:
+        """Every trial walked, none learned from: not a finished campaign. It is closed
+        (aborted, with the reason; a new start opens a new one) and the axis faults."""
+        reason = (
+            "campaign ended without a single update: no trial could be learned from "
+            f"(last: {self._no_update_reason})"
+        )
+        log.error("campaign without an update", extra={"axis": self.config.name,
+                                                         "reason": reason})
+        await self.mark_campaign(CampaignStatus.ABORTED, reason)
+        self.forget_campaign()
+        self._events.faulted(reason)
+
+    def _finishes_campaign(self, judged: JudgedTrial) -> JudgedTrial:
+        """``judged`` as it is committed: the last trial finishes the campaign in the
+        ledger only when the campaign learned at least once (else run() closes it)."""
+        if (judged.campaign_finished and self._updates == 0
+                and judged.verdict.kind is not TrialVerdict.LEARNED):
+            return dataclasses.replace(judged, campaign_finished=False)
+        return judged
+
+    def _count_update(self, verdict: Verdict, trial_count: int) -> None:
+        """Count the committed trial's update; pause after too many trials in a row
+        without one (the reason names the last refusal)."""
+        if verdict.kind is TrialVerdict.LEARNED:
+            self._updates += 1
+            self._without_update = 0
+            return
+        if verdict.kind is not TrialVerdict.REFUSED:
+            return  # a revert is the guard's decision, not a missing update
+        self._without_update += 1
+        self._no_update_reason = verdict.reason
+        if self._without_update >= MAX_TRIALS_WITHOUT_UPDATE and (
+            self._trial_index < trial_count
+        ):
+            self.request_pause(
+                f"no update could be computed in {self._without_update} trials in a row "
+                f"(last: {verdict.reason}); resume to try again"
+            )
 
     def _between_hz(self, plan: TrialPlan, count: int) -> float:
         """f_α while the next tables are learned and switched in: walk on at the next
@@ -479,13 +534,14 @@ class CampaignRunner:
                     await self._table_mismatch(plan, exc)
                     continue
                 self._mismatches = 0
+                ran_crc = self._board.running_crc  # checked against the heartbeat at the end
                 _closed(stream)
                 stream, start = None, None
                 self.timing.recorded_s += data.duration_s
                 if between != 0.0:
                     stream = session.telemetry()
                 start = await self._learn_and_switch(session, campaign, plan, data, started,
-                                                     walking=between != 0.0)
+                                                     walking=between != 0.0, ran_crc=ran_crc)
                 if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
                     self._stand()
                     await asyncio.sleep(self._settings.settle_s)
@@ -500,87 +556,40 @@ class CampaignRunner:
         data: TrialData,
         started_unix_s: float,
         walking: bool,
+        ran_crc: int | None,
     ) -> float | None:
-        """Learn from the trial and commit it; walking on, the next trial's tables are
-        switched in at once (those of the model before the update, while it is learned;
-        again after it when the update changed them, while the ledger commits). Returns
-        where the next trial may start (None: its tables still have to be made sure of)."""
+        """Learn from the trial and commit it, walking on while the next trial's tables go
+        in (``switching.TrialSwitching``); count it. Returns where the next trial may start
+        (None: its tables still have to be made sure of). A board fault while switching
+        is raised only after the committed trial was counted: recovery continues with
+        the next trial, never the committed one again."""
         self._events.phase(Phase.LEARNING)
         began = time.monotonic()
-        following = self._trial_index + 1 < campaign.trial_count
-        next_hz = self._plan.plan(self._trial_index + 1).profile.initial_hz if following else 0.0
-        # The next trial's tables as the model holds them now go in while this trial is
-        # learned from: a trial updates the knots it walked at, so they are usually the
-        # new model's too, and the next window's lead-in then runs meanwhile.
-        early: asyncio.Future[tuple[Prepared, BankSwitch] | None] | None = None
-        if walking and following and self._switcher.needed(next_hz):
-            early = asyncio.ensure_future(self._switch_walking(session, next_hz))
-        try:
+        index = self._trial_index
+        following = index + 1 < campaign.trial_count
+        next_hz = self._plan.plan(index + 1).profile.initial_hz if following else None
+
+        async def judge() -> JudgedTrial:
             judged = await self._books.judge_trial(campaign, plan, data, self.guard,
-                                                   started_unix_s)
-        except BaseException:
-            await cancel_and_wait(early)
-            raise
-        commit = asyncio.ensure_future(self._books.commit(judged))
-        prepared: Prepared | None = None
-        switch: BankSwitch | None = None
-        try:
-            if early is not None:
-                done = await early
-                if done is not None:
-                    prepared, switch = done
-            state = self._books.state_of(judged) if walking else None
-            if state is not None and self._switcher.wanted_crc(next_hz, state) != (
-                self._board.running_crc
-            ):
-                self._events.phase(Phase.UPLOADING)
-                prepared, switch = None, None  # the update changed them after all
-                done = await self._switch_walking(session, next_hz, state)
-                if done is not None:
-                    prepared, switch = done
-            closed = await commit
-        finally:
-            await cancel_and_wait(early)
-            await cancel_and_wait(commit)
-        if prepared is not None and switch is not None:
-            await self._switcher.record(prepared, switch)  # its state is committed now
+                                                   started_unix_s, table_crc=ran_crc)
+            return self._finishes_campaign(judged)
+
+        between = await self._switching.learn_and_switch(session, judge, walking, next_hz,
+                                                         index)
+        closed = between.closed
         self.timing.learning_s.append(time.monotonic() - began)
         self.timing.learn_s.append(closed.learn_s)
         self.timing.commit_s.append(closed.commit_s)
         self._trial_index += 1
         self._live.trial_progress = 0.0
         self._progressed()
+        self._count_update(closed.verdict, campaign.trial_count)
         if closed.verdict.divergence is not None:
             self.guard.reset()
             self.request_pause(closed.verdict.divergence)
-        if switch is not None:
-            return switch.alpha_rad
-        if walking and following and not self._switcher.needed(next_hz):
-            return FIRST_SAMPLE  # the same tables since the last trial: start at once
-        return None
-
-    async def _switch_walking(
-        self, session: BoardSession, step_frequency_hz: float,
-        state: RateAwareState | None = None,
-    ) -> tuple[Prepared, BankSwitch] | None:
-        """Upload and select the model's tables for ``step_frequency_hz`` (``state``: one
-        about to be committed; default the current one) at once, walking; None when the
-        board refused the upload (retried, and paused on, before the next trial).
-        Recorded by the caller once the state behind them is committed."""
-        began = time.monotonic()
-        try:
-            prepared = await self._switcher.upload(session, step_frequency_hz, state)
-        except UploadRejected:
-            return None
-        switching = time.monotonic()
-        self.timing.uploads_s.append(switching - began)
-        switch = await bounded(
-            self._switcher.switch(session, prepared, self._switch_alpha(), record=False),
-            1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
-            "table switch while walking",
-        )
-        self.timing.boundary_waits_s.append(time.monotonic() - switching)
-        return prepared, switch
+        if between.board_error is not None:
+            raise between.board_error
+        return between.start_alpha
 
     async def _run_trial(
         self,
@@ -651,10 +660,20 @@ class CampaignRunner:
                             if steady and after_hz != 0.0:  # the last trial walks on
                                 scheduled = self._schedule_after(recorder, chunk, frequency,
                                                                  after_hz)
-                        following = self._follow(session, frequency, following)
+                        following = self._switching.follow(session, frequency, following)
                     publisher.feed(chunk, loop.time())
                     if done:
                         break
+            # a knot switch that failed as the trial ended still ends it as a board fault
+            failed = None if following is None else failure_of(following)
+            if failed is not None:
+                raise failed
+            # the row will name the selection last confirmed; the heartbeat must agree
+            # (a switch given up as the trial ended may have taken over after all)
+            reported = session.reported_crc()
+            if reported != board.running_crc:
+                raise TableMismatch(board.running_crc or 0, reported or 0,
+                                    session.running_selection())
         except TimeoutError as exc:
             raise TrialTimeout(
                 f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
@@ -665,7 +684,8 @@ class CampaignRunner:
                 # a change already queued for the trial's end is not repeated
                 if not (scheduled and recorder.done):
                     board.set_step_frequency(after_hz if recorder.done else 0.0)
-            await cancel_and_wait(following)
+            await cancel_and_wait(following, f"{self.config.name}: knot switch of trial "
+                                             f"{plan.index}")
         return recorder.result()
 
     def _queue_profile(self, session: BoardSession, profile: FAlphaProfile) -> float:
@@ -698,27 +718,6 @@ class CampaignRunner:
             return False
         self._board.set_step_frequency(after_hz, at_time_s=end_s)
         return True
-
-    def _follow(
-        self, session: BoardSession, frequency_hz: float, pending: asyncio.Task[None] | None
-    ) -> asyncio.Task[None] | None:
-        """A trial whose f_α crosses a knot (a ramp, a stepped profile) needs the next pair
-        of knot tables: selected at once, in a held task (one at a time); its failure
-        ends the trial as a board fault."""
-        if pending is not None:
-            if not pending.done():
-                return pending
-            error = None if pending.cancelled() else pending.exception()
-            if error is not None:
-                raise error
-        if not self._switcher.needed(frequency_hz):
-            return None
-
-        async def switch() -> None:
-            prepared = await self._switcher.upload(session, frequency_hz)
-            await self._switcher.switch(session, prepared, self._live.alpha_rad)
-
-        return asyncio.create_task(switch(), name=f"axis-{self.config.name}-follow")
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
         """The board ran other tables than the ones activated: the window is discarded
