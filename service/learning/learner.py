@@ -115,6 +115,10 @@ class Learner:
             [np.full(f.size, f.applied, dtype=bool) for f in self.families]
         )
         self._noise_block = NoiseBlock(np.arange(self.size), table_moments(self._terms))
+        # the slope: applied in full, never shrunk (solve_bounded's ``unshrunk``)
+        self._slope_columns = np.flatnonzero(np.concatenate(
+            [np.full(f.size, f.applied and not f.periodic, dtype=bool) for f in self.families]
+        )).tolist()
         forgetting = config.forgetting_factors()
         forgetting.flags.writeable = False
         self.forgetting = forgetting  # diagonal of Q, θ order
@@ -147,6 +151,7 @@ class Learner:
             gram, rhs, [self._noise_block], self.config.gain_ratio,
             self.config.noise_gain_limit, refuse_ill_conditioned=True,
             names=self.parameter_names, nuisance=np.flatnonzero(~self._applied).tolist(),
+            unshrunk=self._slope_columns,
         )
         return bounded_fit_result(
             solution, gram, rhs, equations.sum_squared_error, equations.sample_count

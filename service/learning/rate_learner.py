@@ -388,12 +388,24 @@ class RateAwareLearner:
             gram, rhs, blocks, self.learning.gain_ratio, self.learning.noise_gain_limit,
             refuse_ill_conditioned=False, names=names,
             nuisance=[gram.shape[0] - 1] if constant else [],
+            unshrunk=self._slope_columns(fitted.size),
         )
         gains = list(zip(solution.noise_gains, solution.least_squares_noise_gains, strict=True))
         fit = bounded_fit_result(
             solution, gram, rhs, equations.sum_squared_error, equations.sample_count
         )
         return fit, gains
+
+    def _slope_columns(self, knot_count: int) -> list[int]:
+        """θ columns of every fitted knot's non-periodic (slope) terms: applied in full,
+        never shrunk (``solve.solve_bounded``'s ``unshrunk``)."""
+        offsets = np.cumsum([0] + [f.size for f in self.families])
+        local = [
+            int(c)
+            for f, start in zip(self.families, offsets[:-1], strict=True) if not f.periodic
+            for c in range(int(start), int(start) + f.size)
+        ]
+        return [j * self.size + c for j in range(knot_count) for c in local]
 
     def _frequency_metrics(
         self, samples: TrialSamples, plan: KnotPlan, direction: int

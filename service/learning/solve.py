@@ -74,15 +74,30 @@ class BoundedSolution:
         return self.ridge > 0.0
 
 
+@dataclass(frozen=True)
+class _ReducedBlock:
+    """A block in the coordinates of the profiled problem: θ_b = rows·θ_a + (the fixed
+    columns' own estimate, whose noise ``constant`` = tr(M_ff G_ff⁻¹) does not depend on
+    the ridge)."""
+
+    rows: FloatArray  # (n_b, a)
+    moments: FloatArray  # (n_b, n_b)
+    constant: float
+
+
 def _noise_gain_squares(
-    weights: FloatArray, eigenvalues: FloatArray, mu: float, gain_ratio: float
+    weights: FloatArray, eigenvalues: FloatArray, mu: float, gain_ratio: float,
+    constants: FloatArray | None = None,
 ) -> FloatArray:
-    """(γĉ)²·Σ_i B_bi·λ_i/(λ_i + μ)² per block b (weights B: (blocks, n))."""
+    """(γĉ)²·(Σ_i B_bi·λ_i/(λ_i + μ)² + c_b) per block b (weights B: (blocks, n))."""
     with np.errstate(divide="ignore", invalid="ignore"):
         factor = np.where(eigenvalues > 0.0, eigenvalues / (eigenvalues + mu) ** 2, np.inf)
         factor = np.where((eigenvalues <= 0.0) & (mu > 0.0), 0.0, factor)
         terms = np.where(weights > 0.0, weights * factor[np.newaxis, :], 0.0)
-    result: FloatArray = gain_ratio * gain_ratio * terms.sum(axis=1)
+    total = terms.sum(axis=1)
+    if constants is not None:
+        total = total + constants
+    result: FloatArray = gain_ratio * gain_ratio * total
     return result
 
 
@@ -96,6 +111,7 @@ def solve_bounded(
     refuse_ill_conditioned: bool,
     names: Sequence[str] | None = None,
     nuisance: Sequence[int] = (),
+    unshrunk: Sequence[int] = (),
 ) -> BoundedSolution:
     """θ = (G + μD)⁻¹r with the smallest μ >= 0 that keeps every block's noise gain at or
     below ``noise_gain_limit``.
@@ -104,6 +120,14 @@ def solve_bounded(
     before the ridge and never shrunk: a penalised offset would push part of the trial's
     offset into applied terms (over a fraction of a cycle the constant and the first
     harmonics are nearly collinear), which the next trial would then see as an error.
+    ``unshrunk`` columns (applied, but determined by the whole trial: the slope) are
+    profiled out the same way and applied in full, for the same reason: a shrunk slope
+    leaves the trial's slope mismatch (the rate-dependent slope, hundreds of times the
+    noise at a new step frequency) in the ridge's bias −μ(G + μD)⁻¹Dθ, which the slope's
+    correlation with the low harmonics over a finite trial moves into the applied
+    harmonics (issue 19: RMS(e_td) 1.4 → 9.8× the floor at 10 Hz on classic CAN). Their
+    noise still counts in every block's noise gain, exactly: the profiled right-hand side
+    is uncorrelated with theirs, so cov θ_f = G_ff⁻¹ + K cov(θ_a) Kᵀ with K = G_ff⁻¹G_fa.
 
     Parameters
     ----------
@@ -136,26 +160,50 @@ def solve_bounded(
             "these samples (e.g. RBF combined with Fourier/constant, or samples too "
             "clustered)"
         )
-    kept_columns = np.array([k for k in range(gram.shape[0]) if k not in set(nuisance)])
-    fixed = np.array(sorted(set(nuisance)), dtype=np.int64)
+    fixed_set = {int(k) for k in nuisance} | {int(k) for k in unshrunk}
+    kept_columns = np.array([k for k in range(gram.shape[0]) if k not in fixed_set],
+                            dtype=np.int64)
+    fixed = np.array(sorted(fixed_set), dtype=np.int64)
     reduced_gram, reduced_rhs = gram, rhs
+    coupling: FloatArray = np.zeros((0, kept_columns.size))
+    fixed_covariance: FloatArray = np.zeros((0, 0))
     if fixed.size:
-        # profile the nuisance out: G_r = G_aa − G_an G_nn⁻¹ G_na (the applied parameters'
-        # information once the offset is fitted exactly)
-        g_nn = gram[np.ix_(fixed, fixed)]
-        g_an = gram[np.ix_(kept_columns, fixed)]
-        coupling = np.linalg.solve(g_nn, g_an.T)  # G_nn⁻¹ G_na
-        reduced_gram = gram[np.ix_(kept_columns, kept_columns)] - g_an @ coupling
+        # profile the fixed columns out: G_r = G_aa − G_af G_ff⁻¹ G_fa (the shrinkable
+        # parameters' information once offset and slope are fitted exactly)
+        g_ff = gram[np.ix_(fixed, fixed)]
+        g_af = gram[np.ix_(kept_columns, fixed)]
+        coupling = np.asarray(np.linalg.solve(g_ff, g_af.T), dtype=np.float64)  # K = G_ff⁻¹G_fa
+        reduced_gram = gram[np.ix_(kept_columns, kept_columns)] - g_af @ coupling
         reduced_rhs = rhs[kept_columns] - coupling.T @ rhs[fixed]
+        fixed_covariance = np.asarray(np.linalg.inv(g_ff), dtype=np.float64)  # of G_ff⁻¹r_f /σ²
     position = {int(c): i for i, c in enumerate(kept_columns)}
+    fixed_position = {int(c): i for i, c in enumerate(fixed)}
     reduced_blocks = []
     for block in blocks:
-        keep = [i for i, c in enumerate(block.columns) if int(c) in position]
-        columns = np.array([position[int(block.columns[i])] for i in keep], dtype=np.int64)
-        reduced_blocks.append(NoiseBlock(columns, block.moments[np.ix_(keep, keep)]))
-    theta_applied, ridge, after, plain, kept = _ridge_solve(
-        reduced_gram, reduced_rhs, reduced_blocks, gain_ratio, noise_gain_limit
-    )
+        # θ_b = P_b θ_a + (the fixed columns' own estimate): rows of P_b pick a reduced
+        # column, or are −K's row for a fixed column
+        rows = np.zeros((block.columns.size, kept_columns.size))
+        own = np.zeros(block.columns.size, dtype=bool)
+        for i, c in enumerate(block.columns):
+            if int(c) in position:
+                rows[i, position[int(c)]] = 1.0
+            else:
+                rows[i] = -coupling[fixed_position[int(c)]]
+                own[i] = True
+        picked = [fixed_position[int(c)] for c in block.columns[own]]
+        constant = float(np.sum(
+            block.moments[np.ix_(own, own)] * fixed_covariance[np.ix_(picked, picked)]
+        ))
+        reduced_blocks.append(_ReducedBlock(rows, block.moments, constant))
+    if kept_columns.size:
+        theta_applied, ridge, after, plain, kept = _ridge_solve(
+            reduced_gram, reduced_rhs, reduced_blocks, gain_ratio, noise_gain_limit
+        )
+    else:  # nothing to shrink (e.g. a slope-and-offset basis): plain least squares
+        theta_applied, ridge, kept = np.zeros(0), 0.0, 1.0
+        after = plain = tuple(
+            gain_ratio * math.sqrt(max(block.constant, 0.0)) for block in reduced_blocks
+        )
     theta = np.zeros(gram.shape[0])
     theta[kept_columns] = theta_applied
     if fixed.size:
@@ -174,7 +222,7 @@ def solve_bounded(
 def _ridge_solve(
     gram: FloatArray,
     rhs: FloatArray,
-    blocks: Sequence[NoiseBlock],
+    blocks: Sequence[_ReducedBlock],
     gain_ratio: float,
     noise_gain_limit: float,
 ) -> tuple[FloatArray, float, tuple[float, ...], tuple[float, ...], float]:
@@ -187,17 +235,26 @@ def _ridge_solve(
     floor_mu = largest / MAX_CONDITION if smallest <= largest / MAX_CONDITION else 0.0
     # B_bi = mean_r (Ψ_b S_b V_b)²_ri = diag(V_bᵀ S_b M_b S_b V_b)_i, M_b = Ψ_bᵀΨ_b / R
     weights = np.zeros((len(blocks), eigenvalues.shape[0]))
+    scaled_vectors = scale[:, np.newaxis] * vectors
     for b, block in enumerate(blocks):
-        rotated = scale[block.columns, np.newaxis] * vectors[block.columns, :]
+        # rows are mostly unit picks: multiply only the dense (fixed-column) rows
+        dense = np.count_nonzero(block.rows, axis=1) != 1
+        rotated = np.empty((block.rows.shape[0], vectors.shape[1]))
+        picks = np.argmax(block.rows[~dense] != 0.0, axis=1)
+        rotated[~dense] = block.rows[~dense, picks, np.newaxis] * scaled_vectors[picks]
+        rotated[dense] = block.rows[dense] @ scaled_vectors
         weights[b] = np.einsum("ki,ki->i", rotated, block.moments @ rotated)
     weights = np.maximum(weights, 0.0)  # rounding of a positive semi-definite form
-    plain = np.sqrt(_noise_gain_squares(weights, eigenvalues, 0.0, gain_ratio))
+    constants = np.array([block.constant for block in blocks])
+    plain = np.sqrt(_noise_gain_squares(weights, eigenvalues, 0.0, gain_ratio, constants))
     limit_sq = noise_gain_limit * noise_gain_limit
 
     def worst(mu: float) -> float:
         if not blocks:
             return 0.0
-        return float(np.max(_noise_gain_squares(weights, eigenvalues, mu, gain_ratio)))
+        return float(np.max(
+            _noise_gain_squares(weights, eigenvalues, mu, gain_ratio, constants)
+        ))
 
     mu = floor_mu
     if worst(mu) > limit_sq:
@@ -215,7 +272,7 @@ def _ridge_solve(
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = np.where(positive + mu > 0.0, 1.0 / (positive + mu), 0.0)
     theta: FloatArray = scale * (vectors @ ((vectors.T @ (scale * rhs)) * inverse))
-    after = np.sqrt(_noise_gain_squares(weights, eigenvalues, mu, gain_ratio))
+    after = np.sqrt(_noise_gain_squares(weights, eigenvalues, mu, gain_ratio, constants))
     return (
         theta,
         mu / largest if mu > 0.0 else 0.0,
