@@ -259,7 +259,10 @@ class CampaignSettings(_Strict):
 
     trials: int = Field(20, ge=1, le=100_000)
     step_frequencies_hz: list[float] = Field(
-        default_factory=lambda: list(DEFAULT_STEP_FREQUENCIES_HZ), min_length=1
+        default_factory=lambda: list(DEFAULT_STEP_FREQUENCIES_HZ), min_length=1,
+        description="f_alpha of successive trials [Hz], signed: negative walks backward "
+        "(-x) and learns the backward tables; e.g. [1, -1, 10, -10, 21, -21, 17, -17] "
+        "alternates, so the campaign stays near where it started",
     )
     profile: ProfileKind = ProfileKind.CONSTANT
     cycles_per_trial: int | None = Field(
@@ -279,9 +282,33 @@ class CampaignSettings(_Strict):
     @classmethod
     def _frequencies_in_range(cls, values: list[float]) -> list[float]:
         for f in values:
-            if not (math.isfinite(f) and 0.0 < f <= MAX_STEP_FREQUENCY_HZ):
-                raise ValueError(f"step frequency {f} Hz is not in (0, {MAX_STEP_FREQUENCY_HZ}]")
+            if not (math.isfinite(f) and 0.0 < abs(f) <= MAX_STEP_FREQUENCY_HZ):
+                raise ValueError(
+                    f"step frequency {f} Hz is not in [-{MAX_STEP_FREQUENCY_HZ}, 0) or "
+                    f"(0, {MAX_STEP_FREQUENCY_HZ}] (the sign is the walking direction)"
+                )
         return values
+
+    @model_validator(mode="after")
+    def _one_direction_per_trial(self) -> Self:
+        """A trial walks one way (its window must be monotone in α): a stepped profile
+        needs one sign throughout, a ramp the same sign at both ends."""
+        freqs = self.step_frequencies_hz
+        signs = [f > 0.0 for f in freqs]
+        if self.profile is ProfileKind.SEGMENTS and len(set(signs)) > 1:
+            raise ValueError(
+                "profile 'segments' steps through every frequency in one trial: they must "
+                f"share a sign (one walking direction), got {freqs}"
+            )
+        if self.profile is ProfileKind.RAMPS:
+            for i, f in enumerate(freqs):
+                following = freqs[(i + 1) % len(freqs)]
+                if (f > 0.0) != (following > 0.0):
+                    raise ValueError(
+                        f"profile 'ramps' ramps from {f:g} to {following:g} Hz within a "
+                        "trial, through a stand: a ramp's ends must share a sign"
+                    )
+        return self
 
 
 class DivergenceSettings(_Strict):

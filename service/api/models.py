@@ -252,6 +252,11 @@ class CommandReply(_Payload):
 
 
 StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
+# a campaign trial's f_alpha: the sign is the walking direction (0 is refused by the
+# campaign settings, which name the value)
+SignedStepFrequency = Annotated[
+    float, Field(ge=-MAX_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ)
+]
 
 
 class ErrorReply(_Payload):
@@ -278,8 +283,9 @@ class SetParams(_Payload):
     cycles_per_trial: int | None = Field(
         None, ge=1, le=10_000, description="commutation cycles per trial"
     )
-    step_frequencies_hz: list[StepFrequency] | None = Field(
-        None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
+    step_frequencies_hz: list[SignedStepFrequency] | None = Field(
+        None, min_length=1, max_length=1000,
+        description="f_alpha of successive trials [Hz]; negative walks backward",
     )
     operation_learning: bool | None = Field(
         None, description="learn from the windows of normal operation (on/off)"

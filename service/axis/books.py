@@ -267,7 +267,7 @@ class TrialBooks:
         ran_iteration, ran_state_id = learning.iteration, learning.state_id
         tripped = None
         if (guard is not None and metrics is not None and self.config.divergence.enabled
-                and row.mean_hz > 0.0):
+                and row.mean_hz != 0.0):
             tripped = guard.observe(
                 ran_iteration, row.mean_hz, metrics.rms_trend_deviation_m, ran_state_id
             )
@@ -398,7 +398,7 @@ def replay_guard(guard: DivergenceGuard, rows: list[TrialRow]) -> None:
     for row in rows:
         if row.metrics is not None:
             rms = row.metrics.rms_trend_deviation_m
-            if math.isfinite(rms) and row.mean_step_frequency_hz > 0.0:
+            if math.isfinite(rms) and row.mean_step_frequency_hz != 0.0:
                 guard.observe(row.iteration, row.mean_step_frequency_hz, rms, row.ran_state_id)
         if row.verdict is TrialVerdict.REVERTED:
             guard.reset()

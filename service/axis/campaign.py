@@ -2,8 +2,11 @@
 
 A profile is a list of segments, each linear in time from a start to an end frequency
 (constant when they are equal, a ramp otherwise). A trial is a whole number of step
-cycles: the profile's durations are scaled so that ``∫ f_alpha dt`` is exactly that
+cycles: the profile's durations are scaled so that ``|∫ f_alpha dt|`` is exactly that
 number, and the axis ends the trial when the measured alpha has advanced by it.
+Frequencies are signed: a negative f_alpha walks backward (α falling). A trial walks one
+direction only (every segment of a profile has the sign of the first), so a window is
+monotone in α and learns the tables of its direction.
 """
 
 from __future__ import annotations
@@ -31,13 +34,25 @@ class ProfileSegment:
         values = (self.duration_s, self.start_hz, self.end_hz)
         if not all(math.isfinite(v) for v in values):
             raise ProfileError(f"segment values must be finite, got {values}")
-        if self.duration_s <= 0.0 or self.start_hz <= 0.0 or self.end_hz <= 0.0:
-            raise ProfileError(f"segment duration and frequencies must be > 0, got {values}")
+        if self.duration_s <= 0.0:
+            raise ProfileError(f"segment duration must be > 0, got {values}")
+        if self.start_hz == 0.0 or self.end_hz == 0.0 or (self.start_hz > 0.0) != (
+            self.end_hz > 0.0
+        ):
+            raise ProfileError(
+                f"segment frequencies must be non-zero and of one sign (one walking "
+                f"direction), got {values}"
+            )
+
+    @property
+    def direction(self) -> int:
+        """+1: forward (f_alpha > 0, α rising), -1: backward."""
+        return 1 if self.start_hz > 0.0 else -1
 
     @property
     def cycles(self) -> float:
-        """Step cycles covered: the integral of f_alpha over the segment."""
-        return 0.5 * (self.start_hz + self.end_hz) * self.duration_s
+        """Step cycles walked: |∫ f_alpha dt| over the segment (> 0 either way)."""
+        return 0.5 * abs(self.start_hz + self.end_hz) * self.duration_s
 
 
 @dataclass(frozen=True)
@@ -49,6 +64,10 @@ class FAlphaProfile:
     def __post_init__(self) -> None:
         if not self.segments:
             raise ProfileError("a profile needs at least one segment")
+        if len({s.direction for s in self.segments}) > 1:
+            raise ProfileError(
+                "a profile walks one direction: its segments' frequencies must share a sign"
+            )
 
     @classmethod
     def constant(cls, frequency_hz: float, duration_s: float) -> FAlphaProfile:
@@ -63,9 +82,14 @@ class FAlphaProfile:
         return sum(s.cycles for s in self.segments)
 
     @property
+    def direction(self) -> int:
+        """+1: forward, -1: backward (every segment's)."""
+        return self.segments[0].direction
+
+    @property
     def mean_hz(self) -> float:
-        """Time-averaged f_alpha (cycles per second of the whole profile)."""
-        return self.cycles / self.duration_s
+        """Time-averaged f_alpha, signed (cycles per second of the whole profile)."""
+        return self.direction * self.cycles / self.duration_s
 
     @property
     def initial_hz(self) -> float:

@@ -47,8 +47,10 @@ class DivergenceGuard:
         a single noisy trial never trips the guard when ``window >= 2``.
     frequency_match : float
         Relative tolerance for "comparable": frequencies f1, f2 match when
-        ``|f1 - f2| <= frequency_match * max(f1, f2)``. Use a large value (e.g. 10)
-        to compare all trials with each other.
+        ``|f1 - f2| <= frequency_match * max(|f1|, |f2|)``, on signed frequencies, so a
+        backward trial is never compared with a forward one (they run different tables)
+        unless frequency_match >= 1. Use a large value (e.g. 10) to compare all trials
+        of one direction with each other.
     absolute_tolerance : float
         Absolute margin in metres added to the threshold, so fluctuations at the noise
         floor (where the relative test is meaningless) are not counted.
@@ -115,7 +117,7 @@ class DivergenceGuard:
         iteration : int
             Learned-state iteration that ran in this trial.
         step_frequency_hz : float
-            Representative (mean) f_alpha of the trial, > 0.
+            Representative (mean) f_alpha of the trial, signed (< 0: backward), non-zero.
         rms_trend_deviation : float
             RMS(e_td) of the trial [m], finite and >= 0.
         state_id : int, optional
@@ -124,11 +126,13 @@ class DivergenceGuard:
         Raises
         ------
         ValueError
-            On a non-finite or negative RMS or a non-positive frequency (the observation
-            is not recorded).
+            On a non-finite or negative RMS or a zero frequency (the observation is not
+            recorded).
         """
-        if not (math.isfinite(step_frequency_hz) and step_frequency_hz > 0.0):
-            raise ValueError(f"step_frequency_hz must be finite and > 0, got {step_frequency_hz}")
+        if not (math.isfinite(step_frequency_hz) and step_frequency_hz != 0.0):
+            raise ValueError(
+                f"step_frequency_hz must be finite and non-zero, got {step_frequency_hz}"
+            )
         if not (math.isfinite(rms_trend_deviation) and rms_trend_deviation >= 0.0):
             raise ValueError(
                 f"rms_trend_deviation must be finite and >= 0, got {rms_trend_deviation}"

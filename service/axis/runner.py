@@ -318,7 +318,7 @@ class CampaignRunner:
         plans = Campaign(settings)
         for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
             for segment in plans.plan(index).profile.segments:
-                slowest = min(segment.start_hz, segment.end_hz)
+                slowest = min(segment.start_hz, segment.end_hz, key=abs)
                 needed = self.learning.minimum_trial_cycles(slowest, rate_hz)
                 if segment.cycles < needed - 1e-9:
                     raise ValueError(
@@ -435,7 +435,10 @@ class CampaignRunner:
             self._pause_reason is not None
         ):
             return 0.0
-        return self._plan.plan(plan.index + 1).profile.initial_hz
+        following = self._plan.plan(plan.index + 1).profile
+        if following.direction != plan.profile.direction:
+            return 0.0  # a reversal starts from standing (its window then has a lead-in)
+        return following.initial_hz
 
     async def _run_trials(self) -> None:
         campaign = self._campaign
@@ -596,8 +599,9 @@ class CampaignRunner:
         if walking:
             lead_in_cycles = SWITCH_LEAD_IN_CYCLES if start_alpha != FIRST_SAMPLE else 0.0
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
+                                 direction=profile.direction,
                                  lead_in_rad=TWO_PI * lead_in_cycles)
-        run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
+        run_in_s = (1.0 + lead_in_cycles) / abs(profile.initial_hz)  # lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
         if not walking:

@@ -67,10 +67,25 @@ def test_bad_value_is_named(tmp_path: Path) -> None:
         load_config(_write(tmp_path, text))
 
 
-def test_bad_frequency_is_named(tmp_path: Path) -> None:
-    text = MINIMAL + "[actuators.campaign]\nstep_frequencies_hz = [1.0, -3.0]\n"
-    with pytest.raises(ConfigError, match=r"step_frequencies_hz.*-3\.0 Hz"):
+@pytest.mark.parametrize("bad", ["0.0", "-300.0"])
+def test_bad_frequency_is_named(tmp_path: Path, bad: str) -> None:
+    text = MINIMAL + f"[actuators.campaign]\nstep_frequencies_hz = [1.0, {bad}]\n"
+    with pytest.raises(ConfigError, match=rf"step_frequencies_hz.*{bad} Hz"):
         load_config(_write(tmp_path, text))
+
+
+def test_a_campaign_may_walk_backward_one_direction_per_trial(tmp_path: Path) -> None:
+    """Negative frequencies walk backward (issue 19); a trial walks one way, so a stepped
+    profile or a ramp through a change of sign is refused by name."""
+    text = MINIMAL + "[actuators.campaign]\nstep_frequencies_hz = [1.0, -1.0, 10.0, -10.0]\n"
+    campaign = load_config(_write(tmp_path, text)).actuators[0].campaign
+    assert campaign.step_frequencies_hz == [1.0, -1.0, 10.0, -10.0]
+    for profile, match in (("segments", "must share a sign"), ("ramps", "ramp's ends")):
+        with pytest.raises(ConfigError, match=match):
+            load_config(_write(tmp_path, text + f'profile = "{profile}"\n'))
+    backward = MINIMAL + ('[actuators.campaign]\nstep_frequencies_hz = [-1.0, -10.0]\n'
+                          'profile = "ramps"\n')
+    assert load_config(_write(tmp_path, backward)).actuators[0].campaign.trials == 20
 
 
 def test_duplicate_names_and_node_ids(tmp_path: Path) -> None:

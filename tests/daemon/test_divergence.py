@@ -73,7 +73,8 @@ def test_reset_forgets_history() -> None:
 
 
 @pytest.mark.parametrize(
-    ("f", "rms"), [(0.0, 1e-9), (-1.0, 1e-9), (math.nan, 1e-9), (1.0, math.nan), (1.0, -1.0)]
+    ("f", "rms"),
+    [(0.0, 1e-9), (-math.inf, 1e-9), (math.nan, 1e-9), (1.0, math.nan), (1.0, -1.0)],
 )
 def test_bad_observations_are_refused_and_not_recorded(f: float, rms: float) -> None:
     guard = DivergenceGuard()
@@ -90,3 +91,14 @@ def test_bad_observations_are_refused_and_not_recorded(f: float, rms: float) -> 
 def test_bad_parameters(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         DivergenceGuard(**kwargs)  # type: ignore[arg-type]
+
+
+def test_backward_trials_are_compared_with_backward_ones_only() -> None:
+    """Signed frequencies: -10 Hz runs the backward tables, so a backward trial far above
+    the best forward one at 10 Hz is not growth (nor the other way round)."""
+    guard = DivergenceGuard(growth_tolerance=0.5, window=1)
+    assert guard.observe(0, 10.0, 1e-9) is None
+    assert guard.observe(1, -10.0, 4e-9) is None  # first backward: nothing to compare
+    assert guard.observe(2, -10.0, 3e-9) is None
+    tripped = guard.observe(3, -10.0, 7e-9)
+    assert tripped is not None and tripped.best_iteration == 2
