@@ -79,6 +79,12 @@ def register(subparsers: Any) -> None:
         ".asc); replay with python -m can.player",
     )
     parser.add_argument(
+        "--classic",
+        action="store_true",
+        help="classic CAN 2.0 (telemetry decimated to 1 kHz) instead of CAN FD (10 kHz), as "
+        "most USB-CAN adapters and the shipped example configuration (fd = false)",
+    )
+    parser.add_argument(
         "--no-live",
         action="store_true",
         help="plain progress lines instead of the live table (always so without a terminal)",
@@ -114,7 +120,8 @@ def watch_command(endpoint: str) -> str:
 
 
 def demo_config(run_dir: Path, channel: str, args: argparse.Namespace) -> DaemonConfig:
-    """The embedded configuration: one FD board, defaults everywhere else."""
+    """The embedded configuration: one board (CAN FD, or classic with ``--classic``),
+    defaults everywhere else."""
     from piezo_ilc.service.config import config_from_mapping
 
     campaign: dict[str, Any] = {}
@@ -122,7 +129,8 @@ def demo_config(run_dir: Path, channel: str, args: argparse.Namespace) -> Daemon
         campaign["trials"] = args.trials
     if args.frequencies:
         campaign["step_frequencies_hz"] = [float(f) for f in args.frequencies.split(",")]
-    bus: dict[str, Any] = {"interface": "virtual", "channel": channel, "fd": True}
+    fd = not args.classic
+    bus: dict[str, Any] = {"interface": "virtual", "channel": channel, "fd": fd}
     if args.record is not None:
         bus["log_path"] = str(args.record)
     data = {
@@ -134,7 +142,7 @@ def demo_config(run_dir: Path, channel: str, args: argparse.Namespace) -> Daemon
             {
                 "name": DEMO_ACTUATOR,
                 "node_id": 1,
-                "fd": True,
+                "fd": fd,
                 "bus": bus,
                 "campaign": campaign,
             }
@@ -268,13 +276,16 @@ async def _run_demo(
         console.print(text, markup=False, highlight=False, soft_wrap=True)
 
     print_line(f"piezo-ilc demo, run directory {run_dir}")
-    print_line(f"  simulated board: virtual CAN channel {channel}")
+    fd = config.actuators[0].fd
+    print_line(f"  simulated board: virtual CAN channel {channel}, "
+               + ("CAN FD (10 kHz telemetry)" if fd
+                  else "classic CAN 2.0 (telemetry decimated to 1 kHz)"))
     print_line(f"  Zenoh: {endpoint}")
     print_line(f"  watch it from another terminal: {watch_command(endpoint)}")
     if args.record is not None:
         print_line(f"  recording the bus to {args.record}")
     board_bus = can.Bus(interface="virtual", channel=channel)
-    board = SimulatedBoard(board_bus, node_id=1, fd=True, seed=args.seed)
+    board = SimulatedBoard(board_bus, node_id=1, fd=fd, seed=args.seed)
     board.start()
     daemon = Daemon(config)
     client: OperatorClient | None = None

@@ -36,6 +36,8 @@ GROWTH_LIMIT = 1.5  # no trial worse than this times the best before it at a com
 COMPARABLE = 0.2  # the divergence guard's frequency_match: signed, within 20 %
 BOARD_RATE_HZ = 10_000
 FLOOR_SEED = 11
+WATCHDOG_S = 1.0  # the simulated board's set-point watchdog: generous, see the test
+PLAN_TOLERANCE = 0.005  # a window's walked mean |f| within 0.5 % of its plan
 
 
 def floors(f_hz: float, samples: int, fd: bool) -> tuple[float, float]:
@@ -78,7 +80,12 @@ def worst_growth(trials: list[TrialPayload]) -> tuple[float, str]:
 async def test_alternating_campaign_learns_both_directions_on_either_bus(
     tmp_path: Path, fd: bool, record_property: Callable[[str, object], None]
 ) -> None:
-    with boards(1, seed=3, fd=fd) as (channel, _):
+    # The board's set-point watchdog (100 ms by default) halts it when the host's 50 Hz
+    # set-point stream stalls: on a loaded machine that cut into trials (measured: three
+    # FD trials of 40 walked 2-8 % slow in part, RMS(e_td) 2.4-2.6x the floor, judged as
+    # learning). The learning is judged here, so the watchdog waits a second; every trial
+    # must still have walked its plan (checked from its samples, in board time).
+    with boards(1, seed=3, fd=fd, watchdog_s=WATCHDOG_S) as (channel, simulated):
         config = daemon_config(tmp_path, [{
             "name": "x", "node_id": 1, "fd": fd, "autostart": True,
             "bus": {"interface": "virtual", "channel": channel, "fd": fd},
@@ -96,6 +103,7 @@ async def test_alternating_campaign_learns_both_directions_on_either_bus(
             await wait_for(lambda: len(recorder.trials_of("x")) >= TRIALS + len(UNVISITED_HZ),
                            "the unvisited frequencies", timeout_s=180.0)
             await axis.stop()
+        watchdog_trips = simulated[0].watchdog_trips
 
     trials = recorder.trials_of("x")[:TRIALS]
     unvisited = recorder.trials_of("x")[TRIALS:TRIALS + len(UNVISITED_HZ)]
@@ -104,12 +112,22 @@ async def test_alternating_campaign_learns_both_directions_on_either_bus(
     assert [t.mean_step_frequency_hz for t in trials[:8]] == pytest.approx(ALTERNATING_HZ)
     assert [t.mean_step_frequency_hz for t in unvisited] == pytest.approx(UNVISITED_HZ)
     bus = "CAN FD, 10 kHz telemetry" if fd else "classic CAN, 1 kHz dithered telemetry"
-    lines = [f"{bus}: knots {', '.join(f'{k:g}' for k in knots)} Hz",
-             "trial  f[Hz]  samples  RMS(e) [nm]  RMS(e_td) [nm]"]
-    for t in trials:
+    rate_hz = BOARD_RATE_HZ / (1 if fd else TELEMETRY_CLASSIC_DECIMATION)
+    lines = [f"{bus}: knots {', '.join(f'{k:g}' for k in knots)} Hz; board watchdog trips "
+             f"{watchdog_trips}",
+             "trial  f[Hz]  samples  walked/planned  RMS(e) [nm]  RMS(e_td) [nm]"]
+    off_plan = []
+    for t in [*trials, *unvisited]:
         assert t.metrics is not None
+        # the mean f the window walked, in board time: its cycles over its samples
+        walked_hz = (t.metrics.alpha_coverage_rad / (2 * math.pi)) * rate_hz / (
+            t.samples_received + t.samples_lost)
+        ratio = walked_hz / abs(t.mean_step_frequency_hz)
+        if abs(ratio - 1.0) > PLAN_TOLERANCE:
+            off_plan.append(t.trial_index)
         lines.append(f"{t.trial_index:5d}  {t.mean_step_frequency_hz:5.1f}  "
-                     f"{t.samples_received:7d}  {t.metrics.rms_error_m * 1e9:11.3f}  "
+                     f"{t.samples_received:7d}  {ratio:14.4f}  "
+                     f"{t.metrics.rms_error_m * 1e9:11.3f}  "
                      f"{t.metrics.rms_trend_deviation_m * 1e9:14.4f}")
     growth, where = worst_growth(trials)
     lines.append(f"worst RMS(e_td) over the best before at a comparable f: {growth:.2f} "
@@ -130,6 +148,7 @@ async def test_alternating_campaign_learns_both_directions_on_either_bus(
     record_property("over_floor", [(round(e, 3), round(td, 3)) for e, td in figures])
     record_property("worst_growth", round(growth, 3))
 
+    assert not off_plan, f"trials {off_plan} did not walk their plan (load?)\n{table}"
     assert {math.copysign(1.0, k) for k in knots} == {1.0, -1.0}, table  # both directions
     assert growth <= GROWTH_LIMIT, table
     for error, trend in figures:
