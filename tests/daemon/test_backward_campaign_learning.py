@@ -3,13 +3,17 @@ trial, whole cycles either way, and the settings and `set` that accept them."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.campaign import Campaign, FAlphaProfile, ProfileSegment
+from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.config import CampaignSettings, ProfileKind
 from piezo_ilc.service.errors import ProfileError
+from piezo_ilc.service.learning import Knot, RateAwareState
+from piezo_ilc.service.learning_config import LearningSettings
 
 ALTERNATING_HZ = [1.0, -1.0, 10.0, -10.0, 21.0, -21.0, 17.0, -17.0]
 
@@ -64,3 +68,26 @@ def test_set_takes_signed_frequencies() -> None:
     assert params.step_frequencies_hz == ALTERNATING_HZ
     with pytest.raises(ValidationError):
         SetParams(step_frequencies_hz=[-1000.0])
+
+
+def test_moves_get_the_tables_of_their_direction() -> None:
+    """``LearningLink.board_pair(signed f)`` (what the table switcher uploads for a
+    campaign trial or a move) holds the backward knots' tables walking backward once they
+    exist, the forward ones mirrored before; the board blends by |f| either way."""
+    link = LearningLink(LearningSettings(harmonics=4))
+    learner = link.learner
+    rng = np.random.default_rng(7)
+    forward = Knot(10.0, rng.normal(0.0, 2.0, learner.size), 1)
+    only_forward = RateAwareState(1, learner.basis, tuple(learner.forgetting), (forward,))
+    link.adopt(only_forward, None)
+    low, high = link.board_pair(-10.0)
+    assert low is high and low.knot_hz == 10.0  # mirrored: the forward knot at |f|
+    assert low.tables.crc32() == learner.knots(only_forward)[0].tables.crc32()
+    backward = Knot(-10.0, rng.normal(0.0, 2.0, learner.size), 1)
+    both = RateAwareState(2, learner.basis, tuple(learner.forgetting), (backward, forward))
+    link.adopt(both, None)
+    tables = {k.frequency_hz: k.tables.crc32() for k in learner.knots(both)}
+    assert link.board_pair(-10.0)[0].tables.crc32() == tables[-10.0] != tables[10.0]
+    assert link.board_pair(-10.0)[0].knot_hz == 10.0  # on the wire: |f|, unsigned
+    assert link.board_pair(10.0)[0].tables.crc32() == tables[10.0]
+    assert link.board_pair(-3.0)[0].tables.crc32() == tables[-10.0]  # beyond: the nearest
