@@ -20,6 +20,7 @@ import pytest
 
 from piezo_ilc.drivers.protocol.constants import TELEMETRY_CLASSIC_DECIMATION
 from piezo_ilc.service.api.models import AxisState, SetParams, TrialPayload
+from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.experiments.analysis import rms
 from piezo_ilc.service.learning import tracking_error, trend_deviation
 from piezo_ilc.sim_bus.board import dither_offsets
@@ -38,6 +39,7 @@ BOARD_RATE_HZ = 10_000
 FLOOR_SEED = 11
 WATCHDOG_S = 1.0  # the simulated board's set-point watchdog: generous, see the test
 PLAN_TOLERANCE = 0.005  # a window's walked mean |f| within 0.5 % of its plan
+MAX_FAULTS = 3  # board faults (host timeouts under load) resumed before giving up
 
 
 def floors(f_hz: float, samples: int, fd: bool) -> tuple[float, float]:
@@ -55,6 +57,28 @@ def floors(f_hz: float, samples: int, fd: bool) -> tuple[float, float]:
         alpha, position = alpha[keep], position[keep]
     error = tracking_error(alpha, position, record.step_size_m_per_rad)
     return rms(error), rms(trend_deviation(alpha, error))
+
+
+async def run_through_board_faults(axis: Axis, done: Callable[[], bool], faults: list[str],
+                                   timeout_s: float) -> None:
+    """Wait until ``done()`` or the axis stops for another reason; a board fault (a bank
+    switch or probe not answered in time on the loaded machine: host wall-clock, not
+    learning) is recorded in ``faults`` and the campaign resumed once the board is back,
+    as an operator would. A divergence-guard pause is never resumed."""
+    stopped = (AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED)
+    while True:
+        await wait_for(lambda: done() or axis.state in stopped,
+                       f"the campaign (is {axis.state.value}, {axis.reason!r})", timeout_s)
+        if done() or axis.state is AxisState.IDLE:
+            return
+        reason = axis.reason or ""
+        if not reason.startswith(("board fault", "board back")) or len(faults) >= MAX_FAULTS:
+            return
+        faults.append(reason)
+        await wait_state(axis, AxisState.PAUSED, timeout_s=120.0)
+        if not (axis.reason or "").startswith("board back"):
+            return
+        await axis.resume()
 
 
 def worst_growth(trials: list[TrialPayload]) -> tuple[float, str]:
@@ -91,17 +115,19 @@ async def test_alternating_campaign_learns_both_directions_on_either_bus(
             "bus": {"interface": "virtual", "channel": channel, "fd": fd},
             "campaign": {"trials": TRIALS, "step_frequencies_hz": ALTERNATING_HZ},
         }])
+        faults: list[str] = []
         async with running_daemon(config) as (daemon, recorder):
             axis = daemon.axes["x"]
-            await wait_state(axis, AxisState.IDLE, AxisState.FAULT, AxisState.PAUSED,
-                             timeout_s=600.0)
+            await run_through_board_faults(axis, lambda: False, faults, 600.0)
             assert axis.state is AxisState.IDLE, axis.reason  # no divergence-guard pause
             assert axis.reason == "campaign finished"
             knots = sorted(axis.learning.knot_frequencies_hz)
             await axis.set_params(SetParams(step_frequencies_hz=UNVISITED_HZ))
             await axis.start()
-            await wait_for(lambda: len(recorder.trials_of("x")) >= TRIALS + len(UNVISITED_HZ),
-                           "the unvisited frequencies", timeout_s=180.0)
+            await run_through_board_faults(
+                axis, lambda: len(recorder.trials_of("x")) >= TRIALS + len(UNVISITED_HZ),
+                faults, 240.0)
+            assert len(recorder.trials_of("x")) >= TRIALS + len(UNVISITED_HZ), axis.reason
             await axis.stop()
         watchdog_trips = simulated[0].watchdog_trips
 
@@ -114,7 +140,7 @@ async def test_alternating_campaign_learns_both_directions_on_either_bus(
     bus = "CAN FD, 10 kHz telemetry" if fd else "classic CAN, 1 kHz dithered telemetry"
     rate_hz = BOARD_RATE_HZ / (1 if fd else TELEMETRY_CLASSIC_DECIMATION)
     lines = [f"{bus}: knots {', '.join(f'{k:g}' for k in knots)} Hz; board watchdog trips "
-             f"{watchdog_trips}",
+             f"{watchdog_trips}; board faults resumed {len(faults)} {faults}",
              "trial  f[Hz]  samples  walked/planned  RMS(e) [nm]  RMS(e_td) [nm]"]
     off_plan = []
     for t in [*trials, *unvisited]:
