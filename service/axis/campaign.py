@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,23 +169,10 @@ class TrialPlan:
 
 
 class Campaign:
-    """Trial plans of a campaign built from ``CampaignSettings`` (pure, no I/O).
+    """Trial plans of a campaign built from ``CampaignSettings`` (pure, no I/O)."""
 
-    ``supported_cycles(f_hz)``, when given, is the fewest whole cycles at ``f_hz`` whose
-    update the data support without shrinking (``LearningLink.supported_trial_cycles`` at
-    the board's telemetry rate): trials sized by ``min_duration_s`` walk at least that in
-    every segment, so a slower telemetry (classic CAN, 1 kHz) gets longer trials rather
-    than shrunk updates, and CAN FD's 1 s trials stay as they are. An explicit
-    ``cycles_per_trial`` is taken as it is.
-    """
-
-    def __init__(
-        self,
-        settings: CampaignSettings,
-        supported_cycles: Callable[[float], int] | None = None,
-    ) -> None:
+    def __init__(self, settings: CampaignSettings) -> None:
         self.settings = settings
-        self._supported_cycles = supported_cycles
 
     @property
     def trial_count(self) -> int:
@@ -214,17 +200,5 @@ class Campaign:
             cycles = self.settings.cycles_per_trial
         else:
             # Whole cycles covering at least min_duration_s (1e-9: 10 Hz x 1 s is 10, not 11).
-            cycles = max(self.settings.min_cycles, math.ceil(shape.cycles - 1e-9),
-                         self._information_cycles(shape))
+            cycles = max(self.settings.min_cycles, math.ceil(shape.cycles - 1e-9))
         return TrialPlan(index=index, cycles=cycles, profile=shape.scaled_to_cycles(cycles))
-
-    def _information_cycles(self, shape: FAlphaProfile) -> int:
-        """Whole cycles of ``shape`` (scaled) in which every segment walks what its
-        slowest |f| needs for a supported update (0 without ``supported_cycles``)."""
-        if self._supported_cycles is None:
-            return 0
-        factor = max(
-            self._supported_cycles(min(s.start_hz, s.end_hz, key=abs)) / s.cycles
-            for s in shape.segments
-        )
-        return math.ceil(shape.cycles * factor - 1e-9)

@@ -203,14 +203,6 @@ class LearningLink:
             raise ValueError(f"step frequency must be finite and non-zero: {step_frequency_hz}")
         return self.learner.minimum_trial_cycles(step_frequency_hz, sample_rate_hz)
 
-    def supported_trial_cycles(self, step_frequency_hz: float, sample_rate_hz: float) -> int:
-        """The fewest whole cycles whose update the data support without shrinking at
-        this f and telemetry rate (``learning.supported_trial_cycles``): what a campaign
-        trial walks at least."""
-        if not math.isfinite(step_frequency_hz) or step_frequency_hz == 0.0:
-            raise ValueError(f"step frequency must be finite and non-zero: {step_frequency_hz}")
-        return self.learner.supported_trial_cycles(step_frequency_hz, sample_rate_hz)
-
     def metrics_only(
         self, alpha: npt.NDArray[np.float64], position: npt.NDArray[np.float64]
     ) -> TrialMetrics:

@@ -171,7 +171,7 @@ class CampaignRunner:
         self.learning = learning
         self._campaign: CampaignRecord | None = None
         self._settings: CampaignSettings = config.campaign
-        self._plan = self._campaign_of(self._settings)
+        self._plan = Campaign(self._settings)
         self._trial_index = 0
         self._pause_reason: str | None = None
         self._resume_event = asyncio.Event()
@@ -243,7 +243,7 @@ class CampaignRunner:
             return False
         self._campaign = campaign
         self._settings = settings
-        self._plan = self._campaign_of(self._settings)
+        self._plan = Campaign(self._settings)
         self._trial_index = campaign.next_trial_index
         return True
 
@@ -278,7 +278,7 @@ class CampaignRunner:
         self._campaign = None
         self._trial_index = 0
         self._settings = self.config.campaign
-        self._plan = self._campaign_of(self._settings)
+        self._plan = Campaign(self._settings)
         self._progressed()
 
     async def apply_params(self, params: SetParams) -> None:
@@ -302,7 +302,7 @@ class CampaignRunner:
             )
         if update:
             self._settings = settings
-            self._plan = self._campaign_of(settings)
+            self._plan = Campaign(settings)
             if self._campaign is not None:
                 await asyncio.to_thread(
                     self._ledger.update_campaign_settings,
@@ -310,17 +310,12 @@ class CampaignRunner:
                     settings.model_dump_json(),
                 )
 
-    def _campaign_of(self, settings: CampaignSettings) -> Campaign:
-        """Plans whose trials carry what an update needs at this board's telemetry rate."""
-        rate_hz = SAMPLE_RATE_HZ / (1 if self.config.fd else TELEMETRY_CLASSIC_DECIMATION)
-        return Campaign(settings, lambda f: self.learning.supported_trial_cycles(f, rate_hz))
-
     def _check_trials_can_be_learned(self, settings: CampaignSettings) -> None:
         """ValueError when a trial of ``settings`` is too short to learn from: every
         segment of its profile must walk the cycles an update needs at that f_alpha with
         this board's telemetry rate (``LearningLink.minimum_trial_cycles``)."""
         rate_hz = SAMPLE_RATE_HZ / (1 if self.config.fd else TELEMETRY_CLASSIC_DECIMATION)
-        plans = self._campaign_of(settings)
+        plans = Campaign(settings)
         for index in range(min(settings.trials, len(settings.step_frequencies_hz))):
             for segment in plans.plan(index).profile.segments:
                 slowest = min(segment.start_hz, segment.end_hz, key=abs)

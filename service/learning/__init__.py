@@ -63,7 +63,6 @@ from piezo_ilc.service.learning.rate_learner import (
     RateAwareLearner,
     RateAwareOutcome,
     minimum_trial_cycles,
-    supported_trial_cycles,
 )
 from piezo_ilc.service.learning.rate_model import (
     Knot,
@@ -142,7 +141,6 @@ __all__ = [
     "parameter_names",
     "rolloff_forgetting",
     "step_frequency",
-    "supported_trial_cycles",
     "tracking_error",
     "trend_deviation",
     "trial_metrics",

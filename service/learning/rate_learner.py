@@ -128,24 +128,6 @@ def minimum_trial_cycles(
     return max(1, math.ceil(required / per_cycle - 1e-9))
 
 
-def supported_trial_cycles(
-    config: RateAwareConfig, f_alpha_hz: float, sample_rate_hz: float
-) -> int:
-    """Fewest whole cycles of a constant-f_α trial whose least-squares update needs no
-    shrinking: N ≥ m·(γĉ / g_max)² samples, at which white measurement noise over spread
-    angles adds the noise-gain limit g_max (g ≈ γĉ·√(m/N); docs/learning.md, "Classic
-    CAN"). E.g. the defaults (201 parameters, γĉ = 1, g_max = 0.3): 2234 samples, so with
-    1 kHz telemetry 3 cycles at 1 Hz, 23 at 10 Hz, 47 at 21 Hz; with 10 kHz telemetry one
-    cycle up to 4 Hz, 5 at 21 Hz. Never fewer than :func:`minimum_trial_cycles`.
-    """
-    minimum = minimum_trial_cycles(config, f_alpha_hz, sample_rate_hz)
-    learning = config.learning
-    size = sum(f.size for f in config.knot_families())
-    samples = size * (learning.gain_ratio / learning.noise_gain_limit) ** 2
-    per_cycle = sample_rate_hz / abs(f_alpha_hz)
-    return max(minimum, math.ceil(samples / per_cycle - 1e-9))
-
-
 def required_support(config: RateAwareConfig) -> float:
     """Effective samples a knot needs before it is updated."""
     size = sum(f.size for f in config.knot_families())
@@ -239,10 +221,6 @@ class RateAwareLearner:
     def minimum_trial_cycles(self, f_alpha_hz: float, sample_rate_hz: float) -> int:
         """:func:`minimum_trial_cycles` of this learner's configuration."""
         return minimum_trial_cycles(self.config, f_alpha_hz, sample_rate_hz)
-
-    def supported_trial_cycles(self, f_alpha_hz: float, sample_rate_hz: float) -> int:
-        """:func:`supported_trial_cycles` of this learner's configuration."""
-        return supported_trial_cycles(self.config, f_alpha_hz, sample_rate_hz)
 
     # -- learning ----------------------------------------------------------------------
     def learn(

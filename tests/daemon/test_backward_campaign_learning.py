@@ -91,21 +91,3 @@ def test_moves_get_the_tables_of_their_direction() -> None:
     assert link.board_pair(-10.0)[0].knot_hz == 10.0  # on the wire: |f|, unsigned
     assert link.board_pair(10.0)[0].tables.crc32() == tables[10.0]
     assert link.board_pair(-3.0)[0].tables.crc32() == tables[-10.0]  # beyond: the nearest
-
-
-def test_trials_carry_what_an_update_needs_at_the_telemetry_rate() -> None:
-    """Sized by duration, a trial walks at least the cycles whose update the data support
-    unshrunk: on classic CAN (1 kHz) 3, 23, 47, 38 cycles at 1, 10, 21, 17 Hz, either way;
-    on CAN FD (10 kHz) the 1 s trials as they were; an explicit cycle count as given."""
-    link = LearningLink(LearningSettings())
-    settings = CampaignSettings(step_frequencies_hz=ALTERNATING_HZ)
-    for rate_hz, expected in ((1000.0, [3, 3, 23, 23, 47, 47, 38, 38]),
-                              (10_000.0, [2, 2, 10, 10, 21, 21, 17, 17])):
-        campaign = Campaign(settings, lambda f, r=rate_hz: link.supported_trial_cycles(f, r))
-        assert [campaign.plan(i).cycles for i in range(8)] == expected
-    stepped = CampaignSettings(step_frequencies_hz=[1.0, 21.0], profile=ProfileKind.SEGMENTS)
-    plan = Campaign(stepped, lambda f: link.supported_trial_cycles(f, 1000.0)).plan(0)
-    walked = {s.start_hz: s.cycles for s in plan.profile.segments}
-    assert walked[1.0] >= 3 - 1e-9 and walked[21.0] >= 47 - 1e-9
-    fixed = CampaignSettings(cycles_per_trial=20)
-    assert Campaign(fixed, lambda f: link.supported_trial_cycles(f, 1000.0)).plan(2).cycles == 20
