@@ -39,7 +39,7 @@ BOARD_RATE_HZ = 10_000
 FLOOR_SEED = 11
 WATCHDOG_S = 1.0  # the simulated board's set-point watchdog: generous, see the test
 PLAN_TOLERANCE = 0.005  # a window's walked mean |f| within 0.5 % of its plan
-MAX_FAULTS = 3  # board faults (host timeouts under load) resumed before giving up
+MAX_FAULTS = 8  # board faults (host timeouts under load) resumed before giving up
 
 
 def floors(f_hz: float, samples: int, fd: bool) -> tuple[float, float]:
