@@ -17,7 +17,7 @@ import json
 from enum import StrEnum
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 SCHEMA_VERSION: Final = 2
 """Version of the payload schemas (1: the unversioned payloads before it was added)."""
@@ -252,10 +252,17 @@ class CommandReply(_Payload):
 
 
 StepFrequency = Annotated[float, Field(gt=0.0, le=MAX_STEP_FREQUENCY_HZ)]
-# a campaign trial's f_alpha: the sign is the walking direction (0 is refused by the
-# campaign settings, which name the value)
+
+
+def _walks(hz: float) -> float:
+    if hz == 0.0:
+        raise ValueError("a trial's step frequency must be non-zero (its sign is the direction)")
+    return hz
+
+
+# a campaign trial's f_alpha: the sign is the walking direction (negative: backward)
 SignedStepFrequency = Annotated[
-    float, Field(ge=-MAX_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ)
+    float, Field(ge=-MAX_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ), AfterValidator(_walks)
 ]
 
 

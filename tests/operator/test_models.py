@@ -54,7 +54,8 @@ def test_schemas_check_command_detects_drift(tmp_path: object) -> None:
         ({"learning_gain": math.inf}, "finite number"),
         ({"cycles_per_trial": 0}, "greater than or equal to 1"),
         ({"step_frequencies_hz": []}, "at least 1 item"),
-        ({"step_frequencies_hz": [10.0, -1.0]}, "greater than 0"),
+        ({"step_frequencies_hz": [10.0, 0.0]}, "must be non-zero"),  # < 0: backward
+        ({"step_frequencies_hz": [-101.0]}, "greater than or equal to -100"),
         ({"step_frequencies_hz": [math.nan]}, "finite number"),
         ({"gamma": 1.0}, "Extra inputs"),
         ({"learning_gain": True}, "valid number"),  # no bool -> number coercion
