@@ -17,7 +17,7 @@ import json
 from enum import StrEnum
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 SCHEMA_VERSION: Final = 2
 """Version of the payload schemas (1: the unversioned payloads before it was added)."""
@@ -273,6 +273,18 @@ MotionStepFrequency = Annotated[
 ]
 
 
+def _walks(hz: float) -> float:
+    if hz == 0.0:
+        raise ValueError("a trial's step frequency must be non-zero (its sign is the direction)")
+    return hz
+
+
+# a campaign trial's f_alpha: the sign is the walking direction (negative: backward)
+SignedStepFrequency = Annotated[
+    float, Field(ge=-MAX_STEP_FREQUENCY_HZ, le=MAX_STEP_FREQUENCY_HZ), AfterValidator(_walks)
+]
+
+
 class ErrorReply(_Payload):
     """Error reply (Zenoh ``reply_err``) of a read query that cannot be answered."""
 
@@ -297,8 +309,9 @@ class SetParams(_Payload):
     cycles_per_trial: int | None = Field(
         None, ge=1, le=10_000, description="commutation cycles per trial"
     )
-    step_frequencies_hz: list[StepFrequency] | None = Field(
-        None, min_length=1, max_length=1000, description="f_alpha of successive trials [Hz]"
+    step_frequencies_hz: list[SignedStepFrequency] | None = Field(
+        None, min_length=1, max_length=1000,
+        description="f_alpha of successive trials [Hz]; negative walks backward",
     )
     operation_learning: bool | None = Field(
         None, description="learn from the windows of normal operation (on/off)"

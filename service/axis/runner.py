@@ -496,7 +496,10 @@ class CampaignRunner:
             self._pause_reason is not None
         ):
             return 0.0
-        return self._plan.plan(plan.index + 1).profile.initial_hz
+        following = self._plan.plan(plan.index + 1).profile
+        if following.direction != plan.profile.direction:
+            return 0.0  # a reversal starts from standing (its window then has a lead-in)
+        return following.initial_hz
 
     async def _run_trials(self) -> None:
         campaign = self._campaign
@@ -610,7 +613,7 @@ class CampaignRunner:
         lead_in_cycles = LEAD_IN_CYCLES
         if walking:
             lead_in_cycles = SWITCH_LEAD_IN_CYCLES if start_alpha != FIRST_SAMPLE else 0.0
-        run_in_s = (1.0 + lead_in_cycles) / profile.initial_hz  # the lead-in, a cycle to start
+        run_in_s = (1.0 + lead_in_cycles) / abs(profile.initial_hz)  # lead-in, a cycle to start
         deadline_s = 2.0 * (profile.duration_s + run_in_s) + TRIAL_SLACK_S
         loop = asyncio.get_running_loop()
         if not board.enabled:
@@ -626,6 +629,7 @@ class CampaignRunner:
             board.set_step_frequency(profile.initial_hz)
         # the trial's f is queued on the board lead ahead: no sample before it is the trial's
         recorder = TrialRecorder(plan.cycles, session.telemetry_block_size, start_alpha,
+                                 direction=profile.direction,
                                  lead_in_rad=TWO_PI * lead_in_cycles,
                                  not_before_s=board.frequency_effective_s)
         profile_t0 = profile_start_s  # board time of the profile's t = 0
