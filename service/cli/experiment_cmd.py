@@ -8,10 +8,24 @@ from pathlib import Path
 from typing import Any
 
 
-def register(subparsers: Any) -> None:
-    """Add the ``experiment`` sub-command."""
-    from piezo_ilc.service.experiments.registry import DEFAULT_OUT_ROOT, DEFAULT_SEED, EXPERIMENTS
+def experiment_name(text: str) -> str:
+    """argparse type: ``list`` or a registered experiment's name.
 
+    The registry (plant, scipy: ~2 s to import) is loaded here, when an ``experiment``
+    command line is parsed, never while the parser is built: every other command starts
+    without it.
+    """
+    from piezo_ilc.service.experiments.registry import EXPERIMENTS
+
+    if text != "list" and text not in EXPERIMENTS:
+        raise argparse.ArgumentTypeError(
+            f"unknown experiment {text!r}: choose list, {', '.join(EXPERIMENTS)}"
+        )
+    return text
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``experiment`` sub-command (without importing the registry)."""
     parser = subparsers.add_parser(
         "experiment",
         help="run a named offline experiment (writes a CSV and a PNG)",
@@ -20,16 +34,17 @@ def register(subparsers: Any) -> None:
         "`piezo-ilc experiment list` lists the experiments.",
     )
     parser.add_argument(
-        "name", choices=["list", *EXPERIMENTS], metavar="NAME",
-        help=f"experiment ({', '.join(EXPERIMENTS)}), or list to describe them",
+        "name", type=experiment_name, metavar="NAME",
+        help="experiment name, or list to name and describe them",
     )
     parser.add_argument(
-        "--seed", type=int, default=DEFAULT_SEED, metavar="S",
-        help="base seed (trial j runs with seed S*1000 + j; printed and in the CSV)",
+        "--seed", type=int, default=None, metavar="S",
+        help="base seed (trial j runs with seed S*1000 + j; printed and in the CSV; "
+        "default: the registry's)",
     )
     parser.add_argument(
         "--out", type=Path, default=None, metavar="DIR",
-        help=f"output directory (default {DEFAULT_OUT_ROOT}/<name>/)",
+        help="output directory (default runs/experiments/<name>/)",
     )
     parser.add_argument(
         "--quiet", action="store_true",
@@ -48,6 +63,7 @@ def _handle(args: argparse.Namespace) -> int:
     from piezo_ilc.service.experiments.errors import ExperimentError
     from piezo_ilc.service.experiments.registry import (
         DEFAULT_OUT_ROOT,
+        DEFAULT_SEED,
         EXPERIMENTS,
         ExperimentOptions,
         run_experiment,
@@ -66,7 +82,8 @@ def _handle(args: argparse.Namespace) -> int:
         print(f"[{time.monotonic() - started:6.1f} s] {line}", file=sys.stderr, flush=True)
 
     options = ExperimentOptions(
-        seed=args.seed, out_dir=out_dir, actuators=tuple(args.actuator or ()),
+        seed=DEFAULT_SEED if args.seed is None else args.seed, out_dir=out_dir,
+        actuators=tuple(args.actuator or ()),
         progress=None if args.quiet else progress,
     )
     print(

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.metadata
 import sys
 from collections.abc import Callable, Sequence
 
@@ -39,10 +38,30 @@ class BrokenCommandModule(RuntimeError):
 
 def version() -> str:
     """The installed distribution's version (``unknown`` when run from an uninstalled tree)."""
+    import importlib.metadata
+
     try:
         return importlib.metadata.version(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
         return "unknown (not installed)"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: the version is looked up when asked for, not while the parser is built
+    (importlib.metadata costs ~50 ms that every other command would pay)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(f"{parser.prog} {version()}")  # on stdout, as argparse's own version action
+        parser.exit()
 
 
 def _register(name: str, subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -65,8 +84,7 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentP
         description="Piezo stepper controller: alpha-domain learning of walking waveforms.",
     )
     parser.add_argument(
-        "--version", action="version", version=f"%(prog)s {version()}",
-        help="print the installed version and exit",
+        "--version", action=_VersionAction, help="print the installed version and exit"
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in modules:

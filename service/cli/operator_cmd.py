@@ -239,9 +239,19 @@ def connection_settings(args: argparse.Namespace) -> ZenohSettings:
         raise SettingsFileError(f"bad connection settings: {problems}") from exc
 
 
+def _is_config_error(exc: Exception) -> bool:
+    """Whether ``exc`` is the daemon configuration's ConfigError, without importing it.
+
+    service.config pulls in the learning core (numpy, scipy: over a second); only
+    ``--config`` loads it, and without that module loaded no ConfigError can exist. An
+    e-stop's error path must not wait for scipy.
+    """
+    config_module = sys.modules.get("piezo_ilc.service.config")
+    return config_module is not None and isinstance(exc, config_module.ConfigError)
+
+
 def exit_for(exc: Exception) -> int:
     """Print ``exc`` in plain words and return its exit code; re-raise what is not ours."""
-    from piezo_ilc.service.config import ConfigError
     from piezo_ilc.service.config_files import SettingsFileError
     from piezo_ilc.service.zenoh_api.errors import (
         ConflictingReplies,
@@ -252,7 +262,7 @@ def exit_for(exc: Exception) -> int:
     )
     from piezo_ilc.service.zenoh_api.untrusted import printable
 
-    if isinstance(exc, SettingsFileError | ConfigError | ZenohConfigError):
+    if isinstance(exc, SettingsFileError | ZenohConfigError) or _is_config_error(exc):
         return fail(str(exc), EXIT_USAGE)
     if isinstance(exc, QueryRefused):
         return fail(printable(exc.reason), EXIT_REFUSED)
