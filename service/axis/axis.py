@@ -19,6 +19,8 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from typing import Any
 
+from pydantic import ValidationError
+
 from piezo_ilc.service.api.models import (
     AxisState,
     CommandName,
@@ -49,6 +51,7 @@ from piezo_ilc.service.axis.runner import (
 )
 from piezo_ilc.service.axis.tasks import cancel_and_wait
 from piezo_ilc.service.config import ActuatorConfig
+from piezo_ilc.service.config_files import describe_validation_error
 from piezo_ilc.service.errors import CommandRejected, InvalidTransition, LedgerError
 from piezo_ilc.service.learning_worker import LearningWorker, WorkerKind
 from piezo_ilc.service.ledger import CampaignStatus, Ledger
@@ -412,6 +415,9 @@ class Axis:
         async with self._turn(CommandName.SET):
             try:
                 await self._runner.apply_params(params)
+            except ValidationError as exc:  # the settings with the new value: in plain words
+                problems = "; ".join(describe_validation_error(exc, "settings"))
+                raise CommandRejected(f"set refused: {problems}") from exc
             except ValueError as exc:
                 raise CommandRejected(f"set refused: {exc}") from exc
             if params.operation_learning is not None:

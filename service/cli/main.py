@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 DISTRIBUTION = "piezo-ilc"
 COMMAND_MODULES = (
@@ -44,6 +46,21 @@ def version() -> str:
         return importlib.metadata.version(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
         return "unknown (not installed)"
+
+
+# A negative number in decimal or scientific notation (-40e-6, -1.5E+3, -.5): argparse's own
+# pattern (Python 3.11) knows only -40 and -0.5, so "--to -40e-6" failed with "expected one
+# argument". The parser has no option that looks like a number, so this is unambiguous.
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+class CommandLineParser(argparse.ArgumentParser):
+    """An ArgumentParser (and, as the class of its sub-parsers, every command's) that takes
+    a negative number in scientific notation as an option's value: ``--to -40e-6``."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER
 
 
 class _VersionAction(argparse.Action):
@@ -79,7 +96,7 @@ def _register(name: str, subparsers: argparse._SubParsersAction[argparse.Argumen
 
 def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
     """The full parser; raises BrokenCommandModule naming the first module that fails."""
-    parser = argparse.ArgumentParser(
+    parser = CommandLineParser(
         prog="piezo-ilc",
         description="Piezo stepper controller: alpha-domain learning of walking waveforms.",
     )

@@ -13,6 +13,7 @@ import json
 import math
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +42,7 @@ MOTION = {
 }
 DEFAULT_SCHEMA_DIR = Path("docs/schemas")
 LINE_WIDTH = 80  # status and history fit an 80-column terminal
+MAX_HISTORY_LIMIT = 10_000  # the daemon's bound (zenoh_api.server.MAX_HISTORY_LIMIT)
 
 
 def positive_seconds(text: str) -> float:
@@ -52,6 +54,22 @@ def positive_seconds(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
     return value
+
+
+def int_within(low: int, high: int) -> Callable[[str], int]:
+    """argparse type: a whole number in [low, high] (outside it: exit 2, a bad command line,
+    before any daemon is asked)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is outside [{low}, {high}]")
+        return value
+
+    return parse
 
 
 def add_connection_options(parser: argparse.ArgumentParser) -> None:
@@ -100,7 +118,7 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser("move", help=text, description=text)
     parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
     parser.add_argument("--to", dest="position_m", type=float, required=True,
-                        metavar="METRES", help="target position [m], e.g. 25e-6")
+                        metavar="METRES", help="target position [m], e.g. -20e-6")
     parser.add_argument("--max-frequency", dest="max_step_frequency_hz", type=float,
                         metavar="HZ", help="|f_alpha| bound of this move [Hz] (default: the "
                         "configured one)")
@@ -165,7 +183,8 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser("history", help=text, description=text)
     parser.add_argument("actuator", metavar="ACTUATOR", help="actuator name, e.g. x")
     parser.add_argument(
-        "--limit", type=int, default=20, metavar="N", help="trials to show (1…10000, default 20)"
+        "--limit", type=int_within(1, MAX_HISTORY_LIMIT), default=20, metavar="N",
+        help=f"trials to show (1…{MAX_HISTORY_LIMIT}, default 20)",
     )
     parser.add_argument("--json", action="store_true", help="print the reply as JSON")
     add_connection_options(parser)
@@ -282,10 +301,18 @@ def _report_reply(reply: CommandReply) -> int:
     if reply.ok:
         print(f"{reply.actuator}: {reply.command} accepted{state}")
         return EXIT_OK
-    reason = printable(reply.reason or "no reason given")
-    return fail(
-        f"{reply.actuator}: {printable(reply.command)} refused: {reason}{state}", EXIT_REFUSED
-    )
+    sentence = refusal_sentence(printable(reply.command), printable(reply.reason or ""))
+    return fail(f"{reply.actuator}: {sentence}{state}", EXIT_REFUSED)
+
+
+def refusal_sentence(command: str, reason: str) -> str:
+    """``move refused: REASON``, once: the daemon's reasons mostly begin with the command's
+    name already ("move refused: ...", "clear_fault failed: ..."), some do not."""
+    if not reason:
+        return f"{command} refused (no reason given)"
+    if reason.startswith(f"{command} "):
+        return reason
+    return f"{command} refused: {reason}"
 
 
 def run_motion(args: argparse.Namespace) -> int:

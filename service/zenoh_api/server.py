@@ -594,8 +594,8 @@ class OperatorSurface:
             try:
                 params = model.model_validate_json(data or b"{}")
             except ValidationError as exc:
-                problems = "; ".join(describe_validation_error(exc, "arguments"))
-                return refused(f"invalid arguments for {name}: {problems}")
+                problems = "; ".join(describe_validation_error(exc, "arguments", model))
+                return refused(f"{name} refused: {problems}")
         elif command in MOTION_COMMANDS and data.strip() not in (b"", b"{}", b"null"):
             return refused(f"{name} takes no arguments, got {data[:80]!r}")
         try:

@@ -238,7 +238,7 @@ def test_every_malformed_input_is_one_line_and_exit_2(
     config.write_bytes(rng.bytes(700))
     cases["random config"] = (["tables", "-o", str(lut), "--config", str(config)], "")
     cases["huge rbf count"] = (
-        ["tables", "-o", str(lut), "--rbf-count", "10000000"], "rbf_count: Input should be"
+        ["tables", "-o", str(lut), "--rbf-count", "10000000"], "rbf_count 10000000 is not ≤"
     )
     cases["nan option"] = (["tables", "-o", str(lut), "--gain-ratio", "nan"], "gain_ratio")
     for name, (args, expected) in cases.items():

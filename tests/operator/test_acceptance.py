@@ -71,7 +71,7 @@ async def test_operator_drives_daemon_over_zenoh_from_other_processes(tmp_path: 
 
                 bad = await run_cli("set", "x", "--gain", "-1", *connect)
                 assert bad.returncode == 1
-                assert "learning_gain" in bad.stderr and "greater than 0" in bad.stderr
+                assert "set refused: learning_gain -1 is not > 0" in bad.stderr, bad.stderr
 
                 paused = await run_cli("pause", "x", *connect)
                 assert paused.returncode == 0, paused.stderr

@@ -103,10 +103,10 @@ async def test_bad_commands_get_a_reason_and_never_reach_the_axis(stack: Stack) 
         ("frobnicate", b""): "unknown command 'frobnicate'",
         ("start", b'{"force": true}'): "start takes no arguments",
         ("set", b"{}"): "at least one of learning_gain",
-        ("set", b"not json"): "invalid arguments for set",
-        ("set", b'{"learning_gain": -1}'): "learning_gain: Input should be greater than 0",
-        ("set", b'{"step_frequencies_hz": [NaN]}'): "invalid arguments for set",
-        ("set", b'{"step_frequencies_hz": [1e9]}'): "less than or equal to 100",
+        ("set", b"not json"): "set refused: arguments: Invalid JSON",
+        ("set", b'{"learning_gain": -1}'): "set refused: learning_gain -1 is not > 0",
+        ("set", b'{"step_frequencies_hz": [NaN]}'): "step_frequencies_hz[0] nan is not a finite",
+        ("set", b'{"step_frequencies_hz": [1e9]}'): "[0] 1e+09 is outside (0, 100]",
         ("set", b'{"gain": 1}'): "gain: unknown key",
     }
     for (name, payload), expected in cases.items():
@@ -142,8 +142,8 @@ async def test_move_jog_hold_zero_reach_the_axis_with_their_arguments(stack: Sta
     assert (await call(client.command, "a", "zero")).ok
     bad = {
         ("move", b"{}"): "position_m: Field required",
-        ("move", b'{"position_m": NaN}'): "invalid arguments for move",
-        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 0}'): "greater than 0",
+        ("move", b'{"position_m": NaN}'): "move refused: position_m nan is not a finite",
+        ("move", b'{"position_m": 1e-6, "max_step_frequency_hz": 0}'): "0 is outside (0, 100]",
         ("jog", b'{"velocity_m_per_s": 0}'): "non-zero velocity",
         ("hold", b'{"now": true}'): "hold takes no arguments",
     }
