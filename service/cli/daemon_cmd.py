@@ -21,7 +21,7 @@ import os
 import signal
 import socket
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -119,7 +119,12 @@ async def _attach_operator_surface(daemon: Daemon, config: DaemonConfig) -> Any:
         raise DaemonError(f"cannot start the Zenoh operator surface: {exc}") from exc
 
 
-async def _serve(config: DaemonConfig, with_zenoh: bool, progress: _Progress) -> None:
+OnReady = Callable[["Daemon"], None]
+
+
+async def _serve(
+    config: DaemonConfig, with_zenoh: bool, progress: _Progress, on_ready: OnReady | None
+) -> None:
     """Start, report ready, wait for SIGTERM/SIGINT, report stopping, stop."""
     from piezo_ilc.service.daemon import Daemon
 
@@ -138,6 +143,8 @@ async def _serve(config: DaemonConfig, with_zenoh: bool, progress: _Progress) ->
             surface = await _attach_operator_surface(daemon, config)
         names = ", ".join(daemon.axes)
         progress.ready = True
+        if on_ready is not None:
+            on_ready(daemon)
         sd_notify(f"READY=1\nSTATUS=serving {len(daemon.axes)} actuator(s): {names}")
         log.info(
             "daemon ready",
@@ -187,10 +194,7 @@ def _summary(config: DaemonConfig, with_zenoh: bool) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from piezo_ilc.drivers.errors import BoardError
     from piezo_ilc.service.config import ConfigError, load_config
-    from piezo_ilc.service.errors import DaemonError, LedgerError
-    from piezo_ilc.service.logs import configure_logging
 
     try:
         config = load_config(args.config)
@@ -203,10 +207,23 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         print(_summary(config, with_zenoh))
         return EXIT_OK
+    return serve(config, with_zenoh)
+
+
+def serve(config: DaemonConfig, with_zenoh: bool, on_ready: OnReady | None = None) -> int:
+    """Run the daemon of ``config`` in the foreground until SIGTERM/SIGINT; the exit code.
+
+    ``on_ready(daemon)`` runs once its axes are loaded and the operator surface is up
+    (`piezo-ilc lab` prints what to try there). Logs as the configuration says.
+    """
+    from piezo_ilc.drivers.errors import BoardError
+    from piezo_ilc.service.errors import DaemonError, LedgerError
+    from piezo_ilc.service.logs import configure_logging
+
     handler = configure_logging(config.log_level, config.log_format)
     progress = _Progress()
     try:
-        asyncio.run(_serve(config, with_zenoh, progress))
+        asyncio.run(_serve(config, with_zenoh, progress, on_ready))
     except _BadZenohConfig as exc:
         log.error("bad Zenoh configuration", extra={"reason": str(exc)})
         return EXIT_BAD_CONFIG

@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "piezo_ilc.service.cli.report_cmd",
     "piezo_ilc.service.cli.demo_cmd",
     "piezo_ilc.service.cli.experiment_cmd",
+    "piezo_ilc.service.cli.lab_cmd",
 )
 EXIT_BROKEN_INSTALL = 70  # sysexits EX_SOFTWARE: a command module cannot be loaded
 
