@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from piezo_ilc.service.cli.lab_cmd import READY_LINE
+from piezo_ilc.service.cli.main import main
 from piezo_ilc.service.cli.operator_cmd import (
     EXIT_CONFLICT,
     EXIT_MALFORMED,
@@ -127,16 +128,28 @@ channel = "{channel or 'ws://127.0.0.1:1/'}"
     return path
 
 
-def test_daemon_check_of_a_valid_configuration_is_exit_0(tmp_path: Path) -> None:
-    result = cli("daemon", "--check", "--config", str(_daemon_toml(tmp_path)))
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.startswith("configuration valid")
+def exit_code_of(argv: list[str]) -> int:
+    """``main(argv)`` in this process, argparse's SystemExit included (the same code as the
+    entry point, without the interpreter's start-up)."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
 
 
-def test_daemon_with_a_bad_configuration_is_exit_2(tmp_path: Path) -> None:
-    result = cli("daemon", "--config", str(_daemon_toml(tmp_path, extra="colour = 1")))
-    assert result.returncode == 2, result.stderr
-    assert "colour: unknown key" in result.stderr
+def test_daemon_check_of_a_valid_configuration_is_exit_0(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert exit_code_of(["daemon", "--check", "--config", str(_daemon_toml(tmp_path))]) == 0
+    assert capsys.readouterr().out.startswith("configuration valid")
+
+
+def test_daemon_with_a_bad_configuration_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = _daemon_toml(tmp_path, extra="colour = 1")
+    assert exit_code_of(["daemon", "--config", str(config)]) == 2
+    assert "colour: unknown key" in capsys.readouterr().err
 
 
 def test_daemon_that_cannot_reach_its_bus_is_exit_3(tmp_path: Path) -> None:
@@ -150,11 +163,13 @@ def test_daemon_that_cannot_reach_its_bus_is_exit_3(tmp_path: Path) -> None:
     [
         (["sim", "--serve-bus", "0", "--node-id", "99"], 2),
         (["sim", "--node-id", "1"], 2),  # no bus at all
-        (["sim", "--interface", "remote", "--channel", "ws://127.0.0.1:1/"], 3),
+        (["sim", "--interface", "remote", "--channel", f"ws://127.0.0.1:{free_tcp_port()}/"], 3),
         (["lab", "--boards", "0"], 2),
-        (["experiment", "fig99"], 2),
+        (["history", "x", "--limit", "10001"], 2),
     ],
 )
-def test_other_commands_exit_codes(argv: list[str], code: int) -> None:
-    result = cli(*argv)
-    assert result.returncode == code, result.stderr
+def test_other_commands_exit_codes(
+    argv: list[str], code: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert exit_code_of(argv) == code
+    assert capsys.readouterr().err.strip()  # with a reason
