@@ -14,7 +14,6 @@ axes are loaded and the operator surface is up, and ``STOPPING=1`` when a stop b
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import logging
 import os
@@ -126,6 +125,8 @@ async def _serve(
     config: DaemonConfig, with_zenoh: bool, progress: _Progress, on_ready: OnReady | None
 ) -> None:
     """Start, report ready, wait for SIGTERM/SIGINT, report stopping, stop."""
+    import asyncio  # here, not at the top: the CLI's parser is built without asyncio
+
     from piezo_ilc.service.daemon import Daemon
 
     stop_requested = asyncio.Event()
@@ -216,6 +217,8 @@ def serve(config: DaemonConfig, with_zenoh: bool, on_ready: OnReady | None = Non
     ``on_ready(daemon)`` runs once its axes are loaded and the operator surface is up
     (`piezo-ilc lab` prints what to try there). Logs as the configuration says.
     """
+    import asyncio
+
     from piezo_ilc.drivers.errors import BoardError
     from piezo_ilc.service.errors import DaemonError, LedgerError
     from piezo_ilc.service.logs import configure_logging

@@ -82,7 +82,7 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
-def _register(name: str, subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _register(name: str, subparsers: argparse._SubParsersAction[CommandLineParser]) -> None:
     try:
         module = importlib.import_module(name)
     except Exception as exc:  # any failure at import time is the same broken install
