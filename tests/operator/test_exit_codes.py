@@ -55,29 +55,62 @@ def lab_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
 
 OPERATOR_ROWS = [
-    # (exit code, why, command line without --connect)
-    (0, "accepted", ["status", "x"]),
-    (0, "accepted, a negative target without '='", ["move", "x", "--to", "-1e-6"]),
-    (1, "refused: beyond the soft limit", ["move", "x", "--to", "1"]),
-    (1, "refused: a gain out of range", ["set", "x", "--gain", "-1"]),
-    (2, "bad command line: --limit out of range", ["history", "x", "--limit", "0"]),
-    (2, "bad command line: --to missing", ["move", "x"]),
-    (2, "bad command line: set without a change", ["set", "x"]),
-    (2, "bad settings: a missing --zenoh-config", ["status", "x", "--zenoh-config",
-                                                   "/nonexistent/zenoh.json5"]),
-    (3, "actuator not announced", ["start", "nope"]),
+    # (exit code, why, command line without --connect, text the operator must see or None).
+    # Run in this order against one lab; the refusals' texts are the error wording of
+    # docs/operator.md: one sentence naming the field, the value and what is allowed.
+    (0, "accepted", ["status", "x"], "x: idle"),
+    (0, "accepted, a negative target without '='", ["move", "x", "--to", "-1e-6"],
+     "x: move accepted"),
+    (1, "refused: beyond the soft limit", ["move", "x", "--to", "1"],
+     "x: move refused: target 1 m is beyond the soft limit"),
+    (1, "refused: a target that is no number", ["move", "x", "--to", "nan"],
+     "x: move refused: position_m nan is not a finite number"),
+    (1, "refused: a frequency bound out of range",
+     ["move", "x", "--to", "1e-6", "--max-frequency", "-5"],
+     "x: move refused: max_step_frequency_hz -5 is outside (0, 100]"),
+    (1, "refused: a gain out of range", ["set", "x", "--gain", "-1"],
+     "x: set refused: learning_gain -1 is not > 0"),
+    (1, "refused: a gain beyond convergence", ["set", "x", "--gain", "1e20"],
+     "x: set refused: learning gain γ = 1e+20 V/m gives"),
+    (1, "refused: cycles out of range", ["set", "x", "--cycles", "0"],
+     "x: set refused: cycles_per_trial 0 is outside [1, 10000]"),
+    (1, "refused: a frequency out of range", ["set", "x", "--frequencies", "1,500"],
+     "x: set refused: step_frequencies_hz[1] 500 is outside (0, 100]"),
+    (1, "refused: a jog too fast", ["jog", "x", "--velocity", "1"],
+     "x: jog refused: jog at 1 m/s needs f_alpha"),
+    (1, "refused: a velocity that is no number", ["jog", "x", "--velocity", "inf"],
+     "x: jog refused: velocity_m_per_s inf is not a finite number"),
+    (2, "bad command line: --limit out of range", ["history", "x", "--limit", "0"],
+     "argument --limit: 0 is outside [1, 10000]"),
+    (2, "bad command line: --to missing", ["move", "x"], "required: --to"),
+    (2, "bad command line: set without a change", ["set", "x"], "set needs"),
+    (2, "bad settings: a missing --zenoh-config",
+     ["status", "x", "--zenoh-config", "/nonexistent/zenoh.json5"], None),
+    (3, "actuator not announced", ["start", "nope"], "no daemon announces actuator 'nope'"),
+    (0, "accepted, a negative velocity without '='", ["jog", "x", "--velocity", "-20e-6"],
+     "x: jog accepted"),
+    (0, "accepted: hold", ["hold", "x"], "x: hold accepted"),
 ]
+INTERNALS = ("Traceback", "pydantic", "validation error", "type=", "input_value")
 
 
 @pytest.mark.parametrize(
-    ("code", "why", "argv"), OPERATOR_ROWS, ids=[row[1] for row in OPERATOR_ROWS]
+    ("code", "why", "argv", "text"), OPERATOR_ROWS, ids=[row[1] for row in OPERATOR_ROWS]
 )
-def test_operator_exit_codes(lab_endpoint: str, code: int, why: str, argv: list[str]) -> None:
+def test_operator_exit_codes_and_texts(
+    lab_endpoint: str, code: int, why: str, argv: list[str], text: str | None
+) -> None:
     result = cli(*argv, "--connect", lab_endpoint)
     assert result.returncode == code, (why, result.stdout, result.stderr)
+    shown = result.stdout if code == 0 else result.stderr
+    if text is not None:
+        assert text in shown, (why, shown)
     if code != 0:
         assert result.stderr.strip(), why  # a reason, always
-        assert "Traceback" not in result.stderr
+        assert not any(word in result.stderr for word in INTERNALS), result.stderr
+    if code == 1:  # one line, the command's prefix once
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert result.stderr.count(f"{argv[0]} refused") == 1, result.stderr
 
 
 def test_no_daemon_is_exit_3() -> None:
