@@ -185,7 +185,8 @@ def test_lab_then_the_documented_commands(tmp_path: Path) -> None:
 
         watch = cli("watch", "--duration", "3", *connect)
         assert watch.returncode == 0, watch.stderr
-        assert "x" in watch.stdout
+        assert any(line.split()[:2] == ["x", "idle"] for line in watch.stdout.splitlines()), \
+            watch.stdout  # the actuator's row: name and state
 
         status = cli("status", *connect)
         assert status.returncode == 0 and status.stdout.startswith("x: idle"), status
