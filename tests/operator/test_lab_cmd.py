@@ -6,7 +6,8 @@ as subprocesses, each doing what docs/operator.md says (exit codes, the move in 
 within the operation's tolerance judged from `status`, the e-stop latched until
 `clear-fault`); SIGINT stops the lab with exit 0 and no process of it left.
 And the two-process recipe: `piezo-ilc sim --serve-bus` and `piezo-ilc daemon` on its
-loopback-only bus, the daemon talking to the board (a move reported over Zenoh).
+loopback-only bus, the daemon talking to the board (a zero the board acks, its latched
+e-stop and the clearing, reported over Zenoh).
 """
 
 from __future__ import annotations
@@ -261,10 +262,20 @@ fd = true
             connect = ["--connect", endpoint]
             status = wait_until_up("x", connect, daemon)
             assert status["state"] == "idle" and status["faults"] == [], status
-            move = cli("move", "x", "--to", "5e-6", *connect)
-            assert move.returncode == 0, move.stderr
-            reached = wait_for_status("x", connect, "in position", lambda s: s["in_position"])
-            assert abs(reached["position_m"] - 5e-6) <= TOLERANCE_M, reached
+            # The board's own word, relayed by the daemon: zero is acked by the board (exit
+            # 0, else "zero failed"); the e-stop latched on the board ("board: ESTOP", from
+            # its heartbeat), then cleared there by clear-fault.
+            zero = cli("zero", "x", *connect)
+            assert zero.returncode == 0 and "zero accepted" in zero.stdout, zero
+            estop = cli("estop", "x", *connect)
+            assert estop.returncode == 0, estop.stderr
+            wait_for_status("x", connect, "the board's latched e-stop",
+                            lambda s: "board: ESTOP" in s["faults"])
+            cleared = cli("clear-fault", "x", *connect)
+            assert cleared.returncode == 0, cleared.stderr
+            after = wait_for_status("x", connect, "the fault cleared",
+                                    lambda s: s["state"] == "idle" and not s["faults"])
+            assert after["reason"] == "board faults cleared by operator", after
             daemon.popen.send_signal(signal.SIGTERM)
             assert daemon.popen.wait(STOP_TIMEOUT_S) == 0
         finally:
