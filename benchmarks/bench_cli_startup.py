@@ -7,7 +7,8 @@ command frame with ``time.perf_counter`` — the same clock that stamped the spa
 figure is spawn → frame seen by another process on the bus (the websocket hop included:
 an upper bound of spawn → frame sent). Printed, per phase:
 
-- ``-X importtime`` totals (sum of the self times) of each command, and its largest imports;
+- ``-X importtime`` totals (sum of the self times) of each command, median (min–max) of
+  ``--runs`` runs, and the largest imports of the median run;
 - wall time from spawn to exit, median (min–max) of ``--runs`` runs;
 - estop: spawn → ESTOP frame on the bus, median (min–max); after each e-stop a
   `clear-fault` (not timed) readies the next.
@@ -179,12 +180,17 @@ def measure(lab: Lab, runs: int, stamp: EstopStamp) -> dict[str, float]:
                 "estop": ["estop", "x", *connect]}
     medians: dict[str, float] = {}
     for name, argv in commands.items():
-        total, tops = import_report(argv)
-        if name == "estop":
-            run(["clear-fault", "x", *connect])
+        reports = []
+        for _ in range(runs):
+            reports.append(import_report(argv))
+            if name == "estop":
+                run(["clear-fault", "x", *connect])
+        totals = [total for total, _ in reports]
+        _, tops = sorted(reports, key=lambda report: report[0])[len(reports) // 2]
         biggest = ", ".join(f"{module} {seconds * 1e3:.0f} ms" for seconds, module in tops)
-        print(f"  {name:<9} -X importtime total {total * 1e3:6.1f} ms  (largest: {biggest})")
-        medians[f"{name} imports"] = total
+        print(f"  {name:<9} -X importtime total {summary(totals)}  (median run's largest: "
+              f"{biggest})")
+        medians[f"{name} imports"] = statistics.median(totals)
     for name, argv in commands.items():
         walls: list[float] = []
         to_frame: list[float] = []
@@ -220,7 +226,8 @@ def main() -> None:
     with running_lab() as lab:
         stamp = EstopStamp(lab.bus_url)
         try:
-            print("quiet (no busy processes of this benchmark):")
+            print(f"quiet: no busy processes of this benchmark (load average "
+                  f"{os.getloadavg()[0]:.2f}):")
             quiet = measure(lab, args.runs, stamp)
             if args.load > 0:
                 with busy_processes(args.load):
