@@ -42,7 +42,10 @@ MAX_VALUE_CHARS = 40  # a value quoted in an error text (a wrong file can hold m
 
 def value_text(value: object) -> str:
     """A value as an error text quotes it: numbers as ``%g``, others ``repr``, shortened."""
-    text = f"{value:g}" if isinstance(value, float) else repr(value)
+    try:
+        text = f"{value:g}" if isinstance(value, float) else repr(value)
+    except ValueError:  # an int beyond Python's digit limit for str()
+        return "(a number too long to print)"
     return text if len(text) <= MAX_VALUE_CHARS else text[: MAX_VALUE_CHARS - 1] + "…"
 
 

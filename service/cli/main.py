@@ -27,8 +27,8 @@ COMMAND_MODULES = (
     "piezo_ilc.service.cli.watch_cmd",
     "piezo_ilc.service.cli.report_cmd",
     "piezo_ilc.service.cli.demo_cmd",
-    "piezo_ilc.service.cli.experiment_cmd",
     "piezo_ilc.service.cli.lab_cmd",
+    "piezo_ilc.service.cli.experiment_cmd",
 )
 EXIT_BROKEN_INSTALL = 70  # sysexits EX_SOFTWARE: a command module cannot be loaded
 
