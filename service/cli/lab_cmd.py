@@ -53,9 +53,9 @@ def register(subparsers: Any) -> None:
                         help="simulated boards, node ids 1..N, actuators x, y, z, ... "
                         "(default 1; with --config: one per configured actuator)")
     framing = parser.add_mutually_exclusive_group()
-    framing.add_argument("--fd", dest="fd", action="store_true", default=True,
-                         help="CAN FD boards (the default)")
-    framing.add_argument("--classic", dest="fd", action="store_false",
+    framing.add_argument("--fd", dest="fd", action="store_const", const=True, default=None,
+                         help="CAN FD boards (the default; with --config: each actuator's fd)")
+    framing.add_argument("--classic", dest="fd", action="store_const", const=False,
                          help="classic CAN boards (8-byte frames, decimated telemetry)")
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="Zenoh endpoint the daemon serves (repeatable; default "
@@ -128,8 +128,9 @@ def lab_config(args: argparse.Namespace, channel: str, ledger: Path) -> DaemonCo
     if not isinstance(actuators, list) or not all(isinstance(a, dict) for a in actuators):
         raise ConfigError(f"invalid configuration {source}: actuators must be a list of tables")
     for actuator in actuators:
-        actuator["fd"] = args.fd
-        actuator["bus"] = {"interface": "virtual", "channel": channel, "fd": args.fd}
+        fd = args.fd if args.fd is not None else bool(actuator.get("fd", True))
+        actuator["fd"] = fd
+        actuator["bus"] = {"interface": "virtual", "channel": channel, "fd": fd}
     zenoh = dict(data.get("zenoh") or {})
     if args.listen:
         zenoh["listen"] = args.listen

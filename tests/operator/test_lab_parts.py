@@ -80,6 +80,9 @@ channel = "can0"
     config = lab_cmd.lab_config(args, "chan", tmp_path / "lab.sqlite3")
     (axis,) = config.actuators
     assert (axis.name, axis.node_id, axis.fd, axis.campaign.trials) == ("stage", 4, False, 3)
+    assert not axis.bus.fd
+    (as_configured,) = lab_cmd.lab_config(_args("--config", str(toml)), "c", tmp_path).actuators
+    assert as_configured.fd is True  # the TOML does not say: the lab's default, FD
     assert (axis.bus.interface, axis.bus.channel) == ("virtual", "chan")
     assert config.zenoh.listen == ["tcp/127.0.0.1:7500"]
     assert config.ledger.path == tmp_path / "lab.sqlite3"
