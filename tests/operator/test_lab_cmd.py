@@ -35,6 +35,7 @@ from tests.operator.rig import REPO
 READY_TIMEOUT_S = 90.0  # the lab imports numpy, scipy, zenoh and starts a worker: 2 shared cores
 CLI_TIMEOUT_S = 60.0
 MOVE_TIMEOUT_S = 60.0  # 20 µm at the default bound takes ~1 s of board time
+POLL_PAUSE_S = 2.0  # a 20 µm move takes ~1 s of board time: no need to poll faster
 STOP_TIMEOUT_S = 30.0  # docs/deploy.md: a clean stop within TimeoutStopSec=30
 TARGET_M = -20e-6
 TOLERANCE_M = OperationSettings().position_tolerance_m
@@ -118,14 +119,16 @@ def status_of(actuator: str, connect: list[str]) -> dict[str, Any]:
 
 
 def wait_for_status(actuator: str, connect: list[str], what: str, predicate: Any) -> dict[str, Any]:
+    """Poll `status --json` until ``predicate``; each poll is a Python process that takes
+    CPU from the lab on two shared cores, hence the pause before and between polls."""
     deadline = time.monotonic() + MOVE_TIMEOUT_S
     while True:
+        time.sleep(POLL_PAUSE_S)
         status = status_of(actuator, connect)
         if predicate(status):
             return status
         if time.monotonic() > deadline:
             raise AssertionError(f"no {what} within {MOVE_TIMEOUT_S} s: {status}")
-        time.sleep(0.5)
 
 
 def wait_until_up(actuator: str, connect: list[str], process: Process) -> dict[str, Any]:
