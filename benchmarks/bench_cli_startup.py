@@ -102,7 +102,12 @@ def running_lab() -> Iterator[Lab]:
             lines: queue.Queue[str] = queue.Queue()
             assert process.stdout is not None
             stdout = process.stdout
-            threading.Thread(target=lambda: [lines.put(x) for x in stdout], daemon=True).start()
+
+            def read_lines() -> None:
+                for line in stdout:
+                    lines.put(line)
+
+            threading.Thread(target=read_lines, daemon=True).start()
             deadline = time.monotonic() + LAB_READY_TIMEOUT_S
             while True:
                 line = lines.get(timeout=max(0.1, deadline - time.monotonic()))

@@ -4,6 +4,7 @@ builds, and the commands it prints. The whole lab as a user runs it: test_lab_cm
 from __future__ import annotations
 
 import argparse
+import shutil
 import socket
 import sys
 import uuid
@@ -100,12 +101,12 @@ def test_a_bad_daemon_configuration_is_refused_in_words(tmp_path: Path) -> None:
 def test_the_printed_commands_use_the_entry_point(monkeypatch: pytest.MonkeyPatch,
                                                   tmp_path: Path) -> None:
     config = lab_cmd.lab_config(_args(), "chan", tmp_path / "l.sqlite3")
-    monkeypatch.setattr(lab_cmd.shutil, "which", lambda name: "/usr/bin/piezo-ilc")
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/piezo-ilc")
     assert lab_cmd.try_next(config) == [
         "piezo-ilc watch", "piezo-ilc status", "piezo-ilc move x --to -20e-6",
         "piezo-ilc estop x", "piezo-ilc clear-fault x",
     ]
-    monkeypatch.setattr(lab_cmd.shutil, "which", lambda name: None)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
     script = tmp_path / "bin" / "piezo-ilc"
     script.parent.mkdir()
     script.write_text("#!/bin/sh\n")
