@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.metadata
+import re
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 DISTRIBUTION = "piezo-ilc"
 COMMAND_MODULES = (
@@ -26,6 +27,7 @@ COMMAND_MODULES = (
     "piezo_ilc.service.cli.watch_cmd",
     "piezo_ilc.service.cli.report_cmd",
     "piezo_ilc.service.cli.demo_cmd",
+    "piezo_ilc.service.cli.lab_cmd",
     "piezo_ilc.service.cli.experiment_cmd",
 )
 EXIT_BROKEN_INSTALL = 70  # sysexits EX_SOFTWARE: a command module cannot be loaded
@@ -39,13 +41,48 @@ class BrokenCommandModule(RuntimeError):
 
 def version() -> str:
     """The installed distribution's version (``unknown`` when run from an uninstalled tree)."""
+    import importlib.metadata
+
     try:
         return importlib.metadata.version(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
         return "unknown (not installed)"
 
 
-def _register(name: str, subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+# A negative number in decimal or scientific notation (-40e-6, -1.5E+3, -.5): argparse's own
+# pattern (Python 3.11) knows only -40 and -0.5, so "--to -40e-6" failed with "expected one
+# argument". The parser has no option that looks like a number, so this is unambiguous.
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+class CommandLineParser(argparse.ArgumentParser):
+    """An ArgumentParser (and, as the class of its sub-parsers, every command's) that takes
+    a negative number in scientific notation as an option's value: ``--to -40e-6``."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: the version is looked up when asked for, not while the parser is built
+    (importlib.metadata costs ~50 ms that every other command would pay)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(f"{parser.prog} {version()}")  # on stdout, as argparse's own version action
+        parser.exit()
+
+
+def _register(name: str, subparsers: argparse._SubParsersAction[CommandLineParser]) -> None:
     try:
         module = importlib.import_module(name)
     except Exception as exc:  # any failure at import time is the same broken install
@@ -60,13 +97,12 @@ def _register(name: str, subparsers: argparse._SubParsersAction[argparse.Argumen
 
 def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
     """The full parser; raises BrokenCommandModule naming the first module that fails."""
-    parser = argparse.ArgumentParser(
+    parser = CommandLineParser(
         prog="piezo-ilc",
         description="Piezo stepper controller: alpha-domain learning of walking waveforms.",
     )
     parser.add_argument(
-        "--version", action="version", version=f"%(prog)s {version()}",
-        help="print the installed version and exit",
+        "--version", action=_VersionAction, help="print the installed version and exit"
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in modules:
