@@ -414,6 +414,12 @@ class Axis:
             self._runner.forget_campaign()
             self._enter(AxisState.IDLE, "campaign aborted by operator")
 
+    def estop_frame_now(self) -> None:
+        """The ESTOP frame on the bus now, from any thread: the operator surface calls it
+        on the thread that received the query, ahead of the loop (``estop`` follows there:
+        latch, task, acknowledgement, state)."""
+        self.board.estop_frame_now()
+
     async def estop(self) -> None:
         """Emergency stop, always accepted: the ESTOP frame goes out before anything else
         (no lock, no queue of commands in front of it), the campaign task is cancelled at

@@ -460,6 +460,17 @@ class AxisBoard:
         except BOARD_FAULTS as exc:
             log.warning("e-stop frame not sent", extra={"axis": self.name, "error": str(exc)})
 
+    def estop_frame_now(self) -> None:
+        """The bare ESTOP frame on this board's bus, from any thread (the transport sends
+        one frame at a time under its lock); nothing else changes here. Without a bus yet
+        (nothing ever opened it), the loop's ``estop_now`` reports it."""
+        if self._send_sessionless_estop is None:
+            return
+        try:
+            self._send_sessionless_estop()
+        except BOARD_FAULTS as exc:
+            log.warning("e-stop frame not sent", extra={"axis": self.name, "error": str(exc)})
+
     async def estop(self, timeout_s: float) -> None:
         """Best effort: f_alpha to 0, then the board's emergency stop (acknowledged).
         Without a session there is nothing to acknowledge: ``estop_now`` put the frame on

@@ -93,6 +93,10 @@ class OperatedAxis(Protocol):
 
     async def abort(self) -> None: ...
 
+    def estop_frame_now(self) -> None:
+        """The ESTOP frame on the bus now, from any thread (the Zenoh thread's first act)."""
+        ...
+
     async def estop(self) -> None:
         """Emergency stop, lock-free and immediate; always accepted.
 
@@ -384,7 +388,11 @@ class OperatorSurface:
             return
         try:
             if estop:
-                # E-stop first: no lane, no admission bound, straight to the loop.
+                # E-stop first: the frame goes on the bus from this thread, before the loop
+                # (busy or stalled: a lab PC under load) has seen the query; then no lane,
+                # no admission bound, straight to the loop for the latch and the reply.
+                if self._settings.commands is not CommandAccess.READ_ONLY:
+                    self._axes[actuator].estop_frame_now()
                 loop.call_soon_threadsafe(self._spawn_estop, query, actuator, arrived)
                 return
             if kind != "command":

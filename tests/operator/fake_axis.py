@@ -98,6 +98,9 @@ class FakeAxis:
         self._command(CommandName.ABORT)
         self._become(AxisState.IDLE, task_running=False, has_campaign=False)
 
+    def estop_frame_now(self) -> None:
+        self.frames_now = getattr(self, "frames_now", 0) + 1
+
     async def estop(self) -> None:
         self._command(CommandName.ESTOP)
         self._become(AxisState.FAULT, task_running=False, has_campaign=self._facts.has_campaign,
