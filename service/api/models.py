@@ -127,9 +127,19 @@ class StatusPayload(_Payload):
     iteration: int = Field(0, description="learned-state iteration j (updates applied so far)")
     step_frequency_hz: float = Field(0.0, description="current commanded f_alpha [Hz]")
     alpha_rad: float = Field(0.0, description="latest commutation angle alpha, unwrapped [rad]")
-    position_m: float = Field(0.0, description="latest encoder position [m]")
+    position_m: float | None = Field(
+        None, description="latest encoder position in the user frame (after zero) [m]; null "
+        "while it is not known (the encoder not read yet, or the board restarted since zero)")
+    machine_position_m: float | None = Field(
+        None, description="latest encoder position in the machine frame (the board's counts "
+        "since power-up; soft limits are fixed in it) [m]; null before it was read")
+    min_position_m: float | None = Field(
+        None, description="the lower soft limit in the user frame [m] (null: position unknown)")
+    max_position_m: float | None = Field(
+        None, description="the upper soft limit in the user frame [m] (null: position unknown)")
     target_position_m: float | None = Field(
-        None, description="where the position loop takes the mover (operation only) [m]"
+        None, description="where the position loop takes the mover (operation only), user "
+        "frame [m]"
     )
     in_position: bool = Field(
         False, description="within the position tolerance of the target for the hold time"

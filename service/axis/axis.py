@@ -34,6 +34,7 @@ from piezo_ilc.service.api.models import (
 )
 from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
 from piezo_ilc.service.axis.books import TrialBooks
+from piezo_ilc.service.axis.frames import PositionFrame, UserZero
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues
 from piezo_ilc.service.axis.motion import Goal, MotionMode
@@ -167,6 +168,11 @@ class Axis:
             books=books,
             telemetry_decimation=telemetry_decimation,
         )
+        # machine frame and user zero (service/axis/frames.py); the encoder is read with
+        # every new session's first heartbeat
+        self.frame = PositionFrame(config.metres_per_count)
+        self.operation.frame = self.frame
+        self.board.on_adopt = self._board_read
         self._task: asyncio.Task[None] | None = None
         self._operating = False  # the task is the operation's
         self._command_lock = asyncio.Lock()
@@ -242,7 +248,14 @@ class Axis:
             step_frequency_hz=self.board.commanded_hz,
             alpha_rad=self.live.alpha_rad,
             position_m=self.live.position_m,
-            target_position_m=self.live.target_position_m if operating else None,
+            machine_position_m=self.live.machine_position_m,
+            min_position_m=(self.frame.user_m(self.config.operation.min_position_m)
+                            if self.frame.known else None),
+            max_position_m=(self.frame.user_m(self.config.operation.max_position_m)
+                            if self.frame.known else None),
+            target_position_m=(self.frame.user_m(self.live.target_position_m)
+                               if operating and self.live.target_position_m is not None
+                               else None),
             in_position=self.live.in_position and operating,
             faults=[
                 *self._faults,
@@ -280,9 +293,44 @@ class Axis:
             self._command_lock.release()
 
     async def load(self) -> None:
-        """Read the last committed learned state and any unfinished campaign."""
+        """Read the last committed learned state, any unfinished campaign, the user zero."""
         await self._runner.load()
         await self.operation.load()
+        text = await asyncio.to_thread(self.operation.ledger.user_zero, self.name)
+        self.frame.zero = None if text is None else UserZero.from_text(text)
+        self._sync_frame()
+
+    def _board_read(self, session: BoardSession) -> None:
+        """A new session's first heartbeat: the encoder read, the frame checked against it."""
+        read = session.heartbeat_position()
+        if read is not None:
+            self.frame.board_read(read[0])
+            self._sync_frame()
+            self.live.machine_position_m = read[1] * self.config.metres_per_count
+            self.live.position_m = (self.frame.user_m(self.live.machine_position_m)
+                                    if self.frame.known else None)
+
+    def _sync_frame(self) -> None:
+        self.live.offset_m, self.live.frame_known = self.frame.offset_m, self.frame.known
+        if not self.frame.known:
+            self.live.position_m = None
+
+    async def _known_frame(self, command: str) -> None:
+        """Read the board's encoder if no session has yet; refuse when the position is
+        not known (CommandRejected with the reason)."""
+        session = self.board.session
+        if session is None:
+            try:
+                await self.board.connect()  # reads the encoder (on_adopt)
+            except BOARD_FAULTS as exc:
+                raise CommandRejected(
+                    f"{command} refused: the board's encoder cannot be read "
+                    f"({type(exc).__name__}: {exc})") from exc
+        else:
+            self._board_read(session)  # a board that restarted since: the zero is void
+        reason = self.frame.unknown_reason()
+        if reason is not None:
+            raise CommandRejected(f"{command} refused: {reason}")
 
     async def start(self) -> None:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
@@ -334,15 +382,24 @@ class Axis:
     async def move(self, params: MoveParams) -> None:
         """Walk to ``params.position_m`` on a planned trajectory, then hold it."""
         async with self._turn(CommandName.MOVE):
-            reason = self.operation.refusal(params.position_m, params.max_step_frequency_hz)
+            await self._known_frame("move")
+            target = self.frame.machine_m(params.position_m)  # limits are machine-frame
+            reason = self.operation.refusal(target, params.max_step_frequency_hz)
             if reason is not None:
+                if self.frame.offset_m != 0.0:
+                    low, high = (self.frame.user_m(v) for v in (
+                        self.config.operation.min_position_m,
+                        self.config.operation.max_position_m))
+                    reason += (f" (the machine frame's limits; in yours, after zero: "
+                               f"[{low:.9g}, {high:.9g}] m, the target {params.position_m:.9g} m)")
                 raise CommandRejected(f"move refused: {reason}")
-            goal = Goal(MotionMode.MOVING, params.position_m, params.max_step_frequency_hz)
+            goal = Goal(MotionMode.MOVING, target, params.max_step_frequency_hz)
             self._command_motion(CommandName.MOVE, goal, AxisState.MOVING)
 
     async def jog(self, params: JogParams) -> None:
         """Walk at ``params.velocity_m_per_s`` until hold, stop or the soft limit ahead."""
         async with self._turn(CommandName.JOG):
+            await self._known_frame("jog")
             kappa = self.operation.controller.map.kappa
             hz = abs(params.velocity_m_per_s) / (TWO_PI * kappa)
             if not hz >= MIN_MOTION_STEP_FREQUENCY_HZ:  # NaN-safe: a NaN is refused too

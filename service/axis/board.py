@@ -178,6 +178,10 @@ class BoardSession(Protocol):
         """The board's clock now [s] (estimated)."""
         ...
 
+    def heartbeat_position(self) -> tuple[float, int] | None:
+        """(board time [s], encoder counts) of the latest heartbeat (None before one)."""
+        ...
+
     @property
     def lead_s(self) -> float: ...
 
@@ -283,6 +287,10 @@ class ClientSession:
     def board_time_now(self) -> float:
         return self.client.board_time_now()
 
+    def heartbeat_position(self) -> tuple[float, int] | None:
+        status = self.client.status
+        return None if status is None else (status.time, status.position_counts)
+
     @property
     def lead_s(self) -> float:
         return self.client.lead_s
@@ -362,6 +370,9 @@ class AxisBoard:
         self.commanded_hz = 0.0  # the step frequency last sent
         # board time the commanded step frequency takes effect (queued lead ahead)
         self.frequency_effective_s = -math.inf
+        # told of every new session, its first heartbeat in hand (the axis reads the
+        # encoder there: the machine frame)
+        self.on_adopt: Callable[[BoardSession], None] | None = None
 
     async def connect(self) -> BoardSession:
         """The open session, opened now if there is none (BOARD_FAULTS when away)."""
@@ -373,6 +384,8 @@ class AxisBoard:
     def adopt(self, session: BoardSession) -> None:
         """Take a freshly opened session (it knows nothing of tables or enable yet)."""
         self.session, self.enabled, self.running_crc = session, False, None
+        if self.on_adopt is not None:
+            self.on_adopt(session)
 
     async def probe(self) -> BoardSession:
         """Open a new session and have the board acknowledge clear_fault, unless its

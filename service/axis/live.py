@@ -21,7 +21,10 @@ class LiveValues:
 
     trial_progress: float = 0.0
     alpha_rad: float = 0.0
-    position_m: float = 0.0
+    position_m: float | None = None  # user frame (after zero); None: not known
+    machine_position_m: float | None = None  # the board's encoder, machine frame
+    offset_m: float = 0.0  # the user zero in the machine frame
+    frame_known: bool = False
     target_position_m: float | None = None  # operation: where the loop takes the mover
     in_position: bool = False
 
@@ -61,7 +64,9 @@ class TelemetryPublisher:
         mpc = self._metres_per_count
         live = self._live
         live.alpha_rad = float(chunk.alpha[-1])
-        live.position_m = float(chunk.counts[-1]) * mpc
+        machine = float(chunk.counts[-1]) * mpc
+        live.machine_position_m = machine
+        live.position_m = machine - live.offset_m if live.frame_known else None
         recorder = self._recorder
         if recorder is not None:
             live.trial_progress = recorder.progress()

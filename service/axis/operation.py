@@ -44,6 +44,7 @@ from piezo_ilc.service.axis.board import (
 )
 from piezo_ilc.service.axis.books import TrialBooks, describe_window
 from piezo_ilc.service.axis.divergence import DivergenceGuard
+from piezo_ilc.service.axis.frames import PositionFrame
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.motion import (
@@ -65,7 +66,6 @@ from piezo_ilc.service.ledger import Ledger, TrialVerdict, WindowKind
 from piezo_ilc.service.observer import DaemonObserver
 from piezo_ilc.service.timeouts import (
     HALT_TIMEOUT_S,
-    PROBE_TIMEOUT_S,
     SWITCH_TIMEOUT_S,
     TELEMETRY_SILENCE_S,
 )
@@ -120,6 +120,7 @@ class OperationRunner:
         self.config = config
         self.settings = config.operation
         self._ledger = ledger
+        self.frame = PositionFrame(config.metres_per_count)  # the axis's, set by the axis
         self._board = board
         self._events = events
         self._observer = observer
@@ -167,6 +168,10 @@ class OperationRunner:
         self.learning_note = None
         self._events.changed()
 
+    @property
+    def ledger(self) -> Ledger:
+        return self._ledger
+
     async def load(self) -> None:
         """Continue the numbering of operation windows from the ledger."""
         rows = await asyncio.to_thread(
@@ -175,9 +180,16 @@ class OperationRunner:
         self._window_index = rows[-1].trial_index + 1 if rows else 0
 
     async def zero(self) -> None:
-        """The board's ZERO_POSITION (at rest, between runs)."""
+        """The user zero at the board's encoder now (at rest, between runs): stored in the
+        ledger; the machine frame, the soft limits with it, never moves (no ZERO_POSITION)."""
         session = await self._board.connect()
-        await bounded(session.zero_position(), PROBE_TIMEOUT_S, "zero position")
+        read = session.heartbeat_position()
+        if read is None:
+            raise TelemetryStalled("zero: no heartbeat from the board yet")
+        zero = self.frame.set_zero(read[1], read[0])
+        await asyncio.to_thread(self.ledger.set_user_zero, self.config.name, zero.to_text())
+        self._live.offset_m, self._live.frame_known = self.frame.offset_m, True
+        self._live.position_m = self.frame.user_m(read[1] * self.config.metres_per_count)
         self.controller.forget()
         self._live.target_position_m, self._live.in_position = None, False
 

@@ -131,6 +131,7 @@ async def run_moves(
                 in_position_at: float | None = None
                 async for chunk in stream:
                     times.append(chunk.time_s)
+                    # the machine frame, as the plan records it (errors are the same in both)
                     positions.append(chunk.counts.astype(np.float64) * mpc)
                     if axis.state not in (AxisState.MOVING, AxisState.HOLDING):
                         raise RuntimeError(f"{axis.name} left the move: {axis.state.value} "

@@ -386,11 +386,14 @@ def status_lines(status: StatusPayload, width: int = LINE_WIDTH) -> list[str]:
         f"iter {status.iteration}  f_α {status.step_frequency_hz:g} Hz"
     )
     lines = textwrap.wrap(head, width, subsequent_indent="    ")
+    position = "unknown" if status.position_m is None else f"{status.position_m:.9g} m"
     if status.target_position_m is not None:
         lines.append(
-            f"  position {status.position_m:.9g} m  target {status.target_position_m:.9g} m"
+            f"  position {position}  target {status.target_position_m:.9g} m"
             + ("  in position" if status.in_position else "")
         )
+    elif status.position_m is None:
+        lines.append("  position unknown (the board's encoder not read yet)")
     notes = []
     if status.reason:
         notes.append(f"reason: {printable(status.reason)}")

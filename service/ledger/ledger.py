@@ -115,6 +115,7 @@ DEFAULT_STATE_RETENTION = 2_000
 PRUNE_EVERY_COMMITS = 64
 WAL_SIZE_LIMIT_BYTES = 4 * 2**20
 PAGE_CACHE_KIB = 2000
+USER_ZERO_KEY = "user_zero:"  # meta key prefix: "<machine counts> <board time [s]>"
 BEST_STATE_KEY = "best_state:"  # meta key prefix: "<state id> <RMS(e_td) [m]>"
 
 
@@ -565,6 +566,21 @@ class Ledger:
                 return
         conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
                      (key, f"{entry.ran_state_id} {rms!r}"))
+
+    def user_zero(self, actuator: str) -> str | None:
+        """The stored user zero of ``actuator`` (``service.axis.frames.UserZero`` text)."""
+        with self._locked() as conn:
+            row = conn.execute("SELECT value FROM meta WHERE key=?",
+                               (f"{USER_ZERO_KEY}{actuator}",)).fetchone()
+        return None if row is None else str(row[0])
+
+    def set_user_zero(self, actuator: str, text: str) -> None:
+        """Store ``actuator``'s user zero (one meta row, replaced in one transaction)."""
+        if self.read_only:
+            raise LedgerError(f"ledger {self.path} is read-only: the zero is not stored")
+        with self._locked() as conn:
+            conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                         (f"{USER_ZERO_KEY}{actuator}", text))
 
     def best_state_id(self, actuator: str) -> int | None:
         """The state with the lowest RMS(e_td) a trial of ``actuator`` measured."""

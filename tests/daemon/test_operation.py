@@ -107,12 +107,21 @@ async def test_jog_hold_stop_and_zero(tmp_path: Path) -> None:
             assert held < -5e-6
             await axis.stop()
             assert axis.state is AxisState.STOPPED
+            machine_before = board.position_counts * METRES_PER_COUNT
             await axis.zero()
-            await wait_for(lambda: abs(board.position_counts) < 5, "board at zero", 5.0)
+            # a user zero: the board's counts (the machine frame) do not move
+            # (within the creep of a mover that was just stopped)
+            assert axis.status().position_m == pytest.approx(0.0, abs=50e-9)
+            assert board.position_counts * METRES_PER_COUNT == pytest.approx(machine_before,
+                                                                             abs=50e-9)
+            machine_before = axis.frame.offset_m
             outcome, = await run_moves(axis, [2e-6])
             assert outcome.final_rms_m < 5e-9
-            # the new zero: 2 µm from where the mover was held
-            assert board.position_counts * METRES_PER_COUNT == pytest.approx(2e-6, abs=10e-9)
+            # the new zero: 2 µm from where the mover was held, in the user frame
+            assert board.position_counts * METRES_PER_COUNT - machine_before == pytest.approx(
+                2e-6, abs=10e-9)  # the zero's own machine position + 2 µm
+            assert axis.status().machine_position_m == pytest.approx(machine_before + 2e-6,
+                                                                      abs=10e-9)
 
 
 @pytest.mark.timeout(120)
