@@ -1,5 +1,7 @@
-"""The distribution installs one import name, ``piezo_ilc``, mapped from the folders the
-repository keeps at the top (service/, drivers/, sim_bus/)."""
+"""The distribution installs one import name, ``piezo_ilc``, from the folders the repository
+keeps at the top (service/, drivers/, sim_bus/), reached through the committed folder
+piezo_ilc/ of relative links; the editable install is a plain path entry that static tools
+(pyright, jedi, mypy) read, not an import hook."""
 
 from __future__ import annotations
 
@@ -26,13 +28,35 @@ def pyproject() -> dict[str, object]:
 
 def test_the_package_list_names_every_package_folder() -> None:
     setuptools = pyproject()["tool"]["setuptools"]  # type: ignore[index]
-    assert setuptools["package-dir"] == {v: k for k, v in FOLDERS.items()}
+    # One root for every package: setuptools' editable install is then a static .pth
+    assert setuptools["package-dir"] == {"": "."}
+    namespace = ROOT / "piezo_ilc"
+    assert not (namespace / "__init__.py").exists(), "piezo_ilc is a namespace package"
+    for folder in FOLDERS:
+        link = namespace / folder
+        assert link.is_symlink(), f"piezo_ilc/{folder} must be a link to ../{folder}"
+        assert os.readlink(link) == f"../{folder}"
+    assert sorted(p.name for p in namespace.iterdir()) == sorted(FOLDERS)
     on_disk = {
         ".".join((FOLDERS[init.relative_to(ROOT).parts[0]], *init.relative_to(ROOT).parts[1:-1]))
         for folder in FOLDERS
         for init in (ROOT / folder).rglob("__init__.py")
     }
-    assert set(setuptools["packages"]) == on_disk
+    assert set(setuptools["packages"]) == on_disk | {"piezo_ilc"}
+
+
+def test_an_editable_install_is_a_path_entry_static_tools_read() -> None:
+    """pip install -e . writes a .pth with the repository root (no finder module)."""
+    site = Path(sysconfig.get_paths()["purelib"])
+    pth = sorted(site.glob("__editable__.piezo_ilc-*.pth"))
+    if not pth:
+        pytest.skip(f"piezo_ilc is not installed in editable mode in {site}")
+    (entry,) = pth
+    assert entry.read_text().strip() == str(ROOT)
+    assert not list(site.glob("__editable___piezo_ilc_*_finder.py"))
+    import piezo_ilc.service
+
+    assert Path(piezo_ilc.service.__file__ or "").resolve() == ROOT / "service" / "__init__.py"
 
 
 @pytest.mark.timeout(600)
