@@ -14,19 +14,30 @@ a message naming both (:func:`check_schema_version`), rather than guessing.
 from __future__ import annotations
 
 import json
+import time
+import uuid
 from enum import StrEnum
 from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-SCHEMA_VERSION: Final = 2
-"""Version of the payload schemas (1: the unversioned payloads before it was added)."""
+from piezo_ilc.service.trial_numbers import trial_number
+
+SCHEMA_VERSION: Final = 3
+"""Version of the payload schemas (1: the unversioned payloads before it was added; 3:
+``trial_number`` and the daemon run's ``daemon_run_id``/``daemon_started_unix_s``)."""
+
+DAEMON_RUN_ID: Final = uuid.uuid4().hex[:12]
+"""This process's run id: a daemon stamps it on its status and trial payloads (their
+default) so that a viewer tells a restarted daemon's trials from an earlier run's."""
+DAEMON_STARTED_UNIX_S: Final = time.time()
+"""When this process loaded the payload models (a daemon: when it started) [s, UTC]."""
 
 MAX_STEP_FREQUENCY_HZ = 100.0
 """Upper bound of a commanded f_alpha [Hz]; the paper's experiments stay within 1…21 Hz."""
 
 SchemaVersion = Annotated[
-    Literal[2],
+    Literal[3],
     Field(
         description="version of the piezo-ilc payload schemas; a reader refuses another "
         "version instead of guessing (docs/operator.md, 'Payloads')"
@@ -65,6 +76,34 @@ class _Payload(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _with_trial_number(data: Any) -> Any:
+    """Fill ``trial_number`` from ``trial_index`` (the one conversion, trial_numbers.py)."""
+    if isinstance(data, dict) and data.get("trial_number") is None:
+        index = data.get("trial_index")
+        if isinstance(index, int) and not isinstance(index, bool):
+            return {**data, "trial_number": trial_number(index)}
+    return data
+
+
+def _check_trial_number(index: int | None, number: int | None) -> None:
+    if index is not None and number != trial_number(index):
+        raise ValueError(f"trial_number {number} is not trial_index {index} + 1")
+
+
+class _DaemonRun(_Payload):
+    """Which daemon run published a live payload (not stored in the ledger)."""
+
+    daemon_run_id: str = Field(
+        default_factory=lambda: DAEMON_RUN_ID,
+        description="random id of the daemon process that published this, made at its "
+        "start: a restarted daemon has another (viewers keep the runs apart)",
+    )
+    daemon_started_unix_s: float = Field(
+        default_factory=lambda: DAEMON_STARTED_UNIX_S,
+        description="when that daemon process started [s since 1970 UTC]",
+    )
+
+
 class AxisState(StrEnum):
     """Lifecycle of one actuator axis."""
 
@@ -94,7 +133,7 @@ UnixTime = Annotated[
 ]
 
 
-class StatusPayload(_Payload):
+class StatusPayload(_DaemonRun):
     """`piezo/<actuator>/status`: a few times a second and on each state change."""
 
     schema_version: SchemaVersion = SCHEMA_VERSION
@@ -104,6 +143,10 @@ class StatusPayload(_Payload):
         None, description="ledger id of the current (or last unfinished) campaign"
     )
     trial_index: int | None = Field(None, description="trial within the campaign, from 0")
+    trial_number: int | None = Field(
+        None, description="the current trial as people count it, from 1 (trial_index + 1): "
+        "the number the console, status, history, watch and the report show"
+    )
     trial_count: int | None = Field(None, description="trials in the campaign")
     trial_progress: float = Field(
         0.0, ge=0.0, le=1.0, description="fraction of the current trial recorded"
@@ -123,6 +166,13 @@ class StatusPayload(_Payload):
     )
     reason: str | None = Field(None, description="why the axis is paused, faulted or stopped")
     time_unix_s: UnixTime
+
+    _number_from_index = model_validator(mode="before")(_with_trial_number)
+
+    @model_validator(mode="after")
+    def _numbered(self) -> StatusPayload:
+        _check_trial_number(self.trial_index, self.trial_number)
+        return self
 
 
 class TrialMetricsPayload(_Payload):
@@ -155,6 +205,10 @@ class _FinishedTrial(_Payload):
     trial_index: int = Field(
         description="trial within the campaign, from 0 (operation: window number)"
     )
+    trial_number: int = Field(
+        0, description="the trial as people count it, from 1 (trial_index + 1): the number "
+        "the console, status, history, watch and the report show"
+    )
     iteration: int = Field(description="learned-state iteration the trial ran with")
     profile: str = Field(description="human-readable f_alpha profile")
     mean_step_frequency_hz: float = Field(
@@ -168,8 +222,15 @@ class _FinishedTrial(_Payload):
     update_applied: bool = Field(description="whether the learning update was applied")
     reason: str | None = Field(None, description="why the update was not applied")
 
+    _number_from_index = model_validator(mode="before")(_with_trial_number)
 
-class TrialPayload(_FinishedTrial):
+    @model_validator(mode="after")
+    def _numbered(self) -> _FinishedTrial:
+        _check_trial_number(self.trial_index, self.trial_number)
+        return self
+
+
+class TrialPayload(_FinishedTrial, _DaemonRun):
     """`piezo/<actuator>/trial`: one per finished trial."""
 
     schema_version: SchemaVersion = SCHEMA_VERSION

@@ -155,7 +155,7 @@ def trial_line(t: Any, total: int | None) -> str:
     td = t.metrics.rms_trend_deviation_m if t.metrics else math.nan
     of = f"/{total}" if total else ""
     return (
-        f"trial {t.trial_index + 1}{of}  f_α {t.mean_step_frequency_hz:.3g} Hz  "
+        f"trial {t.trial_number}{of}  f_α {t.mean_step_frequency_hz:.3g} Hz  "
         f"RMS(e) {_nm(rms)}  RMS(e_td) {_nm(td)}  "
         f"update {'applied' if t.update_applied else 'refused'}"
     )
@@ -387,7 +387,7 @@ def _summary(console: Console, trials: list[HistoryEntry]) -> tuple[float, float
         if math.isfinite(td):
             values.append(td)
         table.add_row(
-            str(t.trial_index + 1),  # as the progress lines and `status` count
+            str(t.trial_number),  # as the progress lines, `status` and `history` count
             f"{t.mean_step_frequency_hz:.3g}",
             f"{rms:.2f}",
             f"{td:.2f}",

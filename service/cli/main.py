@@ -20,6 +20,7 @@ DISTRIBUTION = "piezo-ilc"
 COMMAND_MODULES = (
     "piezo_ilc.service.cli.tables_cmd",
     "piezo_ilc.service.cli.learn_cmd",
+    "piezo_ilc.service.cli.export_cmd",
     "piezo_ilc.service.cli.sim_cmd",
     "piezo_ilc.service.cli.daemon_cmd",
     "piezo_ilc.service.cli.operator_cmd",

@@ -342,7 +342,7 @@ def status_lines(status: StatusPayload, width: int = LINE_WIDTH) -> list[str]:
     trial = (
         "-"
         if status.trial_index is None
-        else f"{status.trial_index + 1}/{status.trial_count} ({status.trial_progress:.0%})"
+        else f"{status.trial_number}/{status.trial_count} ({status.trial_progress:.0%})"
     )
     head = (
         f"{status.actuator}: {status.state.value}  trial {trial}  "
@@ -400,7 +400,7 @@ def run_history(args: argparse.Namespace) -> int:
             td = f"{t.metrics.rms_trend_deviation_m * 1e9:12.2f}" if t.metrics else f"{'-':>12}"
             campaign = "op" if t.campaign_id is None else t.campaign_id
             line = (
-                f"{campaign:>8} {t.trial_index:>5} {t.iteration:>4} "
+                f"{campaign:>8} {t.trial_number:>5} {t.iteration:>4} "
                 f"{t.mean_step_frequency_hz:>8.2f} {rms} {td} "
                 f"{'yes' if t.update_applied else 'no':<4} {printable(t.reason or '')}"
             )

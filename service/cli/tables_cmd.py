@@ -148,7 +148,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--f-alpha", type=float, default=None, metavar="HZ",
         help="step frequency [Hz] the tables are for (negative: walking backwards); "
-        "needed with a state that has knots",
+        "needed with a state of two or more knots (one knot: its frequency)",
     )
     parser.add_argument(
         "-o", "--output", type=Path, required=True, metavar="LUT.csv",
@@ -178,12 +178,16 @@ def _handle(args: argparse.Namespace) -> int:
     try:
         learner = RateAwareLearner(settings_from_args(args).to_rate_aware_config())
         state = learner.initial_state() if args.state is None else load_state(learner, args.state)
-        if state.knots and args.f_alpha is None:
+        f_alpha: float | None = args.f_alpha
+        if f_alpha is None and len(state.knots) == 1:
+            # one knot: its tables are the state's only learned ones, so they are meant
+            f_alpha = state.knots[0].frequency_hz
+        elif f_alpha is None and state.knots:
             listed = ", ".join(f"{k.frequency_hz:g}" for k in state.knots)
             print(f"tables: {args.state} holds tables at {listed} Hz: give --f-alpha HZ",
                   file=sys.stderr)
             return EXIT_BAD_INPUT
-        tables = learner.tables_at(state, args.f_alpha if args.f_alpha is not None else 1.0)
+        tables = learner.tables_at(state, f_alpha if f_alpha is not None else 1.0)
     except (SettingsFileError, LearningError) as error:
         print(f"tables: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -199,7 +203,9 @@ def _handle(args: argparse.Namespace) -> int:
     except OSError as error:
         print(f"tables: cannot write {args.output}: {error.strerror or error}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    at = "" if args.f_alpha is None else f" at {args.f_alpha:g} Hz"
+    at = "" if f_alpha is None else f" at {f_alpha:g} Hz"
+    if args.f_alpha is None and f_alpha is not None:
+        at += " (the state's only knot)"
     print(
         f"wrote {tables.length} entries{at} (iteration {state.iteration}, "
         f"{len(state.knots)} knots, CRC32 0x{tables.crc32():08x}) to {args.output}"

@@ -124,7 +124,7 @@ def test_a_stepped_recording_updates_a_knot_per_step(
     assert [k.frequency_hz for k in knots] == [1.0, 10.0, 17.0, 21.0]
 
 
-def test_tables_needs_a_frequency_once_there_are_knots(
+def test_tables_defaults_to_a_single_knot_and_needs_a_frequency_with_two(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     lut, state = tmp_path / "lut.csv", tmp_path / "state.json"
@@ -133,8 +133,18 @@ def test_tables_needs_a_frequency_once_there_are_knots(
     _record_trial(lut, trial, 5.0)
     assert main(["learn", str(trial), "--state", str(state), "--harmonics", "10"]) == 0
     capsys.readouterr()
+    # the README's command: one knot, its tables
+    single = tmp_path / "single.csv"
+    assert main(["tables", "--state", str(state), "-o", str(single), "--harmonics", "10"]) == 0
+    assert "at 5 Hz (the state's only knot)" in capsys.readouterr().out
+    assert main(["tables", "-o", str(lut), "--state", str(state), "--harmonics", "10",
+                 "--f-alpha", "5"]) == 0
+    assert single.read_text() == lut.read_text()
+    _record_trial(lut, trial, 10.0)
+    assert main(["learn", str(trial), "--state", str(state), "--harmonics", "10"]) == 0
+    capsys.readouterr()
     assert main(["tables", "-o", str(lut), "--state", str(state), "--harmonics", "10"]) == 2
-    assert "holds tables at 5 Hz: give --f-alpha" in capsys.readouterr().err
+    assert "holds tables at 5, 10 Hz: give --f-alpha" in capsys.readouterr().err
     for f_alpha in ("5", "40", "-5"):  # the knot; beyond it; walking back (mirrored)
         assert main(["tables", "-o", str(lut), "--state", str(state), "--harmonics", "10",
                      "--f-alpha", f_alpha]) == 0

@@ -62,7 +62,7 @@ def test_schemas_check_command_detects_drift(tmp_path: object) -> None:
         ({"cycles_per_trial": 2.0}, "valid integer"),
         ({"learning_gain": "1e8"}, "valid number"),
         ({"step_frequencies_hz": [False]}, "valid number"),
-        ({"schema_version": 1, "learning_gain": 1.0}, "Input should be 2"),
+        ({"schema_version": 1, "learning_gain": 1.0}, "Input should be 3"),
     ],
 )
 def test_set_params_refuses_out_of_bounds(fields: dict[str, object], message: str) -> None:
@@ -118,9 +118,9 @@ def test_a_payload_of_another_schema_version_is_refused_by_name() -> None:
     assert document["schema_version"] == SCHEMA_VERSION
     document["schema_version"] = SCHEMA_VERSION + 1
     document["new_field"] = 1
-    with pytest.raises(SchemaVersionMismatch, match="schema_version 3, this piezo-ilc reads"):
+    with pytest.raises(SchemaVersionMismatch, match="schema_version 4, this piezo-ilc reads"):
         check_schema_version(json.dumps(document), "StatusPayload")
-    with pytest.raises(MalformedReply, match=r"piezo/x/status: StatusPayload has schema_version 3"):
+    with pytest.raises(MalformedReply, match=r"piezo/x/status: StatusPayload has schema_version 4"):
         parse_payload(StatusPayload, json.dumps(document).encode(), "piezo/x/status")
     with pytest.raises(MalformedReply, match="not a valid StatusPayload: state"):
         parse_payload(StatusPayload, b'{"actuator": "x", "state": 1, "time_unix_s": 0}', "k")
