@@ -70,4 +70,8 @@ async def test_export_trial_refuses_clearly(
     assert main(["export-trial", str(tmp_path / "none.sqlite3"), "--trial", "1",
                  "-o", out]) == 2
     assert "no ledger at" in capsys.readouterr().err
-    assert not Path(out).exists()
+    assert not _exists(out)
+
+
+def _exists(path: str) -> bool:
+    return Path(path).exists()

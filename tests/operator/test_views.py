@@ -9,7 +9,13 @@ import time
 
 from rich.console import Console
 
-from piezo_ilc.service.api.models import AxisState, StatusPayload, TrialMetricsPayload, TrialPayload
+from piezo_ilc.service.api.models import (
+    AxisState,
+    HistoryEntry,
+    StatusPayload,
+    TrialMetricsPayload,
+    TrialPayload,
+)
 from piezo_ilc.service.cli.watch_cmd import LiveView, bar, sparkline
 from piezo_ilc.service.report import group_by_frequency
 from piezo_ilc.service.zenoh_api.server import OperatorSurface
@@ -33,11 +39,15 @@ HEADERS = (
 
 
 def trial(
-    index: int, rms_td: float, frequency_hz: float = 10.0, actuator: str = "x"
+    index: int, rms_td: float, frequency_hz: float = 10.0, actuator: str = "x",
+    kind: str = "campaign", run: str | None = None,
 ) -> TrialPayload:
     return TrialPayload(
         actuator=actuator,
-        campaign_id=1,
+        campaign_id=1 if kind == "campaign" else None,
+        kind=kind,
+        **({} if run is None else {"daemon_run_id": run,
+                                   "daemon_started_unix_s": float(ord(run[0]))}),
         trial_index=index,
         iteration=index,
         profile="constant",
@@ -113,6 +123,55 @@ def test_live_view_shows_state_progress_rms_per_frequency_and_faults_in_80_colum
     assert by_frequency["1"][3:5] == ["8.00", "4.00"]  # RMS(e), RMS(e_td) in nm, latest at 1 Hz
     assert by_frequency["10"][3:5] == ["4.00", "2.00"]
     assert "1 malformed payloads dropped" in text
+
+
+def test_live_view_shows_position_and_summarises_operation_windows_in_one_row() -> None:
+    view = LiveView()
+    view.on_alive("x", True)
+    view.on_payload(StatusPayload(
+        actuator="x", state=AxisState.HOLDING, position_m=-19.9876e-6,
+        target_position_m=-20e-6, in_position=True, time_unix_s=time.time()))
+    for index in range(3):
+        view.on_payload(trial(index, 2e-9, 10.0))
+    for index in range(40):  # a window per f_α of a move: 17.2, 17.3, … Hz
+        view.on_payload(trial(index, 1e-9 * (1 + index % 3), 17.2 + 0.1 * index,
+                              kind="operation"))
+    text = rendered(view)
+    assert all(len(line) <= 80 for line in text.splitlines()), text
+    for header in ("position [µm]", "target [µm]", "in position"):
+        assert header in text, (header, text)
+    position_row = next(line.split() for line in text.splitlines()
+                        if line.split()[:2] == ["x", "-19.988"])
+    assert position_row == ["x", "-19.988", "-20.000", "yes"]
+    rows = [line.split() for line in text.splitlines() if line.split()[:1] == ["x"]]
+    assert ["x", "17.2–21.1", "40", "2.00", "1.00", "operation"] in rows, text
+    assert ["x", "10", "3", "4.00", "2.00", "▁▁▁"] in rows, text
+    assert len(text.splitlines()) < 20, text  # one row for all the windows
+
+
+def test_a_restarted_daemons_trials_are_kept_apart_from_the_earlier_run() -> None:
+    view = LiveView()
+    view.on_alive("x", True)
+    for index in range(4):
+        view.on_payload(trial(index, 8e-9, 10.0, run="aaaa"))
+    assert " 4 " in rendered(view)
+    # the same actuator name, a new daemon (its ledger numbers campaigns from 1 again)
+    view.on_payload(trial(0, 3e-9, 10.0, run="bbbb"))
+    text = rendered(view)
+    rows = [line.split() for line in text.splitlines() if line.split()[:2] == ["x", "10"]]
+    assert rows and rows[0][2:5] == ["1", "6.00", "3.00"], text  # one trial, this run's
+    assert "earlier daemon runs kept apart: 4 trials" in text and "8.00 nm" in text, text
+    view.on_payload(trial(4, 1e-9, 10.0, run="aaaa"))  # a late one of the earlier run
+    assert rendered(view) == text
+    assert view.unseeded() == ["x"]  # the new run's history is fetched again
+    # its history: the earlier run's trials in the same ledger are summarised, not merged
+    old = HistoryEntry(**{**trial(1, 9e-9).model_dump(exclude={
+        "schema_version", "actuator", "daemon_run_id", "daemon_started_unix_s"}),
+        "time_unix_s": -1.0})
+    view.seed_history("x", [old])
+    text = rendered(view)
+    rows = [line.split() for line in text.splitlines() if line.split()[:2] == ["x", "10"]]
+    assert rows[0][2] == "1" and "earlier daemon runs kept apart: 5 trials" in text, text
 
 
 def test_an_actuator_whose_token_goes_is_shown_gone() -> None:
