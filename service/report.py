@@ -6,7 +6,13 @@ RMS(e_td) per trial with each trial's f_alpha, refused updates and campaign star
 marked; (b) e_td
 versus alpha and (c) versus time for chosen trials (it lines up in alpha, not in time);
 (d) alpha versus time of those trials; (e, f) the learned shear waveforms s1, s2 against
-the nominal ones, with each group's contact region shaded.
+the nominal ones, with the contact regions shaded (group 1 only, group 2 only, both);
+(g) the moves (final RMS and overshoot per target, when given) and (h) the windows of
+normal operation learned from (RMS per window, with its |f_alpha|).
+
+Trials are numbered from 1 in ledger order (service/trial_numbers.py): with one campaign
+the numbers the console, ``status`` and ``history`` show. Angles are in cycles (one
+commutation cycle = 2π rad) on every panel.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.service.ledger import Ledger, LedgerError, RawSamples, WindowKind
+from piezo_ilc.service.trial_numbers import trial_index_of, trial_number
 
 DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)
 TRIALS_SHOWN = 3  # trials drawn in the alpha/time panels when none are chosen
@@ -36,10 +43,21 @@ class ReportError(ValueError):
 
 
 @dataclass(frozen=True)
+class MoveSummary:
+    """One move of the operating phase as the report draws it (metres, seconds)."""
+
+    target_m: float
+    final_rms_m: float
+    overshoot_m: float
+    settle_s: float
+
+
+@dataclass(frozen=True)
 class TrialSeries:
     """One trial's raw samples turned into error and e_td."""
 
-    index: int
+    index: int  # the trial's number, from 1 (panel (a)'s axis)
+    label: str  # how the legends name it
     frequency_hz: float
     time_s: FloatArray
     alpha: FloatArray
@@ -63,6 +81,10 @@ class ReportData:
     learned_iteration: int | None
     campaign_ids: list[int] = field(default_factory=list)  # per trial, in trial order
     notes: list[str] = field(default_factory=list)  # more results to state (e.g. moves)
+    moves: list[MoveSummary] = field(default_factory=list)  # the operating phase, if given
+    window_frequency_hz: FloatArray = field(default_factory=lambda: np.zeros(0))
+    window_rms_error: FloatArray = field(default_factory=lambda: np.zeros(0))
+    window_rms_trend_deviation: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 def ledger_actuators(path: Path) -> list[str]:
@@ -79,7 +101,7 @@ def ledger_actuators(path: Path) -> list[str]:
 
 
 def _series(
-    index: int, frequency: float, raw: RawSamples, step_size: float, mpc: float
+    index: int, label: str, frequency: float, raw: RawSamples, step_size: float, mpc: float
 ) -> TrialSeries | None:
     from piezo_ilc.service.learning import tracking_error, trend_deviation
 
@@ -91,7 +113,8 @@ def _series(
         deviation = trend_deviation(raw.alpha, error)
     except ValueError:
         return None
-    return TrialSeries(index, frequency, raw.time_s - raw.time_s[0], raw.alpha, error, deviation)
+    return TrialSeries(index, label, frequency, raw.time_s - raw.time_s[0], raw.alpha, error,
+                       deviation)
 
 
 def _pick(indices: list[int], count: int) -> list[int]:
@@ -108,7 +131,7 @@ def load_report_data(
     trials: list[int] | None = None,
     metres_per_count: float = DEFAULT_METRES_PER_COUNT,
 ) -> ReportData:
-    """Read everything the report draws; ``trials`` are trial numbers (row order, from 0).
+    """Read everything the report draws; ``trials`` are trial numbers (ledger order, from 1).
 
     The ledger stores encoder counts; ``metres_per_count`` turns them into position.
     """
@@ -155,17 +178,22 @@ def load_report_data(
             freq.append(row.mean_step_frequency_hz)
             applied.append(row.update_applied)
         with_raw = [i for i, row in enumerate(rows) if ledger.raw_samples(row.id) is not None]
-        chosen = _pick(with_raw, TRIALS_SHOWN) if trials is None else trials
+        chosen = (_pick(with_raw, TRIALS_SHOWN) if trials is None
+                  else [_checked_index(n, len(rows)) for n in trials])
+        several = len(set(campaigns)) > 1
         series = []
-        for number in chosen:
-            if not 0 <= number < len(rows):
-                raise ReportError(f"trial {number} does not exist (0…{len(rows) - 1})")
-            raw = ledger.raw_samples(rows[number].id)
+        for position in chosen:
+            number, row = trial_number(position), rows[position]
+            raw = ledger.raw_samples(row.id)
             if raw is None:
                 raise ReportError(f"trial {number} has no raw samples (pruned by retention)")
-            made = _series(number, freq[number], raw, step_size, metres_per_count)
+            label = f"trial {number}" + (
+                f" (campaign {row.campaign_id} trial {trial_number(row.trial_index)})"
+                if several else "")
+            made = _series(number, label, freq[position], raw, step_size, metres_per_count)
             if made is not None:
                 series.append(made)
+        windows = ledger.trial_rows(actuator, kind=WindowKind.OPERATION)
         nominal = learner.nominal
         # the learned tables drawn are those the board runs at the last trial's f_alpha
         learned = None
@@ -179,9 +207,14 @@ def load_report_data(
     finally:
         ledger.close()
     length = nominal.volts.shape[1]
+
+    def window_metric(name: str) -> FloatArray:
+        return np.asarray([math.nan if w.metrics is None else getattr(w.metrics, name)
+                           for w in windows], dtype=np.float64)
+
     return ReportData(
         actuator=actuator,
-        trial_numbers=list(range(len(rows))),
+        trial_numbers=[trial_number(i) for i in range(len(rows))],
         rms_error=np.asarray(rms, dtype=np.float64),
         rms_trend_deviation=np.asarray(rms_td, dtype=np.float64),
         frequency_hz=np.asarray(freq, dtype=np.float64),
@@ -193,7 +226,18 @@ def load_report_data(
         contact=np.asarray(nominal.contact, dtype=np.bool_),
         learned_iteration=None if stored is None else stored.iteration,
         campaign_ids=campaigns,
+        window_frequency_hz=np.asarray([abs(w.mean_step_frequency_hz) for w in windows],
+                                       dtype=np.float64),
+        window_rms_error=window_metric("rms_error_m"),
+        window_rms_trend_deviation=window_metric("rms_trend_deviation_m"),
     )
+
+
+def _checked_index(number: int, count: int) -> int:
+    """The row position of trial ``number`` (from 1), ReportError when there is none."""
+    if not 1 <= number <= count:
+        raise ReportError(f"trial {number} does not exist (1…{count})")
+    return trial_index_of(number)
 
 
 def noise_floor_m(series: TrialSeries) -> float:
@@ -244,7 +288,7 @@ def summary_lines(data: ReportData) -> list[str]:
 def _shade_contact(
     ax: Any, alpha: FloatArray, contact: npt.NDArray[np.bool_], color: str, label: str
 ) -> None:
-    """Shade the alpha intervals where ``contact`` is true."""
+    """Shade the alpha intervals where ``contact`` is true (one legend entry)."""
     edges = np.flatnonzero(np.diff(np.concatenate(([0], contact.astype(int), [0]))))
     step = alpha[1] - alpha[0]
     for number, (start, stop) in enumerate(zip(edges[0::2], edges[1::2], strict=True)):
@@ -252,10 +296,22 @@ def _shade_contact(
             alpha[start],
             alpha[stop - 1] + step,
             color=color,
-            alpha=0.12,
+            alpha=0.18,
             label=label if number == 0 else None,
             linewidth=0,
         )
+
+
+CONTACT_SHADES = (("tab:blue", "group 1 only in contact"),
+                  ("tab:orange", "group 2 only in contact"),
+                  ("tab:purple", "both groups in contact"))
+"""The three contact regions of the shear panels; each has its own legend entry."""
+
+
+def contact_regions(contact: npt.NDArray[np.bool_]) -> list[npt.NDArray[np.bool_]]:
+    """Group 1 only, group 2 only, both: disjoint masks over the table entries."""
+    one, two = contact[0].astype(bool), contact[1].astype(bool)
+    return [one & ~two, two & ~one, one & two]
 
 
 SERIES_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:red")
@@ -287,7 +343,7 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
 
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(3, 2, figsize=(13, 13.5), constrained_layout=True)
+    fig, axes = plt.subplots(4, 2, figsize=(13, 17.5), constrained_layout=True)
     title = f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}"
     fig.suptitle(
         "\n".join([title, *summary_lines(data), *data.notes]), x=0.02, ha="left", fontsize=11
@@ -298,7 +354,7 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     ax = axes[0, 0]
     ax.semilogy(trials, data.rms_error * nm, "o-", color="tab:blue", label="RMS(e)")
     ax.semilogy(trials, data.rms_trend_deviation * nm, "s-", color="tab:red", label="RMS(e_td)")
-    ax.set_xlabel("trial")
+    ax.set_xlabel("trial (from 1, in ledger order)")
     ax.set_ylabel("RMS [nm]")
     ax.set_title("(a) error per trial, f_alpha marked")
     ax.grid(True, which="both", alpha=0.3)
@@ -319,7 +375,7 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     starts = [i for i in range(1, len(campaigns)) if campaigns[i] != campaigns[i - 1]]
     for number, t in enumerate(starts):
         ax.axvline(
-            t - 0.5,
+            data.trial_numbers[t] - 0.5,
             color="black",
             alpha=0.6,
             linestyle="--",
@@ -339,10 +395,10 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
 
     for position, s in enumerate(data.series):
         color = SERIES_COLOURS[position % len(SERIES_COLOURS)]
-        label = f"trial {s.index} ({s.frequency_hz:.3g} Hz)"
+        label = f"{s.label} ({s.frequency_hz:.3g} Hz)"
         # Wrapped alpha: a disturbance reproducible in alpha lines up cycle over cycle.
         axes[0, 1].plot(
-            np.mod(s.alpha, 2 * np.pi),
+            np.mod(s.alpha / (2 * np.pi), 1.0),
             s.trend_deviation * nm,
             ".",
             color=color,
@@ -354,9 +410,9 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
             s.time_s, (s.alpha - s.alpha[0]) / (2 * np.pi), color=color, lw=1.2, label=label
         )
     axes[0, 1].set(
-        xlabel="alpha mod 2π [rad]",
+        xlabel="alpha mod 1 cycle [cycles]",
         ylabel="e_td [nm]",
-        xlim=(0, 2 * np.pi),
+        xlim=(0, 1),
         title="(b) trend deviation versus alpha",
     )
     axes[1, 0].set(
@@ -378,9 +434,10 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
         if data.alpha_grid is None or data.nominal_volts is None or data.contact is None:
             ax.set_axis_off()
             continue
-        grid = data.alpha_grid
-        _shade_contact(ax, grid, data.contact[0], "tab:blue", "group 1 in contact")
-        _shade_contact(ax, grid, data.contact[1], "tab:orange", "group 2 in contact")
+        grid = data.alpha_grid / (2 * np.pi)  # cycles, as panels (b) and (d)
+        for (colour, text), region in zip(CONTACT_SHADES, contact_regions(data.contact),
+                                          strict=True):
+            _shade_contact(ax, grid, region, colour, text)
         ax.plot(grid, data.nominal_volts[channel], "k--", lw=1.0, label=f"nominal {name}")
         if data.learned_volts is not None:
             ax.plot(
@@ -391,16 +448,66 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
                 label=f"learned {name} (iteration {data.learned_iteration})",
             )
         ax.set(
-            xlabel="alpha [rad]",
+            xlabel="alpha [cycles]",
             ylabel="voltage [V]",
-            xlim=(0, 2 * np.pi),
+            xlim=(0, 1),
             title=f"({'ef'[column]}) shear waveform {name}",
         )
         ax.grid(True, alpha=0.3)
-        _legend_below(ax, columns=2)
+        _legend_below(ax, columns=3)
+    _draw_moves(axes[3, 0], data.moves)
+    _draw_windows(axes[3, 1], data)
     fig.savefig(out, dpi=FIGURE_DPI)
     plt.close(fig)
     return out
+
+
+def _draw_moves(ax: Any, moves: Sequence[MoveSummary]) -> None:
+    """(g): final RMS and overshoot of each move, by target."""
+    ax.set_title("(g) moves: final RMS and overshoot per target")
+    if not moves:
+        ax.text(0.5, 0.5, "no moves given (the demo's operating phase draws them)",
+                ha="center", va="center", transform=ax.transAxes, color="grey")
+        ax.set_axis_off()
+        return
+    positions = np.arange(len(moves))
+    ax.bar(positions - 0.2, [m.final_rms_m * 1e9 for m in moves], 0.4, color="tab:blue",
+           label="final RMS(y − target) [nm]")
+    ax.bar(positions + 0.2, [m.overshoot_m * 1e9 for m in moves], 0.4, color="tab:red",
+           label="overshoot [nm]")
+    ax.set_xticks(positions, [f"{m.target_m * 1e6:+g}" for m in moves])
+    ax.set(xlabel="target [µm], in move order", ylabel="[nm]")
+    unsettled = [i for i, m in enumerate(moves) if not math.isfinite(m.settle_s)]
+    for number, i in enumerate(unsettled):
+        ax.axvline(i, color="black", linestyle=":",
+                   label="did not settle" if number == 0 else None)
+    ax.grid(True, axis="y", alpha=0.3)
+    _legend_below(ax, columns=3)
+
+
+def _draw_windows(ax: Any, data: ReportData) -> None:
+    """(h): the windows of normal operation learned from, in order, with their |f_alpha|."""
+    ax.set_title("(h) operation: RMS per window walked in moves")
+    count = data.window_frequency_hz.size
+    if count == 0:
+        ax.text(0.5, 0.5, "no windows of normal operation in the ledger", ha="center",
+                va="center", transform=ax.transAxes, color="grey")
+        ax.set_axis_off()
+        return
+    windows = np.arange(1, count + 1)
+    nm = 1e9
+    ax.semilogy(windows, data.window_rms_error * nm, "o", color="tab:blue", ms=3,
+                label="RMS(e)")
+    ax.semilogy(windows, data.window_rms_trend_deviation * nm, "s", color="tab:red", ms=3,
+                label="RMS(e_td)")
+    ax.set(xlabel="window, in order (from 1)", ylabel="RMS [nm]")
+    ax.grid(True, which="both", alpha=0.3)
+    twin = ax.twinx()
+    twin.plot(windows, data.window_frequency_hz, ".", color="grey", label="|f_alpha|")
+    twin.set_ylabel("|f_alpha| [Hz]")
+    lines, twin_lines = ax.get_legend_handles_labels(), twin.get_legend_handles_labels()
+    ax.legend(lines[0] + twin_lines[0], lines[1] + twin_lines[1], loc="upper center",
+              bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize="small", frameon=False)
 
 
 def build_report(
@@ -409,11 +516,13 @@ def build_report(
     actuator: str | None = None,
     trials: list[int] | None = None,
     notes: Sequence[str] = (),
+    moves: Sequence[MoveSummary] = (),
 ) -> Path:
     """Load from the ledger and render; returns the PNG path (``notes``: more results to
-    state under the summary, e.g. the demo's moves)."""
+    state under the summary, e.g. the demo's moves; ``moves``: drawn in panel (g))."""
     data = load_report_data(ledger_path, actuator, trials)
-    return render_report(dataclasses.replace(data, notes=[*data.notes, *notes]), out_png)
+    return render_report(
+        dataclasses.replace(data, notes=[*data.notes, *notes], moves=list(moves)), out_png)
 
 
 @dataclass(frozen=True)

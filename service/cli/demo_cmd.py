@@ -7,6 +7,9 @@ operator session that starts the default campaign over Zenoh and follows it live
 ``piezo-ilc watch`` in a second terminal shows the same. At the end: a summary (RMS(e)
 and RMS(e_td) per trial and per step frequency) and the path of the report PNG.
 SIGINT and SIGTERM stop it cleanly: the daemon shuts down, the report is still written.
+A pause or fault the demo cannot resolve ends it at once (within ``PAUSE_GRACE_S``) with
+why, what to do now, the report of the trials so far and exit 1; so does an operating
+phase whose moves fault or do not settle.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ import asyncio
 import contextlib
 import json
 import math
+import shutil
 import signal
 import socket
+import sys
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -36,7 +41,10 @@ if TYPE_CHECKING:
 
 DEMO_ACTUATOR = "x"
 DEMO_TIMEOUT_S = 600.0  # the default campaign takes ~1 min; a loaded machine gets headroom
+PAUSE_GRACE_S = 5.0  # a pause the daemon lifts itself (a reconnect) is over well within this
 REFRESH_S = 0.25
+SUMMARY_WIDTH = 80  # every line the demo prints fits a standard terminal
+TERMS = "e = κ·α − y, the tracking error; e_td = e minus its straight-line trend in α"
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # the campaign did not finish, or RMS(e_td) did not fall
@@ -102,15 +110,41 @@ def endpoint_in_use(endpoint: str) -> bool:
     return False
 
 
+def entry_point() -> str:
+    """How to run this installation's `piezo-ilc` from another shell: the bare name when
+    PATH finds this very script, else its full path (a venv that is not activated)."""
+    beside = Path(sys.executable).with_name("piezo-ilc")
+    on_path = shutil.which("piezo-ilc")
+    if on_path is not None and (not beside.exists() or Path(on_path).resolve() == beside.resolve()):
+        return "piezo-ilc"
+    if beside.exists():
+        return str(beside)
+    return f"{sys.executable} -m piezo_ilc.service.cli.main"
+
+
 def watch_command(endpoint: str) -> str:
     """The line to paste in another terminal to watch this demo."""
     from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
 
-    return (
-        "piezo-ilc watch"
-        if endpoint == DEFAULT_ENDPOINT
-        else f"piezo-ilc watch --connect {endpoint}"
-    )
+    command = f"{entry_point()} watch"
+    return command if endpoint == DEFAULT_ENDPOINT else f"{command} --connect {endpoint}"
+
+
+def what_to_do(outcome: str, reason: str | None) -> str:
+    """The "what to do now" line after the campaign ended early."""
+    why = (reason or "").lower()
+    loaded = "watchdog" in why or "lag" in why or "diverg" in why
+    busy = " (the machine looks too busy: close other programs first)" if loaded else ""
+    if outcome == "paused":
+        return (f"what to do now: run the demo again{busy}; a daemon's paused campaign "
+                "continues with `piezo-ilc resume x` once the cause is gone")
+    if outcome == "fault":
+        return (f"what to do now: run the demo again{busy}; a daemon's fault is cleared "
+                "with `piezo-ilc clear-fault x`, then `start x`")
+    if outcome == "timeout":
+        return (f"what to do now: the campaign took over {DEMO_TIMEOUT_S:.0f} s; run the "
+                "demo on a quieter machine or with fewer trials (--trials 4)")
+    return "what to do now: run the demo again (`piezo-ilc demo`)"
 
 
 def demo_config(run_dir: Path, channel: str, args: argparse.Namespace) -> DaemonConfig:
@@ -164,6 +198,7 @@ def trial_line(t: Any, total: int | None) -> str:
 @dataclass
 class DemoResult:
     finished: bool = False
+    outcome: str = "interrupted"  # finished, paused, fault, stopped, timeout, interrupted
     reason: str | None = None
     trials: list[HistoryEntry] = field(default_factory=list)
     malformed: int = 0
@@ -176,59 +211,79 @@ class DemoResult:
     moves_error: str | None = None  # why the operating phase did not finish
 
 
-async def _follow(
+async def follow(
     view: LiveView,
     axis: Any,
     console: Console,
     live: bool,
     interrupted: asyncio.Event,
     trial_count: int,
-) -> bool:
-    """Show progress until the campaign ends; True when it finished normally."""
+    timeout_s: float = DEMO_TIMEOUT_S,
+) -> str:
+    """Show progress until the campaign ends: "finished", or why not ("paused" for longer
+    than PAUSE_GRACE_S, "fault", "stopped", "timeout", "interrupted")."""
     from rich.live import Live
 
     from piezo_ilc.service.api.models import AxisState
 
     started = time.monotonic()
     seen_active = False
+    paused_since: float | None = None
 
-    def finished() -> bool | None:
-        nonlocal seen_active
+    def outcome() -> str | None:
+        nonlocal seen_active, paused_since
         if interrupted.is_set():
-            return False
+            return "interrupted"
         state = axis.state
-        if state in (AxisState.FAULT, AxisState.STOPPED):  # e.g. `piezo-ilc stop x`
-            return False
+        if state is AxisState.FAULT:
+            return "fault"
+        if state is AxisState.STOPPED:  # e.g. `piezo-ilc stop x`
+            return "stopped"
+        if state is AxisState.PAUSED:  # the watchdog, the divergence guard, an operator
+            now = time.monotonic()
+            paused_since = now if paused_since is None else paused_since
+            return "paused" if now - paused_since >= PAUSE_GRACE_S else None
+        paused_since = None
+        if time.monotonic() - started > timeout_s:
+            return "timeout"
         if state is not AxisState.IDLE:
             seen_active = True
             return None
-        return True if seen_active else None
+        return "finished" if seen_active else None
 
-    async def tick() -> bool:
-        """Wait one refresh (less when interrupted); False once the demo timed out."""
-        if time.monotonic() - started > DEMO_TIMEOUT_S:
-            return False
+    async def tick() -> None:
+        """Wait one refresh (less when interrupted)."""
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(interrupted.wait(), REFRESH_S)
-        return True
 
     if live:
         with Live(view.render(), console=console, refresh_per_second=4) as display:
-            while (done := finished()) is None:
-                if not await tick():
-                    return False
+            while (done := outcome()) is None:
+                await tick()
                 display.update(view.render())
             display.update(view.render())
         return done
     reported = 0
-    while (done := finished()) is None:
-        if not await tick():
-            return False
+    while True:
         trials = view.trial_list(DEMO_ACTUATOR)
         for t in trials[reported:]:
             console.print(trial_line(t, trial_count), markup=False, highlight=False)
         reported = len(trials)
-    return done
+        if (done := outcome()) is not None:
+            return done
+        await tick()
+
+
+def stop_lines(outcome: str, axis: Any) -> list[str]:
+    """Why the campaign ended early, at once, and what to do now."""
+    status = axis.status()
+    faults, reason = list(status.faults), status.reason or axis.reason
+    lines = [f"the demo stops: the campaign is {outcome}"
+             + (f": {reason}" if reason else "")]
+    if faults:
+        lines.append("faults: " + ", ".join(faults))
+    lines.append(what_to_do(outcome, reason))
+    return lines
 
 
 async def _run_demo(
@@ -299,8 +354,13 @@ async def _run_demo(
             if not reply.ok:
                 raise RuntimeError(f"the daemon refused start: {reply.reason}")
             axis = daemon.axes[DEMO_ACTUATOR]
-            result.finished = await _follow(view, axis, console, live, interrupted, campaign.trials)
+            result.outcome = await follow(view, axis, console, live, interrupted,
+                                          campaign.trials)
+            result.finished = result.outcome == "finished"
             result.reason = axis.reason
+            if result.outcome not in ("finished", "interrupted"):
+                for line in stop_lines(result.outcome, axis):  # at once, before the report
+                    console.print(line, markup=False, highlight=False, style="red")
             timing = axis.campaign_timing
             result.recorded_s, result.wall_s = timing.recorded_s, timing.wall_s
             if result.finished and not interrupted.is_set():
@@ -333,7 +393,7 @@ async def _operate(
     from piezo_ilc.service.axis.positioning import DEMO_TARGETS_M, operating_phase
 
     targets = ", ".join(f"{t * 1e6:+g}" for t in DEMO_TARGETS_M)
-    print_line(f"operating phase: moves to {targets} µm (learning in operation on)")
+    print_line(f"operating phase: moves to {targets} µm (learning on)")
     moves = asyncio.ensure_future(operating_phase(axis))
     stop = asyncio.ensure_future(interrupted.wait())
     try:
@@ -378,23 +438,29 @@ def _summary(console: Console, trials: list[HistoryEntry]) -> tuple[float, float
     from piezo_ilc.service.report import group_by_frequency
 
     table = Table(title=f"campaign summary, actuator {DEMO_ACTUATOR!r}", title_justify="left")
-    for column in ("trial", "f_α [Hz]", "RMS(e) [nm]", "RMS(e_td) [nm]", "update", "reason"):
-        table.add_column(Text(column), justify="left" if column == "reason" else "right")
+    for column in ("trial", "f_α [Hz]", "RMS(e) [nm]", "RMS(e_td) [nm]", "update"):
+        table.add_column(Text(column), justify="right", no_wrap=True)
     values = []
+    refused: dict[str, list[int]] = {}  # reason -> trials: stated once each, under the table
     for t in trials:
         rms = t.metrics.rms_error_m * 1e9 if t.metrics else math.nan
         td = t.metrics.rms_trend_deviation_m * 1e9 if t.metrics else math.nan
         if math.isfinite(td):
             values.append(td)
+        if not t.update_applied:
+            refused.setdefault(t.reason or "no reason given", []).append(t.trial_number)
         table.add_row(
             str(t.trial_number),  # as the progress lines, `status` and `history` count
             f"{t.mean_step_frequency_hz:.3g}",
             f"{rms:.2f}",
             f"{td:.2f}",
             "applied" if t.update_applied else "refused",
-            Text(t.reason or ""),
         )
     console.print(table)
+    console.print(TERMS, markup=False, highlight=False)
+    for reason, numbers in refused.items():
+        listed = ", ".join(str(n) for n in numbers)
+        console.print(f"refused (trial {listed}): {reason}", markup=False, highlight=False)
     groups = group_by_frequency(
         [t.mean_step_frequency_hz for t in trials],
         [t.metrics.rms_error_m if t.metrics else math.nan for t in trials],
@@ -422,10 +488,10 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from piezo_ilc.service.config import ConfigError
-    from piezo_ilc.service.report import ReportError, build_report
+    from piezo_ilc.service.report import MoveSummary, ReportError, build_report
     from piezo_ilc.service.zenoh_api.errors import ZenohApiError
 
-    console = Console()
+    console = Console(width=min(SUMMARY_WIDTH, Console().width))
     live = console.is_terminal and not args.no_live
     run_dir: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     try:
@@ -459,8 +525,10 @@ def run(args: argparse.Namespace) -> int:
         console.print(line, markup=False, highlight=False)
     report_path: Path | None = run_dir / "report.png"
     try:
+        moves = [MoveSummary(m.target_m, m.final_rms_m, m.overshoot_m, m.settle_s)
+                 for m in result.moves]
         build_report(Path(config.ledger.path), run_dir / "report.png", actuator=DEMO_ACTUATOR,
-                     notes=notes)
+                     notes=notes, moves=moves)
     except ReportError as exc:
         console.print(f"no report: {exc}", markup=False)
         report_path = None
@@ -482,7 +550,33 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"demo took {elapsed:.1f} s")
     if result.signal is not None:
         return 128 + int(result.signal)
-    ok = result.finished and math.isfinite(last) and last < first and report_path is not None
+    operated = moves_ok(result)
+    ok = (result.finished and math.isfinite(last) and last < first and report_path is not None
+          and operated)
     if not result.finished:
-        console.print(f"the campaign did not finish: {result.reason}", markup=False, style="red")
+        console.print(f"the campaign did not finish ({result.outcome}): {result.reason}",
+                      markup=False, style="red")
+        console.print(what_to_do(result.outcome, result.reason), markup=False)
+    elif not operated:
+        console.print(f"the operating phase failed: {moves_problem(result)}", markup=False,
+                      style="red")
+        console.print("what to do now: run the demo again; if moves keep failing, the "
+                      "report's moves panel and `piezo-ilc history` show where", markup=False)
     return EXIT_OK if ok else EXIT_FAILED
+
+
+def moves_problem(result: DemoResult) -> str | None:
+    """Why the operating phase failed (None: every move settled in position)."""
+    if result.moves_error:
+        return result.moves_error
+    if not result.moves:
+        return "no move was made"
+    unsettled = [m for m in result.moves if not (m.in_position and math.isfinite(m.settle_s))]
+    if unsettled:
+        targets = ", ".join(f"{m.target_m * 1e6:+g} µm" for m in unsettled)
+        return f"{len(unsettled)} of {len(result.moves)} moves did not settle ({targets})"
+    return None
+
+
+def moves_ok(result: DemoResult) -> bool:
+    return moves_problem(result) is None
