@@ -235,6 +235,8 @@ def test_full_demo_from_the_command_line(tmp_path: Path) -> None:
         timeout=840,
         env={**os.environ, "PYTHONPATH": str(REPO)},
     )
+    took = [line for line in result.stdout.splitlines() if line.startswith("demo took ")]
+    print(f"{took} (load {os.getloadavg()[0]:.1f})")  # the time docs/operator.md quotes
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     reports = list((tmp_path / "runs").glob("demo-*/report.png"))
     assert len(reports) == 1 and reports[0].read_bytes()[:8] == PNG_MAGIC
