@@ -47,6 +47,7 @@ from piezo_ilc.service.ledger import (
     WindowKind,
 )
 from piezo_ilc.service.observer import DaemonObserver
+from piezo_ilc.service.trial_numbers import trial_number
 
 log = logging.getLogger(__name__)
 
@@ -346,7 +347,7 @@ class TrialBooks:
             extra={
                 "axis": entry.actuator,
                 "kind": entry.kind.value,
-                "trial": entry.trial_index,
+                "trial": trial_number(entry.trial_index),  # as every surface counts
                 "iteration": entry.iteration,
                 "verdict": verdict.kind.value,
                 "rms_td_m": None if metrics is None else metrics.rms_trend_deviation_m,

@@ -59,6 +59,7 @@ from piezo_ilc.service.timeouts import (
     SWITCH_SLACK_S,
     TRIAL_SLACK_S,
 )
+from piezo_ilc.service.trial_numbers import trial_number
 
 log = logging.getLogger(__name__)
 
@@ -322,7 +323,8 @@ class CampaignRunner:
                 needed = self.learning.minimum_trial_cycles(slowest, rate_hz)
                 if segment.cycles < needed - 1e-9:
                     raise ValueError(
-                        f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
+                        f"trial {trial_number(index)} walks {segment.cycles:.3g} cycles at "
+                        f"{slowest:g} Hz; "
                         f"an update needs at least {needed} whole cycles there with "
                         f"{rate_hz:g} Hz telemetry (its parameter noise would exceed what the "
                         "data supports)"
@@ -637,7 +639,8 @@ class CampaignRunner:
                         break
         except TimeoutError as exc:
             raise TrialTimeout(
-                f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
+                f"trial {trial_number(plan.index)} did not cover {plan.cycles} cycles within "
+                f"{deadline_s:.1f} s"
             ) from exc
         finally:
             with contextlib.suppress(*BOARD_FAULTS):
@@ -673,7 +676,7 @@ class CampaignRunner:
         are uploaded again; a board that keeps being switched behind our back pauses."""
         self._mismatches += 1
         reason = (
-            f"table mismatch in trial {plan.index}: the board reported CRC "
+            f"table mismatch in trial {trial_number(plan.index)}: the board reported CRC "
             f"{exc.reported:#010x}, the daemon activated {exc.expected:#010x}; the window is "
             "discarded and the tables uploaded again"
         )

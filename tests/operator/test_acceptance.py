@@ -129,5 +129,6 @@ async def test_operator_drives_daemon_over_zenoh_from_other_processes(tmp_path: 
     assert by_topic["status"], "no status samples reached the other process"
     assert len(by_topic["trial"]) >= 2
     assert [t["trial_index"] for t in by_topic["trial"][:2]] == [0, 1]
+    assert [t["trial_number"] for t in by_topic["trial"][:2]] == [1, 2]  # over Zenoh too
     states = {s["state"] for s in by_topic["status"]}
     assert "paused" in states
