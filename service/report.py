@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sqlite3
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,8 @@ from piezo_ilc.service.trial_numbers import trial_index_of, trial_number
 DEFAULT_METRES_PER_COUNT = 0.5e-6 / 4096  # encoder convention (docs/architecture.md)
 TRIALS_SHOWN = 3  # trials drawn in the alpha/time panels when none are chosen
 FIGURE_DPI = 110
+TITLE_COLUMNS = 150  # the summary's lines are wrapped to the figure's width
+NO_MOVES = "no moves given (the demo's operating phase draws them)"
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -82,6 +85,7 @@ class ReportData:
     campaign_ids: list[int] = field(default_factory=list)  # per trial, in trial order
     notes: list[str] = field(default_factory=list)  # more results to state (e.g. moves)
     moves: list[MoveSummary] = field(default_factory=list)  # the operating phase, if given
+    moves_note: str = NO_MOVES  # what panel (g) says when there are no moves
     window_frequency_hz: FloatArray = field(default_factory=lambda: np.zeros(0))
     window_rms_error: FloatArray = field(default_factory=lambda: np.zeros(0))
     window_rms_trend_deviation: FloatArray = field(default_factory=lambda: np.zeros(0))
@@ -345,9 +349,9 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(4, 2, figsize=(13, 17.5), constrained_layout=True)
     title = f"piezo-ilc: alpha-domain learning of actuator {data.actuator!r}"
-    fig.suptitle(
-        "\n".join([title, *summary_lines(data), *data.notes]), x=0.02, ha="left", fontsize=11
-    )
+    lines = [wrapped for line in [title, *summary_lines(data), *data.notes]
+             for wrapped in textwrap.wrap(line, TITLE_COLUMNS, subsequent_indent="  ")]
+    fig.suptitle("\n".join(lines), x=0.02, ha="left", fontsize=11)
     nm = 1e9
     trials = np.asarray(data.trial_numbers)
 
@@ -455,19 +459,19 @@ def render_report(data: ReportData, out_png: str | Path) -> Path:
         )
         ax.grid(True, alpha=0.3)
         _legend_below(ax, columns=3)
-    _draw_moves(axes[3, 0], data.moves)
+    _draw_moves(axes[3, 0], data.moves, data.moves_note)
     _draw_windows(axes[3, 1], data)
     fig.savefig(out, dpi=FIGURE_DPI)
     plt.close(fig)
     return out
 
 
-def _draw_moves(ax: Any, moves: Sequence[MoveSummary]) -> None:
-    """(g): final RMS and overshoot of each move, by target."""
+def _draw_moves(ax: Any, moves: Sequence[MoveSummary], note: str) -> None:
+    """(g): final RMS and overshoot of each move, by target (``note`` when there are none)."""
     ax.set_title("(g) moves: final RMS and overshoot per target")
     if not moves:
-        ax.text(0.5, 0.5, "no moves given (the demo's operating phase draws them)",
-                ha="center", va="center", transform=ax.transAxes, color="grey")
+        ax.text(0.5, 0.5, textwrap.fill(note, 60), ha="center", va="center",
+                transform=ax.transAxes, color="grey")
         ax.set_axis_off()
         return
     positions = np.arange(len(moves))
@@ -517,12 +521,15 @@ def build_report(
     trials: list[int] | None = None,
     notes: Sequence[str] = (),
     moves: Sequence[MoveSummary] = (),
+    moves_note: str = NO_MOVES,
 ) -> Path:
     """Load from the ledger and render; returns the PNG path (``notes``: more results to
-    state under the summary, e.g. the demo's moves; ``moves``: drawn in panel (g))."""
+    state under the summary, e.g. the demo's moves; ``moves``: drawn in panel (g), or
+    ``moves_note`` there when there are none)."""
     data = load_report_data(ledger_path, actuator, trials)
     return render_report(
-        dataclasses.replace(data, notes=[*data.notes, *notes], moves=list(moves)), out_png)
+        dataclasses.replace(data, notes=[*data.notes, *notes], moves=list(moves),
+                            moves_note=moves_note), out_png)
 
 
 @dataclass(frozen=True)

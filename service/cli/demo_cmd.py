@@ -527,8 +527,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         moves = [MoveSummary(m.target_m, m.final_rms_m, m.overshoot_m, m.settle_s)
                  for m in result.moves]
+        problem = moves_problem(result)
         build_report(Path(config.ledger.path), run_dir / "report.png", actuator=DEMO_ACTUATOR,
-                     notes=notes, moves=moves)
+                     notes=notes, moves=moves,
+                     moves_note=f"operating phase: {problem}" if problem else "")
     except ReportError as exc:
         console.print(f"no report: {exc}", markup=False)
         report_path = None
@@ -558,8 +560,8 @@ def run(args: argparse.Namespace) -> int:
                       markup=False, style="red")
         console.print(what_to_do(result.outcome, result.reason), markup=False)
     elif not operated:
-        console.print(f"the operating phase failed: {moves_problem(result)}", markup=False,
-                      style="red")
+        problem = "see above" if result.moves_error else moves_problem(result)
+        console.print(f"the operating phase failed: {problem}", markup=False, style="red")
         console.print("what to do now: run the demo again; if moves keep failing, the "
                       "report's moves panel and `piezo-ilc history` show where", markup=False)
     return EXIT_OK if ok else EXIT_FAILED

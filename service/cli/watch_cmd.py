@@ -36,6 +36,10 @@ REFRESH_PER_S = 4.0
 BAR_WIDTH = 10
 RECONNECT_PERIOD_S = 1.0  # how often `watch` retries while no daemon is reachable
 LINE_WIDTH = 80
+WHAT_TO_DO = {  # state -> the operator's next step, shown under the tables
+    "paused": "remove the cause above, then `piezo-ilc resume {name}`",
+    "fault": "`piezo-ilc clear-fault {name}`, then `start {name}` or `move {name}`",
+}
 FREQUENCY_ROWS = 8  # campaign step frequencies shown per actuator; more are summarised
 OPERATION = "operation"  # the kind of a window walked in normal operation
 
@@ -301,6 +305,10 @@ class LiveView:
                             style="red" if status.faults else "",
                         )
                     )
+                todo = WHAT_TO_DO.get(status.state.value)
+                if todo:
+                    notes.append(Text(f"{printable(name)}: what to do now: "
+                                      + todo.format(name=printable(name))))
             state_table.add_row(shown, state, campaign, trial, frequency, iteration)
             done = trials.get(name, [])
             campaign_trials = [t for t in done if t.kind != OPERATION]

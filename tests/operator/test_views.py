@@ -123,6 +123,7 @@ def test_live_view_shows_state_progress_rms_per_frequency_and_faults_in_80_colum
     assert by_frequency["1"][3:5] == ["8.00", "4.00"]  # RMS(e), RMS(e_td) in nm, latest at 1 Hz
     assert by_frequency["10"][3:5] == ["4.00", "2.00"]
     assert "1 malformed payloads dropped" in text
+    assert "x: what to do now: `piezo-ilc clear-fault x`, then `start x`" in text
 
 
 def test_live_view_shows_position_and_summarises_operation_windows_in_one_row() -> None:
