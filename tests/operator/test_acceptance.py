@@ -111,6 +111,10 @@ async def test_operator_drives_daemon_over_zenoh_from_other_processes(tmp_path: 
                 trials = json.loads(history.stdout)["trials"]
                 assert len(trials) >= 2
                 assert not errors(json.loads(history.stdout), load_schema("HistoryReply"))
+                assert [t["trial_number"] for t in trials[:2]] == [1, 2]
+                plain = await run_cli("history", "x", *connect)  # as people read it
+                rows = [line.split() for line in plain.stdout.splitlines()[1:]]
+                assert [row[1] for row in rows[:2]] == ["1", "2"], plain.stdout
             finally:
                 if subscriber.returncode is None:
                     subscriber.kill()

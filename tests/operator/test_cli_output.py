@@ -105,6 +105,7 @@ OWNED = (
     "watch",
     "report",
     "demo",
+    "export-trial",
 )
 
 
