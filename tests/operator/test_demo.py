@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -221,6 +222,39 @@ def test_sigterm_stops_the_demo_cleanly(tmp_path: Path) -> None:
     assert "SIGTERM: stopping the demo cleanly" in rest
     assert "report:" in rest  # the trials so far are still reported
     assert "leaked semaphore" not in errors and "Traceback" not in errors, errors
+
+
+@pytest.mark.timeout(240)
+def test_a_paused_campaign_ends_the_demo_at_once_with_what_to_do(tmp_path: Path) -> None:
+    """A pause it cannot lift (here the operator's, from another process) ends the demo
+    within seconds, exit 1, with the reason and what to do; the report is still written."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    demo = subprocess.Popen(_cli("demo", "--out", str(tmp_path), "--listen", endpoint),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert demo.stdout is not None
+        seen = []
+        for line in demo.stdout:
+            seen.append(line)
+            if line.startswith("trial 1/"):
+                break
+        pause = subprocess.run(_cli("pause", "x", "--connect", endpoint), cwd=REPO,
+                               capture_output=True, text=True, timeout=120)
+        assert pause.returncode == 0, pause.stderr
+        paused_at = time.monotonic()
+        rest, errors = demo.communicate(timeout=180)
+        ended_after = time.monotonic() - paused_at
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    print(f"demo ended {ended_after:.1f} s after the pause was accepted "
+          f"(grace {PAUSE_GRACE_S} s, then the report)")
+    assert demo.returncode == 1, rest + errors
+    assert "the demo stops: the campaign is paused" in rest, rest
+    assert "what to do now: run the demo again" in rest and "resume x" in rest, rest
+    assert "report:" in rest  # the trials so far
+    assert "Traceback" not in errors, errors
 
 
 @pytest.mark.slow
