@@ -22,6 +22,7 @@ from piezo_ilc.service.config import CampaignSettings, ProfileKind
 from piezo_ilc.service.errors import ProfileError
 from piezo_ilc.service.learning.rate_learner import minimum_trial_cycles
 from piezo_ilc.service.learning.rate_model import RateAwareConfig
+from piezo_ilc.service.trial_numbers import trial_number
 
 
 @dataclass(frozen=True)
@@ -222,7 +223,8 @@ def trial_length_problem(
             needed = minimum_trial_cycles(learner, slowest, telemetry_rate_hz)
             if segment.cycles < needed - 1e-9:
                 return (
-                    f"trial {index} walks {segment.cycles:.3g} cycles at {slowest:g} Hz; "
+                    f"trial {trial_number(index)} walks {segment.cycles:.3g} cycles at "
+                    f"{slowest:g} Hz; "
                     f"an update needs at least {needed} whole cycles there with "
                     f"{telemetry_rate_hz:g} Hz telemetry (its parameter noise would exceed "
                     "what the data supports)"

@@ -67,6 +67,7 @@ from piezo_ilc.service.timeouts import (
     SWITCH_SLACK_S,
     TRIAL_SLACK_S,
 )
+from piezo_ilc.service.trial_numbers import trial_number
 
 log = logging.getLogger(__name__)
 
@@ -680,7 +681,8 @@ class CampaignRunner:
                                     session.running_selection())
         except TimeoutError as exc:
             raise TrialTimeout(
-                f"trial {plan.index} did not cover {plan.cycles} cycles within {deadline_s:.1f} s"
+                f"trial {trial_number(plan.index)} did not cover {plan.cycles} cycles within "
+                f"{deadline_s:.1f} s"
             ) from exc
         finally:
             with contextlib.suppress(*BOARD_FAULTS):
@@ -729,7 +731,7 @@ class CampaignRunner:
         are uploaded again; a board that keeps being switched behind our back pauses."""
         self._mismatches += 1
         reason = (
-            f"table mismatch in trial {plan.index}: the board reported CRC "
+            f"table mismatch in trial {trial_number(plan.index)}: the board reported CRC "
             f"{exc.reported:#010x}, the daemon activated {exc.expected:#010x}; the window is "
             "discarded and the tables uploaded again"
         )

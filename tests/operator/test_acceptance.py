@@ -111,6 +111,10 @@ async def test_operator_drives_daemon_over_zenoh_from_other_processes(tmp_path: 
                 trials = json.loads(history.stdout)["trials"]
                 assert len(trials) >= 2
                 assert not errors(json.loads(history.stdout), load_schema("HistoryReply"))
+                assert [t["trial_number"] for t in trials[:2]] == [1, 2]
+                plain = await run_cli("history", "x", *connect)  # as people read it
+                rows = [line.split() for line in plain.stdout.splitlines()[1:]]
+                assert [row[1] for row in rows[:2]] == ["1", "2"], plain.stdout
             finally:
                 if subscriber.returncode is None:
                     subscriber.kill()
@@ -129,5 +133,6 @@ async def test_operator_drives_daemon_over_zenoh_from_other_processes(tmp_path: 
     assert by_topic["status"], "no status samples reached the other process"
     assert len(by_topic["trial"]) >= 2
     assert [t["trial_index"] for t in by_topic["trial"][:2]] == [0, 1]
+    assert [t["trial_number"] for t in by_topic["trial"][:2]] == [1, 2]  # over Zenoh too
     states = {s["state"] for s in by_topic["status"]}
     assert "paused" in states
