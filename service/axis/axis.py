@@ -34,6 +34,7 @@ from piezo_ilc.service.api.models import (
 )
 from piezo_ilc.service.axis.board import BOARD_FAULTS, AxisBoard, BoardSession
 from piezo_ilc.service.axis.books import TrialBooks
+from piezo_ilc.service.axis.campaign import travel_problem
 from piezo_ilc.service.axis.frames import PositionFrame, UserZero
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues
@@ -336,11 +337,32 @@ class Axis:
         """Start a campaign, or continue the unfinished one (after stop, fault or restart)."""
         async with self._turn(CommandName.START):
             await self._runner.prepare_campaign()
+            await self._check_travel()
             # an e-stop may have come in while the campaign was prepared (it waits for the
             # lock, not for us): nothing is awaited between this check and the spawn
             check_command(CommandName.START, self._facts(), self.name)
             self._enter(AxisState.CONNECTING)
             self._spawn(self._run(), operating=False)
+
+    async def _check_travel(self) -> None:
+        """A campaign must fit in the soft limits from where the mover is (machine frame):
+        refused with the reason otherwise. A board that cannot be read yet is the
+        campaign's to connect to (its recovery handles a board away); the check then waits
+        for the next start."""
+        if self.board.session is None:
+            with contextlib.suppress(*BOARD_FAULTS):
+                await self.board.connect()
+        machine = self.live.machine_position_m
+        if machine is None:
+            return
+        operation = self.config.operation
+        progress = self._runner.next_trial_index
+        problem = travel_problem(self._runner.campaign_settings, machine,
+                                 self.learning.step_size,
+                                 operation.min_position_m, operation.max_position_m,
+                                 first_trial=progress)
+        if problem is not None:
+            raise CommandRejected(f"start refused: {problem}")
 
     def _spawn(self, work: Coroutine[Any, Any, None], operating: bool) -> None:
         self._operating = operating

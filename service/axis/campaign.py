@@ -230,3 +230,41 @@ def trial_length_problem(
                     "what the data supports)"
                 )
     return None
+
+
+# Between trials the board walks on (walk-through) while a trial is learned and the next
+# tables go in: at most this long at the next trial's f, plus its lead-in, counted as
+# travel a campaign needs beyond its trials' own cycles.
+BETWEEN_TRIALS_ALLOWANCE_S = 1.0
+LEAD_IN_ALLOWANCE_CYCLES = 0.5
+
+
+def travel_problem(settings: CampaignSettings, start_m: float, step_size_m_per_rad: float,
+                   min_position_m: float, max_position_m: float,
+                   first_trial: int = 0) -> str | None:
+    """Why the campaign cannot be walked from ``start_m`` inside [min, max] (machine
+    frame), or None: it fits. Each trial walks its cycles in its direction, with an
+    allowance for the walk between trials; the furthest point either way is checked."""
+    campaign = Campaign(settings)
+    per_cycle = 2.0 * math.pi * step_size_m_per_rad
+    position = lowest = highest = start_m
+    worst_index = -1
+    for index in range(first_trial, campaign.trial_count):
+        profile = campaign.plan(index).profile
+        allowance = (LEAD_IN_ALLOWANCE_CYCLES
+                     + BETWEEN_TRIALS_ALLOWANCE_S * abs(profile.initial_hz))
+        reach = position + profile.direction * (campaign.plan(index).cycles + allowance) * per_cycle
+        if reach > highest or reach < lowest:
+            worst_index = index
+        lowest, highest = min(lowest, reach), max(highest, reach)
+        position += profile.direction * campaign.plan(index).cycles * per_cycle
+    if lowest >= min_position_m and highest <= max_position_m:
+        return None
+    side, edge, far = ((f"max_position_m = {max_position_m:.6g} m", max_position_m, highest)
+                       if highest > max_position_m
+                       else (f"min_position_m = {min_position_m:.6g} m", min_position_m, lowest))
+    return (f"the campaign walks to {far * 1e6:.1f} µm (machine frame; from "
+            f"{start_m * 1e6:.1f} µm, by trial {trial_number(worst_index)}), beyond the soft "
+            f"limit {side} by {abs(far - edge) * 1e6:.1f} µm: give step frequencies of both "
+            "signs (e.g. 1, -1, 10, -10, 21, -21, 17, -17) so it walks back and forth, fewer "
+            "trials, or move the stage first")

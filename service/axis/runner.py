@@ -271,6 +271,16 @@ class CampaignRunner:
         self._trial_index = campaign.next_trial_index
         return True
 
+    @property
+    def next_trial_index(self) -> int:
+        """The trial a start runs next (0-based)."""
+        return self._trial_index
+
+    @property
+    def campaign_settings(self) -> CampaignSettings:
+        """The settings of the campaign a start continues (or opens)."""
+        return self._settings
+
     async def prepare_campaign(self) -> None:
         """Before ``run``: open a new campaign unless an unfinished one continues.
 
