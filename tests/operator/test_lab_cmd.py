@@ -285,3 +285,61 @@ fd = true
             daemon.stop()
         sim.popen.send_signal(signal.SIGTERM)
         assert sim.popen.wait(STOP_TIMEOUT_S) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_sigstop_of_the_daemon_mid_jog_is_the_boards_controlled_stop(tmp_path: Path) -> None:
+    """A host stall longer than the lead, for real: the daemon process stopped (SIGSTOP)
+    for 1.5 s while the board, in its own process, walks a jog. The board ramps down on
+    its own (UNDERRUN), the status names it after SIGCONT, and the daemon goes on."""
+    bus_port = free_tcp_port()
+    zenoh_port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    config = tmp_path / "daemon.toml"
+    config.write_text(f"""
+log_level = "WARNING"
+[ledger]
+path = "{tmp_path / 'ledger.sqlite3'}"
+[zenoh]
+listen = ["{endpoint}"]
+[[actuators]]
+name = "x"
+node_id = 1
+fd = true
+[actuators.bus]
+interface = "remote"
+channel = "ws://127.0.0.1:{bus_port}/"
+fd = true
+[actuators.operation]
+learning = false
+following_error_limit_m = 5e-6
+""")
+    with started(["sim", "--serve-bus", str(bus_port), "--node-id", "1", "--fd"],
+                 "sim board ready") as sim:
+        daemon = Process(["daemon", "--config", str(config)])
+        try:
+            connect = ["--connect", endpoint]
+            wait_until_up("x", connect, daemon)
+            jog = cli("jog", "x", "--velocity", "5e-6", *connect)
+            assert jog.returncode == 0, jog.stderr
+            wait_for_status("x", connect, "jogging",
+                            lambda s: s["state"] == "jogging" and abs(s["step_frequency_hz"]) > 1)
+            daemon.popen.send_signal(signal.SIGSTOP)
+            time.sleep(1.5)  # six times the 0.25 s lead
+            daemon.popen.send_signal(signal.SIGCONT)
+            stopped = wait_for_status(
+                "x", connect, "the board's own stop named",
+                lambda s: s["reason"] is not None and "stopped on its own" in s["reason"])
+            assert "underrun" in stopped["reason"], stopped
+            assert "board: UNDERRUN" in stopped["faults"], stopped
+            assert stopped["state"] != "fault", stopped
+            hold = cli("hold", "x", *connect)
+            assert hold.returncode == 0, hold.stderr
+            wait_for_status("x", connect, "holding again", lambda s: s["state"] == "holding")
+            daemon.popen.send_signal(signal.SIGTERM)
+            assert daemon.popen.wait(STOP_TIMEOUT_S) == 0
+        finally:
+            daemon.stop()
+        sim.popen.send_signal(signal.SIGTERM)
+        assert sim.popen.wait(STOP_TIMEOUT_S) == 0
