@@ -28,6 +28,7 @@ import random
 import sqlite3
 import sys
 import tempfile
+import threading
 import time
 import tracemalloc
 from dataclasses import dataclass, field
@@ -111,6 +112,7 @@ class Sample:
     python: int | None
     ledger_bytes: int
     rows: dict[str, int]
+    threads: int = 0
 
 
 @dataclass
@@ -159,6 +161,7 @@ class SoakFigures:
             f"{self.rss_mib_per_hour:+.2f} MiB/h ({self.rss_mib_per_hour * 1024 / HOUR_S:+.2f}"
             " KiB/s)",
             f"RSS every {SAMPLE_PERIOD_S:g} s [MiB]: {series}",
+            f"threads: {first.threads} -> {last.threads}",
         ]
         if not np.isnan(self.python_mib_per_hour):
             lines.append(f"Python allocations (tracemalloc) slope "
@@ -229,7 +232,7 @@ async def soak(duration_s: float, warmup_s: float, seed: int = 0,
                 release_free_heap()
                 python = tracemalloc.get_traced_memory()[0] if trace else None
                 figures.samples.append(Sample(now, rss_bytes(), python, ledger_bytes(path),
-                                              ledger_rows(path)))
+                                              ledger_rows(path), threading.active_count()))
         finally:
             if commands is not None:
                 commands.cancel()
