@@ -132,7 +132,7 @@ def test_an_estop_latch_refuses_motion_and_campaigns_whatever_the_state(
         assert rule.refused_while_estopped is (command in motion)
         if command in motion:
             assert not rule.allows(latched)
-            with pytest.raises(CommandRejected, match="e-stop .* is latched; clear_fault"):
+            with pytest.raises(CommandRejected, match=r"e-stop .* is latched; clear_fault"):
                 check_command(command, latched, "x")
         else:
             assert rule.allows(latched) is rule.allows(free)
