@@ -50,6 +50,7 @@ from piezo_ilc.service.api.models import (
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.daemon import Daemon
 from piezo_ilc.service.errors import CommandRejected
+from piezo_ilc.service.ledger import ledger as ledger_module
 from tests.daemon.operation_rig import seed_ledger
 from tests.rig import actuator, boards, daemon_config
 
@@ -251,7 +252,11 @@ def main() -> None:
     parser.add_argument("--warmup-s", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tracemalloc", action="store_true")
+    parser.add_argument("--sqlite-cache-kib", type=int, default=None,
+                        help="the ledger's SQLite page cache (default the ledger's own)")
     args = parser.parse_args()
+    if args.sqlite_cache_kib is not None:  # an experiment: is the creep SQLite's cache?
+        ledger_module.PAGE_CACHE_KIB = args.sqlite_cache_kib
     started = time.monotonic()
     figures = asyncio.run(soak(args.minutes * 60.0, args.warmup_s, args.seed,
                                trace=args.tracemalloc))
