@@ -28,6 +28,7 @@ import random
 import sqlite3
 import sys
 import tempfile
+import threading
 import time
 import tracemalloc
 from dataclasses import dataclass, field
@@ -49,6 +50,7 @@ from piezo_ilc.service.api.models import (
 from piezo_ilc.service.axis import Axis
 from piezo_ilc.service.daemon import Daemon
 from piezo_ilc.service.errors import CommandRejected
+from piezo_ilc.service.ledger import ledger as ledger_module
 from tests.daemon.operation_rig import seed_ledger
 from tests.rig import actuator, boards, daemon_config
 
@@ -111,6 +113,7 @@ class Sample:
     python: int | None
     ledger_bytes: int
     rows: dict[str, int]
+    threads: int = 0
 
 
 @dataclass
@@ -159,6 +162,7 @@ class SoakFigures:
             f"{self.rss_mib_per_hour:+.2f} MiB/h ({self.rss_mib_per_hour * 1024 / HOUR_S:+.2f}"
             " KiB/s)",
             f"RSS every {SAMPLE_PERIOD_S:g} s [MiB]: {series}",
+            f"threads: {first.threads} -> {last.threads}",
         ]
         if not np.isnan(self.python_mib_per_hour):
             lines.append(f"Python allocations (tracemalloc) slope "
@@ -229,7 +233,7 @@ async def soak(duration_s: float, warmup_s: float, seed: int = 0,
                 release_free_heap()
                 python = tracemalloc.get_traced_memory()[0] if trace else None
                 figures.samples.append(Sample(now, rss_bytes(), python, ledger_bytes(path),
-                                              ledger_rows(path)))
+                                              ledger_rows(path), threading.active_count()))
         finally:
             if commands is not None:
                 commands.cancel()
@@ -248,7 +252,11 @@ def main() -> None:
     parser.add_argument("--warmup-s", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tracemalloc", action="store_true")
+    parser.add_argument("--sqlite-cache-kib", type=int, default=None,
+                        help="the ledger's SQLite page cache (default the ledger's own)")
     args = parser.parse_args()
+    if args.sqlite_cache_kib is not None:  # an experiment: is the creep SQLite's cache?
+        ledger_module.PAGE_CACHE_KIB = args.sqlite_cache_kib
     started = time.monotonic()
     figures = asyncio.run(soak(args.minutes * 60.0, args.warmup_s, args.seed,
                                trace=args.tracemalloc))
