@@ -16,6 +16,7 @@ Uses only ``drivers.protocol`` from the driver package (never the host client).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import queue
@@ -97,6 +98,8 @@ DEFAULT_VOLTAGE_RANGE = (-250.0, 250.0)
 # A tick later than this is not caught up sample by sample: the board skips ahead (and
 # counts an overrun) rather than bursting seconds of telemetry at once.
 MAX_LAG_S = 0.5
+# Records of selections and stops the board keeps for tests (bounded: a long soak).
+RECORDS_KEPT = 100_000
 # How long stop() waits for the board thread before giving up on it.
 STOP_JOIN_TIMEOUT_S = 5.0
 # Odd 64-bit constants of SplitMix64 (Steele, Lea, Flood 2014), the mixer of dither_offsets.
@@ -243,11 +246,15 @@ class SimulatedBoard:
         self.segments_refused = 0
         self.last_refusal = SegmentRefusal.NONE
         # (board sample index, cause) of every controlled stop: "underrun", "host timeout"
-        self.controlled_stops: list[tuple[int, str]] = []
-        # (selection, alpha of its first sample, token) of every selection that took over
-        self.bank_switches: list[tuple[tuple[int, int], float, int]] = []
-        # (first sample index, selection CRC) of every selection that took over
-        self.selection_log: list[tuple[int, int]] = []
+        self.controlled_stops: collections.deque[tuple[int, str]] = collections.deque(
+            maxlen=RECORDS_KEPT)
+        # (selection, alpha of its first sample, token) of every selection that took over,
+        # and (first sample index, selection CRC) of each: the truth tests hold the host's
+        # records against; the newest RECORDS_KEPT (a board that runs for months)
+        self.bank_switches: collections.deque[tuple[tuple[int, int], float, int]] = (
+            collections.deque(maxlen=RECORDS_KEPT))
+        self.selection_log: collections.deque[tuple[int, int]] = collections.deque(
+            maxlen=RECORDS_KEPT)
         self.send_errors = 0
         self.overruns = 0
         self.uploads_accepted = 0

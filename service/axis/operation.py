@@ -28,6 +28,7 @@ import contextlib
 import logging
 import math
 import time
+from collections import deque
 from typing import Protocol
 
 import numpy as np
@@ -82,6 +83,7 @@ FOLLOW_MIN_HZ = 0.5
 # ENABLE moves the mover a little (the clamps take hold): the loop anchors on telemetry
 # taken this long after the board acknowledged it.
 ENABLE_SETTLE_S = 0.02
+SWITCHES_KEPT = 1000
 # A stop the board makes on its own shows in its next heartbeat: a following error is
 # judged after waiting this long for it (one heartbeat period and a margin).
 STOP_REPORT_WAIT_S = 0.08
@@ -143,7 +145,8 @@ class OperationRunner:
         self._updating = False  # a learned update waits for room to be switched in
         self.last_fault_time_s: float | None = None  # board time of the last halt's cause
         self.updates_applied = 0  # tables switched in while walking, since construction
-        self.switches: list[BankSwitch] = []  # where each update took over, walking
+        # where each update took over, walking (the newest: a daemon runs for months)
+        self.switches: deque[BankSwitch] = deque(maxlen=SWITCHES_KEPT)
         self.planned_hz = 0.0  # f the plan runs at the latest batch
         self._stale_before_s = -math.inf  # batches ending earlier are not judged
         self.motion_note: str | None = None  # the board's latest stop of its own, in words
