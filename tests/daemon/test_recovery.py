@@ -162,6 +162,9 @@ class FakeSession:
                            at_time_s: float | None = None) -> float | None:
         return None
 
+    def heartbeat_position(self) -> tuple[float, int] | None:
+        return None  # no heartbeat: the encoder is not read
+
     def telemetry(self) -> _Stream:
         return _Stream(BoardLost("no heartbeat for 1 s"))
 

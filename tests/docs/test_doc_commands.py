@@ -162,6 +162,12 @@ _LEARN = ".venv/bin/piezo-ilc learn trial.npz --state state.json"
 _LEARNED_TABLES = ".venv/bin/piezo-ilc tables --state state.json -o lut.csv"
 _VCAN_VM = "the vcan suite in .ci/run (a VM with a real vcan0: tests/bus, tests/deploy -m vcan)"
 
+_LAB_WHY = "a server that stays up until Ctrl-C, and commands against it (in another terminal)"
+_LAB_TEST = ("tests/operator/test_lab_cmd.py::test_lab_then_the_documented_commands (slow) "
+             "starts the lab and runs these as subprocesses")
+_TWO_PROCESS_TEST = ("tests/operator/test_lab_cmd.py::test_sim_and_daemon_as_two_processes_on_"
+                     "a_loopback_bus (slow)")
+
 PLANS: dict[str, Run | NotHere] = {
     f"{_INSTALL} && .venv/bin/piezo-ilc demo": NotHere(
         "a fresh venv and install need the network and minutes; then the full demo (~1 min)",
@@ -259,6 +265,17 @@ PLANS: dict[str, Run | NotHere] = {
         "tests/operator/test_deploy.py::test_can_setup_covers_classic_fd_and_vcan"),
     "modprobe vcan && ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link "
     "set vcan0 up": NotHere("root and the kernel's vcan module", _VCAN_VM),
+    # the simulated lab and the two-process recipe: long-running servers and their clients
+    ".venv/bin/piezo-ilc lab": NotHere(_LAB_WHY, _LAB_TEST),
+    "piezo-ilc watch": NotHere(_LAB_WHY, _LAB_TEST),
+    "piezo-ilc status": NotHere(_LAB_WHY, _LAB_TEST),
+    "piezo-ilc move x --to -20e-6": NotHere(_LAB_WHY, _LAB_TEST),
+    "piezo-ilc estop x": NotHere(_LAB_WHY, _LAB_TEST),
+    "piezo-ilc clear-fault x": NotHere(_LAB_WHY, _LAB_TEST),
+    'piezo-ilc sim --serve-bus 54701 --node-id 1 --fd      # terminal 1: prints "sim board '
+    'ready"': NotHere(_LAB_WHY, _TWO_PROCESS_TEST),
+    "piezo-ilc daemon --config daemon.toml                 # terminal 2": NotHere(
+        _LAB_WHY, _TWO_PROCESS_TEST),
 }
 
 
