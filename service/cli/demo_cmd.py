@@ -332,9 +332,9 @@ async def _run_demo(
 
     print_line(f"piezo-ilc demo, run directory {run_dir}")
     fd = config.actuators[0].fd
-    print_line(f"  simulated board: virtual CAN channel {channel}, "
-               + ("CAN FD (10 kHz telemetry)" if fd
-                  else "classic CAN 2.0 (telemetry decimated to 1 kHz)"))
+    print_line(f"  simulated board on virtual CAN channel {channel}")
+    print_line("  bus: " + ("CAN FD (10 kHz telemetry)" if fd
+                            else "classic CAN 2.0 (telemetry decimated to 1 kHz)"))
     print_line(f"  Zenoh: {endpoint}")
     print_line(f"  watch it from another terminal: {watch_command(endpoint)}")
     if args.record is not None:

@@ -39,7 +39,9 @@ async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBa
 async def test_walk_on_bus(rig: Rig) -> None:
     slow_vm = rig.name.startswith("vcan")  # the vcan VM runs Python 10-30x slower
     codes = reference_codes(256 if slow_vm else 1024)
-    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
+    # a lead of a second: this test is about the bus and the protocol, not about host
+    # stalls (the remote bus and the vcan VM run on a loaded 2-core machine)
+    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd, lead_s=1.0,
                            timeouts=rig.timeouts) as board:
         assert board.status is not None and board.status.banks_valid == (False, False, False)
         result = await board.upload_tables(codes)
@@ -55,9 +57,10 @@ async def test_walk_on_bus(rig: Rig) -> None:
         await board.stop()
         await board.disable()
         stats = board.stats
-    if rig.board is not None:  # a host pause longer than the watchdog halts the walk
-        assert rig.board.watchdog_trips == 0, (
-            f"watchdog tripped: set-points {rig.board.last_watchdog_delay_s} s apart")
+    if rig.board is not None:  # the board stopped on its own: the host was late
+        assert rig.board.watchdog_trips == 0 and rig.board.underruns == 0, (
+            f"board stopped itself: host silent {rig.board.last_watchdog_delay_s} s, "
+            f"{rig.board.underruns} underruns")
     seq = np.concatenate([b.seq for b in batches])
     time_s = np.concatenate([b.time_s for b in batches])
     alpha = np.concatenate([b.alpha_rad for b in batches])
