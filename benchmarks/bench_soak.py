@@ -181,6 +181,8 @@ async def _random_commands(axis: Axis, rng: random.Random, figures: SoakFigures)
         await asyncio.sleep(rng.uniform(*COMMAND_PERIOD_S))
         choice = rng.random()
         position = axis.live.position_m
+        if position is None:  # the encoder not read yet: the first move reads it
+            position = 0.0
         try:
             if choice < 0.55:
                 await axis.move(MoveParams(position_m=rng.uniform(-LIMIT_M, LIMIT_M),

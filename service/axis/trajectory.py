@@ -37,6 +37,8 @@ from piezo_ilc.service.errors import TrajectoryError
 
 FloatArray = npt.NDArray[np.float64]
 
+# The slowest landing: below it a landing is no landing (0).
+MIN_LANDING_HZ = 1e-3
 # A distance or a duration below this is nothing to plan (0.1 ppm of a cycle; 1 ns).
 DISTANCE_EPS_CYCLES = 1e-7
 DURATION_EPS_S = 1e-9
@@ -160,6 +162,12 @@ class Bounds:
         _check_range("the df/dt bound", self.max_rate_hz_per_s, MIN_STEP_RATE_HZ_PER_S,
                      MAX_RATE_HZ_PER_S, "Hz/s")
         _check_range("the landing frequency", self.landing_hz, 0.0, MAX_STEP_FREQUENCY_HZ, "Hz")
+        if 0.0 < self.landing_hz < MIN_LANDING_HZ:
+            # a landing this slow lasts less than a nanosecond: its ramp would vanish and the
+            # plan end short of rest
+            raise TrajectoryError(
+                f"the landing frequency {self.landing_hz!r} Hz must be finite and within 0 "
+                f"(no landing) or [{MIN_LANDING_HZ:g}, {MAX_STEP_FREQUENCY_HZ:g}] Hz")
         _check_range("the landing df/dt", self.landing_rate_hz_per_s, MIN_STEP_RATE_HZ_PER_S,
                      MAX_RATE_HZ_PER_S, "Hz/s")
 

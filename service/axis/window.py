@@ -184,16 +184,19 @@ class TrialRecorder:
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(t))):
             raise TrialDataError("telemetry batch holds non-finite alpha or time")
         d = self.direction
+        if self._start_alpha is None and t[-1] < self.not_before_s:
+            return False  # the trial's f is not on the board yet (it may walk the other way)
+        trimmed = False
+        if self._start_alpha is None and t[0] < self.not_before_s:
+            keep = int(np.searchsorted(t, self.not_before_s))
+            t, a, c = t[keep:], a[keep:], c[keep:]
+            q = None if q is None else q[keep:]
+            trimmed = True
         walked = d * a  # rising through the window, whichever way the mover walks
         if walked[0] < self._last_alpha - 1e-9 or np.any(np.diff(walked) < -1e-9):
             raise TrialDataError("alpha ran backwards inside a trial (unwrapped alpha expected)")
         self._last_alpha = float(walked[-1])
-        if self._start_alpha is None and t[-1] < self.not_before_s:
-            return False  # the trial's f is not on the board yet
-        if self._start_alpha is None and t[0] < self.not_before_s:
-            keep = int(np.searchsorted(t, self.not_before_s))
-            t, a, c, walked = t[keep:], a[keep:], c[keep:], walked[keep:]
-            q = None if q is None else q[keep:]
+        if trimmed:
             boundary = self._boundary
             if boundary is not None and math.isfinite(boundary) and walked[0] > d * boundary:
                 # the start angle passed before the f took effect: a lead-in from there

@@ -291,6 +291,9 @@ def _run(command: str, directory: Path, plan: Run) -> subprocess.CompletedProces
     link = directory / ".venv"
     if not link.exists():
         link.symlink_to(VENV, target_is_directory=True)
+    benchmarks = directory / "benchmarks"  # the docs run benchmarks from the checkout's root
+    if not benchmarks.exists():
+        benchmarks.symlink_to(VENV.parent / "benchmarks", target_is_directory=True)
     began = time.monotonic()
     run = subprocess.run(["bash", "-c", f"set -eo pipefail\n{command}"], cwd=directory,
                          env=_environment(directory), capture_output=True, text=True,

@@ -127,7 +127,9 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
         config = daemon_config(tmp_path, [actuator(
             "x", channel, node_id=NODE,
             campaign={"trials": TRIALS, "step_frequencies_hz": [10.0, 17.0],
-                      "cycles_per_trial": 5, "settle_s": 0.0})],
+                      "cycles_per_trial": 5, "settle_s": 0.0},
+            # ten forward campaigns walk about 6 mm: a travel that has room for them
+            operation={"min_position_m": -0.1, "max_position_m": 0.1})],
             learning_worker="thread")
         async with running_daemon(config) as (daemon, _):
             axis = daemon.axes["x"]
