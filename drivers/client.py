@@ -688,8 +688,9 @@ class BoardClient:
         self._bus_fault = None
         if restarted:
             self._on_restart()
-        if status.queue is None or status.queue.protocol_version != PROTOCOL_VERSION:
-            self._protocol_mismatch(status)
+        if self.state is ClientState.CONNECTING and (
+                status.queue is None or status.queue.protocol_version != PROTOCOL_VERSION):
+            self._protocol_mismatch(status)  # refused at connect; later heartbeats are judged
             return
         if self.state in (ClientState.CONNECTING, ClientState.LOST):
             if self.state is ClientState.CONNECTING and self.motion_config is not None:

@@ -207,7 +207,9 @@ class FrameReceiver:
         if not fresh >= _HEARTBEAT_PARTS:
             self._counters.add("incomplete_heartbeats")  # a part lost: its last report stays
         self.fresh_banks = frozenset(b for b in range(TABLE_BANKS) if ("bank", b) in fresh)
-        queue_frame = self._queue if QUEUE_STATUS_ID in fresh else None
+        # like every part, a QUEUE_STATUS lost from one heartbeat keeps its last report;
+        # None only while none ever came (a version-2 board sends none)
+        queue_frame = self._queue
         queue = None if queue_frame is None else QueueStatus(
             queue_frame.protocol_version, queue_frame.queue_depth, queue_frame.hold_mode,
             queue_frame.last_refusal, queue_frame.queue_lead_s, queue_frame.segments_accepted,

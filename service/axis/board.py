@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezo_ilc.drivers.client import BoardClient
-from piezo_ilc.drivers.errors import BoardError, BusError
+from piezo_ilc.drivers.errors import BoardError, BusError, TableMismatch
 from piezo_ilc.drivers.estop import send_estop
 from piezo_ilc.drivers.motion_feed import TimedSegment, TrackedTarget
 from piezo_ilc.drivers.protocol import codec
@@ -182,6 +182,10 @@ class BoardSession(Protocol):
         """(board time [s], encoder counts) of the latest heartbeat (None before one)."""
         ...
 
+    def table_mismatch(self) -> TableMismatch | None:
+        """The mismatch the latest heartbeat shows (None: it reports what was activated)."""
+        ...
+
     @property
     def lead_s(self) -> float: ...
 
@@ -286,6 +290,9 @@ class ClientSession:
 
     def board_time_now(self) -> float:
         return self.client.board_time_now()
+
+    def table_mismatch(self) -> TableMismatch | None:
+        return self.client.table_mismatch
 
     def heartbeat_position(self) -> tuple[float, int] | None:
         status = self.client.status

@@ -661,6 +661,12 @@ class CampaignRunner:
                 async for chunk in stream:
                     if board.estop_latched():  # seen in the heartbeat, by whoever sent it
                         raise EStopLatched(ESTOP_LATCHED)
+                    # the latest heartbeat shows a selection the host did not activate (one
+                    # first seen before this window, still running): no sample of it is the
+                    # trial's, whatever a stream reported earlier
+                    mismatch = session.table_mismatch()
+                    if mismatch is not None:
+                        raise mismatch
                     done = recorder.feed(
                         chunk.time_s, chunk.alpha, chunk.counts, seq=chunk.seq, lost=chunk.lost
                     )

@@ -165,6 +165,9 @@ class FakeSession:
     def heartbeat_position(self) -> tuple[float, int] | None:
         return None  # no heartbeat: the encoder is not read
 
+    def table_mismatch(self) -> None:
+        return None
+
     def telemetry(self) -> _Stream:
         return _Stream(BoardLost("no heartbeat for 1 s"))
 
