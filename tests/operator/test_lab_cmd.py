@@ -233,14 +233,11 @@ def test_lab_then_the_documented_commands(tmp_path: Path) -> None:
         lab.stop()
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_sim_and_daemon_as_two_processes_on_a_loopback_bus(tmp_path: Path) -> None:
-    """The recipe of docs/operator.md, "Two processes": sim serves the bus, daemon joins."""
+def _two_process_config(tmp_path: Path, extra: str = "") -> tuple[int, str, Path]:
+    """(bus port, Zenoh endpoint, daemon.toml) of the two-process recipe: one board, FD,
+    on the bus `sim --serve-bus` serves (free loopback ports)."""
     bus_port = free_tcp_port()
-    zenoh_port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    channel = f"ws://127.0.0.1:{bus_port}/"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = tmp_path / "daemon.toml"
     config.write_text(f"""
 log_level = "WARNING"
@@ -254,9 +251,18 @@ node_id = 1
 fd = true
 [actuators.bus]
 interface = "remote"
-channel = "{channel}"
+channel = "ws://127.0.0.1:{bus_port}/"
 fd = true
-""")
+{extra}""")
+    return bus_port, endpoint, config
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_sim_and_daemon_as_two_processes_on_a_loopback_bus(tmp_path: Path) -> None:
+    """The recipe of docs/operator.md, "Two processes": sim serves the bus, daemon joins."""
+    bus_port, endpoint, config = _two_process_config(tmp_path)
+    channel = f"ws://127.0.0.1:{bus_port}/"
     with started(["sim", "--serve-bus", str(bus_port), "--node-id", "1", "--fd"],
                  "sim board ready") as sim:
         assert any(f"channel {channel}" in line for line in sim.seen), sim.seen
@@ -293,24 +299,7 @@ def test_sigstop_of_the_daemon_mid_jog_is_the_boards_controlled_stop(tmp_path: P
     """A host stall longer than the lead, for real: the daemon process stopped (SIGSTOP)
     for 1.5 s while the board, in its own process, walks a jog. The board ramps down on
     its own (UNDERRUN), the status names it after SIGCONT, and the daemon goes on."""
-    bus_port = free_tcp_port()
-    zenoh_port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    config = tmp_path / "daemon.toml"
-    config.write_text(f"""
-log_level = "WARNING"
-[ledger]
-path = "{tmp_path / 'ledger.sqlite3'}"
-[zenoh]
-listen = ["{endpoint}"]
-[[actuators]]
-name = "x"
-node_id = 1
-fd = true
-[actuators.bus]
-interface = "remote"
-channel = "ws://127.0.0.1:{bus_port}/"
-fd = true
+    bus_port, endpoint, config = _two_process_config(tmp_path, """
 [actuators.operation]
 learning = false
 following_error_limit_m = 5e-6
