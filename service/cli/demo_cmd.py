@@ -52,7 +52,7 @@ EXIT_USAGE = 2  # an option the embedded configuration refuses, or the endpoint 
 
 
 def register(subparsers: Any) -> None:
-    from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+    from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 
     text = "simulated board + daemon + Zenoh on loopback + default campaign + report"
     parser = subparsers.add_parser("demo", help=text, description=text)
@@ -130,7 +130,7 @@ def entry_point() -> str:
 
 def watch_command(endpoint: str) -> str:
     """The line to paste in another terminal to watch this demo."""
-    from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+    from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 
     command = f"{entry_point()} watch"
     return command if endpoint == DEFAULT_ENDPOINT else f"{command} --connect {endpoint}"

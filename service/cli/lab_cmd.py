@@ -90,7 +90,7 @@ def entry_point() -> list[str]:
 
 def try_next(config: DaemonConfig) -> list[str]:
     """The commands to try next, ready to paste (with --connect off the default)."""
-    from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+    from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 
     command = shlex.join(entry_point())
     listen = config.zenoh.listen

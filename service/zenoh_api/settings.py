@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 
 # Zenoh endpoints look like "<protocol>/<address>" (tcp/127.0.0.1:7447, tls/host:7447,
 # quic/..., unixsock-stream/...); checked here so a typo fails at load time, not at open.

@@ -26,7 +26,7 @@ from piezo_ilc.service.cli.demo_cmd import (
 from piezo_ilc.service.cli.main import build_parser, main
 from piezo_ilc.service.cli.watch_cmd import LiveView
 from piezo_ilc.service.report import load_report_data
-from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT
+from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 from tests.conftest import free_tcp_port
 from tests.operator.rig import REPO
 

@@ -9,10 +9,11 @@ import pytest
 import zenoh
 from pydantic import ValidationError
 
+from piezo_ilc.service.zenoh_api.endpoints import DEFAULT_ENDPOINT
 from piezo_ilc.service.zenoh_api.errors import DaemonUnreachable, ZenohConfigError
 from piezo_ilc.service.zenoh_api.keys import KeySpace, check_actuator_name
 from piezo_ilc.service.zenoh_api.session import SessionRole, open_session, zenoh_config
-from piezo_ilc.service.zenoh_api.settings import DEFAULT_ENDPOINT, ZenohSettings
+from piezo_ilc.service.zenoh_api.settings import ZenohSettings
 from tests.conftest import free_tcp_port
 
 
