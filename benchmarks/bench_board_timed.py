@@ -18,6 +18,7 @@ daemon, from learned tables:
    against the board's own record of its stops), duty (recorded / wall).
 4. E-stop mid-move: the query's time to the ESTOP frame on the bus (the virtual bus's own
    time stamp of the frame, taken as it is sent: a listener thread's wake-up is not in it).
+5. The same over Zenoh: a client's ``estop`` query on loopback TCP to the frame.
 
 Run: .venv/bin/python benchmarks/bench_board_timed.py [--moves N] [--load N|0] [--quiet-only]
 """
@@ -149,6 +150,12 @@ async def campaign(label: str) -> None:
     print(f"3. [{label}] the 20-trial campaign: ended {state} ({reason}); duty "
           f"{timing.recorded_s:.1f} s recorded in {timing.wall_s:.1f} s = "
           f"{timing.recorded_s / timing.wall_s:.1%}")
+    lags = sorted(timing.switch_lags_s)
+    print(f"   between windows: {len(timing.uploads_ahead_s)} next tables uploaded during a "
+          f"trial, {len(timing.updated_switches_s)} switched again after the update; window "
+          f"end -> next tables running (board time) median "
+          f"{1e3 * statistics.median(lags) if lags else math.nan:.0f} ms, max "
+          f"{1e3 * lags[-1] if lags else math.nan:.0f} ms, sum {sum(lags):.2f} s")
     print(f"   board's own stops {len(stops)}, windows refused for them "
           f"{refused_for_stops}, windows learned across one {across}")
     print("   f[Hz]  RMS(e)/floor  RMS(e_td)/floor  (the last visit of each)")
@@ -201,12 +208,80 @@ async def estop(label: str, count: int) -> None:
           f"{1e3 * max(latencies):.2f} ms (requirement 20 ms)")
 
 
+async def estop_over_zenoh(label: str, count: int) -> None:
+    """The operator's path: an ``estop`` query from a Zenoh client (loopback TCP) to the
+    daemon's surface, mid-move, to the ESTOP frame on the bus (the virtual bus's own time
+    stamp as the frame is sent, against ``time.time()`` just before the client's get)."""
+    import can
+
+    from piezo_ilc.drivers.protocol.constants import COMMAND_ID, Command, split_id
+    from piezo_ilc.service.api.models import MoveParams
+    from piezo_ilc.service.zenoh_api.client import OperatorClient
+    from piezo_ilc.service.zenoh_api.server import OperatorSurface
+    from piezo_ilc.service.zenoh_api.settings import ZenohSettings
+    from tests.conftest import free_tcp_port
+    from tests.daemon.operation_rig import seed_ledger
+    from tests.rig import actuator, boards, daemon_config, running_daemon, wait_for
+
+    from_get, from_arrival = [], []
+    for _ in range(count):
+        port = free_tcp_port()
+        with tempfile.TemporaryDirectory() as tmp, boards(1) as (channel, (b,)):
+            seed_ledger(Path(tmp) / "ledger.sqlite3")
+            config = daemon_config(Path(tmp), [actuator("x", channel, operation={
+                "min_position_m": -60e-6, "max_position_m": 60e-6})])
+            seen: list[tuple[float, float]] = []
+            listener = can.Bus(interface="virtual", channel=channel)
+
+            def on_frame(msg: can.Message, seen: list[tuple[float, float]] = seen) -> None:
+                base, _ = split_id(msg.arbitration_id)
+                if base == COMMAND_ID and msg.data and msg.data[0] == Command.ESTOP:
+                    seen.append((msg.timestamp, time.perf_counter()))
+
+            notifier = can.Notifier(listener, [on_frame], timeout=0.01)
+            try:
+                async with running_daemon(config) as (daemon, _):
+                    surface = OperatorSurface(daemon.axes, ZenohSettings(
+                        listen=[f"tcp/127.0.0.1:{port}"]))
+                    await surface.start()
+                    client = await asyncio.to_thread(OperatorClient, ZenohSettings(
+                        connect=[f"tcp/127.0.0.1:{port}"], listen=[]))
+                    try:
+                        axis = daemon.axes["x"]
+                        await axis.move(MoveParams(position_m=50e-6))
+                        await wait_for(lambda b=b: b.step_frequency_hz > 10.0, "walking", 10.0)
+
+                        def ask(client: OperatorClient = client) -> float:
+                            asked = time.time()
+                            client.command("x", "estop")
+                            return asked
+
+                        asked = await asyncio.to_thread(ask)
+                        await wait_for(lambda seen=seen: bool(seen), "ESTOP on the bus", 5.0)
+                        from_get.append(seen[0][0] - asked)
+                        [dispatch] = list(surface.estop_dispatches)
+                        # the listener thread's wake-up is in this one (an upper bound)
+                        from_arrival.append(seen[0][1] - dispatch.arrived_s)
+                    finally:
+                        await asyncio.to_thread(client.close)
+                        await surface.close()
+            finally:
+                notifier.stop()
+                listener.shutdown()
+    print(f"5. [{label}] e-stop over Zenoh mid-move ({count} runs): client's query -> ESTOP "
+          f"frame on the bus median {1e3 * statistics.median(from_get):.2f} ms, max "
+          f"{1e3 * max(from_get):.2f} ms; the query's arrival at the daemon -> frame seen "
+          f"median {1e3 * statistics.median(from_arrival):.2f} ms, max "
+          f"{1e3 * max(from_arrival):.2f} ms (requirement 20 ms)")
+
+
 async def condition(args: argparse.Namespace, label: str) -> None:
     await moves(args.moves, label)
     await stall(label)
     if not args.no_campaign:
         await campaign(label)
     await estop(label, args.estops)
+    await estop_over_zenoh(label, args.estops)
 
 
 def main() -> int:

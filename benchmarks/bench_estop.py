@@ -104,7 +104,9 @@ async def measure(sets: int = SETS, capacity: int | None = None) -> EstopOnTheBu
     with tempfile.TemporaryDirectory() as tmp, boards(NODE) as (channel, (board,)):
         config = daemon_config(Path(tmp), [actuator(
             "x", channel, node_id=NODE, autostart=True,
-            campaign={"trials": 50, "step_frequencies_hz": [10.0], "cycles_per_trial": 100})],
+            # back and forth: a campaign that stays inside the soft limits (±1 mm)
+            campaign={"trials": 50, "step_frequencies_hz": [10.0, -10.0],
+                      "cycles_per_trial": 100})],
             learning_worker="thread")
         listener_bus = can.Bus(interface="virtual", channel=channel)
         stamp = EstopStamp()

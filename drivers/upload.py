@@ -91,6 +91,9 @@ class TableUploader:
         self._planned: PlannedUpload | None = None
         self._confirmation: asyncio.Future[BoardStatus] | None = None
         self._accepted_at = 0.0
+        # every fail() (restart, loss, e-stop) counted: a retry never crosses one
+        self._failures = 0
+        self._last_failure: BoardError | None = None
 
     @property
     def frames_sent(self) -> int:
@@ -104,6 +107,7 @@ class TableUploader:
         Raises UploadRejected with the board's status and CRC, UploadNotConfirmed,
         BoardTimeout, BoardReset, BoardLost.
         """
+        failures = self._failures
         for attempt in range(1, UPLOAD_ATTEMPTS + 1):
             try:
                 return await self._transfer_once(payload, planned)
@@ -116,6 +120,10 @@ class TableUploader:
                 # the board's reception of the cut-off transfer ends with its own timeout;
                 # its INCOMPLETE verdict arrives while nothing is pending and is dropped
                 await asyncio.sleep(self._isotp_timeout_s + RETRY_MARGIN_S)
+                # a flow control that never came because the board restarted (or was lost,
+                # or e-stopped) meanwhile is that failure, not a slow peer: no retry
+                if self._failures != failures and self._last_failure is not None:
+                    raise self._last_failure from late
         raise AssertionError("unreachable")  # pragma: no cover
 
     async def _transfer_once(self, payload: bytes, planned: PlannedUpload) -> UploadResult:
@@ -231,7 +239,10 @@ class TableUploader:
             future.set_exception(_LateFlowControl(f"board stopped answering ({error})"))
 
     def fail(self, error: BoardError) -> None:
-        """End the transfer in flight, if any, with ``error``."""
+        """End the transfer in flight, if any, with ``error`` (also one waiting to be
+        retried)."""
+        self._failures += 1
+        self._last_failure = error
         for future in (self._pending, self._confirmation):
             if future is not None and not future.done():
                 future.set_exception(error)

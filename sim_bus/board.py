@@ -255,6 +255,9 @@ class SimulatedBoard:
             collections.deque(maxlen=RECORDS_KEPT))
         self.selection_log: collections.deque[tuple[int, int]] = collections.deque(
             maxlen=RECORDS_KEPT)
+        # (board sample index, bank, CRC) of every upload the board accepted
+        self.upload_log: collections.deque[tuple[int, int, int]] = collections.deque(
+            maxlen=RECORDS_KEPT)
         self.send_errors = 0
         self.overruns = 0
         self.uploads_accepted = 0
@@ -654,6 +657,7 @@ class SimulatedBoard:
             transfer.codes.astype(np.float64) * (v_full / DAC_CODE_MAX),
             BankContent(transfer.crc32, transfer.knot_code))
         self.uploads_accepted += 1
+        self.upload_log.append((self.sample_index, transfer.bank, transfer.crc32))
         return codec.UploadResultFrame(UploadStatus.ACCEPTED, transfer.bank,
                                        transfer.table_length, transfer.crc32)
 

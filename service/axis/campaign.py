@@ -90,6 +90,11 @@ class FAlphaProfile:
         return self.segments[0].direction
 
     @property
+    def steady(self) -> bool:
+        """One constant f_alpha throughout."""
+        return len(self.segments) == 1 and self.initial_hz == self.final_hz
+
+    @property
     def mean_hz(self) -> float:
         """Time-averaged f_alpha, signed (cycles per second of the whole profile)."""
         return self.direction * self.cycles / self.duration_s

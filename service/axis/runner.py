@@ -125,8 +125,13 @@ class CampaignTiming:
     learning_s: list[float] = field(default_factory=list)  # trial end -> committed, adopted
     learn_s: list[float] = field(default_factory=list)  # of which in the learning worker
     commit_s: list[float] = field(default_factory=list)  # of which the ledger transaction
-    uploads_s: list[float] = field(default_factory=list)
+    uploads_s: list[float] = field(default_factory=list)  # on the way between windows
+    uploads_ahead_s: list[float] = field(default_factory=list)  # during a trial (not lost)
     boundary_waits_s: list[float] = field(default_factory=list)  # upload done -> switched
+    # the update changed the next trial's tables: switched again after it was learned
+    updated_switches_s: list[float] = field(default_factory=list)
+    # walking through: board time from a window's end to where the next tables took over
+    switch_lags_s: list[float] = field(default_factory=list)
 
     @property
     def wall_s(self) -> float:
@@ -143,7 +148,10 @@ class CampaignTiming:
             "learn_s": round(sum(self.learn_s), 3),
             "commit_s": round(sum(self.commit_s), 3),
             "uploads_s": round(sum(self.uploads_s), 3),
+            "uploads_ahead_s": round(sum(self.uploads_ahead_s), 3),
             "boundary_waits_s": round(sum(self.boundary_waits_s), 3),
+            "switch_lags_s": round(sum(self.switch_lags_s), 3),
+            "updated_switches": len(self.updated_switches_s),
         }
 
 
@@ -540,13 +548,21 @@ class CampaignRunner:
                         continue
                 started = time.time()
                 between = self._between_hz(plan, campaign.trial_count)
+                # walking through from a steady trial (no knot switches of its own), the
+                # next trial's tables go into the free banks while it runs
+                ahead = (self._switching.upload_ahead(session, between, plan.index)
+                         if between != 0.0 and plan.profile.steady else None)
                 try:
                     data = await self._run_trial(session, plan, stream, start, between)
                 except TableMismatch as exc:
+                    await cancel_and_wait(ahead, f"{self.config.name}: upload ahead")
                     _closed(stream)
                     stream, start = None, None  # the tables are made sure of again
                     await self._table_mismatch(plan, exc)
                     continue
+                except BaseException:
+                    await cancel_and_wait(ahead, f"{self.config.name}: upload ahead")
+                    raise
                 self._mismatches = 0
                 ran_crc = self._board.running_crc  # checked against the heartbeat at the end
                 _closed(stream)
@@ -555,7 +571,12 @@ class CampaignRunner:
                 if between != 0.0:
                     stream = session.telemetry()
                 start = await self._learn_and_switch(session, campaign, plan, data, started,
-                                                     walking=between != 0.0, ran_crc=ran_crc)
+                                                     walking=between != 0.0, ran_crc=ran_crc,
+                                                     uploaded_ahead=ahead)
+                if between != 0.0 and start is not None and math.isfinite(start):
+                    end = data.start_alpha + data.direction * TWO_PI * data.cycles
+                    self.timing.switch_lags_s.append(
+                        data.direction * (start - end) / (TWO_PI * abs(between)))
                 if self._settings.settle_s > 0.0 and self._trial_index < campaign.trial_count:
                     self._stand()
                     await asyncio.sleep(self._settings.settle_s)
@@ -571,6 +592,7 @@ class CampaignRunner:
         started_unix_s: float,
         walking: bool,
         ran_crc: int | None,
+        uploaded_ahead: asyncio.Task[None] | None = None,
     ) -> float | None:
         """Learn from the trial and commit it, walking on while the next trial's tables go
         in (``switching.TrialSwitching``); count it. Returns where the next trial may start
@@ -589,7 +611,7 @@ class CampaignRunner:
             return self._finishes_campaign(judged)
 
         between = await self._switching.learn_and_switch(session, judge, walking, next_hz,
-                                                         index)
+                                                         index, uploaded_ahead)
         closed = between.closed
         self.timing.learning_s.append(time.monotonic() - began)
         self.timing.learn_s.append(closed.learn_s)
@@ -630,7 +652,7 @@ class CampaignRunner:
         if not board.enabled:
             await session.enable()
             board.enabled = True
-        steady = profile.initial_hz == profile.final_hz and len(profile.segments) == 1
+        steady = profile.steady
         profile_start_s: float | None = None
         if not steady:
             # a varying profile is queued on the board whole, from lead ahead: it runs on

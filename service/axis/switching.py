@@ -25,6 +25,7 @@ Bookkeeping that follows the board (issue 18):
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 import weakref
 from collections.abc import Awaitable, Callable
@@ -200,7 +201,9 @@ class SwitchTiming(Protocol):
     """Where a campaign's switching time goes (``runner.CampaignTiming``)."""
 
     uploads_s: list[float]
+    uploads_ahead_s: list[float]
     boundary_waits_s: list[float]
+    updated_switches_s: list[float]
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,28 @@ class TrialSwitching:
         self._switch_alpha = switch_alpha
         self._on_uploading = on_uploading
 
+    def upload_ahead(self, session: BoardSession, next_hz: float,
+                     trial_index: int) -> asyncio.Task[None] | None:
+        """While a steady trial runs, write the next trial's tables (the model's before the
+        update) into banks the board does not run, so that the early switch at the trial's
+        end is a selection alone: the upload's time is not lost walking on between the
+        windows. None when the board runs them already. The holder passes the task to
+        ``learn_and_switch``, or cancels it when the trial fails."""
+        if not self._switcher.needed(next_hz):
+            return None
+
+        async def upload() -> None:
+            began = time.monotonic()
+            try:
+                await self._switcher.upload(session, next_hz)
+            except UploadRejected:
+                return  # the early switch asks again, and pauses on a refusal
+            self._timing().uploads_ahead_s.append(time.monotonic() - began)
+
+        return spawn(upload(), f"axis-{self.name}-upload-ahead",
+                     f"{self.name}: tables of {next_hz:g} Hz uploaded during trial "
+                     f"{trial_index}")
+
     async def learn_and_switch(
         self,
         session: BoardSession,
@@ -251,9 +276,11 @@ class TrialSwitching:
         walking: bool,
         next_hz: float | None,
         trial_index: int,
+        uploaded_ahead: asyncio.Task[None] | None = None,
     ) -> BetweenTrials:
         """Judge the trial (``judge``) and commit it; walking on (``next_hz``: the next
-        trial's first f, None when none follows), switch the next trial's tables in."""
+        trial's first f, None when none follows), switch the next trial's tables in
+        (``uploaded_ahead``: their upload during the trial, ``upload_ahead``)."""
         switcher = self._switcher
         following = next_hz is not None
         early: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None
@@ -261,12 +288,16 @@ class TrialSwitching:
         # learned from: a trial updates the knots it walked at, so they are usually the
         # new model's too, and the next window's lead-in then runs meanwhile.
         if walking and next_hz is not None and switcher.needed(next_hz):
-            early = spawn(self.switch_walking(session, next_hz), f"axis-{self.name}-early-switch",
+            early = spawn(self._early_switch(session, next_hz, uploaded_ahead),
+                          f"axis-{self.name}-early-switch",
                           f"{self.name}: early switch to the tables of {next_hz:g} Hz")
+        else:
+            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead (not needed)")
         try:
             judged = await judge()
         except BaseException:
             await cancel_and_wait(early, f"{self.name}: early switch (trial not judged)")
+            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead")
             raise
         commit = spawn(self._books.commit(judged), f"axis-{self.name}-commit",
                        f"{self.name}: commit of trial {trial_index}")
@@ -284,7 +315,9 @@ class TrialSwitching:
                 ):
                     changed = True
                     self._on_uploading()
+                    began = time.monotonic()
                     updated_switch = await self.switch_walking(session, next_hz, state)
+                    self._timing().updated_switches_s.append(time.monotonic() - began)
             except BOARD_FAULTS as exc:
                 board_error = exc  # the commit completes all the same (below)
             closed = await commit
@@ -292,6 +325,7 @@ class TrialSwitching:
             # cancelled (stop, e-stop) or the ledger failed: a commit under way finishes
             # in its thread; the next start re-reads the ledger (prepare_campaign)
             await cancel_and_wait(early, f"{self.name}: early switch")
+            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead")
             await cancel_and_wait(commit, f"{self.name}: commit of trial {trial_index}")
             raise
         if updated_switch is not None:  # its state is committed now: its id is known
@@ -306,6 +340,16 @@ class TrialSwitching:
         if walking and following and next_hz is not None and not switcher.needed(next_hz):
             return BetweenTrials(closed, FIRST_SAMPLE)  # the same tables: start at once
         return BetweenTrials(closed, None)
+
+    async def _early_switch(
+        self, session: BoardSession, next_hz: float, uploaded_ahead: asyncio.Task[None] | None,
+    ) -> tuple[Prepared, BankSwitch] | None:
+        """The early switch, once the upload ahead (if any) is done: a board fault there
+        is the switch's own to meet again (it re-plans from the heartbeat)."""
+        if uploaded_ahead is not None:
+            with contextlib.suppress(*BOARD_FAULTS):
+                await uploaded_ahead
+        return await self.switch_walking(session, next_hz)
 
     async def switch_walking(
         self, session: BoardSession, step_frequency_hz: float,

@@ -112,6 +112,10 @@ async def test_board_reset_during_upload_fails_the_upload_and_a_retry_succeeds()
         assert sim is not None
         async with BoardClient(rig.transport, rig.node_id) as board:
             await board.clear_fault()  # clears POWER_ON, so the restart is visible
+            # ... once a heartbeat has shown it cleared (a young board's clock cannot go
+            # back far enough to show a restart)
+            await wait_until(lambda: board.status is not None
+                             and FaultFlag.POWER_ON not in board.status.fault_flags)
             codes = reference_codes(4096)  # 4685 classic frames
             start = board.isotp_frames_sent
             upload = asyncio.create_task(board.upload_tables(codes))

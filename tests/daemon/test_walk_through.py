@@ -3,6 +3,7 @@ over, the next tables learned and switched in while the board walks."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -69,3 +70,49 @@ async def test_a_campaign_walks_through_its_trials(tmp_path: Path) -> None:
     print(f"\nslowest f_alpha between the first and last sample of the campaign: "
           f"{slowest_hz:.1f} Hz; recorded {timing.recorded_s:.2f} s of {timing.wall_s:.2f} s "
           f"({timing.recorded_s / timing.wall_s:.1%})")
+
+
+@pytest.mark.timeout(120)
+async def test_the_next_trials_tables_are_uploaded_while_a_trial_runs(tmp_path: Path) -> None:
+    """Walking through, the next trial's tables (the model's before the update) go into
+    free banks during the trial: the switch after a window is a selection alone, judged
+    from the board's own upload and selection records."""
+    with boards(1) as (channel, (board,)):
+        config = daemon_config(tmp_path, [actuator("x", channel, campaign={
+            "trials": 8, "step_frequencies_hz": [1.0, 10.0, 21.0, 17.0],
+            "cycles_per_trial": None, "min_duration_s": 0.5, "settle_s": 0.0})],
+            learning_worker="thread")
+        async with running_daemon(config) as (daemon, recorder):
+            axis = daemon.axes["x"]
+            await axis.start()
+            await wait_for(lambda: axis.state is AxisState.IDLE and not axis.task_running,
+                           "campaign finished", 90.0)
+            timing = axis.campaign_timing
+        uploads = list(board.upload_log)
+        took_over = [(first, banks) for (first, _), (banks, _, _) in
+                     zip(board.selection_log, board.bank_switches, strict=True)]
+    assert [t.update_applied for t in recorder.trials] == [True] * 8
+    ledger = Ledger(tmp_path / "ledger.sqlite3", read_only=True)
+    try:
+        raws = [ledger.raw_samples(row.id) for row in ledger.trial_rows("x")]
+    finally:
+        ledger.close()
+    windows = [(round(r.time_s[0] * 1e4), round(r.time_s[-1] * 1e4)) for r in raws if r]
+    assert len(windows) == 8
+    ahead, on_the_way = 0, 0
+    for (_, end), (next_start, _) in itertools.pairwise(windows):
+        between = [(first, banks) for first, banks in took_over if end < first <= next_start]
+        if not between:
+            continue  # the next trial ran the tables already selected
+        first, banks = between[0]
+        written = [at for at, bank, _ in uploads if bank in banks and at <= first]
+        if written and max(written) <= end:
+            ahead += 1
+        else:
+            on_the_way += 1
+    print(f"\nswitches after a window: {ahead} uploaded during the trial, {on_the_way} on "
+          f"the way; uploads ahead {len(timing.uploads_ahead_s)}, switched again after the "
+          f"update {len(timing.updated_switches_s)}; recorded {timing.recorded_s:.2f} s of "
+          f"{timing.wall_s:.2f} s ({timing.recorded_s / timing.wall_s:.1%})")
+    assert ahead >= 2
+    assert ahead == len(timing.uploads_ahead_s)
