@@ -174,6 +174,8 @@ class Axis:
         self.frame = PositionFrame(config.metres_per_count)
         self.operation.frame = self.frame
         self.board.on_adopt = self._board_read
+        # (session, the board restarts it had seen) at the last read of the encoder
+        self._restarts_seen: tuple[BoardSession, int] | None = None
         self._task: asyncio.Task[None] | None = None
         self._operating = False  # the task is the operation's
         self._command_lock = asyncio.Lock()
@@ -302,10 +304,17 @@ class Axis:
         self._sync_frame()
 
     def _board_read(self, session: BoardSession) -> None:
-        """A new session's first heartbeat: the encoder read, the frame checked against it."""
+        """A new session's first heartbeat, or a command's look at the latest: the encoder
+        read, the frame checked against it (and against the restarts the session saw)."""
         read = session.heartbeat_position()
         if read is not None:
-            self.frame.board_read(read[0])
+            restarts = session.board_restarts()
+            last = self._restarts_seen
+            restarted = last is not None and last[0] is session and restarts > last[1]
+            self._restarts_seen = (session, restarts)
+            # void stays void until `zero`: a restart is not undone by the clock running on
+            if self.frame.known or self.frame.void_reason is None:
+                self.frame.board_read(read[0], restarted=restarted)
             self._sync_frame()
             self.live.machine_position_m = read[1] * self.config.metres_per_count
             self.live.position_m = (self.frame.user_m(self.live.machine_position_m)

@@ -182,6 +182,11 @@ class BoardSession(Protocol):
         """(board time [s], encoder counts) of the latest heartbeat (None before one)."""
         ...
 
+    def board_restarts(self) -> int:
+        """Restarts of the board this session has seen (its clock went back, POWER_ON
+        came again): each voids the user's zero."""
+        ...
+
     def table_mismatch(self) -> TableMismatch | None:
         """The mismatch the latest heartbeat shows (None: it reports what was activated)."""
         ...
@@ -297,6 +302,9 @@ class ClientSession:
     def heartbeat_position(self) -> tuple[float, int] | None:
         status = self.client.status
         return None if status is None else (status.time, status.position_counts)
+
+    def board_restarts(self) -> int:
+        return self.client.stats.board_resets
 
     @property
     def lead_s(self) -> float:

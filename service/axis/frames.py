@@ -50,9 +50,17 @@ class PositionFrame:
     def offset_m(self) -> float:
         return 0.0 if self.zero is None else self.zero.counts * self.metres_per_count
 
-    def board_read(self, board_time_s: float) -> None:
-        """The board's encoder was read at ``board_time_s`` (a heartbeat of a new session)."""
+    def board_read(self, board_time_s: float, restarted: bool = False) -> None:
+        """The board's encoder was read at ``board_time_s``; ``restarted``: the session saw
+        the board restart since the last read (its clock alone says so only while it is
+        still earlier than at the zero)."""
         zero = self.zero
+        if zero is not None and restarted:
+            self.known = False
+            self.void_reason = (
+                "position unknown: the board restarted since `zero` (its encoder counts "
+                "from power-up again): zero the axis again")
+            return
         if zero is not None and board_time_s < zero.board_time_s:
             self.known = False
             self.void_reason = (

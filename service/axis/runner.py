@@ -30,14 +30,17 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
 
+import numpy as np
+
 from piezo_ilc.drivers.errors import TableMismatch, UploadRejected
 from piezo_ilc.drivers.motion_feed import TimedSegment
-from piezo_ilc.drivers.protocol.constants import SAMPLE_RATE_HZ
+from piezo_ilc.drivers.protocol.constants import ALPHA_SCALE_RAD, SAMPLE_RATE_HZ
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import SetParams
 from piezo_ilc.service.axis.board import (
     BOARD_FAULTS,
     AxisBoard,
+    BankSwitch,
     BoardSession,
     TelemetryStream,
     bounded,
@@ -53,7 +56,12 @@ from piezo_ilc.service.axis.divergence import DivergenceGuard
 from piezo_ilc.service.axis.learning import LearningLink
 from piezo_ilc.service.axis.live import LiveValues, TelemetryPublisher
 from piezo_ilc.service.axis.recovery import Backoff, RecoveryPolicy
-from piezo_ilc.service.axis.switching import TableSwitcher, TrialSwitching
+from piezo_ilc.service.axis.switching import (
+    Prepared,
+    SwitchAhead,
+    TableSwitcher,
+    TrialSwitching,
+)
 from piezo_ilc.service.axis.tasks import cancel_and_wait, failure_of
 from piezo_ilc.service.axis.verdict import Verdict
 from piezo_ilc.service.axis.window import FIRST_SAMPLE, TWO_PI, TrialData, TrialRecorder
@@ -89,6 +97,9 @@ LEAD_IN_CYCLES = 0.25  # from standing
 # close: inside the motion lead's reach, early enough for a loaded host (0.5 s).
 SCHEDULE_AHEAD_S = 0.5
 SWITCH_LEAD_IN_CYCLES = 0.2  # after new tables took over while walking
+# A selection made for the end of a window takes over this far beyond its end α: two wire
+# units of α, so no sample of the window (α at or before its end) runs the new tables.
+SWITCH_PAST_END_RAD = 2.0 * ALPHA_SCALE_RAD
 ESTOP_LATCHED = (
     "the board's e-stop is latched (sent by this daemon or another node); the daemon does "
     "not clear it: clear_fault, then start"
@@ -528,6 +539,7 @@ class CampaignRunner:
         # tables did not change, with the first sample after the last trial.
         stream: TelemetryStream | None = None
         start: float | None = None  # None: the tables still have to be made sure of
+        carried: TelemetryBatch | None = None  # the last window's samples after its end
         try:
             while self._trial_index < campaign.trial_count:
                 session = await self._connect()
@@ -549,30 +561,35 @@ class CampaignRunner:
                 started = time.time()
                 between = self._between_hz(plan, campaign.trial_count)
                 # walking through from a steady trial (no knot switches of its own), the
-                # next trial's tables go into the free banks while it runs
-                ahead = (self._switching.upload_ahead(session, between, plan.index)
+                # next trial's tables go into the free banks while it runs and are selected
+                # for the α where its window ends
+                ahead = (self._switching.switch_ahead(session, between, plan.index)
                          if between != 0.0 and plan.profile.steady else None)
+                ran_crc = self._board.running_crc  # a steady trial's, all through
                 try:
-                    data = await self._run_trial(session, plan, stream, start, between)
+                    data, tail = await self._run_trial(session, plan, stream, start, between,
+                                                       ahead, carried)
                 except TableMismatch as exc:
-                    await cancel_and_wait(ahead, f"{self.config.name}: upload ahead")
+                    await _cancelled(ahead, f"{self.config.name}: switch ahead")
                     _closed(stream)
-                    stream, start = None, None  # the tables are made sure of again
+                    stream, start, carried = None, None, None  # tables made sure of again
                     await self._table_mismatch(plan, exc)
                     continue
                 except BaseException:
-                    await cancel_and_wait(ahead, f"{self.config.name}: upload ahead")
+                    await _cancelled(ahead, f"{self.config.name}: switch ahead")
                     raise
                 self._mismatches = 0
-                ran_crc = self._board.running_crc  # checked against the heartbeat at the end
+                if ahead is None:  # knot switches during the trial: the last one confirmed
+                    ran_crc = self._board.running_crc  # (checked against the heartbeat)
                 _closed(stream)
-                stream, start = None, None
+                stream, start, carried = None, None, None
                 self.timing.recorded_s += data.duration_s
                 if between != 0.0:
-                    stream = session.telemetry()
-                start = await self._learn_and_switch(session, campaign, plan, data, started,
-                                                     walking=between != 0.0, ran_crc=ran_crc,
-                                                     uploaded_ahead=ahead)
+                    # the next window may start inside the samples after this one's end
+                    stream, carried = session.telemetry(), tail
+                start = await self._learn_and_switch(
+                    session, campaign, plan, data, started, walking=between != 0.0,
+                    ran_crc=ran_crc, switched_ahead=None if ahead is None else ahead.task)
                 if between != 0.0 and start is not None and math.isfinite(start):
                     end = data.start_alpha + data.direction * TWO_PI * data.cycles
                     self.timing.switch_lags_s.append(
@@ -592,7 +609,7 @@ class CampaignRunner:
         started_unix_s: float,
         walking: bool,
         ran_crc: int | None,
-        uploaded_ahead: asyncio.Task[None] | None = None,
+        switched_ahead: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None,
     ) -> float | None:
         """Learn from the trial and commit it, walking on while the next trial's tables go
         in (``switching.TrialSwitching``); count it. Returns where the next trial may start
@@ -611,7 +628,7 @@ class CampaignRunner:
             return self._finishes_campaign(judged)
 
         between = await self._switching.learn_and_switch(session, judge, walking, next_hz,
-                                                         index, uploaded_ahead)
+                                                         index, switched_ahead)
         closed = between.closed
         self.timing.learning_s.append(time.monotonic() - began)
         self.timing.learn_s.append(closed.learn_s)
@@ -634,8 +651,13 @@ class CampaignRunner:
         stream: TelemetryStream,
         start_alpha: float,
         after_hz: float,
-    ) -> TrialData:
-        """Record the trial from ``start_alpha`` on; leave the board at ``after_hz``."""
+        ahead: SwitchAhead | None = None,
+        carried: TelemetryBatch | None = None,
+    ) -> tuple[TrialData, TelemetryBatch | None]:
+        """Record the trial from ``start_alpha`` on (``carried``: samples before the
+        stream's, published already); leave the board at ``after_hz`` and, with ``ahead``,
+        the next tables selected from the window's end. Returns the window and the samples
+        after its end in the batch that completed it."""
         self._events.phase(Phase.RUNNING)
         profile = plan.profile
         board = self._board
@@ -678,7 +700,11 @@ class CampaignRunner:
             self._observer,
             recorder,
         )
+        tail: TelemetryBatch | None = None
         try:
+            if carried is not None and len(carried):
+                recorder.feed(carried.time_s, carried.alpha_rad, carried.counts,
+                              seq=carried.seq, lost=0)
             async with asyncio.timeout(deadline_s):
                 async for chunk in stream:
                     if board.estop_latched():  # seen in the heartbeat, by whoever sent it
@@ -702,10 +728,11 @@ class CampaignRunner:
                             board.set_step_frequency(frequency)
                             if steady and after_hz != 0.0:  # the last trial walks on
                                 scheduled = self._schedule_after(recorder, chunk, frequency,
-                                                                 after_hz)
+                                                                 after_hz, ahead)
                         following = self._switching.follow(session, frequency, following)
                     publisher.feed(chunk, loop.time())
                     if done:
+                        tail = _after_window(chunk, recorder)
                         break
             # a knot switch that failed as the trial ended still ends it as a board fault
             failed = None if following is None else failure_of(following)
@@ -713,8 +740,9 @@ class CampaignRunner:
                 raise failed
             # the row will name the selection last confirmed; the heartbeat must agree
             # (a switch given up as the trial ended may have taken over after all)
+            # (or the next tables, selected for the window's end: none of its samples)
             reported = session.reported_crc()
-            if reported != board.running_crc:
+            if reported != board.running_crc and (ahead is None or reported != ahead.crc):
                 raise TableMismatch(board.running_crc or 0, reported or 0,
                                     session.running_selection())
         except TimeoutError as exc:
@@ -730,7 +758,7 @@ class CampaignRunner:
                     board.set_step_frequency(after_hz if recorder.done else 0.0)
             await cancel_and_wait(following, f"{self.config.name}: knot switch of trial "
                                              f"{plan.index}")
-        return recorder.result()
+        return recorder.result(), tail
 
     def _queue_profile(self, session: BoardSession, profile: FAlphaProfile) -> float:
         """Queue a varying f_α profile from ``lead`` ahead, then walk on at its last f
@@ -749,10 +777,12 @@ class CampaignRunner:
         return start_s
 
     def _schedule_after(self, recorder: TrialRecorder, chunk: TelemetryBatch,
-                        frequency_hz: float, after_hz: float) -> bool:
+                        frequency_hz: float, after_hz: float,
+                        ahead: SwitchAhead | None = None) -> bool:
         """Queue ``after_hz`` for the board time the steady trial's window ends, once that
         is within the lead (walking through: the board changes f exactly there, no time
-        at the old f is lost); True once queued."""
+        at the old f is lost), and release ``ahead``'s selection for just beyond the
+        window's end α; True once queued."""
         end_alpha, now = recorder.end_alpha, self._board.board_time_now()
         if end_alpha is None or now is None or frequency_hz == 0.0:
             return False
@@ -761,6 +791,8 @@ class CampaignRunner:
         if end_s - now > SCHEDULE_AHEAD_S:
             return False
         self._board.set_step_frequency(after_hz, at_time_s=end_s)
+        if ahead is not None:
+            ahead.release(end_alpha + recorder.direction * SWITCH_PAST_END_RAD, end_s - now)
         return True
 
     async def _table_mismatch(self, plan: TrialPlan, exc: TableMismatch) -> None:
@@ -811,6 +843,27 @@ class CampaignRunner:
             return False
         await self._pause(f"board back after {reason}; resume to continue")
         return True
+
+
+def _after_window(chunk: TelemetryBatch, recorder: TrialRecorder) -> TelemetryBatch | None:
+    """The samples of ``chunk`` beyond the finished window's end α (None: none)."""
+    end = recorder.end_alpha
+    if end is None:
+        return None
+    d = recorder.direction
+    beyond = np.flatnonzero(d * chunk.alpha_rad > d * end)
+    if beyond.size == 0:
+        return None
+    k = int(beyond[0])
+    return TelemetryBatch(chunk.seq[k:], chunk.time_s[k:], chunk.alpha_rad[k:],
+                          chunk.counts[k:], 0)
+
+
+async def _cancelled(ahead: SwitchAhead | None, context: str) -> None:
+    """End a switch ahead whose trial failed (a selection it sent stays the board's: a
+    board that stops walking takes it over at once, and the heartbeat shows it)."""
+    if ahead is not None:
+        await cancel_and_wait(ahead.task, context)
 
 
 def _closed(stream: TelemetryStream | None) -> None:

@@ -25,7 +25,6 @@ Bookkeeping that follows the board (issue 18):
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 import weakref
 from collections.abc import Awaitable, Callable
@@ -197,6 +196,25 @@ class TableSwitcher:
         return await self.switch(session, prepared, at_alpha_rad)
 
 
+@dataclass
+class SwitchAhead:
+    """The early switch of a steady trial, made during it (``TrialSwitching.switch_ahead``):
+    its tables go in at once, the selection waits for ``release`` (the α where the window
+    ends, and the board time to reach it); ``crc`` is the selection the board may run from
+    that α on, once it was sent."""
+
+    released: asyncio.Future[float]
+    task: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None
+    crc: int | None = None
+    reach_s: float = 0.0
+
+    def release(self, at_alpha_rad: float, reach_s: float) -> None:
+        """Select at ``at_alpha_rad``, which the board reaches in about ``reach_s``."""
+        if not self.released.done():
+            self.reach_s = max(0.0, reach_s)
+            self.released.set_result(at_alpha_rad)
+
+
 class SwitchTiming(Protocol):
     """Where a campaign's switching time goes (``runner.CampaignTiming``)."""
 
@@ -247,27 +265,39 @@ class TrialSwitching:
         self._switch_alpha = switch_alpha
         self._on_uploading = on_uploading
 
-    def upload_ahead(self, session: BoardSession, next_hz: float,
-                     trial_index: int) -> asyncio.Task[None] | None:
+    def switch_ahead(self, session: BoardSession, next_hz: float,
+                     trial_index: int) -> SwitchAhead | None:
         """While a steady trial runs, write the next trial's tables (the model's before the
-        update) into banks the board does not run, so that the early switch at the trial's
-        end is a selection alone: the upload's time is not lost walking on between the
-        windows. None when the board runs them already. The holder passes the task to
-        ``learn_and_switch``, or cancels it when the trial fails."""
+        update) into banks the board does not run, and select them for the α where the
+        window ends (``SwitchAhead.release``): the switch after the window is the board's,
+        on its own clock, with nothing lost to the upload or to the host's reaction. None
+        when the board runs them already. The holder passes ``SwitchAhead.task`` to
+        ``learn_and_switch`` as the early switch, or cancels it when the trial fails."""
         if not self._switcher.needed(next_hz):
             return None
+        ahead = SwitchAhead(asyncio.get_running_loop().create_future())
 
-        async def upload() -> None:
+        async def upload_then_select() -> tuple[Prepared, BankSwitch] | None:
             began = time.monotonic()
             try:
-                await self._switcher.upload(session, next_hz)
+                prepared = await self._switcher.upload(session, next_hz)
             except UploadRejected:
-                return  # the early switch asks again, and pauses on a refusal
+                return None  # retried, and paused on, before the next trial
             self._timing().uploads_ahead_s.append(time.monotonic() - began)
+            at_alpha = await ahead.released
+            ahead.crc = prepared.crc  # from here on the board may run them
+            switching = time.monotonic()
+            switch = await bounded(
+                self._switcher.switch(session, prepared, at_alpha),
+                ahead.reach_s + 1.0 / abs(self._board.commanded_hz) + SWITCH_SLACK_S,
+                "table switch at the end of a window",
+            )
+            self._timing().boundary_waits_s.append(time.monotonic() - switching)
+            return prepared, switch
 
-        return spawn(upload(), f"axis-{self.name}-upload-ahead",
-                     f"{self.name}: tables of {next_hz:g} Hz uploaded during trial "
-                     f"{trial_index}")
+        ahead.task = spawn(upload_then_select(), f"axis-{self.name}-switch-ahead",
+                           f"{self.name}: tables of {next_hz:g} Hz after trial {trial_index}")
+        return ahead
 
     async def learn_and_switch(
         self,
@@ -276,28 +306,25 @@ class TrialSwitching:
         walking: bool,
         next_hz: float | None,
         trial_index: int,
-        uploaded_ahead: asyncio.Task[None] | None = None,
+        switched_ahead: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None,
     ) -> BetweenTrials:
         """Judge the trial (``judge``) and commit it; walking on (``next_hz``: the next
         trial's first f, None when none follows), switch the next trial's tables in
-        (``uploaded_ahead``: their upload during the trial, ``upload_ahead``)."""
+        (``switched_ahead``: the early switch made during the trial, ``switch_ahead``)."""
         switcher = self._switcher
         following = next_hz is not None
-        early: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None
+        early = switched_ahead
         # The next trial's tables as the model holds them now go in while this trial is
         # learned from: a trial updates the knots it walked at, so they are usually the
         # new model's too, and the next window's lead-in then runs meanwhile.
-        if walking and next_hz is not None and switcher.needed(next_hz):
-            early = spawn(self._early_switch(session, next_hz, uploaded_ahead),
+        if early is None and walking and next_hz is not None and switcher.needed(next_hz):
+            early = spawn(self.switch_walking(session, next_hz),
                           f"axis-{self.name}-early-switch",
                           f"{self.name}: early switch to the tables of {next_hz:g} Hz")
-        else:
-            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead (not needed)")
         try:
             judged = await judge()
         except BaseException:
             await cancel_and_wait(early, f"{self.name}: early switch (trial not judged)")
-            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead")
             raise
         commit = spawn(self._books.commit(judged), f"axis-{self.name}-commit",
                        f"{self.name}: commit of trial {trial_index}")
@@ -325,7 +352,6 @@ class TrialSwitching:
             # cancelled (stop, e-stop) or the ledger failed: a commit under way finishes
             # in its thread; the next start re-reads the ledger (prepare_campaign)
             await cancel_and_wait(early, f"{self.name}: early switch")
-            await cancel_and_wait(uploaded_ahead, f"{self.name}: upload ahead")
             await cancel_and_wait(commit, f"{self.name}: commit of trial {trial_index}")
             raise
         if updated_switch is not None:  # its state is committed now: its id is known
@@ -340,16 +366,6 @@ class TrialSwitching:
         if walking and following and next_hz is not None and not switcher.needed(next_hz):
             return BetweenTrials(closed, FIRST_SAMPLE)  # the same tables: start at once
         return BetweenTrials(closed, None)
-
-    async def _early_switch(
-        self, session: BoardSession, next_hz: float, uploaded_ahead: asyncio.Task[None] | None,
-    ) -> tuple[Prepared, BankSwitch] | None:
-        """The early switch, once the upload ahead (if any) is done: a board fault there
-        is the switch's own to meet again (it re-plans from the heartbeat)."""
-        if uploaded_ahead is not None:
-            with contextlib.suppress(*BOARD_FAULTS):
-                await uploaded_ahead
-        return await self.switch_walking(session, next_hz)
 
     async def switch_walking(
         self, session: BoardSession, step_frequency_hz: float,

@@ -165,6 +165,9 @@ class FakeSession:
     def heartbeat_position(self) -> tuple[float, int] | None:
         return None  # no heartbeat: the encoder is not read
 
+    def board_restarts(self) -> int:
+        return 0
+
     def table_mismatch(self) -> None:
         return None
 

@@ -75,8 +75,9 @@ async def test_a_campaign_walks_through_its_trials(tmp_path: Path) -> None:
 @pytest.mark.timeout(120)
 async def test_the_next_trials_tables_are_uploaded_while_a_trial_runs(tmp_path: Path) -> None:
     """Walking through, the next trial's tables (the model's before the update) go into
-    free banks during the trial: the switch after a window is a selection alone, judged
-    from the board's own upload and selection records."""
+    free banks during the trial and are selected for the α where its window ends: the
+    switch after a window is the board's, judged from its own upload and selection
+    records."""
     with boards(1) as (channel, (board,)):
         config = daemon_config(tmp_path, [actuator("x", channel, campaign={
             "trials": 8, "step_frequencies_hz": [1.0, 10.0, 21.0, 17.0],
@@ -100,6 +101,7 @@ async def test_the_next_trials_tables_are_uploaded_while_a_trial_runs(tmp_path: 
     windows = [(round(r.time_s[0] * 1e4), round(r.time_s[-1] * 1e4)) for r in raws if r]
     assert len(windows) == 8
     ahead, on_the_way = 0, 0
+    lags: list[int] = []
     for (_, end), (next_start, _) in itertools.pairwise(windows):
         between = [(first, banks) for first, banks in took_over if end < first <= next_start]
         if not between:
@@ -108,11 +110,17 @@ async def test_the_next_trials_tables_are_uploaded_while_a_trial_runs(tmp_path: 
         written = [at for at, bank, _ in uploads if bank in banks and at <= first]
         if written and max(written) <= end:
             ahead += 1
+            lags.append(first - end)  # board samples from the window's last to the switch
         else:
             on_the_way += 1
     print(f"\nswitches after a window: {ahead} uploaded during the trial, {on_the_way} on "
           f"the way; uploads ahead {len(timing.uploads_ahead_s)}, switched again after the "
           f"update {len(timing.updated_switches_s)}; recorded {timing.recorded_s:.2f} s of "
           f"{timing.wall_s:.2f} s ({timing.recorded_s / timing.wall_s:.1%})")
+    print(f"board samples from a window's last to the first under the tables switched "
+          f"ahead: {sorted(lags)}")
     assert ahead >= 2
     assert ahead == len(timing.uploads_ahead_s)
+    # selected for the window's end α, they take over on the board's clock: the next
+    # sample (or the one after, α rounded on the wire), whatever the host was doing then
+    assert sum(lag <= 2 for lag in lags) >= ahead - 1, lags
