@@ -197,6 +197,11 @@ class Axis:
         return self._runner.timing
 
     @property
+    def campaign_turned_trials(self) -> int:
+        """Campaign trials walked the other way than planned (at the travel's edge)."""
+        return self._runner.turned_trials
+
+    @property
     def task_running(self) -> bool:
         return self._task is not None and not self._task.done()
 

@@ -11,6 +11,7 @@ monotone in α and learns the tables of its direction.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -256,9 +257,7 @@ def travel_problem(settings: CampaignSettings, start_m: float, step_size_m_per_r
     worst_index = -1
     for index in range(first_trial, campaign.trial_count):
         profile = campaign.plan(index).profile
-        allowance = (LEAD_IN_ALLOWANCE_CYCLES
-                     + BETWEEN_TRIALS_ALLOWANCE_S * abs(profile.initial_hz))
-        reach = position + profile.direction * (campaign.plan(index).cycles + allowance) * per_cycle
+        reach = position + profile.direction * trial_reach_m(campaign.plan(index), per_cycle)
         if reach > highest or reach < lowest:
             worst_index = index
         lowest, highest = min(lowest, reach), max(highest, reach)
@@ -273,3 +272,29 @@ def travel_problem(settings: CampaignSettings, start_m: float, step_size_m_per_r
             f"limit {side} by {abs(far - edge) * 1e6:.1f} µm: give step frequencies of both "
             "signs (e.g. 1, -1, 10, -10, 21, -21, 17, -17) so it walks back and forth, fewer "
             "trials, or move the stage first")
+
+
+def turned(profile: FAlphaProfile) -> FAlphaProfile:
+    """``profile`` walked the other way (every f_alpha negated)."""
+    return FAlphaProfile(tuple(ProfileSegment(s.duration_s, -s.start_hz, -s.end_hz)
+                               for s in profile.segments))
+
+
+def trial_reach_m(plan: TrialPlan, per_cycle_m: float) -> float:
+    """How far a trial may take the mover in its direction [m]: its cycles, its lead-in and
+    the walk before it (``BETWEEN_TRIALS_ALLOWANCE_S`` at its first f)."""
+    allowance = LEAD_IN_ALLOWANCE_CYCLES + BETWEEN_TRIALS_ALLOWANCE_S * abs(
+        plan.profile.initial_hz)
+    return (plan.cycles + allowance) * per_cycle_m
+
+
+def inside_travel(plan: TrialPlan, position_m: float, per_cycle_m: float,
+                  min_position_m: float, max_position_m: float) -> TrialPlan | None:
+    """The trial as planned when it stays inside [min, max] from ``position_m`` (machine
+    frame); turned (the other direction: a campaign at the edge walks back) when only
+    that fits; None when neither does (the travel is too short for the trial here)."""
+    for candidate in (plan, dataclasses.replace(plan, profile=turned(plan.profile))):
+        reach = position_m + candidate.profile.direction * trial_reach_m(candidate, per_cycle_m)
+        if min_position_m <= reach <= max_position_m:
+            return candidate
+    return None

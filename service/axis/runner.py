@@ -50,6 +50,7 @@ from piezo_ilc.service.axis.campaign import (
     Campaign,
     FAlphaProfile,
     TrialPlan,
+    inside_travel,
     trial_length_problem,
 )
 from piezo_ilc.service.axis.divergence import DivergenceGuard
@@ -214,6 +215,9 @@ class CampaignRunner:
         self._updates = 0  # trials of the campaign learned from (counted in the ledger)
         self._without_update = 0  # trials in a row refused an update (since a pause)
         self._no_update_reason: str | None = None
+        self._turns: dict[int, TrialPlan] = {}  # trials walked the other way than planned
+        self.turned_trials = 0  # in all: trials turned at the edge of the travel
+        self._walked_per_cycle_m = 0.0  # by the last trial
         self.guard = self._new_guard()
         self._books = books
         self._switcher = TableSwitcher(board, books, learning)
@@ -287,6 +291,7 @@ class CampaignRunner:
         self._campaign = campaign
         self._settings = settings
         self._plan = Campaign(self._settings)
+        self._turns.clear()
         self._trial_index = campaign.next_trial_index
         return True
 
@@ -332,6 +337,7 @@ class CampaignRunner:
         self._trial_index = 0
         self._settings = self.config.campaign
         self._plan = Campaign(self._settings)
+        self._turns.clear()
         self._progressed()
 
     async def apply_params(self, params: SetParams) -> None:
@@ -356,6 +362,7 @@ class CampaignRunner:
         if update:
             self._settings = settings
             self._plan = Campaign(settings)
+            self._turns.clear()
             if self._campaign is not None:
                 await asyncio.to_thread(
                     self._ledger.update_campaign_settings,
@@ -386,7 +393,46 @@ class CampaignRunner:
         self._events.phase(Phase.CONNECTING)
         return True
 
+    def _per_cycle_m(self) -> float:
+        """The mover's walk per cycle [m] for travel checks: the learned step size, or
+        what the last trial walked when that was more."""
+        return max(TWO_PI * self.learning.step_size, self._walked_per_cycle_m)
+
+    def _trial_plan(self, index: int, position_m: float | None) -> TrialPlan | None:
+        """Trial ``index`` as it is walked: as planned, or turned when its planned
+        direction would leave the soft limits from ``position_m`` (machine frame; None:
+        unknown, the plan stands unless decided already); None when neither direction
+        fits. Decided once per trial (the walk between trials follows it), until a
+        pause."""
+        decided = self._turns.get(index)
+        if decided is not None or position_m is None:
+            return decided or self._plan.plan(index)
+        planned = self._plan.plan(index)
+        operation = self.config.operation
+        walked = inside_travel(planned, position_m, self._per_cycle_m(),
+                               operation.min_position_m, operation.max_position_m)
+        if walked is None:
+            return None
+        if walked.profile.direction != planned.profile.direction:
+            self.turned_trials += 1
+            log.info("campaign turned at the edge of the travel", extra={
+                "axis": self.config.name, "trial": trial_number(index),
+                "position_m": position_m, "step_frequency_hz": walked.profile.initial_hz})
+        self._turns[index] = walked
+        return walked
+
+    def _edge_reason(self) -> str:
+        operation = self.config.operation
+        position = self._live.machine_position_m
+        where = "" if position is None else f" at {position * 1e6:.1f} µm (machine frame)"
+        return (
+            f"trial {trial_number(self._trial_index)} cannot be walked from{where} inside "
+            f"the soft limits [{operation.min_position_m:.6g}, {operation.max_position_m:.6g}]"
+            " m in either direction: stop, move the stage towards the middle (or shorten "
+            "the trials with set), then start: the campaign continues with this trial")
+
     async def _pause(self, reason: str) -> None:
+        self._turns.clear()  # the stage may move while paused: decided again after it
         self._pause_reason = None
         self._without_update = 0  # the operator's resume gives the learning a new chance
         self._resume_event.clear()
@@ -457,6 +503,7 @@ class CampaignRunner:
         in a fault that needs the operator (the board's e-stop latched)."""
         self._board.check_tables()  # every campaign starts from what the board reports
         self.timing = CampaignTiming(time.monotonic())
+        self._turns.clear()  # decided from where the mover is now
         if self._campaign is not None:
             self._updates = await asyncio.to_thread(
                 self._ledger.learned_trials, self._campaign.id)
@@ -526,7 +573,14 @@ class CampaignRunner:
             self._pause_reason is not None
         ):
             return 0.0
-        following = self._plan.plan(plan.index + 1).profile
+        per_cycle = self._per_cycle_m()
+        position = self._live.machine_position_m
+        after = (None if position is None
+                 else position + plan.profile.direction * plan.cycles * per_cycle)
+        following_plan = self._trial_plan(plan.index + 1, after)
+        if following_plan is None:
+            return 0.0  # it cannot be walked from there: it pauses, from standing
+        following = following_plan.profile
         if following.direction != plan.profile.direction:
             return 0.0  # a reversal starts from standing (its window then has a lead-in)
         return following.initial_hz
@@ -549,7 +603,13 @@ class CampaignRunner:
                     self._stand()
                     await self._pause(self._pause_reason)
                     continue
-                plan = self._plan.plan(self._trial_index)
+                plan = self._trial_plan(self._trial_index, self._live.machine_position_m)
+                if plan is None:  # at the travel's edge, and walking back does not fit either
+                    _closed(stream)
+                    stream, start, carried = None, None, None
+                    self._stand()
+                    await self._pause(self._edge_reason())
+                    continue
                 if stream is None:
                     stream = session.telemetry()
                 if start is None:
@@ -584,6 +644,9 @@ class CampaignRunner:
                 _closed(stream)
                 stream, start, carried = None, None, None
                 self.timing.recorded_s += data.duration_s
+                if data.counts.size > 1 and data.cycles > 0:
+                    self._walked_per_cycle_m = abs(float(data.counts[-1] - data.counts[0])) * (
+                        self.config.metres_per_count / data.cycles)
                 if between != 0.0:
                     # the next window may start inside the samples after this one's end
                     stream, carried = session.telemetry(), tail
@@ -620,7 +683,8 @@ class CampaignRunner:
         began = time.monotonic()
         index = self._trial_index
         following = index + 1 < campaign.trial_count
-        next_hz = self._plan.plan(index + 1).profile.initial_hz if following else None
+        next_plan = self._trial_plan(index + 1, None) if following else None
+        next_hz = None if next_plan is None else next_plan.profile.initial_hz
 
         async def judge() -> JudgedTrial:
             judged = await self._books.judge_trial(campaign, plan, data, self.guard,
