@@ -29,6 +29,7 @@ import contextlib
 import enum
 import logging
 import math
+from dataclasses import dataclass
 from typing import Self
 
 import can
@@ -135,6 +136,27 @@ class ClientState(enum.Enum):
     CLOSED = "closed"
 
 
+@dataclass(frozen=True)
+class _Selecting:
+    """A SELECT this client is waiting on: a heartbeat showing its CRC is this client's
+    selection only when the board took over *this* request (its token) at or beyond the
+    angle it named; the same tables taken over earlier (a replayed or forged SELECT of
+    them, say mid-window) are a selection this client did not activate."""
+
+    crc: int
+    token: int
+    alpha_rad: float | None
+    direction: int  # of the walk when it was sent (0: standing)
+
+    def took_over(self, status: BoardStatus) -> bool:
+        detail = status.selection_status
+        if status.selection_crc != self.crc or detail.pending or detail.token != self.token:
+            return False
+        if self.alpha_rad is None or self.direction == 0:
+            return True
+        return self.direction * (detail.alpha_rad - self.alpha_rad) >= -ALPHA_SCALE_RAD
+
+
 class BoardClient:
     """Host side of one board on a :class:`~drivers.bus.CanTransport`."""
 
@@ -173,7 +195,7 @@ class BoardClient:
         # (None: it has not selected yet), the one it is selecting, and what it last saw
         self._bank_records: list[BankContent | None] = [None] * TABLE_BANKS
         self._expected_crc: int | None = None
-        self._selecting_crc: int | None = None
+        self._selecting: _Selecting | None = None
         # a selection sent whose wait was given up (cancelled, timed out): the board may
         # still take it over at its angle, and then runs what this client activated
         self._abandoned_crc: int | None = None
@@ -495,7 +517,10 @@ class BoardClient:
                 return True
 
             shown = self._watch.arm(running)
-            self._selecting_crc = expected
+            walking = self._receiver.status
+            self._selecting = _Selecting(
+                expected, token, switch_alpha_rad,
+                0 if walking is None else int(np.sign(walking.step_frequency_hz)))
             started = loop.time()
             confirmed = False
             try:
@@ -512,7 +537,7 @@ class BoardClient:
                 confirmed = True
             finally:
                 self._watch.disarm(shown)
-                self._selecting_crc = None
+                self._selecting = None
                 self._abandoned_crc = None if confirmed else expected
             self._expected_crc = expected
             self._table_mismatch = None
@@ -749,7 +774,9 @@ class BoardClient:
             # the board took over a selection whose wait was given up: ours after all
             self._expected_crc, self._abandoned_crc = self._abandoned_crc, None
         expected = self._expected_crc
-        if expected is None or status.selection_crc in (expected, self._selecting_crc):
+        selecting = self._selecting
+        if expected is None or status.selection_crc == expected or (
+                selecting is not None and selecting.took_over(status)):
             self._table_mismatch = None
             return
         previous = self._table_mismatch

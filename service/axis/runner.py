@@ -797,6 +797,8 @@ class CampaignRunner:
                     publisher.feed(chunk, loop.time())
                     if done:
                         tail = _after_window(chunk, recorder)
+                        if ahead is not None:
+                            ahead.finish()
                         break
             # a knot switch that failed as the trial ended still ends it as a board fault
             failed = None if following is None else failure_of(following)
@@ -804,7 +806,11 @@ class CampaignRunner:
                 raise failed
             # the row will name the selection last confirmed; the heartbeat must agree
             # (a switch given up as the trial ended may have taken over after all)
-            # (or the next tables, selected for the window's end: none of its samples)
+            # (or the next tables, selected for the window's end: none of its samples;
+            # the driver judges that they took over there, not earlier)
+            mismatch = session.table_mismatch()
+            if mismatch is not None:
+                raise mismatch
             reported = session.reported_crc()
             if reported != board.running_crc and (ahead is None or reported != ahead.crc):
                 raise TableMismatch(board.running_crc or 0, reported or 0,

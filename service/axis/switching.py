@@ -204,6 +204,7 @@ class SwitchAhead:
     that α on, once it was sent."""
 
     released: asyncio.Future[float]
+    ended: asyncio.Future[None]  # the window is complete
     task: asyncio.Task[tuple[Prepared, BankSwitch] | None] | None = None
     crc: int | None = None
     reach_s: float = 0.0
@@ -213,6 +214,11 @@ class SwitchAhead:
         if not self.released.done():
             self.reach_s = max(0.0, reach_s)
             self.released.set_result(at_alpha_rad)
+
+    def finish(self) -> None:
+        """The window is complete (a selection that needs a bridge may go in now)."""
+        if not self.ended.done():
+            self.ended.set_result(None)
 
 
 class SwitchTiming(Protocol):
@@ -275,7 +281,8 @@ class TrialSwitching:
         ``learn_and_switch`` as the early switch, or cancels it when the trial fails."""
         if not self._switcher.needed(next_hz):
             return None
-        ahead = SwitchAhead(asyncio.get_running_loop().create_future())
+        loop = asyncio.get_running_loop()
+        ahead = SwitchAhead(loop.create_future(), loop.create_future())
 
         async def upload_then_select() -> tuple[Prepared, BankSwitch] | None:
             began = time.monotonic()
@@ -284,6 +291,11 @@ class TrialSwitching:
             except UploadRejected:
                 return None  # retried, and paused on, before the next trial
             self._timing().uploads_ahead_s.append(time.monotonic() - began)
+            if len(prepared.steps) > 1:
+                # a bridging selection (a bank of the running selection must be written)
+                # is made at once: never inside the window, so after it, walking
+                await ahead.ended
+                return await self.switch_walking(session, next_hz)
             at_alpha = await ahead.released
             ahead.crc = prepared.crc  # from here on the board may run them
             switching = time.monotonic()

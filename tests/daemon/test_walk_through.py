@@ -100,6 +100,10 @@ async def test_the_next_trials_tables_are_uploaded_while_a_trial_runs(tmp_path: 
         ledger.close()
     windows = [(round(r.time_s[0] * 1e4), round(r.time_s[-1] * 1e4)) for r in raws if r]
     assert len(windows) == 8
+    # no selection (a bridge included) takes over inside a window: each ran one selection
+    inside = [(first, banks) for first, banks in took_over
+              for start, end in windows if start < first <= end]
+    assert not inside, (inside, windows)
     ahead, on_the_way = 0, 0
     lags: list[int] = []
     for (_, end), (next_start, _) in itertools.pairwise(windows):
