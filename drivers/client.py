@@ -136,6 +136,12 @@ class ClientState(enum.Enum):
     CLOSED = "closed"
 
 
+# A SELECT naming an angle at least this far ahead of the board's (in the direction of the
+# walk) must take over at or beyond it to count as this client's: a twelfth of a cycle, more
+# than a board holding on its encoder corrects in a heartbeat.
+SELECT_AHEAD_CHECKED_RAD = 0.5
+
+
 @dataclass(frozen=True)
 class _Selecting:
     """A SELECT this client is waiting on: a heartbeat showing its CRC is this client's
@@ -145,14 +151,25 @@ class _Selecting:
 
     crc: int
     token: int
-    alpha_rad: float | None
-    direction: int  # of the walk when it was sent (0: standing)
+    alpha_rad: float | None  # the angle named, when it was well ahead of the board's
+    direction: int  # of the walk when it was sent
+
+    @classmethod
+    def of(cls, crc: int, token: int, alpha_rad: float | None,
+           status: BoardStatus | None) -> _Selecting:
+        direction = 0 if status is None else int(np.sign(status.step_frequency_hz))
+        if alpha_rad is None or status is None or direction == 0 or (
+                direction * (alpha_rad - status.alpha_rad) < SELECT_AHEAD_CHECKED_RAD):
+            # at once, or nearly: where it took over says nothing (a board holding on its
+            # encoder may step back past the angle before it switches)
+            return cls(crc, token, None, direction)
+        return cls(crc, token, alpha_rad, direction)
 
     def took_over(self, status: BoardStatus) -> bool:
         detail = status.selection_status
         if status.selection_crc != self.crc or detail.pending or detail.token != self.token:
             return False
-        if self.alpha_rad is None or self.direction == 0:
+        if self.alpha_rad is None:
             return True
         return self.direction * (detail.alpha_rad - self.alpha_rad) >= -ALPHA_SCALE_RAD
 
@@ -517,10 +534,8 @@ class BoardClient:
                 return True
 
             shown = self._watch.arm(running)
-            walking = self._receiver.status
-            self._selecting = _Selecting(
-                expected, token, switch_alpha_rad,
-                0 if walking is None else int(np.sign(walking.step_frequency_hz)))
+            self._selecting = _Selecting.of(expected, token, switch_alpha_rad,
+                                            self._receiver.status)
             started = loop.time()
             confirmed = False
             try:

@@ -198,8 +198,9 @@ COMMAND_RULES: Mapping[CommandName, CommandRule] = MappingProxyType(
                 CommandName.ZERO,
                 AT_REST,
                 TaskCondition.NOT_RUNNING,
-                "make the current position the zero of the position reference (the board's "
-                "ZERO_POSITION); soft limits and targets refer to it",
+                "make the current position the user's zero (an offset the daemon stores in "
+                "the ledger; the board's counts and the soft limits stay in the machine "
+                'frame, see "Machine frame" below); targets refer to it',
                 "allowed at rest (idle, stopped or faulted, nothing running)",
                 motion=True,
             ),

@@ -1,8 +1,10 @@
-"""A short soak (benchmarks/bench_soak.py, 2.5 minutes): the ledger stays within its
+"""A short soak (benchmarks/bench_soak.py, 4 minutes): the ledger stays within its
 retention and the process's RSS growth is printed as a rate per hour, extrapolated from
 the samples after warm-up. The RSS bound asserted here only catches a gross leak (a
-short run's slope is dominated by noise: allocator steps, SQLite's page cache filling);
-the 1 MiB/h target of issue 18 is judged on the 30-minute benchmark run."""
+short run's slope is dominated by noise: allocator steps as the thread pools fill, SQLite's
+page cache filling); the 1 MiB/h target of issue 18 is judged on the 30-minute benchmark
+run. The warm-up is 2 minutes: on CI's loaded machine the last step (a new thread's
+arena, +12 MiB) came at 75 s, which a 60 s warm-up counted as a 501 MiB/h slope."""
 
 from __future__ import annotations
 
@@ -10,8 +12,8 @@ import pytest
 
 from benchmarks.bench_soak import STATE_RETENTION, TRIAL_RETENTION, soak
 
-DURATION_S = 150.0
-WARMUP_S = 60.0
+DURATION_S = 240.0
+WARMUP_S = 120.0
 GROSS_LEAK_MIB_PER_HOUR = 256.0  # e.g. a payload kept per telemetry batch
 
 
