@@ -20,6 +20,7 @@ import copy
 import heapq
 import itertools
 import logging
+import struct
 import threading
 import time
 from pathlib import Path
@@ -80,6 +81,10 @@ class BusRecorder:
         except (OSError, ValueError, ImportError) as exc:
             raise BusError(f"cannot record to {path}: {exc}") from exc
         self.path = Path(path)
+        # BLF and ASC number their channels: python-can reads a number out of a channel's
+        # name ("daemon-test-1cf94466" -> 94466, beyond BLF's 16 bits: the writer raised),
+        # so frames go in on the file's one channel (one bus per recording)
+        self._numbered_channels = recording_format(path).split(".")[1] in ("blf", "asc")
         self.frames_written = 0
         self.late_frames = 0
         self.write_errors = 0
@@ -127,9 +132,12 @@ class BusRecorder:
                 msg.timestamp = self._last_written
             else:
                 self._last_written = stamp
+            if self._numbered_channels and isinstance(msg.channel, str):
+                msg = copy.copy(msg)
+                msg.channel = None
             try:
                 self._writer.on_message_received(msg)
-            except (OSError, ValueError) as exc:  # disk full, file gone: count, go on
+            except (OSError, ValueError, struct.error) as exc:  # disk full, file gone: count
                 self.write_errors += 1
                 if self.write_errors == 1:
                     log.error("writing the recording failed", extra={

@@ -209,3 +209,19 @@ def test_bus_options_reach_the_back_end() -> None:
         "preserve_timestamps": True})
     with CanTransport.open(config) as transport:
         assert transport.bus.preserve_timestamps is True  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_a_bus_named_with_digits_is_recorded_on_the_files_one_channel(
+        tmp_path: Path, suffix: str) -> None:
+    # python-can reads a channel number out of the name ("…-1cf94466" -> 94466, beyond
+    # BLF's 16 bits): every frame of a recording goes in on its one channel instead
+    path = tmp_path / f"named{suffix}"
+    recorder = BusRecorder(path)
+    for k in range(3):
+        recorder.record(can.Message(timestamp=1.7e9 + k, arbitration_id=0x411, is_fd=True,
+                                 data=bytes(64), channel="daemon-test-1cf94466"))
+    recorder.close()
+    assert recorder.write_errors == 0
+    frames = list(can.LogReader(str(path)))
+    assert [f.arbitration_id for f in frames] == [0x411] * 3

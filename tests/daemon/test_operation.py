@@ -20,6 +20,7 @@ from piezo_ilc.service.axis.positioning import (
 )
 from piezo_ilc.service.errors import CommandRejected
 from piezo_ilc.service.ledger import Ledger, WindowKind
+from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.plant import StepperPlant, load_actuator
 from tests.daemon.operation_rig import (
     BoardRecords,
@@ -36,6 +37,20 @@ def _config(tmp_path: Path, channel: str, **operation: object):
     return daemon_config(tmp_path, [actuator("x", channel, operation={
         "min_position_m": -60e-6, "max_position_m": 60e-6, **operation})],
         learning_worker="thread")
+
+
+async def _standing_still(board: SimulatedBoard, timeout_s: float = 5.0) -> None:
+    """Until the board's f_α is 0 and its encoder has not changed for 50 ms."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    last = None
+    while loop.time() < deadline:
+        counts = board.position_counts
+        if board.step_frequency_hz == 0.0 and counts == last:
+            return
+        last = counts
+        await asyncio.sleep(0.05)
+    raise AssertionError("the board did not come to a stand")
 
 
 @pytest.mark.timeout(120)
@@ -107,6 +122,9 @@ async def test_jog_hold_stop_and_zero(tmp_path: Path) -> None:
             assert held < -5e-6
             await axis.stop()
             assert axis.state is AxisState.STOPPED
+            # STOP is the board's controlled ramp to 0: on a loaded machine the axis may
+            # say STOPPED before the last of it has run (seen: 212 nm on CI)
+            await _standing_still(board)
             machine_before = board.position_counts * METRES_PER_COUNT
             await axis.zero()
             # a user zero: the board's counts (the machine frame) do not move
