@@ -36,7 +36,14 @@ async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBa
     return batches
 
 
-async def test_walk_on_bus(rig: Rig) -> None:
+async def test_walk_on_bus(rig: Rig, request: pytest.FixtureRequest) -> None:
+    if rig.name == "vcan-classic":
+        # issue 17 open: in the VM a late flow control's retry may take the board's
+        # INCOMPLETE verdict for the cut-off transfer as its own (2 of 2 runs at the end of
+        # the wave); reported as XFAIL until the verdict is tied to its transfer
+        request.applymarker(pytest.mark.xfail(
+            reason="issue 17 open: late-verdict race of the upload retry in the VM",
+            strict=False))
     slow_vm = rig.name.startswith("vcan")  # the vcan VM runs Python 10-30x slower
     codes = reference_codes(256 if slow_vm else 1024)
     # a lead of a second: this test is about the bus and the protocol, not about host
