@@ -289,9 +289,7 @@ class CampaignRunner:
             )
             return False
         self._campaign = campaign
-        self._settings = settings
-        self._plan = Campaign(self._settings)
-        self._turns.clear()
+        self._replan(settings)
         self._trial_index = campaign.next_trial_index
         return True
 
@@ -335,9 +333,7 @@ class CampaignRunner:
     def forget_campaign(self) -> None:
         self._campaign = None
         self._trial_index = 0
-        self._settings = self.config.campaign
-        self._plan = Campaign(self._settings)
-        self._turns.clear()
+        self._replan(self.config.campaign)
         self._progressed()
 
     async def apply_params(self, params: SetParams) -> None:
@@ -360,9 +356,7 @@ class CampaignRunner:
                 *await asyncio.to_thread(self.learning.with_learning_gain, params.learning_gain)
             )
         if update:
-            self._settings = settings
-            self._plan = Campaign(settings)
-            self._turns.clear()
+            self._replan(settings)
             if self._campaign is not None:
                 await asyncio.to_thread(
                     self._ledger.update_campaign_settings,
@@ -392,6 +386,12 @@ class CampaignRunner:
         # in which the axis makes sure of its board before the next upload or trial.
         self._events.phase(Phase.CONNECTING)
         return True
+
+    def _replan(self, settings: CampaignSettings) -> None:
+        """Plan trials from ``settings``; no turn decided for the old plan stands."""
+        self._settings = settings
+        self._plan = Campaign(settings)
+        self._turns.clear()
 
     def _per_cycle_m(self) -> float:
         """The mover's walk per cycle [m] for travel checks: the learned step size, or
