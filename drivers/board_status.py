@@ -139,6 +139,7 @@ class ClientStats:
     bus_errors: int = 0
     isotp_errors: int = 0
     foreign_upload_results: int = 0  # verdicts not matching the transfer in flight
+    stale_upload_results: int = 0  # verdicts before the transfer's flow control (cut-off's)
     uploads_unconfirmed: int = 0
     upload_retries: int = 0  # transfers sent again after a late flow control
     table_mismatches: int = 0  # heartbeats starting a run of a selection CRC not activated

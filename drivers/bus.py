@@ -201,6 +201,12 @@ class IsoTpLink:
     def transmitting(self) -> bool:
         return bool(self.stack.transmitting())
 
+    @property
+    def flow_control_since_send_ns(self) -> int | None:
+        """When (host monotonic ns, notifier thread) the first flow control since the
+        latest send() arrived; None: none yet."""
+        return self.stack.flow_control_since_send_ns
+
     def close(self) -> None:
         self.stack.stop()
 

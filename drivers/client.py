@@ -214,8 +214,9 @@ class BoardClient:
         self._expected_crc: int | None = None
         self._selecting: _Selecting | None = None
         # a selection sent whose wait was given up (cancelled, timed out): the board may
-        # still take it over at its angle, and then runs what this client activated
-        self._abandoned_crc: int | None = None
+        # still take it over at its angle, and then runs what this client activated (its
+        # token, at or beyond its angle: the same tables selected by another's SELECT are not)
+        self._abandoned: _Selecting | None = None
         self._select_lock = asyncio.Lock()
         self._table_mismatch: TableMismatch | None = None
         self._estop_latched = False
@@ -534,8 +535,8 @@ class BoardClient:
                 return True
 
             shown = self._watch.arm(running)
-            self._selecting = _Selecting.of(expected, token, switch_alpha_rad,
-                                            self._receiver.status)
+            selecting = _Selecting.of(expected, token, switch_alpha_rad, self._receiver.status)
+            self._selecting = selecting
             started = loop.time()
             confirmed = False
             try:
@@ -553,7 +554,7 @@ class BoardClient:
             finally:
                 self._watch.disarm(shown)
                 self._selecting = None
-                self._abandoned_crc = None if confirmed else expected
+                self._abandoned = None if confirmed else selecting
             self._expected_crc = expected
             self._table_mismatch = None
             return SelectionResult(
@@ -698,9 +699,9 @@ class BoardClient:
             self._uploader.on_isotp_error(error)
 
     # ------------------------------------------------ from the receiver
-    def _on_upload_result(self, verdict: codec.UploadResultFrame) -> None:
+    def _on_upload_result(self, verdict: codec.UploadResultFrame, arrived_ns: int) -> None:
         if self._uploader is not None:
-            self._uploader.on_verdict(verdict)
+            self._uploader.on_verdict(verdict, arrived_ns)
 
     def _on_telemetry(self, batch: TelemetryBatch) -> None:
         for sub in list(self._telemetry_subs):
@@ -765,7 +766,7 @@ class BoardClient:
                 self._send(MOTION_CONFIG_ID, codec.encode_motion_config(self.motion_config))
         reset = BoardReset(f"board {self.node_id} restarted: tables and state lost")
         self._bank_records = [None] * TABLE_BANKS
-        self._expected_crc, self._abandoned_crc, self._table_mismatch = None, None, None
+        self._expected_crc, self._abandoned, self._table_mismatch = None, None, None
         self._fail_pending(reset, spare_rest_commands=True)
         self._terminate_telemetry(reset)
 
@@ -785,9 +786,10 @@ class BoardClient:
         self._estop_latched = latched
 
     def _check_selection(self, status: BoardStatus) -> None:
-        if self._abandoned_crc is not None and status.selection_crc == self._abandoned_crc:
+        abandoned = self._abandoned
+        if abandoned is not None and abandoned.took_over(status):
             # the board took over a selection whose wait was given up: ours after all
-            self._expected_crc, self._abandoned_crc = self._abandoned_crc, None
+            self._expected_crc, self._abandoned = abandoned.crc, None
         expected = self._expected_crc
         selecting = self._selecting
         if expected is None or status.selection_crc == expected or (

@@ -78,9 +78,11 @@ class FrameReceiver:
                  on_status: Callable[[BoardStatus, bool], None],
                  on_telemetry: Callable[[TelemetryBatch], None],
                  on_ack: Callable[[codec.CommandAck], None],
-                 on_upload_result: Callable[[codec.UploadResultFrame], None]) -> None:
+                 on_upload_result: Callable[[codec.UploadResultFrame, int], None]) -> None:
         """``on_status(status, restarted)``: a complete heartbeat; ``restarted``: the board
-        restarted since the previous one (its clock went back, or POWER_ON reappeared)."""
+        restarted since the previous one (its clock went back, or POWER_ON reappeared);
+        ``on_upload_result(verdict, arrived_ns)``: host monotonic ns it arrived (notifier
+        thread, in bus order with the ISO-TP stack's flow controls)."""
         self._on_status_cb = on_status
         self._on_telemetry_cb = on_telemetry
         self._on_ack_cb = on_ack
@@ -88,6 +90,7 @@ class FrameReceiver:
         self._counters = counters
         self._unwrapper = TelemetryUnwrapper(fd=fd)
         self._inbox: collections.deque[can.Message] = collections.deque()
+        self._verdict_arrivals: collections.deque[int] = collections.deque()
         self._drain_scheduled = False
         self._wake_lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -119,6 +122,8 @@ class FrameReceiver:
     def on_frame(self, msg: can.Message) -> None:
         if split_id(msg.arbitration_id)[0] in _TELEMETRY_IDS:
             self._telemetry_arrived = time.monotonic()  # stamped here, not when drained
+        elif split_id(msg.arbitration_id)[0] == UPLOAD_RESULT_ID:
+            self._verdict_arrivals.append(time.monotonic_ns())
         self._inbox.append(msg)
         with self._wake_lock:
             if self._drain_scheduled:
@@ -132,6 +137,7 @@ class FrameReceiver:
             self._drain_scheduled = False
         if self._closed:
             self._inbox.clear()
+            self._verdict_arrivals.clear()
             return
         classic: list[bytearray] = []
         fd: list[bytearray] = []
@@ -171,7 +177,8 @@ class FrameReceiver:
                 elif base == COMMAND_ACK_ID:
                     self._on_ack_cb(codec.decode_command_ack(msg.data))
                 elif base == UPLOAD_RESULT_ID:
-                    self._on_upload_result_cb(codec.decode_upload_result(msg.data))
+                    arrived_ns = self._verdict_arrivals.popleft()
+                    self._on_upload_result_cb(codec.decode_upload_result(msg.data), arrived_ns)
                 else:
                     raise ProtocolError(f"unknown frame id {msg.arbitration_id:#x}")
             except ProtocolError:

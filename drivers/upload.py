@@ -118,7 +118,8 @@ class TableUploader:
                         f"table upload: no flow control in time, {UPLOAD_ATTEMPTS} attempts "
                         f"({late})") from late
                 # the board's reception of the cut-off transfer ends with its own timeout;
-                # its INCOMPLETE verdict arrives while nothing is pending and is dropped
+                # its INCOMPLETE verdict, however late, precedes the next transfer's flow
+                # control and is dropped as stale (on_verdict)
                 await asyncio.sleep(self._isotp_timeout_s + RETRY_MARGIN_S)
                 # a flow control that never came because the board restarted (or was lost,
                 # or e-stopped) meanwhile is that failure, not a slow peer: no retry
@@ -186,11 +187,18 @@ class TableUploader:
             ) from exc
 
     # ------------------------------------------------ loop side, called by the client
-    def on_verdict(self, verdict: codec.UploadResultFrame) -> None:
-        """An UPLOAD_RESULT from the board: the answer to the transfer in flight when it
-        names its bank (or, cut off before the header, no bank)."""
+    def on_verdict(self, verdict: codec.UploadResultFrame, arrived_ns: int) -> None:
+        """An UPLOAD_RESULT from the board (arrived at host monotonic ``arrived_ns``): the
+        answer to the transfer in flight when it names its bank (or, cut off before the
+        header, no bank) and came after that transfer's first flow control."""
         future, planned = self._pending, self._planned
         if future is None or future.done() or planned is None:
+            return
+        flow_control_ns = self.link.flow_control_since_send_ns
+        if flow_control_ns is None or arrived_ns < flow_control_ns:
+            # the board answers a transfer only after it has taken its first frame; an
+            # answer before that is a cut-off transfer's late INCOMPLETE (PROTOCOL.md)
+            self._counters.add("stale_upload_results")
             return
         if verdict.bank != planned.bank and not (
             verdict.status is UploadStatus.INCOMPLETE and verdict.bank == UPLOAD_BANK_UNKNOWN

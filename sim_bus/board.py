@@ -194,11 +194,20 @@ class SimulatedBoard:
                  seed: int = 0, fd: bool = False, watchdog_s: float = DEFAULT_HOST_TIMEOUT_S,
                  deceleration_hz_per_s: float = DEFAULT_DECELERATION_HZ_PER_S,
                  tick_s: float = 0.01, keep_truth: bool = False,
-                 isotp_timeout_s: float = ISOTP_TIMEOUT_S) -> None:
+                 isotp_timeout_s: float = ISOTP_TIMEOUT_S,
+                 real_time_factor: float = 1.0) -> None:
+        """``real_time_factor``: board seconds per wall-clock second (below 1: a board
+        whose clock runs slow, telemetry and periodic heartbeats included, e.g. in an
+        unaccelerated VM whose host cannot take them at the full rate; ISO-TP timing and
+        the heartbeats that report an event at once stay on the wall clock)."""
         frame_id(0, node_id)
         if not (watchdog_s >= 0 and deceleration_hz_per_s >= 0 and 0.001 <= tick_s <= 0.05):
             raise ValueError("watchdog_s and deceleration must be >= 0 and tick_s within "
                              "1..50 ms")
+        if not 0.0 < real_time_factor <= 1.0 or round(
+                tick_s * SAMPLE_RATE_HZ * real_time_factor) < 1:
+            raise ValueError("real_time_factor must be within (0, 1] and leave a tick at "
+                             "least one sample")
         if hasattr(bus_or_transport, "notifier") and hasattr(bus_or_transport, "bus"):
             self.bus: can.BusABC = bus_or_transport.bus
             self._notifier: can.Notifier = bus_or_transport.notifier
@@ -218,7 +227,8 @@ class SimulatedBoard:
         self.tick_s = tick_s
         self.keep_truth = keep_truth
         self.isotp_timeout_s = isotp_timeout_s
-        self.samples_per_tick = round(tick_s * SAMPLE_RATE_HZ)
+        self.samples_per_tick = round(tick_s * SAMPLE_RATE_HZ * real_time_factor)
+        self.real_time_factor = real_time_factor
         # plant: a factory seed -> plant, actuator params, or None (default actuator)
         if callable(plant) and not hasattr(plant, "voltage_max"):
             self._plant_factory: Callable[[int], Any] = plant
@@ -265,7 +275,6 @@ class SimulatedBoard:
         self.uploads_cut_off = 0
         self._inbox: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         # headers of transfers the ISO-TP thread saw cut off, answered by the tick thread
-        self._cut_off: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._send_lock = threading.Lock()
         self._rng = np.random.default_rng(seed)
         self._stop = threading.Event()
@@ -327,8 +336,6 @@ class SimulatedBoard:
         self.selection_alpha_raw = 0  # where the running selection took over
         self.pending: PendingSelection | None = None
         self.switch_count = 0
-        while not self._cut_off.empty():
-            self._cut_off.get_nowait()
         self.alpha_rad = 0.0
         self.step_frequency_hz = 0.0
         self.sample_index = 0
@@ -415,10 +422,18 @@ class SimulatedBoard:
         self._isotp = stack
 
     def _on_isotp_error(self, error: Exception) -> None:
-        # ISO-TP thread: a transfer was cut off; the tick thread answers INCOMPLETE
+        # ISO-TP thread: a transfer was cut off. Answered INCOMPLETE here, at once, before
+        # the stack takes the next first frame: the host counts an answer as its transfer's
+        # only after that transfer's flow control (PROTOCOL.md, "Table transfer")
         stack = self._isotp
-        if isinstance(error, _CUT_OFF_ERRORS) and stack is not None:
-            self._cut_off.put(stack.received_header())
+        if not isinstance(error, _CUT_OFF_ERRORS) or stack is None:
+            return
+        header = peek_header(stack.received_header())
+        bank, length = header if header is not None else (UPLOAD_BANK_UNKNOWN, 0)
+        self.uploads_cut_off += 1
+        self._send(UPLOAD_RESULT_ID, codec.encode_upload_result(codec.UploadResultFrame(
+            UploadStatus.INCOMPLETE, bank if 0 <= bank < TABLE_BANKS else UPLOAD_BANK_UNKNOWN,
+            length, 0)))
 
     def _stop_isotp(self) -> None:
         if self._isotp is not None:
@@ -430,7 +445,7 @@ class SimulatedBoard:
         next_tick = time.monotonic()
         next_heartbeat = next_tick
         # heartbeat by the wall clock: a board that cannot keep real time still says so
-        heartbeat_period = 1.0 / HEARTBEAT_RATE_HZ
+        heartbeat_period = 1.0 / (HEARTBEAT_RATE_HZ * self.real_time_factor)
         while not self._stop.is_set():
             now = time.monotonic()
             if now < next_tick:
@@ -614,13 +629,6 @@ class SimulatedBoard:
         self.selection_log.append((self.sample_index + offset, self.running_crc()))
 
     def _handle_uploads(self) -> None:
-        while not self._cut_off.empty():
-            header = peek_header(self._cut_off.get_nowait())
-            bank, length = header if header is not None else (UPLOAD_BANK_UNKNOWN, 0)
-            self.uploads_cut_off += 1
-            self._send(UPLOAD_RESULT_ID, codec.encode_upload_result(codec.UploadResultFrame(
-                UploadStatus.INCOMPLETE, bank if 0 <= bank < TABLE_BANKS else UPLOAD_BANK_UNKNOWN,
-                length, 0)))
         stack = self._isotp
         while stack is not None and stack.available():
             payload = stack.recv()

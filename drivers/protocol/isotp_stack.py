@@ -9,6 +9,7 @@ the notifier thread keeps the stack's loop idle except for its own frames.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -60,6 +61,9 @@ class FilteredNotifierStack(isotp.NotifierBasedCanStack):
         )
         self._rxid = rxid
         self.frames_sent = 0
+        # host monotonic ns of the first flow control received since the latest send()
+        # (stamped in the notifier thread, in bus order with the other listeners' frames)
+        self.flow_control_since_send_ns: int | None = None
         self.frame_lengths: list[int] = []
 
         def counting_send(msg: isotp.CanMessage) -> None:
@@ -71,6 +75,12 @@ class FilteredNotifierStack(isotp.NotifierBasedCanStack):
 
         self.txfn = counting_send
 
+    def send(self, *args: Any, **kwargs: Any) -> None:
+        self.flow_control_since_send_ns = None
+        super().send(*args, **kwargs)
+
     def _on_message_received(self, msg: can.Message) -> None:
         if msg.arbitration_id == self._rxid and not msg.is_extended_id:
+            if msg.data and msg.data[0] >> 4 == 3 and self.flow_control_since_send_ns is None:
+                self.flow_control_since_send_ns = time.monotonic_ns()
             super()._on_message_received(msg)

@@ -33,6 +33,10 @@ REPO = Path(__file__).resolve().parents[2]
 SIM_READY_TIMEOUT_S = 60.0
 _channels = itertools.count()
 # The VM of ../shared/vcan-vm.md has no acceleration: everything is 10-30x slower.
+# The simulated board in the VM keeps 1/20 of real time: the host there (Python 10-30x
+# slower, sharing the GIL with the board) takes ~150 FD telemetry frames/s, and a board at
+# full rate (1429 frames/s) buries every acknowledgement behind a growing backlog.
+VM_REAL_TIME_FACTOR = 0.05
 VM_TIMEOUTS = ClientTimeouts(connect_s=30.0, board_silent_s=20.0, command_ack_s=20.0,
                              upload_base_s=60.0, upload_per_frame_s=0.2, activation_s=60.0,
                              isotp_s=10.0)
@@ -191,7 +195,8 @@ def vcan_rig(fd: bool) -> Iterator[Rig]:
     # the ideal plant keeps the board's tick cheap in the slow (unaccelerated) VM
     # long ticks and watchdog: the VM runs Python 10-30x slower than real time
     board = SimulatedBoard(board_bus, 5, lambda _seed: TableFollowingPlant(), fd=fd,
-                           tick_s=0.05, watchdog_s=2.0, isotp_timeout_s=10.0)
+                           tick_s=0.05, watchdog_s=2.0, isotp_timeout_s=10.0,
+                           real_time_factor=VM_REAL_TIME_FACTOR)
     board.start()
     # room for the frames that arrive while the slow VM is busy (FD: 1429 frames/s)
     transport = CanTransport.open(BusConfig(interface="socketcan", channel="vcan0", fd=fd,

@@ -36,20 +36,14 @@ async def _collect(board: BoardClient, board_seconds: float) -> list[TelemetryBa
     return batches
 
 
-async def test_walk_on_bus(rig: Rig, request: pytest.FixtureRequest) -> None:
-    if rig.name == "vcan-classic":
-        # issue 17 open: in the VM a late flow control's retry may take the board's
-        # INCOMPLETE verdict for the cut-off transfer as its own (2 of 2 runs at the end of
-        # the wave); reported as XFAIL until the verdict is tied to its transfer
-        request.applymarker(pytest.mark.xfail(
-            reason="issue 17 open: late-verdict race of the upload retry in the VM",
-            strict=False))
+async def test_walk_on_bus(rig: Rig) -> None:
     slow_vm = rig.name.startswith("vcan")  # the vcan VM runs Python 10-30x slower
     codes = reference_codes(256 if slow_vm else 1024)
     # a lead of a second: this test is about the bus and the protocol, not about host
-    # stalls (the remote bus and the vcan VM run on a loaded 2-core machine)
-    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd, lead_s=1.0,
-                           timeouts=rig.timeouts) as board:
+    # stalls (the remote bus runs on a loaded 2-core machine); the VM's board keeps 1/20 of
+    # real time, so a quarter of its seconds is 5 s of the host's
+    async with BoardClient(rig.transport, rig.node_id, fd=rig.fd,
+                           lead_s=0.25 if slow_vm else 1.0, timeouts=rig.timeouts) as board:
         assert board.status is not None and board.status.banks_valid == (False, False, False)
         result = await board.upload_tables(codes)
         assert (result.bank, result.crc32) == (1, table_crc32(codes))

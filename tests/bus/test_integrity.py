@@ -21,6 +21,7 @@ from piezo_ilc.drivers.errors import (
 from piezo_ilc.drivers.protocol import codec
 from piezo_ilc.drivers.protocol.constants import (
     COMMAND_ID,
+    ISOTP_BOARD_TO_HOST_ID,
     ISOTP_HOST_TO_BOARD_ID,
     UPLOAD_RESULT_ID,
     BoardState,
@@ -95,8 +96,13 @@ async def test_a_forged_accepted_verdict_is_not_believed(rig: Rig, injector: Inj
     forged = codec.encode_upload_result(codec.UploadResultFrame(
         UploadStatus.ACCEPTED, 1, 1024, int.from_bytes(payload[12:16], "little")))
 
-    def forge(msg: can.Message) -> None:  # answer ACCEPTED at the transfer's first frame
-        if msg.arbitration_id == frame_id(ISOTP_HOST_TO_BOARD_ID, NODE) and msg.data[0] >> 4 == 1:
+    forged_once = False
+
+    def forge(msg: can.Message) -> None:  # answer ACCEPTED at the board's first flow control
+        nonlocal forged_once
+        if (msg.arbitration_id == frame_id(ISOTP_BOARD_TO_HOST_ID, NODE)
+                and msg.data[0] >> 4 == 3 and not forged_once):
+            forged_once = True
             injector.send(UPLOAD_RESULT_ID, forged)
 
     injector.on_frame = forge
@@ -138,6 +144,36 @@ async def test_a_selection_whose_wait_was_given_up_is_still_ours_when_it_takes_o
         assert board.stats.table_mismatches == 0 and board.table_mismatch is None
         assert board.expected_selection_crc not in (None, before)
         assert board.status.selection_crc == board.expected_selection_crc
+
+
+async def test_a_given_up_selection_is_not_adopted_when_another_selects_its_tables(
+    rig: Rig, injector: Injector
+) -> None:
+    # The wait for a switch ahead is given up (its trial failed); before the board reaches
+    # the angle another node selects the same banks: what then runs is the other's
+    # selection, not the one this client sent (issue 18: a walk-through row named the
+    # tables it expected while the board ran the same CRC from a rogue SELECT).
+    async with BoardClient(rig.transport, NODE) as board:
+        await start_walking(board)
+        expected = board.expected_selection_crc
+        other = (await board.upload_tables(reference_codes(256) // 2)).bank
+        assert board.status is not None
+        target = board.status.alpha_rad + 60.0  # about a second away at 10 Hz
+        selecting = asyncio.create_task(board.select_banks(other, other, switch_alpha_rad=target))
+        await wait_until(lambda: board.status is not None and board.status.selection_pending)
+        selecting.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await selecting
+        telemetry = board.telemetry()
+        await telemetry.__anext__()
+        injector.send(0x120, codec.encode_select(codec.make_select(other, other, 201)))
+        with pytest.raises(TableMismatch) as info:
+            async with asyncio.timeout(SETTLE_TIMEOUT_S):
+                async for _ in telemetry:
+                    pass
+        assert info.value.expected == expected and info.value.selection == (other, other)
+        assert board.expected_selection_crc == expected
+        assert board.stats.table_mismatches == 1
 
 
 async def test_our_tables_taken_over_before_the_angle_we_named_are_a_mismatch(

@@ -18,10 +18,12 @@ from piezo_ilc.drivers.protocol.constants import (
     QUEUE_STATUS_ID,
     RETIRED_SETPOINT_ID,
     SAMPLE_RATE_HZ,
+    UPLOAD_RESULT_ID,
     BoardState,
     FaultFlag,
     HoldMode,
     SegmentRefusal,
+    UploadStatus,
     frame_id,
 )
 from piezo_ilc.drivers.protocol.motion import MotionPlan, unwrap_start
@@ -243,4 +245,28 @@ async def test_a_transfer_whose_flow_control_comes_late_is_sent_again() -> None:
         async with BoardClient(rig.transport, rig.node_id, timeouts=timeouts) as board:
             result = await board.upload_tables(reference_codes(256))
             assert board.stats.upload_retries == 1
+            assert sim.uploads_accepted == 1 and sim.banks[result.bank] is not None
+
+
+async def test_a_late_verdict_of_a_cut_off_transfer_is_not_taken_for_the_retry() -> None:
+    from piezo_ilc.drivers.client import ClientTimeouts
+
+    with open_virtual_rig(False, plant=IDEAL) as rig:
+        sim = rig.board
+        assert sim is not None
+        await wait_until(lambda: sim._isotp is not None)
+        stack = sim._isotp
+        assert stack is not None
+        stack.first_frames_to_ignore = 2  # attempts 1 and 2 get no flow control
+        timeouts = ClientTimeouts(isotp_s=0.3)
+        async with BoardClient(rig.transport, rig.node_id, timeouts=timeouts) as board:
+            upload = asyncio.create_task(board.upload_table(reference_codes(256), bank=1))
+            await wait_until(lambda: stack.first_frames_to_ignore == 0)
+            # attempt 2 waits for its flow control: now the first transfer's verdict comes
+            # (a slow board answers a cut-off transfer this late)
+            sim._send(UPLOAD_RESULT_ID, codec.encode_upload_result(
+                codec.UploadResultFrame(UploadStatus.INCOMPLETE, 1, 256, 0)))
+            result = await upload
+            assert board.stats.stale_upload_results == 1
+            assert board.stats.upload_retries == 2
             assert sim.uploads_accepted == 1 and sim.banks[result.bank] is not None

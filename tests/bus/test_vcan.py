@@ -23,7 +23,12 @@ from piezo_ilc.drivers.protocol.dbc_nodes import NODES_DBC_NAME
 from piezo_ilc.drivers.protocol.tables import encode_transfer, table_crc32
 from piezo_ilc.sim_bus.board import SimulatedBoard
 from piezo_ilc.sim_bus.board_plant import TableFollowingPlant
-from tests.bus.conftest import VM_TIMEOUTS, reference_codes, until_walking
+from tests.bus.conftest import (
+    VM_REAL_TIME_FACTOR,
+    VM_TIMEOUTS,
+    reference_codes,
+    until_walking,
+)
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 NODE = 6
@@ -40,7 +45,8 @@ def _board(fd: bool) -> tuple[can.BusABC, SimulatedBoard]:
     bus = can.Bus(interface="socketcan", channel="vcan0", fd=fd)
     # the VM runs Python 10-30x slower than real time: long ticks, watchdog, ISO-TP timeout
     sim = SimulatedBoard(bus, NODE, lambda _seed: TableFollowingPlant(), fd=fd, tick_s=0.05,
-                         watchdog_s=2.0, isotp_timeout_s=10.0)
+                         watchdog_s=2.0, isotp_timeout_s=10.0,
+                         real_time_factor=VM_REAL_TIME_FACTOR)
     sim.start()
     return bus, sim
 
@@ -49,8 +55,11 @@ def _board(fd: bool) -> tuple[can.BusABC, SimulatedBoard]:
 async def test_candump_of_a_walk_decodes_every_line_with_cantools(fd: bool) -> None:
     if shutil.which("candump") is None:
         pytest.fail("candump missing: apt-get install can-utils (it then exists in the VM too)")
+    # -r: candump's socket holds seconds of traffic (the default 208 KiB, a few hundred
+    # frames, overflows while the slow VM runs the walk); -d: it says when it dropped some
     dump = subprocess.Popen(  # noqa: ASYNC220 (runs beside the walk, ended below)
-        ["candump", "-L", "vcan0"], stdout=subprocess.PIPE, text=True)
+        ["candump", "-L", "-d", "-r", str(RECEIVE_BUFFER_BYTES), "vcan0"],
+        stdout=subprocess.PIPE, text=True)
     bus, sim = _board(fd)
     config = BusConfig(interface="socketcan", channel="vcan0", fd=fd,
                        receive_buffer_bytes=RECEIVE_BUFFER_BYTES)
@@ -69,7 +78,10 @@ async def test_candump_of_a_walk_decodes_every_line_with_cantools(fd: bool) -> N
         bus.shutdown()
         await asyncio.sleep(0.5)  # candump prints what is still in its socket
         dump.send_signal(signal.SIGINT)
-        lines, _ = await asyncio.to_thread(dump.communicate, timeout=60)
+        output, _ = await asyncio.to_thread(dump.communicate, timeout=60)
+    drops = [line for line in output.splitlines() if line.startswith("DROPCOUNT")]
+    assert drops == [], f"candump's socket dropped frames (the dump is incomplete): {drops}"
+    lines = output
     result = await asyncio.to_thread(
         subprocess.run,
         [sys.executable, "-m", "cantools", "decode", "--single-line", str(NODES_DBC)],
