@@ -112,6 +112,12 @@ class BoardSession(Protocol):
         """The banks (low, high) the board runs, or None."""
         ...
 
+    def activated_crc(self) -> int | None:
+        """The selection CRC this host activated last, as its driver confirmed it (by the
+        token of its own SELECT; None before one): what the board runs is this host's only
+        when its heartbeat shows this CRC."""
+        ...
+
     async def upload_table(
         self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None
     ) -> int:
@@ -230,6 +236,9 @@ class ClientSession:
     def running_selection(self) -> tuple[int, int] | None:
         status = self.client.status
         return None if status is None else status.selection
+
+    def activated_crc(self) -> int | None:
+        return self.client.expected_selection_crc
 
     async def upload_table(
         self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None

@@ -162,7 +162,14 @@ class TableSwitcher:
         if switch is None:  # the board runs them already
             running = session.running_selection()
             assert running is not None
-            switch = BankSwitch(running, float("nan"))
+            if session.activated_crc() == prepared.crc:
+                switch = BankSwitch(running, float("nan"))
+            else:
+                # it runs them, but not by this host's SELECT (another node's, a selection
+                # the driver never confirmed): selected again, so the driver judges every
+                # heartbeat against them (issue 18: a row named tables that then ran only
+                # because a rogue SELECT had put them back)
+                switch = await session.select_banks(*running, at_alpha_rad)
         self._board.running_crc = prepared.crc
         self._books.table_crc = prepared.crc  # what the next window runs, as confirmed
         if record:

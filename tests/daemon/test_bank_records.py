@@ -47,6 +47,8 @@ class DriverLikeSession:
         self.records: list[BankContent | None] = list(EARLIER)
         self.selection: tuple[int, int] | None = (0, 0)
         self.crc: int | None = selection_crc(EARLIER[0], EARLIER[0])
+        self.activated = self.crc  # the driver's: what this host's own SELECT made run
+        self.selects = 0
         self.confirm = asyncio.Event()  # the heartbeat that confirms an upload
         self.confirm.set()
         self.accepted = asyncio.Event()
@@ -60,6 +62,9 @@ class DriverLikeSession:
 
     def reported_crc(self) -> int | None:
         return self.crc
+
+    def activated_crc(self) -> int | None:
+        return self.activated
 
     async def upload_table(self, codes: npt.NDArray[np.int16], bank: int,
                            knot_hz: float | None = None) -> int:
@@ -85,7 +90,8 @@ class DriverLikeSession:
         actual = selection_crc(low_c, high_c)
         if actual != expected:
             raise TableMismatch(expected, actual, (low, high))
-        self.selection, self.crc = (low, high), actual
+        self.selection, self.crc, self.activated = (low, high), actual, actual
+        self.selects += 1
         return BankSwitch((low, high), 0.0)
 
 
@@ -133,5 +139,33 @@ async def test_an_upload_cancelled_after_the_board_accepted_it_is_uploaded_again
         crcs = {row.crc32 for row in ledger.table_sets("x")}
         ran = {session.board[b].crc32 for b in switch.selection}  # type: ignore[union-attr]
         assert ran <= crcs, (ran, crcs)
+    finally:
+        ledger.close()
+
+
+@pytest.mark.timeout(30)
+async def test_tables_running_by_another_nodes_select_are_selected_again(
+    tmp_path: Path,
+) -> None:
+    # Issue 18, walk-through under attack: another node's SELECT makes the board run the
+    # very tables the next trial wants, while this host last activated others. Taking
+    # "the board runs them already" from the heartbeat left the driver checking against
+    # the others: a later rogue SELECT of those went unnoticed, and the row named tables
+    # that did not run in its window.
+    session = DriverLikeSession()
+    switcher, ledger = await _switcher(tmp_path, session)
+    try:
+        switch = await switcher.install(session, F_HZ)
+        wanted = session.crc
+        mine = session.selection
+        await session.select_banks(0, 0)  # this host runs other tables since ...
+        assert session.activated != wanted
+        session.selection, session.crc = mine, wanted  # ... a rogue SELECT put them back
+        switcher._board.running_crc = None  # the daemon forgot what runs (a mismatch)
+        selects = session.selects
+        switch = await switcher.install(session, F_HZ)
+        assert session.selects == selects + 1  # selected by this host, not assumed
+        assert switch.selection == mine and session.activated == wanted
+        assert switcher._board.running_crc == wanted
     finally:
         ledger.close()

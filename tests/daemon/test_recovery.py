@@ -14,7 +14,7 @@ import numpy.typing as npt
 import pytest
 
 from piezo_ilc.drivers.errors import BoardLost
-from piezo_ilc.drivers.protocol.selection import BankContent
+from piezo_ilc.drivers.protocol.selection import BankContent, selection_crc
 from piezo_ilc.drivers.protocol.tables import knot_code
 from piezo_ilc.drivers.stream import TelemetryBatch
 from piezo_ilc.service.api.models import AxisState, SetParams
@@ -116,6 +116,12 @@ class FakeSession:
 
     def running_selection(self) -> tuple[int, int] | None:
         return self.selection
+
+    def activated_crc(self) -> int | None:
+        if self.selection is None:
+            return None
+        low, high = self.selection
+        return selection_crc(self.banks[low], self.banks[high])
 
     async def upload_table(
         self, codes: npt.NDArray[np.int16], bank: int, knot_hz: float | None = None

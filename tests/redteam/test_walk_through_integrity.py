@@ -74,19 +74,46 @@ class Tally:
     sniped: int = 0
 
 
-def _log_tables(board: SimulatedBoard) -> dict[int, set[int]]:
+@dataclass(frozen=True)
+class TakeOver:
+    """One selection taking over on the board: from which sample, what, by whose SELECT
+    (tokens of 200 and more are the attacker's)."""
+
+    sample: int
+    crc: int
+    banks: tuple[int, int]
+    token: int
+
+
+def _log_tables(board: SimulatedBoard) -> tuple[dict[int, set[int]], list[TakeOver]]:
     """Wrap the board's take-over (a test double's hook) to learn which table CRCs make
-    up each selection CRC that ran."""
+    up each selection CRC that ran, and who selected it when."""
     tables: dict[int, set[int]] = {}
+    takeovers: list[TakeOver] = []
     original = board._take_over
 
     def take_over(banks: tuple[int, int], token: int, alpha_raw: int, offset: int = 0) -> None:
         original(banks, token, alpha_raw, offset)
         contents = [board.banks[b] for b in banks]
         tables[board.running_crc()] = {c.content.crc32 for c in contents if c is not None}
+        takeovers.append(TakeOver(board.sample_index + offset, board.running_crc(), banks,
+                                  token))
 
     board._take_over = take_over  # type: ignore[method-assign]
-    return tables
+    return tables, takeovers
+
+
+def _around(problem: str, takeovers: list[TakeOver]) -> str:
+    """A wrong row's message with the take-overs near its window (what a reader needs to
+    tell whose selection ran)."""
+    try:
+        first, last = (int(n) for n in problem.split("(samples ")[1].split(")")[0].split(".."))
+    except (IndexError, ValueError):
+        return problem
+    span = last - first
+    near = [t for t in takeovers if first - span <= t.sample <= last + span]
+    return problem + "; take-overs near: " + ", ".join(
+        f"{t.sample}:{t.crc:#x} banks {t.banks} token {t.token}" for t in near)
 
 
 async def _run_campaign(axis: Axis, tally: Tally, attack: Any) -> None:
@@ -123,7 +150,7 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
     rng = random.Random(seed)
     tally = Tally()
     with boards(NODE, seed=seed) as (channel, (board,)):
-        ran_tables = _log_tables(board)
+        ran_tables, takeovers = _log_tables(board)
         config = daemon_config(tmp_path, [actuator(
             "x", channel, node_id=NODE,
             campaign={"trials": TRIALS, "step_frequencies_hz": [10.0, 17.0],
@@ -161,7 +188,8 @@ async def _campaigns(tmp_path: Path, attacked: bool, seed: int) -> Tally:
             raws = [daemon.ledger.raw_samples(r.id) for r in rows]
             recorded = {t.crc32 for t in daemon.ledger.table_sets("x")}
     tally.trials = len(rows)
-    tally.wrong_selection = _windows_ran_what_they_say(board, rows, raws)
+    tally.wrong_selection = [_around(p, takeovers)
+                             for p in _windows_ran_what_they_say(board, rows, raws)]
     for row in rows:
         missing = ran_tables.get(row.table_crc32 or 0, set()) - recorded
         if missing:
@@ -186,6 +214,8 @@ def _report(tally: Tally, what: str) -> None:
           f"{len(tally.missing_tables)} ran tables missing from table_sets, "
           f"{len(tally.index_problems)} duplicate-index problems, "
           f"{len(tally.faults)} faults ({sorted(set(tally.faults))[:3]})")
+    for problem in tally.wrong_selection:
+        print("  " + problem)
 
 
 # Issue 18 is open on the attacked run: it passed (0 of 60 rows wrong) and failed (2, and 9
