@@ -218,19 +218,9 @@ def _report(tally: Tally, what: str) -> None:
         print("  " + problem)
 
 
-# Issue 18 is open on the attacked run: it passed (0 of 60 rows wrong) and failed (2, and 9
-# of 60 rows naming another selection than the board ran) in this wave's runs, with the
-# switch ahead of walk-through campaigns; the test stays, its failure is reported (XFAIL)
-# until that is found. The run without an attacker must pass.
-ATTACKED_OPEN = pytest.mark.xfail(
-    reason="issue 18 open: rogue selections in walk-through mode still leave some rows "
-    "naming another selection than ran (2-9 of 60 in failing runs)", strict=False)
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(3000)
-@pytest.mark.parametrize("attacked", [pytest.param(True, marks=ATTACKED_OPEN), False],
-                         ids=["attacked", "no-attacker"])
+@pytest.mark.parametrize("attacked", [True, False], ids=["attacked", "no-attacker"])
 async def test_walk_through_ledger_states_only_what_the_board_ran(
     tmp_path: Path, attacked: bool,
 ) -> None:
