@@ -146,43 +146,17 @@ async def test_a_selection_whose_wait_was_given_up_is_still_ours_when_it_takes_o
         assert board.status.selection_crc == board.expected_selection_crc
 
 
-async def test_a_given_up_selection_is_not_adopted_when_another_selects_its_tables(
-    rig: Rig, injector: Injector
-) -> None:
-    # The wait for a switch ahead is given up (its trial failed); before the board reaches
-    # the angle another node selects the same banks: what then runs is the other's
-    # selection, not the one this client sent (issue 18: a walk-through row named the
-    # tables it expected while the board ran the same CRC from a rogue SELECT).
-    async with BoardClient(rig.transport, NODE) as board:
-        await start_walking(board)
-        expected = board.expected_selection_crc
-        other = (await board.upload_tables(reference_codes(256) // 2)).bank
-        assert board.status is not None
-        target = board.status.alpha_rad + 60.0  # about a second away at 10 Hz
-        selecting = asyncio.create_task(board.select_banks(other, other, switch_alpha_rad=target))
-        await wait_until(lambda: board.status is not None and board.status.selection_pending)
-        selecting.cancel()
-        with pytest.raises(asyncio.CancelledError):
-            await selecting
-        telemetry = board.telemetry()
-        await telemetry.__anext__()
-        injector.send(0x120, codec.encode_select(codec.make_select(other, other, 201)))
-        with pytest.raises(TableMismatch) as info:
-            async with asyncio.timeout(SETTLE_TIMEOUT_S):
-                async for _ in telemetry:
-                    pass
-        assert info.value.expected == expected and info.value.selection == (other, other)
-        assert board.expected_selection_crc == expected
-        assert board.stats.table_mismatches == 1
-
-
-async def test_our_tables_taken_over_before_the_angle_we_named_are_a_mismatch(
-    rig: Rig, injector: Injector
+@pytest.mark.parametrize("given_up", [False, True], ids=["waiting", "given-up"])
+async def test_our_tables_taken_over_by_another_nodes_select_are_a_mismatch(
+    rig: Rig, injector: Injector, given_up: bool
 ) -> None:
     # A campaign selects the next trial's tables for the α where the running window ends;
     # another node's SELECT of the same banks (a replayed frame, or a forged one without
     # the angle) would make the board run them inside the window: the heartbeat shows the
-    # CRC being selected, but not this request taking over at its angle.
+    # CRC being selected, but not this request taking over at its angle. The same when
+    # the wait was given up first (its trial failed): the selection is adopted only when
+    # the board took over this request (issue 18: a walk-through row named the tables it
+    # expected while the board ran the same CRC from a rogue SELECT).
     async with BoardClient(rig.transport, NODE) as board:
         await start_walking(board)
         expected = board.expected_selection_crc
@@ -191,6 +165,10 @@ async def test_our_tables_taken_over_before_the_angle_we_named_are_a_mismatch(
         target = board.status.alpha_rad + 60.0  # about a second away at 10 Hz
         selecting = asyncio.create_task(board.select_banks(other, other, switch_alpha_rad=target))
         await wait_until(lambda: board.status is not None and board.status.selection_pending)
+        if given_up:
+            selecting.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await selecting
         telemetry = board.telemetry()
         await telemetry.__anext__()
         injector.send(0x120, codec.encode_select(codec.make_select(other, other, 201)))
@@ -199,8 +177,10 @@ async def test_our_tables_taken_over_before_the_angle_we_named_are_a_mismatch(
                 async for _ in telemetry:
                     pass
         assert info.value.expected == expected and info.value.selection == (other, other)
-        with pytest.raises(TableMismatch):
-            await selecting  # the wait for our own take-over ends with it
+        if not given_up:
+            with pytest.raises(TableMismatch):
+                await selecting  # the wait for our own take-over ends with it
+        assert board.expected_selection_crc == expected
         assert board.stats.table_mismatches == 1
 
 
