@@ -192,8 +192,10 @@ class IsoTpLink:
         return int(self.stack.frames_sent)
 
     @property
-    def frame_lengths(self) -> list[int]:
-        return list(self.stack.frame_lengths)
+    def frame_lengths(self) -> dict[int, int]:
+        """How many frames of each length this link sent (a count per length: a daemon
+        that runs for months does not keep one entry per frame)."""
+        return dict(self.stack.frame_lengths)
 
     def send(self, payload: bytes) -> None:
         self.stack.send(payload)
