@@ -169,7 +169,10 @@ class _Selecting:
         detail = status.selection_status
         if status.selection_crc != self.crc or detail.pending or detail.token != self.token:
             return False
-        if self.alpha_rad is None:
+        if self.alpha_rad is None or int(np.sign(status.step_frequency_hz)) != self.direction:
+            # no angle to hold it to, or the board no longer walks the way it did when the
+            # SELECT went out: stopped, it switches at once; reversed, it may reach the
+            # angle from the other side (moves and holds in operation do both)
             return True
         return self.direction * (detail.alpha_rad - self.alpha_rad) >= -ALPHA_SCALE_RAD
 

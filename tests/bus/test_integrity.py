@@ -184,6 +184,28 @@ async def test_our_tables_taken_over_by_another_nodes_select_are_a_mismatch(
         assert board.stats.table_mismatches == 1
 
 
+async def test_our_selection_taken_over_early_by_a_board_that_stopped_is_ours(
+    rig: Rig,
+) -> None:
+    # In operation a SELECT named for an angle ahead while walking forward; the move then
+    # ends (or reverses) before the board gets there: a board at rest switches at once,
+    # short of the angle, and that is still this client's selection (the soak had faulted
+    # on it: "board runs a selection the host did not activate").
+    async with BoardClient(rig.transport, NODE) as board:
+        await start_walking(board)
+        other = (await board.upload_tables(reference_codes(256) // 2)).bank
+        assert board.status is not None
+        target = board.status.alpha_rad + 60.0  # about a second away at 10 Hz
+        selecting = asyncio.create_task(board.select_banks(other, other, switch_alpha_rad=target))
+        await wait_until(lambda: board.status is not None and board.status.selection_pending)
+        board.set_step_frequency(0.0)
+        async with asyncio.timeout(SETTLE_TIMEOUT_S):
+            result = await selecting
+        assert result.switch_alpha_rad < target - 1.0  # taken over well short of the angle
+        assert board.stats.table_mismatches == 0 and board.table_mismatch is None
+        assert board.expected_selection_crc == result.crc32
+
+
 async def test_a_rogue_selection_is_reported_as_a_table_mismatch(
     rig: Rig, injector: Injector
 ) -> None:
