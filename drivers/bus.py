@@ -191,12 +191,6 @@ class IsoTpLink:
     def frames_sent(self) -> int:
         return int(self.stack.frames_sent)
 
-    @property
-    def frame_lengths(self) -> dict[int, int]:
-        """How many frames of each length this link sent (a count per length: a daemon
-        that runs for months does not keep one entry per frame)."""
-        return dict(self.stack.frame_lengths)
-
     def send(self, payload: bytes) -> None:
         self.stack.send(payload)
 

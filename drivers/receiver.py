@@ -120,9 +120,10 @@ class FrameReceiver:
 
     # ------------------------------------------------ thread side (notifier)
     def on_frame(self, msg: can.Message) -> None:
-        if split_id(msg.arbitration_id)[0] in _TELEMETRY_IDS:
+        base = split_id(msg.arbitration_id)[0]
+        if base in _TELEMETRY_IDS:
             self._telemetry_arrived = time.monotonic()  # stamped here, not when drained
-        elif split_id(msg.arbitration_id)[0] == UPLOAD_RESULT_ID:
+        elif base == UPLOAD_RESULT_ID:
             self._verdict_arrivals.append(time.monotonic_ns())
         self._inbox.append(msg)
         with self._wake_lock:

@@ -10,7 +10,6 @@ the notifier thread keeps the stack's loop idle except for its own frames.
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -65,11 +64,9 @@ class FilteredNotifierStack(isotp.NotifierBasedCanStack):
         # host monotonic ns of the first flow control received since the latest send()
         # (stamped in the notifier thread, in bus order with the other listeners' frames)
         self.flow_control_since_send_ns: int | None = None
-        self.frame_lengths: Counter[int] = Counter()  # frames sent per length (bounded)
 
         def counting_send(msg: isotp.CanMessage) -> None:
             self.frames_sent += 1
-            self.frame_lengths[len(msg.data)] += 1
             send(can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
                              is_extended_id=False, is_fd=msg.is_fd,
                              bitrate_switch=msg.bitrate_switch))
